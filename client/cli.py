@@ -1,0 +1,80 @@
+"""The ``gmmbo`` command.
+
+Each subcommand lives with the package it drives and is imported only when it runs, so
+``gmmbo --help`` works on a bare client install (no torch, no pymunk).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Callable, Sequence
+from typing import ClassVar
+
+#: subcommand -> (module with add_arguments(parser) and run(args) -> exit status, summary)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "rollout": ("simulator.cli", "Roll out a GMM policy on the planar arm and print f1, f2."),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="gmmbo",
+        description="Bayesian optimisation of Gaussian-mixture-model robot policies.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Run 'gmmbo COMMAND --help' for a command's options and an example.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, (module_name, summary) in SUBCOMMANDS.items():
+        module = _load(module_name)
+        cmd = sub.add_parser(
+            name,
+            help=summary,
+            description=getattr(module, "DESCRIPTION", summary),
+            epilog=getattr(module, "EPILOG", None),
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        module.add_arguments(cmd)
+        cmd.set_defaults(_run=module.run)
+    return parser
+
+
+def _load(module_name: str):  # type: ignore[no-untyped-def]
+    try:
+        return importlib.import_module(module_name)
+    except ImportError as exc:  # an extra is not installed
+        return _MissingExtra(module_name, exc)
+
+
+class _MissingExtra:
+    """Stands in for a subcommand whose extra is not installed, and says which one."""
+
+    EXTRAS: ClassVar[dict[str, str]] = {"simulator": "sim", "service": "service"}
+
+    def __init__(self, module_name: str, exc: ImportError) -> None:
+        self.extra = self.EXTRAS.get(module_name.split(".")[0], "all")
+        self.exc = exc
+        self.DESCRIPTION = f"(needs: pip install 'gmmbo[{self.extra}]')"
+
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("args", nargs=argparse.REMAINDER)
+
+    def run(self, args: argparse.Namespace) -> int:
+        print(
+            f"gmmbo: this command needs the '{self.extra}' extra "
+            f"(pip install 'gmmbo[{self.extra}]'): {self.exc}",
+            file=sys.stderr,
+        )
+        return 2
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    run: Callable[[argparse.Namespace], int] = args._run
+    return run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
