@@ -1,0 +1,428 @@
+"""The probability product kernel between GMM policies (the paper's eqs. 1–4).
+
+For GMMs ``θ = {π_k, μ_k, Σ_k}`` the L2 inner product of the densities has the closed form
+(eq. 3)::
+
+    ⟨θ, θ'⟩ = Σ_k Σ_k' π_k π'_k' N(μ_k | μ'_k', Σ_k + Σ'_k')
+
+and the squared distance it induces (eq. 2) is ``d² = ⟨θ,θ⟩ + ⟨θ',θ'⟩ − 2⟨θ,θ'⟩``. The kernel
+is an RBF on that distance, ``k = exp(−d² / (2λ²))``: positive definite for every λ, since d
+is a Hilbert-space distance (Schoenberg), unlike RBFs on KL-based divergences.
+
+The ARD variant (eq. 4) divides each component's mean by its own lengthscale ``ℓ_k`` before
+the product: ``N(μ_k/ℓ_k | μ'_k'/ℓ_k', Σ_k + Σ'_k')``. This is the plain kernel applied to
+transformed GMMs, so it stays positive definite for every ``ℓ``.
+
+Numerics: every Gaussian density is evaluated as a log density through a Cholesky factor
+and a triangular solve, the double sum is a logsumexp, d² is clamped at 0 and set to exactly
+0 on the diagonal, and its square root is never taken (its gradient is infinite at 0).
+
+Scale: ``N(μ | μ, 2Σ)`` grows like ``σ^−D``, so raw d² ranges over orders of magnitude with the
+space's standard-deviation bounds. We divide d² by ``c = N(0 | 0, 2 Σ_ref)`` with
+``Σ_ref = diag(σ_ref²)``, ``σ_ref`` the geometric mean of each dimension's std bounds: a single
+component of reference width then has ``⟨θ,θ⟩ = 1`` and two disjoint GMMs have d² ≈ 2, so
+the distance lengthscale λ means the same thing in every space and a LogNormal(0, 1) prior on
+it (median 1) is sensible everywhere.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from gpytorch.constraints import GreaterThan, Interval
+from gpytorch.kernels import Kernel
+from gpytorch.priors import LogNormalPrior, Prior
+from torch import Tensor
+
+from service.bo.space import GMMTensors, PolicySpace
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+@dataclass(frozen=True)
+class PairTerms:
+    """What eq. 4 needs of every pair of components, independent of the lengthscales.
+
+    With ``S = Σ_k + Σ'_k' = L Lᵀ``, ``z = L⁻¹ μ_k`` and ``z' = L⁻¹ μ'_k'``, the exponent of
+    ``N(μ_k/ℓ_k | μ'_k'/ℓ_k', S)`` is ``−½ |z/ℓ_k − z'/ℓ_k'|²``, which expands into
+    ``aa/ℓ_k² + bb/ℓ_k'² − 2 ab/(ℓ_k ℓ_k')``. Computing ``aa, bb, ab`` once per data set
+    makes each marginal-likelihood step a handful of elementwise operations, whatever D is.
+
+    Attributes (all ``... x K x K'``):
+        log_const: ``log π_k + log π'_k' − ½ (D log 2π + log |S|)``.
+        aa, bb, ab: ``zᵀz``, ``z'ᵀz'`` and ``zᵀz'``.
+    """
+
+    log_const: Tensor
+    aa: Tensor
+    bb: Tensor
+    ab: Tensor
+
+
+def _solve_pair_covariances(
+    cov: Tensor, mu_a: Tensor, mu_b: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Cholesky of ``cov`` and triangular solves, unrolled over the (small) D.
+
+    Batched ``torch.linalg.cholesky`` on millions of 3 x 3 matrices costs a LAPACK call
+    each; unrolling over D keeps every operation one vectorised kernel.
+
+    Args:
+        cov: ``batch x D x D`` symmetric positive definite.
+        mu_a, mu_b: ``batch x D`` right-hand sides (broadcastable).
+
+    Returns:
+        ``log |cov|``, ``|L⁻¹ mu_a|²``, ``|L⁻¹ mu_b|²``, ``(L⁻¹ mu_a)ᵀ (L⁻¹ mu_b)``.
+    """
+    D = cov.shape[-1]
+    lower: list[list[Tensor]] = [[] for _ in range(D)]
+    log_det = cov.new_zeros(())
+    for j in range(D):
+        pivot = cov[..., j, j]
+        for m in range(j):
+            pivot = pivot - lower[j][m] ** 2
+        diag = pivot.clamp_min(1e-300).sqrt()
+        log_det = log_det + 2.0 * diag.log()
+        lower[j].append(diag)
+        for i in range(j + 1, D):
+            entry = cov[..., i, j]
+            for m in range(j):
+                entry = entry - lower[i][m] * lower[j][m]
+            lower[i].append(entry / diag)
+    aa = bb = ab = cov.new_zeros(())
+    za: list[Tensor] = []
+    zb: list[Tensor] = []
+    for i in range(D):
+        ya, yb = mu_a[..., i], mu_b[..., i]
+        for m in range(i):
+            ya = ya - lower[i][m] * za[m]
+            yb = yb - lower[i][m] * zb[m]
+        ya, yb = ya / lower[i][i], yb / lower[i][i]
+        za.append(ya)
+        zb.append(yb)
+        aa, bb, ab = aa + ya**2, bb + yb**2, ab + ya * yb
+    return log_det, aa, bb, ab
+
+
+def pair_terms(a: GMMTensors, b: GMMTensors) -> PairTerms:
+    """:class:`PairTerms` of every component of ``a`` with every component of ``b``.
+
+    Args:
+        a, b: GMMs whose batch shapes broadcast against each other (e.g. ``n x 1`` and
+            ``1 x m`` for a Gram matrix).
+
+    Returns:
+        Terms of shape ``broadcast batch x K x K'``.
+    """
+    mu_a = a.means.unsqueeze(-2)  # ... x K x 1 x D
+    mu_b = b.means.unsqueeze(-3)  # ... x 1 x K' x D
+    D = a.means.shape[-1]
+    if a.corr_cholesky is None and b.corr_cholesky is None:
+        var = (a.stds**2).unsqueeze(-2) + (b.stds**2).unsqueeze(-3)  # ... x K x K' x D
+        log_det = var.log().sum(-1)
+        aa = (mu_a**2 / var).sum(-1)
+        bb = (mu_b**2 / var).sum(-1)
+        ab = (mu_a * mu_b / var).sum(-1)
+    else:
+        cov = a.covariances.unsqueeze(-3) + b.covariances.unsqueeze(-4)
+        log_det, aa, bb, ab = _solve_pair_covariances(cov, mu_a, mu_b)
+    log_w = a.log_weights.unsqueeze(-1) + b.log_weights.unsqueeze(-2)
+    return PairTerms(log_w - 0.5 * (D * LOG_2PI + log_det), aa, bb, ab)
+
+
+def log_inner_from_terms(
+    terms: PairTerms, scale_a: Tensor | None = None, scale_b: Tensor | None = None
+) -> Tensor:
+    """``log ⟨a, b⟩`` from precomputed terms (eq. 3, or eq. 4 with scales ``1/ℓ``).
+
+    Args:
+        terms: ``... x K x K'``.
+        scale_a, scale_b: ``... x K`` and ``... x K'`` factors ``1/ℓ_k``, or ``None``.
+
+    Returns:
+        ``...``.
+    """
+    if scale_a is None or scale_b is None:
+        maha = terms.aa + terms.bb - 2.0 * terms.ab
+    else:
+        sa, sb = scale_a.unsqueeze(-1), scale_b.unsqueeze(-2)
+        maha = terms.aa * sa**2 + terms.bb * sb**2 - 2.0 * terms.ab * (sa * sb)
+    # |z/ℓ − z'/ℓ'|² ≥ 0; the expansion can dip below by round-off.
+    log_n = terms.log_const - 0.5 * maha.clamp_min(0.0)
+    return torch.logsumexp(log_n.flatten(-2), dim=-1)
+
+
+def log_inner_product(
+    a: GMMTensors,
+    b: GMMTensors,
+    mean_scale: Tensor | None = None,
+) -> Tensor:
+    """``log ⟨a, b⟩`` (eq. 3, or eq. 4 with ``mean_scale``), for broadcastable batches.
+
+    Args:
+        a, b: GMMs whose batch shapes broadcast against each other.
+        mean_scale: ``K`` (or broadcastable ``... x K``) factors ``1/ℓ_k`` applied to the
+            component means, or ``None`` for the plain kernel.
+
+    Returns:
+        The broadcast batch shape.
+    """
+    return log_inner_from_terms(pair_terms(a, b), mean_scale, mean_scale)
+
+
+def reference_log_norm(space: PolicySpace) -> float:
+    """``log N(0 | 0, 2 Σ_ref)``, the log of the constant d² is divided by (see module doc)."""
+    log_sigma_ref = 0.5 * (space.std_low.log() + space.std_high.log())
+    return float(-0.5 * space.n_dims * math.log(4.0 * math.pi) - log_sigma_ref.sum())
+
+
+def _expand_pairs(gmm: GMMTensors, axis: int) -> GMMTensors:
+    """Insert a broadcast axis next to the point axis: ``... x n`` -> ``... x n x 1`` (axis=-1)
+    or ``... x 1 x n`` (axis=-2)."""
+
+    def expand(t: Tensor | None, tail: int) -> Tensor | None:
+        if t is None:
+            return None
+        dim = t.dim() - tail - (0 if axis == -1 else 1)
+        return t.unsqueeze(dim)
+
+    return GMMTensors(
+        log_weights=expand(gmm.log_weights, 1),  # type: ignore[arg-type]
+        means=expand(gmm.means, 2),  # type: ignore[arg-type]
+        stds=expand(gmm.stds, 2),  # type: ignore[arg-type]
+        corr_cholesky=expand(gmm.corr_cholesky, 3),
+    )
+
+
+@dataclass(frozen=True)
+class DistanceTerms:
+    """Everything d² needs of two sets of policies except the lengthscales.
+
+    Attributes:
+        cross: pair terms of ``x1[i]`` with ``x2[j]``, ``batch x n x m x K x K``
+            (``batch x n x K x K`` in diag mode).
+        self_a, self_b: each policy with itself, ``batch x n x K x K`` and ``batch x m x K x K``.
+        same_points: ``x1`` and ``x2`` are the same points (d² is then 0 on the diagonal).
+    """
+
+    cross: PairTerms
+    self_a: PairTerms
+    self_b: PairTerms
+    diag: bool
+    same_points: bool
+
+
+def distance_terms(
+    space: PolicySpace, x1: Tensor, x2: Tensor, *, diag: bool = False
+) -> DistanceTerms:
+    """Decode ``batch x n x d`` and ``batch x m x d`` vectors into :class:`DistanceTerms`."""
+    a, b = space.decode(x1), space.decode(x2)
+    cross = pair_terms(a, b) if diag else pair_terms(_expand_pairs(a, -1), _expand_pairs(b, -2))
+    same = x1.shape == x2.shape and bool(torch.equal(x1, x2))
+    self_a = pair_terms(a, a)
+    self_b = self_a if same else pair_terms(b, b)
+    return DistanceTerms(cross, self_a, self_b, diag, same)
+
+
+def distance_from_terms(
+    terms: DistanceTerms, *, log_norm: float, mean_scale: Tensor | None = None
+) -> Tensor:
+    """Squared PPK distances (eq. 2), normalised by ``exp(log_norm)``.
+
+    Args:
+        terms: from :func:`distance_terms`.
+        log_norm: log of the constant d² is divided by (:func:`reference_log_norm`, or 0).
+        mean_scale: ``batch_shape x K`` (or ``K``) factors ``1/ℓ_k`` for eq. 4; ``None`` for
+            eq. 3.
+
+    Returns:
+        ``batch x n x m`` (``batch x n`` in diag mode), clamped at 0, and exactly 0 on the
+        diagonal when the two sets are the same points.
+    """
+    point_scale = None if mean_scale is None else mean_scale.unsqueeze(-2)  # ... x 1 x K
+    self_a = (log_inner_from_terms(terms.self_a, point_scale, point_scale) - log_norm).exp()
+    self_b = (log_inner_from_terms(terms.self_b, point_scale, point_scale) - log_norm).exp()
+    if terms.diag:
+        cross = log_inner_from_terms(terms.cross, point_scale, point_scale) - log_norm
+        d2 = (self_a + self_b - 2.0 * cross.exp()).clamp_min(0.0)
+        return (
+            d2.masked_fill(torch.ones_like(d2, dtype=torch.bool), 0.0) if terms.same_points else d2
+        )
+    pair_scale = None if point_scale is None else point_scale.unsqueeze(-2)  # ... x 1 x 1 x K
+    cross = log_inner_from_terms(terms.cross, pair_scale, pair_scale) - log_norm
+    d2 = (self_a.unsqueeze(-1) + self_b.unsqueeze(-2) - 2.0 * cross.exp()).clamp_min(0.0)
+    if terms.same_points:
+        eye = torch.eye(d2.shape[-1], dtype=torch.bool, device=d2.device)
+        d2 = d2.masked_fill(eye, 0.0)
+    return d2
+
+
+def squared_ppk_distance(
+    space: PolicySpace,
+    x1: Tensor,
+    x2: Tensor,
+    *,
+    mean_scale: Tensor | None = None,
+    diag: bool = False,
+    normalise: bool = True,
+) -> Tensor:
+    """Squared PPK distances (eq. 2) between encoded policies.
+
+    Args:
+        space: the space the vectors belong to.
+        x1: ``batch x n x d`` unit-cube vectors.
+        x2: ``batch x m x d``.
+        mean_scale: ``batch x K`` (or ``K``) factors ``1/ℓ_k`` for eq. 4; ``None`` for eq. 3.
+        diag: return only ``d²(x1[i], x2[i])``, shape ``batch x n``.
+        normalise: divide by the reference constant ``c`` (module doc).
+
+    Returns:
+        ``batch x n x m`` (or ``batch x n`` with ``diag``), clamped at 0, and exactly 0 on
+        the diagonal when ``x1`` and ``x2`` are the same points.
+    """
+    terms = distance_terms(space, x1, x2, diag=diag)
+    log_norm = reference_log_norm(space) if normalise else 0.0
+    return distance_from_terms(terms, log_norm=log_norm, mean_scale=mean_scale)
+
+
+class ProbabilityProductKernel(Kernel):
+    r"""RBF on the probability-product distance between GMM policies (eqs. 2–4).
+
+    ``k(θ, θ') = exp(−d²(θ, θ') / (2λ²))`` with d² normalised as the module docstring says.
+    Wrap it in a ``ScaleKernel`` for an output scale. Inputs are the unit-cube vectors of a
+    :class:`~service.bo.space.PolicySpace`, so it drops into BoTorch's ``SingleTaskGP``::
+
+        space = PolicySpace.from_spec(spec)
+        covar = ScaleKernel(ProbabilityProductKernel(space, ard=True))
+        gp = SingleTaskGP(train_X, train_Y, covar_module=covar)
+
+    Hyperparameters:
+        ``lengthscale`` (λ, shape ``batch_shape x 1 x 1``): the distance lengthscale; prior
+        LogNormal(0, 1).
+        ``component_lengthscale`` (ℓ_k, shape ``batch_shape x K``, ``ard=True`` only): eq. 4's
+        per-component lengthscales. ℓ_k = 1 is the plain kernel. They do **not** read like
+        ordinary ARD lengthscales: a component's mean stops mattering both as ℓ_k → ∞ (its
+        means collapse together) and as ℓ_k → 0 (its overlaps vanish and its share of d²
+        becomes a constant, like a nugget). Report which component matters with
+        :func:`service.bo.relevance.component_relevance`, not with these. The prior is
+        LogNormal(log ℓ_ref, 1) with ``ℓ_ref = median(mean range) / (2√2 σ_ref)``: the
+        lengthscale at which a component's own overlap spans about half its mean box, where
+        the kernel is neither saturated nor flat in that component. A constraint keeps ℓ_k
+        within ``[ℓ_ref / 100, 100 ℓ_ref]``, away from the two degenerate extremes.
+
+    Reference: the paper in ``shared/paper`` (eqs. 1–4); Jebara, Kondor & Howard, "Probability
+    product kernels", JMLR 2004.
+    """
+
+    has_lengthscale = True
+
+    def __init__(
+        self,
+        space: PolicySpace,
+        *,
+        ard: bool = False,
+        lengthscale_prior: Prior | None = None,
+        component_lengthscale_prior: Prior | None = None,
+        **kwargs: Any,
+    ) -> None:
+        if lengthscale_prior is None:
+            lengthscale_prior = LogNormalPrior(loc=0.0, scale=1.0)
+        super().__init__(
+            lengthscale_prior=lengthscale_prior,
+            lengthscale_constraint=GreaterThan(1e-4, transform=None, initial_value=1.0),
+            **kwargs,
+        )
+        self.space = space
+        self.ard = ard
+        self._log_norm = reference_log_norm(space)
+        # The last inputs' DistanceTerms: a fit calls forward on the same training inputs
+        # hundreds of times, and only the lengthscales change between calls.
+        self._cached: tuple[Tensor, Tensor, DistanceTerms] | None = None
+        if ard:
+            reference = component_lengthscale_reference(space)
+            if component_lengthscale_prior is None:
+                component_lengthscale_prior = LogNormalPrior(loc=math.log(reference), scale=1.0)
+            self.register_parameter(
+                "raw_component_lengthscale",
+                torch.nn.Parameter(torch.zeros(*self.batch_shape, space.n_components)),
+            )
+            self.register_constraint(
+                "raw_component_lengthscale",
+                Interval(reference / 100.0, reference * 100.0, initial_value=reference),
+            )
+            self.register_prior(
+                "component_lengthscale_prior",
+                component_lengthscale_prior,
+                lambda m: m.component_lengthscale,
+                lambda m, v: m._set_component_lengthscale(v),
+            )
+            self._set_component_lengthscale(reference)
+
+    @property
+    def component_lengthscale(self) -> Tensor:
+        """``batch_shape x K``: eq. 4's ℓ_k."""
+        return self.raw_component_lengthscale_constraint.transform(self.raw_component_lengthscale)
+
+    @component_lengthscale.setter
+    def component_lengthscale(self, value: Tensor | float) -> None:
+        self._set_component_lengthscale(value)
+
+    def _set_component_lengthscale(self, value: Tensor | float) -> None:
+        value = (
+            torch.as_tensor(value)
+            .to(self.raw_component_lengthscale)
+            .expand_as(self.raw_component_lengthscale)
+        )
+        self.initialize(
+            raw_component_lengthscale=self.raw_component_lengthscale_constraint.inverse_transform(
+                value
+            )
+        )
+
+    def _distance_terms(self, x1: Tensor, x2: Tensor, diag: bool) -> DistanceTerms:
+        if x1.requires_grad or x2.requires_grad:  # acquisition optimisation: new points each call
+            return distance_terms(self.space, x1, x2, diag=diag)
+        cached = self._cached
+        if (
+            cached is not None
+            and cached[2].diag == diag
+            and cached[0].shape == x1.shape
+            and cached[1].shape == x2.shape
+            and torch.equal(cached[0], x1)
+            and torch.equal(cached[1], x2)
+        ):
+            return cached[2]
+        terms = distance_terms(self.space, x1, x2, diag=diag)
+        self._cached = (x1.detach().clone(), x2.detach().clone(), terms)
+        return terms
+
+    def forward(
+        self,
+        x1: Tensor,
+        x2: Tensor,
+        diag: bool = False,
+        last_dim_is_batch: bool = False,
+        **params: Any,
+    ) -> Tensor:
+        if last_dim_is_batch:
+            raise NotImplementedError("ProbabilityProductKernel has no last_dim_is_batch mode")
+        mean_scale = 1.0 / self.component_lengthscale if self.ard else None
+        terms = self._distance_terms(x1, x2, diag)
+        d2 = distance_from_terms(terms, log_norm=self._log_norm, mean_scale=mean_scale)
+        lengthscale = self.lengthscale  # batch_shape x 1 x 1
+        if diag:
+            lengthscale = lengthscale.squeeze(-1)
+        return torch.exp(-0.5 * d2 / lengthscale**2)
+
+
+def component_lengthscale_reference(space: PolicySpace) -> float:
+    """``ℓ_ref = median(free mean range) / (2√2 σ_ref)``, at least 1e-2 (see the kernel doc)."""
+    span = space.mean_high - space.mean_low
+    free = span[span > 0]
+    if free.numel() == 0:
+        return 1.0
+    sigma_ref = torch.exp(0.5 * (space.std_low.log() + space.std_high.log())).mean()
+    return max(float(free.median() / (2.0 * math.sqrt(2.0) * sigma_ref)), 1e-2)

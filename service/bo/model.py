@@ -1,0 +1,258 @@
+"""Gaussian-process models over a policy space: construction, fitting, prediction.
+
+``fit_model`` fits a BoTorch ``SingleTaskGP`` with the study's kernel and a standardised
+outcome by maximum marginal likelihood (plus the kernels' priors). The ARD kernel's
+likelihood surface has several modes (FACTS: fits can collapse), so it restarts from a few
+starting points: the last fit's hyperparameters (warm start), the priors' defaults and
+draws from the priors, and keeps the best.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import torch
+from botorch.exceptions.warnings import OptimizationWarning
+from botorch.fit import fit_gpytorch_mll
+from botorch.models import SingleTaskGP
+from botorch.models.transforms.outcome import Standardize
+from gpytorch.kernels import Kernel, ScaleKernel
+from gpytorch.mlls import ExactMarginalLogLikelihood
+from torch import Tensor
+
+from service.bo.errors import ModelFittingError
+from service.bo.kernels.euclidean import euclidean_kernel
+from service.bo.kernels.ppk import ProbabilityProductKernel
+from service.bo.space import DTYPE, PolicySpace
+
+KernelName = Literal["gmm-ard", "gmm", "euclidean"]
+KERNEL_NAMES: tuple[KernelName, ...] = ("gmm-ard", "gmm", "euclidean")
+
+#: Hyperparameters as plain lists, keyed by parameter name: what the database keeps.
+HyperparameterState = dict[str, list[float]]
+
+
+def make_kernel(space: PolicySpace, kernel: KernelName) -> ScaleKernel:
+    """The study's covariance module: a ``ScaleKernel`` around the named base kernel."""
+    base: Kernel
+    if kernel == "gmm-ard":
+        base = ProbabilityProductKernel(space, ard=True)
+    elif kernel == "gmm":
+        base = ProbabilityProductKernel(space, ard=False)
+    elif kernel == "euclidean":
+        base = euclidean_kernel(space)
+    else:
+        raise ValueError(f"unknown kernel {kernel!r}; expected one of {KERNEL_NAMES}")
+    return ScaleKernel(base).to(DTYPE)
+
+
+def build_model(
+    space: PolicySpace, kernel: KernelName, train_x: Tensor, train_y: Tensor
+) -> SingleTaskGP:
+    """An unfitted ``SingleTaskGP``.
+
+    Args:
+        train_x: ``n x d`` unit-cube vectors.
+        train_y: ``n x 1`` objective values in their own units.
+    """
+    return SingleTaskGP(
+        train_x.to(DTYPE),
+        train_y.to(DTYPE),
+        covar_module=make_kernel(space, kernel),
+        outcome_transform=Standardize(m=1),
+    )
+
+
+def hyperparameter_state(model: SingleTaskGP) -> HyperparameterState:
+    """The model's raw hyperparameters (not its data), as JSON-able lists."""
+    return {name: param.detach().reshape(-1).tolist() for name, param in model.named_parameters()}
+
+
+def load_hyperparameters(model: SingleTaskGP, state: HyperparameterState) -> bool:
+    """Set raw hyperparameters from ``state``; ``False`` (model untouched) if they don't fit."""
+    params = dict(model.named_parameters())
+    if set(state) != set(params):
+        return False
+    values = {}
+    for name, param in params.items():
+        value = torch.tensor(state[name], dtype=param.dtype)
+        if value.numel() != param.numel() or not torch.isfinite(value).all():
+            return False
+        values[name] = value.reshape(param.shape)
+    with torch.no_grad():
+        for name, param in params.items():
+            param.copy_(values[name])
+    return True
+
+
+def _sample_from_priors(model: SingleTaskGP, generator: torch.Generator) -> None:
+    """Draw each prior-carrying hyperparameter from its prior (a fit restart's start)."""
+    for _, module, prior, closure, setting_closure in model.named_priors():  # type: ignore[operator]
+        if setting_closure is None:
+            continue
+        current = closure(module)
+        # LogNormal priors: sample in log space with our own generator for reproducibility.
+        loc = getattr(prior, "loc", None)
+        scale = getattr(prior, "scale", None)
+        if loc is None or scale is None:
+            continue
+        noise = torch.randn(current.shape, dtype=current.dtype, generator=generator)
+        value = torch.exp(torch.as_tensor(loc, dtype=current.dtype) + scale * noise)
+        try:
+            setting_closure(module, value)
+        except RuntimeError:  # outside a constraint: keep the default
+            continue
+
+
+@dataclass
+class FittedModel:
+    """A fitted GP over a policy space, with what the service needs to report about it.
+
+    Attributes:
+        model: the BoTorch model (in eval mode).
+        log_marginal_likelihood: per-point MLL plus log priors at the optimum.
+        state: the raw hyperparameters, for warm starts.
+    """
+
+    space: PolicySpace
+    kernel: KernelName
+    model: SingleTaskGP
+    log_marginal_likelihood: float
+    state: HyperparameterState = field(default_factory=dict)
+
+    @property
+    def n_observations(self) -> int:
+        return int(self.model.train_inputs[0].shape[-2])
+
+    def predict(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Posterior mean and standard deviation of the latent objective.
+
+        Args:
+            x: ``n x d`` unit-cube vectors.
+
+        Returns:
+            Two ``n`` tensors, in the objective's units.
+        """
+        with torch.no_grad():
+            posterior = self.model.posterior(x.to(DTYPE))
+            return posterior.mean.squeeze(-1), posterior.variance.clamp_min(0).sqrt().squeeze(-1)
+
+    def predict_mean(self, x: Tensor, *, chunk_size: int = 2048) -> Tensor:
+        """Posterior mean only, ``n x d`` -> ``n``, in the objective's units.
+
+        ``m(x) + k(x, X) α`` with GPyTorch's cached ``α = (K + σ²I)⁻¹ (y − m)``. GPyTorch's
+        own predictive call evaluates the kernel on the joint (train + test) set; this
+        evaluates only the ``n x n_train`` block, which is what makes sensitivity analysis
+        over thousands of points affordable.
+        """
+        model = self.model
+        train_x = model.train_inputs[0]
+        shift, stdv = _outcome_stats(model)
+        with torch.no_grad():
+            if model.prediction_strategy is None:
+                model(x[:1].to(DTYPE))  # builds the prediction caches
+            alpha = model.prediction_strategy.mean_cache  # type: ignore[union-attr]
+            means = []
+            for chunk in x.to(DTYPE).split(chunk_size):
+                cross = model.covar_module(chunk, train_x).to_dense()
+                latent = model.mean_module(chunk) + cross @ alpha
+                means.append(latent * stdv + shift)
+        return torch.cat(means)
+
+    def hyperparameters(self) -> dict[str, Any]:
+        """Kernel lengthscales, output scale and noise, in the objective's units."""
+        covar: ScaleKernel = self.model.covar_module  # type: ignore[assignment]
+        base = covar.base_kernel
+        y_std = float(_outcome_stats(self.model)[1])
+        out: dict[str, Any] = {
+            "lengthscales": base.lengthscale.detach().reshape(-1).tolist(),
+            "outputscale": float(covar.outputscale.detach()) * y_std**2,
+            "noise": float(self.model.likelihood.noise.detach().squeeze()) * y_std**2,
+            "component_lengthscales": None,
+        }
+        if isinstance(base, ProbabilityProductKernel) and base.ard:
+            out["component_lengthscales"] = base.component_lengthscale.detach().reshape(-1).tolist()
+        return out
+
+
+def _outcome_stats(model: SingleTaskGP) -> tuple[Tensor, Tensor]:
+    """The ``Standardize`` transform's mean and standard deviation (scalars)."""
+    transform: Any = model.outcome_transform
+    return transform.means.squeeze(), transform.stdvs.squeeze()
+
+
+def _mll_value(mll: ExactMarginalLogLikelihood) -> float:
+    model = mll.model
+    model.train()
+    with torch.no_grad():
+        output = model(*model.train_inputs)
+        value = mll(output, model.train_targets)
+    return float(value.sum())
+
+
+def fit_model(
+    space: PolicySpace,
+    kernel: KernelName,
+    train_x: Tensor,
+    train_y: Tensor,
+    *,
+    warm_start: HyperparameterState | None = None,
+    n_restarts: int = 2,
+    seed: int = 0,
+    max_iterations: int = 200,
+) -> FittedModel:
+    """Fit a GP by maximum marginal likelihood, with restarts; keep the best.
+
+    Args:
+        space: the policy space.
+        kernel: ``gmm-ard``, ``gmm`` or ``euclidean``.
+        train_x: ``n x d`` unit-cube vectors, ``n >= 1``.
+        train_y: ``n x 1`` objective values.
+        warm_start: the last fit's hyperparameters; the first start when it fits the model.
+        n_restarts: starting points besides the warm start: the defaults, then prior draws.
+        seed: seeds the prior draws.
+        max_iterations: L-BFGS-B iterations per start.
+
+    Raises:
+        ModelFittingError: if no start gave a finite marginal likelihood.
+    """
+    if train_x.shape[0] == 0:
+        raise ModelFittingError("no observations to fit")
+    model = build_model(space, kernel, train_x, train_y)
+    mll = ExactMarginalLogLikelihood(model.likelihood, model)
+    defaults = hyperparameter_state(model)
+    starts: list[HyperparameterState] = []
+    if warm_start is not None and load_hyperparameters(model, warm_start):
+        starts.append(warm_start)
+    starts.append(defaults)
+    generator = torch.Generator().manual_seed(seed)
+    for _ in range(max(0, n_restarts - 1)):
+        load_hyperparameters(model, defaults)
+        _sample_from_priors(model, generator)
+        starts.append(hyperparameter_state(model))
+
+    best_value, best_state = -math.inf, None
+    for start in starts:
+        load_hyperparameters(model, start)
+        with warnings.catch_warnings():
+            # A start that stops at the iteration cap is still a candidate; we compare MLLs.
+            warnings.simplefilter("ignore", OptimizationWarning)
+            try:
+                fit_gpytorch_mll(
+                    mll,
+                    optimizer_kwargs={"options": {"maxiter": max_iterations}},
+                    max_attempts=1,
+                )
+            except Exception:  # any failed start is just a worse start
+                continue
+        value = _mll_value(mll)
+        if math.isfinite(value) and value > best_value:
+            best_value, best_state = value, hyperparameter_state(model)
+    if best_state is None:
+        raise ModelFittingError(f"no marginal-likelihood fit converged ({len(starts)} starts)")
+    load_hyperparameters(model, best_state)
+    model.eval()
+    return FittedModel(space, kernel, model, best_value, best_state)

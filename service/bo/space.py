@@ -1,0 +1,480 @@
+"""The policy space: GMM policies encoded as points of a unit cube.
+
+A space has K components in D dimensions. The acquisition optimiser, the Sobol design and
+the Euclidean baseline kernel all work on a flat vector ``u`` in ``[0, 1]^d`` that holds the
+*free* parameters only, in four segments:
+
+==============  =============  ==========================================================
+segment         length         decodes to
+==============  =============  ==========================================================
+weight logits   K − 1          softmax of ``[0, b(2u − 1), …]`` (``learned`` weights only;
+                               component 0's logit is held at 0 so the map is one-to-one)
+means           free entries   ``low + u (high − low)``; a dimension with low == high is
+                               fixed and takes no coordinate
+log stds        K × free dims  ``exp(log low + u (log high − log low))`` (log-uniform)
+partial corrs   K × D(D−1)/2   ``r(2u − 1)``, canonical partial correlations of a C-vine
+                               (``full`` covariance only)
+==============  =============  ==========================================================
+
+Partial correlations in ``(−1, 1)`` map one-to-one onto correlation matrices (Lewandowski,
+Kurowicka & Joe 2009), so every point of the box decodes to a positive-definite covariance:
+bounded *pairwise* correlations would not (three pairwise correlations of 0.9, 0.9 and 0
+are not a correlation matrix). ``Σ_k = diag(σ_k) R_k diag(σ_k)`` with ``R_k = C_k C_kᵀ``,
+where ``C_k`` is built from the partial correlations by a cumulative product.
+
+Everything is vectorised in torch over any batch shape and runs in float64.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from client.schema import GMMPolicy, SpaceSpec
+from service.bo.errors import InvalidPolicyError, InvalidSpaceError
+
+DTYPE = torch.float64
+#: Relative slack when checking a policy against the bounds (round-off of exp/log).
+BOUND_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class GMMTensors:
+    """A batch of GMMs as tensors.
+
+    Attributes:
+        log_weights: ``batch x K``.
+        means: ``batch x K x D``.
+        stds: ``batch x K x D``, the square roots of the covariances' diagonals.
+        corr_cholesky: ``batch x K x D x D`` lower Cholesky factors of the correlation
+            matrices, or ``None`` for diagonal covariances.
+    """
+
+    log_weights: Tensor
+    means: Tensor
+    stds: Tensor
+    corr_cholesky: Tensor | None
+
+    @property
+    def covariances(self) -> Tensor:
+        """``batch x K x D x D``."""
+        if self.corr_cholesky is None:
+            return torch.diag_embed(self.stds**2)
+        scaled = self.stds.unsqueeze(-1) * self.corr_cholesky
+        return scaled @ scaled.transpose(-1, -2)
+
+
+@dataclass(frozen=True)
+class PolicySpace:
+    """Bounds of a GMM policy space and the map between policies and unit-cube vectors.
+
+    Attributes:
+        mean_low, mean_high: ``K x D`` bounds of the component means.
+        std_low, std_high: ``D`` bounds of the standard deviations.
+    """
+
+    n_components: int
+    n_dims: int
+    mean_low: Tensor
+    mean_high: Tensor
+    std_low: Tensor
+    std_high: Tensor
+    covariance: Literal["diagonal", "full"] = "diagonal"
+    weights: Literal["learned", "equal"] = "equal"
+    correlation_bound: float = 0.9
+    weight_logit_bound: float = 3.0
+
+    # ---------------------------------------------------------------- construction
+
+    @classmethod
+    def from_spec(cls, spec: SpaceSpec) -> PolicySpace:
+        """Build the space a study was created with (the wire format)."""
+        boxes = spec.mean_bounds_per_component()
+        if boxes is None:  # pragma: no cover - SpaceSpec's validator refuses this first
+            raise InvalidSpaceError("mean_bounds: wrong layout", field="space.mean_bounds")
+        means = torch.tensor(boxes, dtype=DTYPE)
+        stds = torch.tensor(spec.std_bounds_per_dim(), dtype=DTYPE)
+        return cls(
+            n_components=spec.n_components,
+            n_dims=spec.n_dims,
+            mean_low=means[..., 0],
+            mean_high=means[..., 1],
+            std_low=stds[:, 0],
+            std_high=stds[:, 1],
+            covariance=spec.covariance,
+            weights=spec.weights,
+            correlation_bound=spec.correlation_bound,
+            weight_logit_bound=spec.weight_logit_bound,
+        )
+
+    def __post_init__(self) -> None:
+        K, D = self.n_components, self.n_dims
+        for name, shape in (
+            ("mean_low", (K, D)),
+            ("mean_high", (K, D)),
+            ("std_low", (D,)),
+            ("std_high", (D,)),
+        ):
+            tensor = getattr(self, name)
+            if tuple(tensor.shape) != shape:
+                raise InvalidSpaceError(
+                    f"{name}: expected shape {shape}, got {tuple(tensor.shape)}"
+                )
+            if not torch.isfinite(tensor).all():
+                raise InvalidSpaceError(f"{name}: must be finite")
+        if (self.mean_low > self.mean_high).any():
+            raise InvalidSpaceError("mean_bounds: low greater than high", field="mean_bounds")
+        if (self.std_low <= 0).any() or (self.std_low > self.std_high).any():
+            raise InvalidSpaceError("std_bounds: need 0 < low <= high", field="std_bounds")
+
+    # ---------------------------------------------------------------- layout
+
+    @property
+    def free_mean_mask(self) -> Tensor:
+        """``K x D`` booleans: the mean entries that are optimised."""
+        return self.mean_high > self.mean_low
+
+    @property
+    def free_std_mask(self) -> Tensor:
+        """``D`` booleans: the dimensions whose standard deviation is optimised."""
+        return self.std_high > self.std_low
+
+    @property
+    def n_weight_params(self) -> int:
+        return self.n_components - 1 if self.weights == "learned" else 0
+
+    @property
+    def n_mean_params(self) -> int:
+        return int(self.free_mean_mask.sum())
+
+    @property
+    def n_std_params(self) -> int:
+        return self.n_components * int(self.free_std_mask.sum())
+
+    @property
+    def n_corr_params(self) -> int:
+        if self.covariance != "full":
+            return 0
+        return self.n_components * self.n_dims * (self.n_dims - 1) // 2
+
+    @property
+    def dim(self) -> int:
+        """Length ``d`` of the encoded vector."""
+        return self.n_weight_params + self.n_mean_params + self.n_std_params + self.n_corr_params
+
+    @property
+    def bounds(self) -> Tensor:
+        """``2 x d``: the unit cube, as BoTorch's optimisers want it."""
+        return torch.stack([torch.zeros(self.dim, dtype=DTYPE), torch.ones(self.dim, dtype=DTYPE)])
+
+    def _segments(self) -> tuple[slice, slice, slice, slice]:
+        a = self.n_weight_params
+        b = a + self.n_mean_params
+        c = b + self.n_std_params
+        return slice(0, a), slice(a, b), slice(b, c), slice(c, self.dim)
+
+    def coordinate_components(self) -> Tensor:
+        """``d`` long tensor: the mixture component each coordinate belongs to."""
+        K, D = self.n_components, self.n_dims
+        weight = torch.arange(1, K)[: self.n_weight_params]
+        mean = torch.arange(K).unsqueeze(-1).expand(K, D)[self.free_mean_mask]
+        n_free_std = int(self.free_std_mask.sum())
+        std = torch.arange(K).repeat_interleave(n_free_std)
+        corr = torch.arange(K).repeat_interleave(D * (D - 1) // 2)[: self.n_corr_params]
+        return torch.cat([weight, mean, std, corr])
+
+    def coordinate_names(self) -> list[str]:
+        """A readable name for each of the ``d`` coordinates, e.g. ``means[2][1]``."""
+        K, D = self.n_components, self.n_dims
+        names = [f"weights[{k}]" for k in range(1, K)][: self.n_weight_params]
+        names += [
+            f"means[{k}][{j}]" for k in range(K) for j in range(D) if self.free_mean_mask[k, j]
+        ]
+        free = [j for j in range(D) if self.free_std_mask[j]]
+        names += [f"stds[{k}][{j}]" for k in range(K) for j in free]
+        if self.covariance == "full":
+            rows, cols = torch.tril_indices(D, D, offset=-1).tolist()
+            names += [
+                f"correlations[{k}][{i},{j}]"
+                for k in range(K)
+                for i, j in zip(rows, cols, strict=True)
+            ]
+        return names
+
+    # ---------------------------------------------------------------- decode
+
+    def decode(self, u: Tensor) -> GMMTensors:
+        """Map unit-cube vectors to GMMs; differentiable in ``u``.
+
+        Args:
+            u: ``batch x d`` with entries in ``[0, 1]``.
+
+        Returns:
+            The decoded GMMs, every tensor with leading shape ``batch``.
+        """
+        if u.shape[-1] != self.dim:
+            raise InvalidPolicyError(f"expected vectors of length {self.dim}, got {u.shape[-1]}")
+        K, D = self.n_components, self.n_dims
+        batch = u.shape[:-1]
+        s_weight, s_mean, s_std, s_corr = self._segments()
+        dtype, device = u.dtype, u.device
+
+        if self.weights == "learned":
+            logits = self.weight_logit_bound * (2.0 * u[..., s_weight] - 1.0)
+            logits = torch.cat([torch.zeros(*batch, 1, dtype=dtype, device=device), logits], -1)
+            log_weights = torch.log_softmax(logits, dim=-1)
+        else:
+            log_weights = torch.full((*batch, K), -math.log(K), dtype=dtype, device=device)
+
+        low, high = self.mean_low.to(u), self.mean_high.to(u)
+        means = low.expand(*batch, K, D).clone()
+        mask = self.free_mean_mask.to(device)
+        free_low, free_span = low[mask], (high - low)[mask]
+        means[..., mask] = free_low + u[..., s_mean] * free_span
+
+        log_std_low = self.std_low.to(u).log()
+        log_std_span = self.std_high.to(u).log() - log_std_low
+        log_stds = log_std_low.expand(*batch, K, D).clone()
+        std_mask = self.free_std_mask.to(device)
+        n_free_std = int(std_mask.sum())
+        u_std = u[..., s_std].reshape(*batch, K, n_free_std)
+        log_stds[..., std_mask] = log_std_low[std_mask] + u_std * log_std_span[std_mask]
+        stds = log_stds.exp()
+
+        corr_cholesky = None
+        if self.covariance == "full":
+            partial = self.correlation_bound * (2.0 * u[..., s_corr] - 1.0)
+            partial = partial.reshape(*batch, K, D * (D - 1) // 2)
+            corr_cholesky = partial_correlations_to_cholesky(partial, D)
+        return GMMTensors(log_weights, means, stds, corr_cholesky)
+
+    def to_policies(self, u: Tensor) -> list[GMMPolicy]:
+        """Decode ``n x d`` vectors into wire-format policies."""
+        gmm = self.decode(u.detach().to(DTYPE).reshape(-1, self.dim))
+        weights = gmm.log_weights.exp()
+        weights = weights / weights.sum(-1, keepdim=True)
+        covariances = gmm.covariances
+        # Exact symmetry on the wire: round-off in C Cᵀ can differ in the last bit.
+        covariances = 0.5 * (covariances + covariances.transpose(-1, -2))
+        return [
+            GMMPolicy.model_construct(
+                weights=weights[i].tolist(),
+                means=gmm.means[i].tolist(),
+                covariances=covariances[i].tolist(),
+            )
+            for i in range(weights.shape[0])
+        ]
+
+    # ---------------------------------------------------------------- encode
+
+    def encode(self, policies: GMMPolicy | Sequence[GMMPolicy]) -> Tensor:
+        """Map wire-format policies to unit-cube vectors, refusing any outside the space.
+
+        Args:
+            policies: one policy, or a sequence of ``n``.
+
+        Returns:
+            ``d`` (one policy) or ``n x d``.
+
+        Raises:
+            InvalidPolicyError: naming the field (e.g. ``means[1][0]``) and the reason.
+        """
+        if isinstance(policies, GMMPolicy):
+            return self.encode([policies])[0]
+        rows = [self._encode_one(p) for p in policies]
+        if not rows:
+            return torch.empty(0, self.dim, dtype=DTYPE)
+        return torch.stack(rows)
+
+    def _encode_one(self, policy: GMMPolicy) -> Tensor:
+        K, D = self.n_components, self.n_dims
+        try:
+            policy.check_fits(_shape_only(K, D))
+        except ValueError as exc:
+            field = str(exc).split(":", 1)[0]
+            raise InvalidPolicyError(str(exc), field=field) from None
+        weights = torch.tensor(policy.weights, dtype=DTYPE)
+        means = torch.tensor(policy.means, dtype=DTYPE)
+        covariances = torch.tensor(policy.covariances, dtype=DTYPE)
+        parts = [
+            self._encode_weights(weights),
+            self._encode_means(means),
+        ]
+        stds, corr_cholesky = self._split_covariances(covariances)
+        parts.append(self._encode_stds(stds))
+        if self.covariance == "full":
+            assert corr_cholesky is not None
+            parts.append(self._encode_correlations(corr_cholesky))
+        return torch.cat(parts).clamp(0.0, 1.0)
+
+    def _encode_weights(self, weights: Tensor) -> Tensor:
+        K = self.n_components
+        if self.weights == "equal":
+            bad = (weights - 1.0 / K).abs() > 1e-6
+            if bad.any():
+                k = int(bad.nonzero()[0])
+                raise InvalidPolicyError(
+                    f"weights[{k}]: the space has equal weights 1/{K}, got {float(weights[k]):.6g}",
+                    field=f"weights[{k}]",
+                )
+            return torch.empty(0, dtype=DTYPE)
+        if (weights <= 0).any():
+            k = int((weights <= 0).nonzero()[0])
+            raise InvalidPolicyError(
+                f"weights[{k}]: learned weights must be positive", field=f"weights[{k}]"
+            )
+        logits = (weights[1:] / weights[0]).log()
+        b = self.weight_logit_bound
+        return self._to_unit(logits, -b, b, "weights", offset=1, what="log(w_k / w_0)")
+
+    def _encode_means(self, means: Tensor) -> Tensor:
+        low, high = self.mean_low, self.mean_high
+        scale = torch.maximum(high.abs(), low.abs()).clamp_min(1.0)
+        slack = BOUND_TOLERANCE * scale
+        bad = (means < low - slack) | (means > high + slack)
+        if bad.any():
+            k, j = (int(i) for i in bad.nonzero()[0])
+            lo, hi = float(low[k, j]), float(high[k, j])
+            what = f"is fixed at {lo:.6g}" if lo == hi else f"must lie in [{lo:.6g}, {hi:.6g}]"
+            raise InvalidPolicyError(
+                f"means[{k}][{j}]: {float(means[k, j]):.6g} is outside the space ({what})",
+                field=f"means[{k}][{j}]",
+            )
+        mask = self.free_mean_mask
+        return ((means - low)[mask] / (high - low)[mask]).clamp(0.0, 1.0)
+
+    def _split_covariances(self, covariances: Tensor) -> tuple[Tensor, Tensor | None]:
+        """``K x D x D`` -> stds ``K x D`` and correlation Cholesky ``K x D x D`` (or None)."""
+        variances = torch.diagonal(covariances, dim1=-2, dim2=-1)
+        stds = variances.sqrt()
+        if self.covariance == "diagonal":
+            off = covariances - torch.diag_embed(variances)
+            bad = off.abs() > 1e-12 * variances.max()
+            if bad.any():
+                k, i, j = (int(x) for x in bad.nonzero()[0])
+                raise InvalidPolicyError(
+                    f"covariances[{k}]: the space has diagonal covariances, "
+                    f"but entry [{i}][{j}] is {float(covariances[k, i, j]):.6g}",
+                    field=f"covariances[{k}]",
+                )
+            return stds, None
+        correlations = covariances / (stds.unsqueeze(-1) * stds.unsqueeze(-2))
+        chol, info = torch.linalg.cholesky_ex(correlations)
+        if (info != 0).any():  # pragma: no cover - GMMPolicy already refused non-PD matrices
+            k = int((info != 0).nonzero()[0])
+            raise InvalidPolicyError(
+                f"covariances[{k}]: not positive definite", field=f"covariances[{k}]"
+            )
+        return stds, chol
+
+    def _encode_stds(self, stds: Tensor) -> Tensor:
+        low, high = self.std_low.expand_as(stds), self.std_high.expand_as(stds)
+        slack = BOUND_TOLERANCE * high
+        bad = (stds < low - slack) | (stds > high + slack)
+        if bad.any():
+            k, j = (int(i) for i in bad.nonzero()[0])
+            raise InvalidPolicyError(
+                f"covariances[{k}][{j}][{j}]: standard deviation {float(stds[k, j]):.6g} "
+                f"is outside [{float(low[k, j]):.6g}, {float(high[k, j]):.6g}]",
+                field=f"covariances[{k}]",
+            )
+        mask = self.free_std_mask
+        log_low, log_high = self.std_low[mask].log(), self.std_high[mask].log()
+        u = (stds[:, mask].clamp_min(1e-300).log() - log_low) / (log_high - log_low)
+        return u.reshape(-1).clamp(0.0, 1.0)
+
+    def _encode_correlations(self, corr_cholesky: Tensor) -> Tensor:
+        D = self.n_dims
+        partial = cholesky_to_partial_correlations(corr_cholesky)  # K x P
+        r = self.correlation_bound
+        bad = partial.abs() > r + 1e-9
+        if bad.any():
+            k, p = (int(i) for i in bad.nonzero()[0])
+            i, j = (int(x) for x in torch.tril_indices(D, D, offset=-1)[:, p])
+            raise InvalidPolicyError(
+                f"covariances[{k}]: partial correlation {float(partial[k, p]):.4g} of dimensions "
+                f"{i} and {j} is outside [-{r}, {r}] (the space's correlation_bound)",
+                field=f"covariances[{k}]",
+            )
+        return ((partial / r + 1.0) / 2.0).reshape(-1).clamp(0.0, 1.0)
+
+    @staticmethod
+    def _to_unit(
+        values: Tensor, low: float, high: float, field: str, *, offset: int, what: str
+    ) -> Tensor:
+        bad = (values < low - 1e-9) | (values > high + 1e-9)
+        if bad.any():
+            k = int(bad.nonzero()[0]) + offset
+            raise InvalidPolicyError(
+                f"{field}[{k}]: {what} = {float(values[k - offset]):.4g} is outside "
+                f"[{low:.4g}, {high:.4g}] (the space's weight_logit_bound)",
+                field=f"{field}[{k}]",
+            )
+        return ((values - low) / (high - low)).clamp(0.0, 1.0)
+
+    # ---------------------------------------------------------------- sampling
+
+    def sample(self, n: int, *, seed: int | None = None) -> Tensor:
+        """``n x d`` uniform random points of the unit cube."""
+        generator = torch.Generator().manual_seed(seed) if seed is not None else None
+        return torch.rand(n, self.dim, dtype=DTYPE, generator=generator)
+
+    def sobol(self, n: int, *, seed: int | None = None, skip: int = 0) -> Tensor:
+        """Points ``skip .. skip + n − 1`` of a scrambled Sobol sequence, ``n x d``."""
+        engine = torch.quasirandom.SobolEngine(self.dim, scramble=True, seed=seed)
+        if skip:
+            engine.fast_forward(skip)
+        return engine.draw(n, dtype=DTYPE)
+
+
+def _shape_only(n_components: int, n_dims: int) -> SpaceSpec:
+    return SpaceSpec.model_construct(n_components=n_components, n_dims=n_dims)
+
+
+def partial_correlations_to_cholesky(partial: Tensor, n_dims: int) -> Tensor:
+    """C-vine partial correlations to the Cholesky factor of a correlation matrix.
+
+    Row ``i`` of the factor is ``L[i, j] = z[i, j] ∏_{m<j} √(1 − z[i, m]²)`` for ``j < i``
+    and ``L[i, i] = ∏_{m<i} √(1 − z[i, m]²)``: a unit vector, so ``L Lᵀ`` has a unit diagonal,
+    and positive definite whenever every ``|z| < 1``.
+
+    Args:
+        partial: ``batch x D(D−1)/2`` values in ``(−1, 1)``, row-major over the strictly lower
+            triangle.
+        n_dims: D.
+
+    Returns:
+        ``batch x D x D`` lower-triangular factors with positive diagonals.
+    """
+    D = n_dims
+    rows, cols = torch.tril_indices(D, D, offset=-1, device=partial.device)
+    z = partial.new_zeros(*partial.shape[:-1], D, D)
+    z[..., rows, cols] = partial
+    # √(1 − z²) below the diagonal, 1 elsewhere; an exclusive cumulative product along a row.
+    w = torch.sqrt(1.0 - z**2)
+    prefix = torch.cumprod(torch.cat([torch.ones_like(w[..., :1]), w[..., :-1]], dim=-1), dim=-1)
+    eye = torch.eye(D, dtype=partial.dtype, device=partial.device)
+    return z * prefix + eye * prefix
+
+
+def cholesky_to_partial_correlations(cholesky: Tensor) -> Tensor:
+    """Inverse of :func:`partial_correlations_to_cholesky`.
+
+    Args:
+        cholesky: ``batch x D x D`` Cholesky factors of correlation matrices.
+
+    Returns:
+        ``batch x D(D−1)/2`` partial correlations.
+    """
+    D = cholesky.shape[-1]
+    squares = cholesky**2
+    # 1 − Σ_{m<j} L[i, m]²: the squared norm of row i still to be placed at column j.
+    remaining = 1.0 - (torch.cumsum(squares, dim=-1) - squares)
+    z = cholesky / remaining.clamp_min(1e-300).sqrt()
+    rows, cols = torch.tril_indices(D, D, offset=-1, device=cholesky.device)
+    return z[..., rows, cols]

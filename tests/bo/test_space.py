@@ -1,0 +1,175 @@
+"""Encoding GMM policies as unit-cube vectors: round trips, validity, refusals."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from client.schema import GMMPolicy
+from service.bo.errors import InvalidPolicyError
+from service.bo.space import (
+    DTYPE,
+    PolicySpace,
+    cholesky_to_partial_correlations,
+    partial_correlations_to_cholesky,
+)
+from tests.bo.conftest import SPACE_VARIANTS, make_space
+
+SPACES = [make_space(**variant) for variant in SPACE_VARIANTS]
+
+
+def unit_vectors(space: PolicySpace) -> st.SearchStrategy:
+    return arrays(
+        dtype="float64",
+        shape=(space.dim,),
+        elements=st.floats(0.0, 1.0, allow_nan=False),
+    ).map(torch.from_numpy)
+
+
+@pytest.mark.parametrize("space", SPACES)
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_every_point_of_the_box_decodes_to_a_valid_policy_and_back(
+    space: PolicySpace, data: st.DataObject
+) -> None:
+    u = data.draw(unit_vectors(space))
+    (policy,) = space.to_policies(u.unsqueeze(0))
+    # Full validation, as the wire would do it: simplex, symmetric, positive definite.
+    parsed = GMMPolicy.model_validate(policy.model_dump())
+    back = space.encode(parsed)
+    # Round trip is exact up to round-off, except where the map is flat (a std of a fixed
+    # dimension has no coordinate, so nothing is lost there).
+    assert torch.allclose(back, u, atol=1e-7), (back - u).abs().max()
+
+
+@pytest.mark.parametrize("space", SPACES)
+def test_decode_is_vectorised_over_any_batch_shape(space: PolicySpace) -> None:
+    u = space.sample(24, seed=0).reshape(2, 3, 4, space.dim)
+    batched = space.decode(u)
+    flat = space.decode(u.reshape(-1, space.dim))
+    assert batched.means.shape == (2, 3, 4, space.n_components, space.n_dims)
+    assert torch.equal(batched.means.reshape(flat.means.shape), flat.means)
+    assert torch.equal(batched.covariances.reshape(flat.covariances.shape), flat.covariances)
+    assert batched.means.dtype == DTYPE
+
+
+def test_decoded_weights_lie_on_the_simplex_and_fixed_dimensions_stay_fixed() -> None:
+    space = make_space(time_indexed=True, n_components=4)
+    gmm = space.decode(space.sample(100, seed=1))
+    assert torch.allclose(gmm.log_weights.exp().sum(-1), torch.ones(100, dtype=DTYPE))
+    times = gmm.means[..., 0]
+    assert torch.equal(times, space.mean_low[:, 0].expand_as(times))
+    eigenvalues = torch.linalg.eigvalsh(gmm.covariances)
+    assert (eigenvalues > 0).all()
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    partial=arrays("float64", (6,), elements=st.floats(-0.999, 0.999, allow_nan=False)).map(
+        torch.from_numpy
+    )
+)
+def test_partial_correlations_give_correlation_matrices_and_invert(partial: torch.Tensor) -> None:
+    chol = partial_correlations_to_cholesky(partial, 4)
+    corr = chol @ chol.T
+    assert torch.allclose(torch.diagonal(corr), torch.ones(4, dtype=DTYPE))
+    assert torch.linalg.eigvalsh(corr).min() > 0
+    assert torch.allclose(cholesky_to_partial_correlations(chol), partial, atol=1e-8)
+
+
+def test_bounded_pairwise_correlations_would_not_be_enough() -> None:
+    """The FACTS pitfall: pairwise correlations (0.9, 0.9, 0) are not a correlation matrix,
+    while any partial correlations are."""
+    pairwise = torch.tensor([[1.0, 0.9, 0.9], [0.9, 1.0, 0.0], [0.9, 0.0, 1.0]], dtype=DTYPE)
+    assert torch.linalg.eigvalsh(pairwise).min() < 0
+    chol = partial_correlations_to_cholesky(torch.tensor([0.9, 0.9, 0.0], dtype=DTYPE), 3)
+    assert torch.linalg.eigvalsh(chol @ chol.T).min() > 0
+
+
+def _valid_policy(space: PolicySpace, seed: int = 0) -> dict:
+    (policy,) = space.to_policies(space.sample(1, seed=seed))
+    return policy.model_dump()
+
+
+REFUSALS = [
+    # (space variant index, mutation, field, words in the message)
+    (0, lambda p: p["means"][1].__setitem__(2, 1.5), "means[1][2]", "outside the space"),
+    (2, lambda p: p["means"][2].__setitem__(0, 0.25), "means[2][0]", "is fixed at"),
+    (0, lambda p: _scale_cov(p, 0, 1e-4), "covariances[0]", "standard deviation"),
+    (0, lambda p: _scale_cov(p, 2, 1e4), "covariances[2]", "standard deviation"),
+    (1, lambda p: _set_offdiag(p, 1, 0.001), "covariances[1]", "diagonal covariances"),
+    (0, lambda p: _set_corr(p, 0, 0.99), "covariances[0]", "partial correlation"),
+    (1, lambda p: _set_weights(p, [0.5, 0.3, 0.2]), "weights[0]", "equal weights"),
+    (0, lambda p: _set_weights(p, [0.0001, 0.4999, 0.5]), "weights[1]", "weight_logit_bound"),
+    (0, lambda p: _set_weights(p, [0.0, 0.5, 0.5]), "weights[0]", "must be positive"),
+]
+
+
+def _scale_cov(policy: dict, k: int, factor: float) -> None:
+    policy["covariances"][k] = [[v * factor for v in row] for row in policy["covariances"][k]]
+
+
+def _set_offdiag(policy: dict, k: int, value: float) -> None:
+    policy["covariances"][k][0][1] = value
+    policy["covariances"][k][1][0] = value
+
+
+def _set_corr(policy: dict, k: int, rho: float) -> None:
+    cov = policy["covariances"][k]
+    s0, s1 = cov[0][0] ** 0.5, cov[1][1] ** 0.5
+    cov[0][1] = cov[1][0] = rho * s0 * s1
+    cov[0][2] = cov[2][0] = cov[1][2] = cov[2][1] = 0.0
+
+
+def _set_weights(policy: dict, weights: list[float]) -> None:
+    policy["weights"] = weights
+
+
+@pytest.mark.parametrize(("variant", "mutate", "field", "words"), REFUSALS)
+def test_policies_outside_the_space_are_refused_naming_the_field(
+    variant: int, mutate, field: str, words: str
+) -> None:
+    space = SPACES[variant]
+    body = copy.deepcopy(_valid_policy(space))
+    mutate(body)
+    policy = GMMPolicy.model_validate(body)
+    with pytest.raises(InvalidPolicyError) as info:
+        space.encode(policy)
+    assert info.value.field == field
+    assert words in str(info.value)
+    assert field in str(info.value)
+
+
+def test_policies_of_the_wrong_shape_are_refused() -> None:
+    space = SPACES[0]  # K = 3, D = 3
+    two_components = GMMPolicy(
+        weights=[0.5, 0.5],
+        means=[[0.0] * 3, [0.0] * 3],
+        covariances=[[[0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]]] * 2,
+    )
+    with pytest.raises(InvalidPolicyError, match="3 components"):
+        space.encode(two_components)
+    two_dims = GMMPolicy(
+        weights=[1 / 3] * 3, means=[[0.0, 0.0]] * 3, covariances=[[[0.1, 0], [0, 0.1]]] * 3
+    )
+    with pytest.raises(InvalidPolicyError, match="3 dimensions"):
+        space.encode(two_dims)
+
+
+def test_the_layout_names_every_coordinate_and_its_component() -> None:
+    space = make_space(time_indexed=True, n_components=4, covariance="full", weights="learned")
+    names = space.coordinate_names()
+    owners = space.coordinate_components()
+    assert len(names) == space.dim == owners.numel()
+    # K−1 logits, 4 x 2 free means, 4 x 3 stds, 4 x 3 correlations
+    assert space.dim == 3 + 8 + 12 + 12
+    assert names[0] == "weights[1]" and owners[0] == 1
+    assert "means[0][0]" not in names  # time is fixed
+    assert all(
+        f"[{int(k)}]" in name.split("]")[0] + "]" for name, k in zip(names, owners, strict=True)
+    )
