@@ -140,27 +140,9 @@ class FittedModel:
             posterior = self.model.posterior(x.to(DTYPE))
             return posterior.mean.squeeze(-1), posterior.variance.clamp_min(0).sqrt().squeeze(-1)
 
-    def predict_mean(self, x: Tensor, *, chunk_size: int = 2048) -> Tensor:
-        """Posterior mean only, ``n x d`` -> ``n``, in the objective's units.
-
-        ``m(x) + k(x, X) α`` with GPyTorch's cached ``α = (K + σ²I)⁻¹ (y − m)``. GPyTorch's
-        own predictive call evaluates the kernel on the joint (train + test) set; this
-        evaluates only the ``n x n_train`` block, which is what makes sensitivity analysis
-        over thousands of points affordable.
-        """
-        model = self.model
-        train_x = model.train_inputs[0]
-        shift, stdv = _outcome_stats(model)
-        with torch.no_grad():
-            if model.prediction_strategy is None:
-                model(x[:1].to(DTYPE))  # builds the prediction caches
-            alpha = model.prediction_strategy.mean_cache  # type: ignore[union-attr]
-            means = []
-            for chunk in x.to(DTYPE).split(chunk_size):
-                cross = model.covar_module(chunk, train_x).to_dense()
-                latent = model.mean_module(chunk) + cross @ alpha
-                means.append(latent * stdv + shift)
-        return torch.cat(means)
+    def predict_mean(self, x: Tensor) -> Tensor:
+        """Posterior mean only, ``n x d`` -> ``n``, in the objective's units."""
+        return posterior_mean(self.model, x)
 
     def hyperparameters(self) -> dict[str, Any]:
         """Kernel lengthscales, output scale and noise, in the objective's units."""
@@ -176,6 +158,29 @@ class FittedModel:
         if isinstance(base, ProbabilityProductKernel) and base.ard:
             out["component_lengthscales"] = base.component_lengthscale.detach().reshape(-1).tolist()
         return out
+
+
+def posterior_mean(model: SingleTaskGP, x: Tensor, *, chunk_size: int = 2048) -> Tensor:
+    """A fitted model's posterior mean at ``n x d`` points -> ``n``, in the outcome's units.
+
+    ``m(x) + k(x, X) α`` with GPyTorch's cached ``α = (K + σ²I)⁻¹ (y − m)``. GPyTorch's own
+    predictive call evaluates the kernel on the joint (train + test) set; this evaluates only
+    the ``n x n_train`` block, which is what makes sensitivity analysis over thousands of
+    points affordable.
+    """
+    model.eval()
+    train_x = model.train_inputs[0]
+    shift, stdv = _outcome_stats(model)
+    with torch.no_grad():
+        if model.prediction_strategy is None:
+            model(x[:1].to(DTYPE))  # builds the prediction caches
+        alpha = model.prediction_strategy.mean_cache  # type: ignore[union-attr]
+        means = []
+        for chunk in x.to(DTYPE).split(chunk_size):
+            cross = model.covar_module(chunk, train_x).to_dense()
+            latent = model.mean_module(chunk) + cross @ alpha
+            means.append(latent * stdv + shift)
+    return torch.cat(means)
 
 
 def _outcome_stats(model: SingleTaskGP) -> tuple[Tensor, Tensor]:

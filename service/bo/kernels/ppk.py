@@ -63,36 +63,41 @@ class PairTerms:
 
 
 def _solve_pair_covariances(
-    cov: Tensor, mu_a: Tensor, mu_b: Tensor
+    cov_a: Tensor, cov_b: Tensor, mu_a: Tensor, mu_b: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Cholesky of ``cov`` and triangular solves, unrolled over the (small) D.
+    """Cholesky of ``S = cov_a + cov_b`` and triangular solves, unrolled over the (small) D.
 
     Batched ``torch.linalg.cholesky`` on millions of 3 x 3 matrices costs a LAPACK call
-    each; unrolling over D keeps every operation one vectorised kernel.
+    each, and materialising ``S`` for every pair costs D² times the memory of the result;
+    here each entry ``S[i, j]`` is formed once, by broadcasting, and every step is one
+    vectorised operation over all pairs.
 
     Args:
-        cov: ``batch x D x D`` symmetric positive definite.
-        mu_a, mu_b: ``batch x D`` right-hand sides (broadcastable).
+        cov_a, cov_b: ``... x D x D`` covariances whose batch shapes broadcast.
+        mu_a, mu_b: ``... x D`` right-hand sides (broadcastable likewise).
 
     Returns:
-        ``log |cov|``, ``|L⁻¹ mu_a|²``, ``|L⁻¹ mu_b|²``, ``(L⁻¹ mu_a)ᵀ (L⁻¹ mu_b)``.
+        ``log |S|``, ``|L⁻¹ mu_a|²``, ``|L⁻¹ mu_b|²``, ``(L⁻¹ mu_a)ᵀ (L⁻¹ mu_b)``, each of the
+        broadcast batch shape.
     """
-    D = cov.shape[-1]
+    D = cov_a.shape[-1]
     lower: list[list[Tensor]] = [[] for _ in range(D)]
-    log_det = cov.new_zeros(())
+    log_det: Tensor | float = 0.0
     for j in range(D):
-        pivot = cov[..., j, j]
+        pivot = cov_a[..., j, j] + cov_b[..., j, j]
         for m in range(j):
             pivot = pivot - lower[j][m] ** 2
         diag = pivot.clamp_min(1e-300).sqrt()
         log_det = log_det + 2.0 * diag.log()
         lower[j].append(diag)
         for i in range(j + 1, D):
-            entry = cov[..., i, j]
+            entry = cov_a[..., i, j] + cov_b[..., i, j]
             for m in range(j):
                 entry = entry - lower[i][m] * lower[j][m]
             lower[i].append(entry / diag)
-    aa = bb = ab = cov.new_zeros(())
+    aa: Tensor | float = 0.0
+    bb: Tensor | float = 0.0
+    ab: Tensor | float = 0.0
     za: list[Tensor] = []
     zb: list[Tensor] = []
     for i in range(D):
@@ -104,7 +109,7 @@ def _solve_pair_covariances(
         za.append(ya)
         zb.append(yb)
         aa, bb, ab = aa + ya**2, bb + yb**2, ab + ya * yb
-    return log_det, aa, bb, ab
+    return log_det, aa, bb, ab  # type: ignore[return-value]
 
 
 def pair_terms(a: GMMTensors, b: GMMTensors) -> PairTerms:
@@ -127,8 +132,9 @@ def pair_terms(a: GMMTensors, b: GMMTensors) -> PairTerms:
         bb = (mu_b**2 / var).sum(-1)
         ab = (mu_a * mu_b / var).sum(-1)
     else:
-        cov = a.covariances.unsqueeze(-3) + b.covariances.unsqueeze(-4)
-        log_det, aa, bb, ab = _solve_pair_covariances(cov, mu_a, mu_b)
+        cov_a = a.covariances.unsqueeze(-3)  # ... x K x 1 x D x D
+        cov_b = b.covariances.unsqueeze(-4)  # ... x 1 x K' x D x D
+        log_det, aa, bb, ab = _solve_pair_covariances(cov_a, cov_b, mu_a, mu_b)
     log_w = a.log_weights.unsqueeze(-1) + b.log_weights.unsqueeze(-2)
     return PairTerms(log_w - 0.5 * (D * LOG_2PI + log_det), aa, bb, ab)
 
@@ -288,6 +294,16 @@ def squared_ppk_distance(
     return distance_from_terms(terms, log_norm=log_norm, mean_scale=mean_scale)
 
 
+@dataclass
+class _CacheEntry:
+    """The kernel's last inputs (detached copies) and what was computed from them."""
+
+    x1: Tensor
+    x2: Tensor
+    terms: DistanceTerms
+    plain_d2: Tensor | None = None
+
+
 class ProbabilityProductKernel(Kernel):
     r"""RBF on the probability-product distance between GMM policies (eqs. 2–4).
 
@@ -340,7 +356,7 @@ class ProbabilityProductKernel(Kernel):
         self._log_norm = reference_log_norm(space)
         # The last inputs' DistanceTerms: a fit calls forward on the same training inputs
         # hundreds of times, and only the lengthscales change between calls.
-        self._cached: tuple[Tensor, Tensor, DistanceTerms] | None = None
+        self._cached: _CacheEntry | None = None
         if ard:
             reference = component_lengthscale_reference(space)
             if component_lengthscale_prior is None:
@@ -382,22 +398,24 @@ class ProbabilityProductKernel(Kernel):
             )
         )
 
-    def _distance_terms(self, x1: Tensor, x2: Tensor, diag: bool) -> DistanceTerms:
+    def _distance_terms(self, x1: Tensor, x2: Tensor, diag: bool) -> _CacheEntry:
         if x1.requires_grad or x2.requires_grad:  # acquisition optimisation: new points each call
-            return distance_terms(self.space, x1, x2, diag=diag)
+            return _CacheEntry(x1, x2, distance_terms(self.space, x1, x2, diag=diag))
         cached = self._cached
         if (
             cached is not None
-            and cached[2].diag == diag
-            and cached[0].shape == x1.shape
-            and cached[1].shape == x2.shape
-            and torch.equal(cached[0], x1)
-            and torch.equal(cached[1], x2)
+            and cached.terms.diag == diag
+            and cached.x1.shape == x1.shape
+            and cached.x2.shape == x2.shape
+            and torch.equal(cached.x1, x1)
+            and torch.equal(cached.x2, x2)
         ):
-            return cached[2]
-        terms = distance_terms(self.space, x1, x2, diag=diag)
-        self._cached = (x1.detach().clone(), x2.detach().clone(), terms)
-        return terms
+            return cached
+        entry = _CacheEntry(
+            x1.detach().clone(), x2.detach().clone(), distance_terms(self.space, x1, x2, diag=diag)
+        )
+        self._cached = entry
+        return entry
 
     def forward(
         self,
@@ -409,9 +427,14 @@ class ProbabilityProductKernel(Kernel):
     ) -> Tensor:
         if last_dim_is_batch:
             raise NotImplementedError("ProbabilityProductKernel has no last_dim_is_batch mode")
-        mean_scale = 1.0 / self.component_lengthscale if self.ard else None
-        terms = self._distance_terms(x1, x2, diag)
-        d2 = distance_from_terms(terms, log_norm=self._log_norm, mean_scale=mean_scale)
+        entry = self._distance_terms(x1, x2, diag)
+        if self.ard:
+            mean_scale = 1.0 / self.component_lengthscale
+            d2 = distance_from_terms(entry.terms, log_norm=self._log_norm, mean_scale=mean_scale)
+        else:  # without ℓ_k, d² depends on the inputs only: compute it once per input set
+            if entry.plain_d2 is None:
+                entry.plain_d2 = distance_from_terms(entry.terms, log_norm=self._log_norm)
+            d2 = entry.plain_d2
         lengthscale = self.lengthscale  # batch_shape x 1 x 1
         if diag:
             lengthscale = lengthscale.squeeze(-1)

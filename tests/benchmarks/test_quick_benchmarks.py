@@ -1,0 +1,31 @@
+"""The benchmarks' --quick modes run, so the scripts don't rot."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def run_benchmark(module: str, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", module, *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=ROOT,
+    )
+
+
+def test_kernel_benchmark_quick(tmp_path: Path) -> None:
+    out = tmp_path / "kernels.json"
+    result = run_benchmark("benchmarks.kernels", "--quick", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(out.read_text())
+    timings = {k: v for k, v in figures.items() if k.endswith("_s")}
+    assert {"gmm-ard_fit_20_s", "gmm_gram_40_s", "euclidean_fit_20_s"} <= set(timings)
+    assert all(v > 0 for v in timings.values())
+    assert "gmm-ard_gram_40_s" in result.stdout
