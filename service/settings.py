@@ -1,0 +1,162 @@
+"""The service's settings, one class fed by ``GMMBO_*`` environment variables and flags.
+
+``Settings()`` reads the environment (``GMMBO_DATABASE_URL``, ``GMMBO_PORT``, ...);
+keyword arguments override it, which is how ``gmmbo serve --port 9000`` and tests pass
+values. There is no module-level instance: the application reads its settings once at
+start-up (``get_settings()``) and hands them down.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from client.schema import AskRequest
+from service.errors import InvalidInputError
+from service.storage.engine import DEFAULT_SQLITE_BUSY_TIMEOUT_MS, normalise_database_url
+
+__all__ = ["MIN_API_KEY_LENGTH", "Settings", "get_settings"]
+
+LogLevel = Literal["debug", "info", "warning", "error", "critical"]
+
+#: Shorter API keys are refused: they can be guessed.
+MIN_API_KEY_LENGTH = 16
+
+
+def _wire_max_ask_count() -> int:
+    """The largest ``count`` the wire schema lets an ask request."""
+    for constraint in AskRequest.model_fields["count"].metadata:
+        limit = getattr(constraint, "le", None)
+        if isinstance(limit, int):
+            return limit
+    raise RuntimeError("AskRequest.count has no upper bound")  # pragma: no cover
+
+
+class Settings(BaseSettings):
+    """Everything the service can be configured with.
+
+    Attributes:
+        environment: ``"production"`` refuses to start without API keys.
+        database_url: ``sqlite:///path/to/file.db`` (embedded, one process writing at a
+            time) or ``postgresql://user:password@host/db`` (several replicas).
+            ``postgresql://`` is normalised to the psycopg 3 driver.
+        host: Interface to listen on.
+        port: TCP port (0: let the operating system pick one).
+        log_level: Logging level of the service.
+        max_body_bytes: Largest request body accepted.
+        max_ask_count: Most trials one ask may request (at most the wire schema's limit).
+        max_pending_per_study: Most pending trials a study may have at once.
+        trial_lease_seconds: A pending trial without a heartbeat for this long expires;
+            ``None``: pending trials never expire.
+        gp_cache_size: How many studies' fitted GPs are kept in memory (0: none).
+        torch_threads: Threads torch may use per process.
+        api_keys: Keys accepted in requests; ``None``: no authentication. From the
+            environment either a JSON list or a comma-separated string.
+        sqlite_busy_timeout_ms: How long a SQLite writer waits for the write lock held by
+            another connection or process before the request fails as unavailable.
+    """
+
+    model_config = SettingsConfigDict(
+        env_prefix="GMMBO_",
+        extra="forbid",
+        validate_default=True,
+        hide_input_in_errors=True,
+    )
+
+    environment: Literal["development", "production"] = "development"
+    database_url: str = "sqlite:///./gmmbo.db"
+    host: str = Field(default="127.0.0.1", min_length=1)
+    port: int = Field(default=8000, ge=0, le=65535)
+    log_level: LogLevel = "info"
+    max_body_bytes: int = Field(default=1024 * 1024, ge=1024, le=256 * 1024 * 1024)
+    max_ask_count: int = Field(default=64, ge=1)
+    max_pending_per_study: int = Field(default=256, ge=1)
+    trial_lease_seconds: float | None = Field(default=None, gt=0)
+    gp_cache_size: int = Field(default=64, ge=0)
+    torch_threads: int = Field(default=1, ge=1)
+    api_keys: Annotated[list[SecretStr] | None, NoDecode] = None
+    sqlite_busy_timeout_ms: int = Field(default=DEFAULT_SQLITE_BUSY_TIMEOUT_MS, ge=0)
+
+    @field_validator("database_url")
+    @classmethod
+    def _normalise_database_url(cls, value: str) -> str:
+        try:
+            url = normalise_database_url(value)
+        except InvalidInputError as exc:
+            raise ValueError(exc.message.removeprefix("database_url: ")) from None
+        return url.render_as_string(hide_password=False)
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _lowercase_log_level(cls, value: Any) -> Any:
+        return value.lower() if isinstance(value, str) else value
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_api_keys(cls, value: Any) -> Any:
+        # From the environment: '["k1", "k2"]' or "k1,k2"; an empty string means none.
+        if isinstance(value, str):
+            text = value.strip()
+            if not text:
+                return None
+            if text.startswith("["):
+                return json.loads(text)
+            return [key.strip() for key in text.split(",") if key.strip()]
+        return value
+
+    @field_validator("api_keys")
+    @classmethod
+    def _check_api_keys(cls, value: list[SecretStr] | None) -> list[SecretStr] | None:
+        if value is None:
+            return None
+        if not value:
+            raise ValueError("give at least one key, or leave GMMBO_API_KEYS unset")
+        for index, key in enumerate(value):
+            if len(key.get_secret_value()) < MIN_API_KEY_LENGTH:
+                raise ValueError(
+                    f"key {index} is shorter than {MIN_API_KEY_LENGTH} characters; "
+                    "use a random key, e.g. `python -c 'import secrets; "
+                    "print(secrets.token_urlsafe(32))'`"
+                )
+        return value
+
+    @field_validator("max_ask_count")
+    @classmethod
+    def _check_max_ask_count(cls, value: int) -> int:
+        wire_limit = _wire_max_ask_count()
+        if value > wire_limit:
+            raise ValueError(
+                f"must be at most {wire_limit}, the largest count the API accepts in an ask"
+            )
+        return value
+
+    @model_validator(mode="after")
+    def _refuse_insecure_production(self) -> Settings:
+        if self.environment == "production" and self.api_keys is None:
+            raise ValueError(
+                "GMMBO_API_KEYS must be set when GMMBO_ENVIRONMENT is production "
+                "(the API would otherwise be open to anyone who can reach it)"
+            )
+        return self
+
+    @property
+    def database_url_for_logs(self) -> str:
+        """``database_url`` with any password masked."""
+        return normalise_database_url(self.database_url).render_as_string(hide_password=True)
+
+    @property
+    def is_sqlite(self) -> bool:
+        """Whether the database is a SQLite file."""
+        return self.database_url.startswith("sqlite")
+
+
+def get_settings(**overrides: Any) -> Settings:
+    """Read the settings from the environment, with ``overrides`` taking precedence.
+
+    Reads anew on every call (nothing is cached), so tests can change the environment or
+    pass overrides freely.
+    """
+    return Settings(**overrides)

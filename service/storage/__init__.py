@@ -1,0 +1,27 @@
+"""Persistence of studies and trials: one ``Storage`` interface, one SQL implementation.
+
+``SQLStorage`` serves SQLite (embedded, one file) and PostgreSQL (several replicas) from the
+same code, chosen by the database URL. ``migrations.upgrade_database`` creates and upgrades
+the schema.
+"""
+
+from service.storage.base import FinishStatus, Storage
+from service.storage.records import (
+    AskedTrials,
+    StudyRecord,
+    StudySnapshot,
+    TrialRecord,
+    TrialSource,
+)
+from service.storage.sql import SQLStorage
+
+__all__ = [
+    "AskedTrials",
+    "FinishStatus",
+    "SQLStorage",
+    "Storage",
+    "StudyRecord",
+    "StudySnapshot",
+    "TrialRecord",
+    "TrialSource",
+]

@@ -1,0 +1,213 @@
+"""The storage interface of the gmmbo service.
+
+The study operations (ask, tell, attach) talk to persistence only through ``Storage``; the
+BO engine never sees it. ``sql.SQLStorage`` implements it for SQLite and PostgreSQL.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Mapping, Sequence
+from types import TracebackType
+from typing import Any, Literal, Self
+
+from client.schema import StudyCreate
+from service.storage.records import AskedTrials, StudyRecord, StudySnapshot, TrialRecord
+
+__all__ = ["FinishStatus", "Storage"]
+
+FinishStatus = Literal["completed", "failed"]
+
+
+class Storage(abc.ABC):
+    """Persistent studies and trials.
+
+    Invariants every implementation keeps:
+
+    * **Thread-safe.** One instance may be shared by all threads of a process; several
+      processes (replicas, or ``gmmbo serve`` workers) may use the same database at once.
+    * **One transaction per call.** Every method reads or writes in a single short
+      transaction; nothing is held open between calls.
+    * **Snapshots.** Methods return immutable records (``StudyRecord``, ``TrialRecord``)
+      that never change after they are returned; read again to see later writes.
+      ``snapshot()`` reads a study and its trials consistently, as of one moment.
+    * **Numbering.** The trials of a study are numbered ``0..n-1`` in creation order, with
+      no gap and no duplicate, however many threads and processes write concurrently. A
+      study's ``n_trials`` equals the number of its trials.
+    * **Versions.** A study's ``version`` starts at 0 and grows by one with every
+      transaction that changes its trials (inserting asked trials, attaching, finishing).
+      Saving a model state does not change it.
+    * **Finished trials are immutable.** Once completed or failed, a trial never changes:
+      repeating the same finish returns it unchanged, a different one is a conflict.
+    * **Retried asks are harmless.** If a worker already has pending trials, asking again
+      with the same ``worker_id`` returns those and creates nothing.
+    * **Ownership.** A study created with an ``owner`` is visible to calls that pass the
+      same owner, or no owner at all (``owner=None`` means the service runs without API
+      keys and does not filter). To any other owner it does not exist (``NotFoundError``).
+      Trial-level methods do not check owners: the caller checks the study first
+      (ownership never changes).
+
+    Errors are those of ``service.errors``: ``NotFoundError``, ``ConflictError``,
+    ``InvalidInputError``, ``StaleStateError`` and ``UnavailableError`` (database
+    unreachable or locked for longer than the timeout; retrying may succeed).
+    """
+
+    # ---------------------------------------------------------------------------- studies
+
+    @abc.abstractmethod
+    def create_study(self, spec: StudyCreate, owner: str | None = None) -> StudyRecord:
+        """Create a study with no trials, at version 0."""
+
+    @abc.abstractmethod
+    def get_study(self, study_id: str, owner: str | None = None) -> StudyRecord:
+        """The study with this id.
+
+        Raises:
+            NotFoundError: No such study, or it belongs to another owner.
+        """
+
+    @abc.abstractmethod
+    def list_studies(self, owner: str | None = None) -> tuple[StudyRecord, ...]:
+        """All studies visible to ``owner``, oldest first."""
+
+    @abc.abstractmethod
+    def delete_study(self, study_id: str, owner: str | None = None) -> None:
+        """Delete the study and all its trials.
+
+        Raises:
+            NotFoundError: No such study, or it belongs to another owner.
+        """
+
+    @abc.abstractmethod
+    def save_model_state(self, study_id: str, state: Mapping[str, Any], data_version: int) -> bool:
+        """Store GP hyperparameters fitted to the study's data at version ``data_version``.
+
+        A state for older data than the one stored is ignored, so that a slow replica never
+        overwrites a fresher fit. Read it back through ``get_study().model_state``.
+
+        Returns:
+            Whether the state was stored.
+
+        Raises:
+            NotFoundError: No such study.
+            InvalidInputError: ``data_version`` is negative or newer than the study's
+                version, or ``state`` is not JSON.
+        """
+
+    # ----------------------------------------------------------------------------- trials
+
+    @abc.abstractmethod
+    def list_trials(self, study_id: str) -> tuple[TrialRecord, ...]:
+        """The study's trials ordered by number.
+
+        Raises:
+            NotFoundError: No such study.
+        """
+
+    @abc.abstractmethod
+    def get_trial(self, study_id: str, trial_id: str) -> TrialRecord:
+        """One trial of the study.
+
+        Raises:
+            NotFoundError: No such study, or no such trial in it.
+        """
+
+    @abc.abstractmethod
+    def snapshot(self, study_id: str) -> StudySnapshot:
+        """The study and all its trials, read consistently in one transaction.
+
+        Raises:
+            NotFoundError: No such study.
+        """
+
+    @abc.abstractmethod
+    def pending_trials_of(self, study_id: str, worker_id: str) -> tuple[TrialRecord, ...]:
+        """The pending trials that ``worker_id`` asked for, ordered by number.
+
+        Raises:
+            NotFoundError: No such study.
+        """
+
+    @abc.abstractmethod
+    def insert_asked_trials(
+        self,
+        study_id: str,
+        policies: Sequence[Mapping[str, Any]],
+        worker_id: str | None,
+        expected_version: int | None,
+    ) -> AskedTrials:
+        """Insert pending trials suggested by an ask, with consecutive numbers.
+
+        Under the study's write lock, in this order:
+
+        1. If ``worker_id`` is given and already has pending trials, return those with
+           ``created=False`` and insert nothing (a retried ask).
+        2. If ``expected_version`` is given and differs from the study's version, raise
+           ``StaleStateError``: the study changed since the caller computed ``policies``.
+        3. Insert one pending trial per policy and bump the version once.
+
+        Args:
+            study_id: The study.
+            policies: ``GMMPolicy`` objects as JSON, at least one.
+            worker_id: Who asks; ``None`` for an anonymous ask (never treated as a retry).
+            expected_version: The study version the policies were computed from, or
+                ``None`` to insert regardless.
+
+        Raises:
+            NotFoundError: No such study.
+            StaleStateError: ``expected_version`` is not the study's version.
+            InvalidInputError: No policies, or a policy is not JSON.
+        """
+
+    @abc.abstractmethod
+    def attach_trial(
+        self, study_id: str, policy: Mapping[str, Any], values: Mapping[str, float]
+    ) -> TrialRecord:
+        """Add a completed trial evaluated elsewhere (source ``"attach"``); bumps the version.
+
+        Raises:
+            NotFoundError: No such study.
+            InvalidInputError: ``policy`` or ``values`` is not JSON.
+        """
+
+    @abc.abstractmethod
+    def finish_trial(
+        self,
+        study_id: str,
+        trial_id: str,
+        status: FinishStatus,
+        values: Mapping[str, float] | None,
+    ) -> TrialRecord:
+        """Complete or fail a pending trial; bumps the version.
+
+        Finishing a finished trial the same way again (same status and values) returns it
+        unchanged and bumps nothing, so a retried tell is harmless.
+
+        Args:
+            study_id: The study.
+            trial_id: The trial.
+            status: ``"completed"`` (``values`` required) or ``"failed"`` (``values`` None).
+            values: The reported metrics.
+
+        Raises:
+            NotFoundError: No such study, or no such trial in it.
+            ConflictError: The trial is already finished differently.
+            InvalidInputError: ``status`` and ``values`` do not fit together.
+        """
+
+    # -------------------------------------------------------------------------- lifecycle
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Release the storage's connections; the instance is unusable afterwards."""
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        self.close()

@@ -1,0 +1,148 @@
+"""Engines for the two supported databases, chosen by URL.
+
+SQLite (``sqlite:///path/to/file.db``) is a single file in WAL mode, so readers never block
+the writer; PostgreSQL (``postgresql+psycopg://...``) serves several replicas. Both run the
+same SQL; what differs is set up here:
+
+* SQLite: sqlite3's own transaction handling is switched off and SQLAlchemy emits ``BEGIN``
+  itself (the pysqlite recipe in SQLAlchemy's SQLite dialect documentation), so every
+  transaction, reads included, really is one. Transactions that will write start with
+  ``BEGIN IMMEDIATE``, which takes the database's write lock up front: two writers queue on
+  ``busy_timeout`` instead of both reading and then failing to upgrade to a write lock
+  ("database is locked").
+* PostgreSQL: psycopg 3, ``pool_pre_ping``. Writers lock the study row with
+  ``SELECT ... FOR UPDATE`` (see ``sql.py``); readers run in ``REPEATABLE READ`` so that a
+  snapshot of a study and its trials is consistent.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from typing import Any, Final
+
+from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.engine import URL, Connection, make_url
+from sqlalchemy.exc import ArgumentError
+from sqlalchemy.pool import ConnectionPoolEntry
+
+from service.errors import InvalidInputError
+
+__all__ = [
+    "DEFAULT_SQLITE_BUSY_TIMEOUT_MS",
+    "WRITE_TRANSACTION_OPTION",
+    "create_storage_engine",
+    "is_sqlite",
+    "normalise_database_url",
+]
+
+#: How long a SQLite writer waits for the write lock before giving up.
+DEFAULT_SQLITE_BUSY_TIMEOUT_MS: Final = 5000
+
+#: Execution option that marks a connection's transactions as writes (SQLite: IMMEDIATE).
+WRITE_TRANSACTION_OPTION: Final = "gmmbo_write_transaction"
+
+_POSTGRES_DRIVER: Final = "postgresql+psycopg"
+_POSTGRES_ALIASES: Final = frozenset({"postgresql", "postgres", "postgresql+psycopg"})
+_SQLITE_ALIASES: Final = frozenset({"sqlite", "sqlite+pysqlite"})
+
+
+def normalise_database_url(url: str | URL) -> URL:
+    """Parse a database URL and pin the driver gmmbo uses for it.
+
+    ``postgresql://`` and ``postgres://`` become ``postgresql+psycopg://`` (psycopg 3 rather
+    than SQLAlchemy's default psycopg2); ``sqlite://`` stays the standard library's driver.
+
+    Args:
+        url: A URL such as ``sqlite:///./gmmbo.db`` or ``postgresql://user@host/db``.
+
+    Returns:
+        The parsed URL with its driver pinned.
+
+    Raises:
+        InvalidInputError: The URL does not parse, names another database, or names an
+            in-memory SQLite database (each connection would see its own empty database).
+    """
+    try:
+        parsed = make_url(url)
+    except ArgumentError as exc:
+        raise InvalidInputError(
+            f"database_url: cannot parse {str(url)!r} as a database URL", field="database_url"
+        ) from exc
+    if parsed.drivername in _POSTGRES_ALIASES:
+        return parsed.set(drivername=_POSTGRES_DRIVER)
+    if parsed.drivername in _SQLITE_ALIASES:
+        if parsed.database in (None, "", ":memory:") or parsed.query.get("mode") == "memory":
+            raise InvalidInputError(
+                "database_url: an in-memory SQLite database is not supported; "
+                "name a file, e.g. sqlite:///./gmmbo.db",
+                field="database_url",
+            )
+        return parsed.set(drivername="sqlite")
+    raise InvalidInputError(
+        f"database_url: unsupported database {parsed.drivername!r}; "
+        "use sqlite:///path/to/file.db or postgresql://user@host/db",
+        field="database_url",
+    )
+
+
+def is_sqlite(engine: Engine) -> bool:
+    """Whether ``engine`` talks to SQLite (as opposed to PostgreSQL)."""
+    return engine.dialect.name == "sqlite"
+
+
+def create_storage_engine(
+    url: str | URL, *, sqlite_busy_timeout_ms: int = DEFAULT_SQLITE_BUSY_TIMEOUT_MS
+) -> Engine:
+    """Create an engine for gmmbo's storage; the caller owns it and must ``dispose()`` it.
+
+    Connections with the execution option ``WRITE_TRANSACTION_OPTION`` set to true begin
+    their transactions as writes (``BEGIN IMMEDIATE`` on SQLite; no difference on
+    PostgreSQL, where writers lock rows explicitly).
+
+    Args:
+        url: The database URL (see ``normalise_database_url``).
+        sqlite_busy_timeout_ms: How long a SQLite connection waits for a lock held by
+            another connection or process before failing.
+
+    Returns:
+        A new engine with its own connection pool.
+    """
+    parsed = normalise_database_url(url)
+    if parsed.get_backend_name() == "postgresql":
+        return create_engine(parsed, pool_pre_ping=True)
+    if sqlite_busy_timeout_ms < 0:
+        raise InvalidInputError(
+            "sqlite_busy_timeout_ms: must be zero or positive", field="sqlite_busy_timeout_ms"
+        )
+    engine = create_engine(parsed)
+    _install_sqlite_transaction_control(engine, sqlite_busy_timeout_ms)
+    return engine
+
+
+def _install_sqlite_transaction_control(engine: Engine, busy_timeout_ms: int) -> None:
+    @event.listens_for(engine, "connect")
+    def _configure_connection(
+        dbapi_connection: sqlite3.Connection, _record: ConnectionPoolEntry
+    ) -> None:
+        # sqlite3 must not emit BEGIN on its own (it skips SELECTs); SQLAlchemy does below.
+        dbapi_connection.isolation_level = None
+        cursor = dbapi_connection.cursor()
+        try:
+            # The busy timeout first: switching to WAL needs a lock another process may hold.
+            cursor.execute(f"PRAGMA busy_timeout = {int(busy_timeout_ms)}")
+            cursor.execute("PRAGMA foreign_keys = ON")
+            (journal_mode,) = cursor.execute("PRAGMA journal_mode").fetchone()
+            if str(journal_mode).lower() != "wal":
+                cursor.execute("PRAGMA journal_mode = WAL")
+            # NORMAL is durable against application crashes in WAL mode and much faster.
+            cursor.execute("PRAGMA synchronous = NORMAL")
+        finally:
+            cursor.close()
+
+    @event.listens_for(engine, "begin")
+    def _begin(connection: Connection) -> None:
+        options: dict[str, Any] = dict(connection.get_execution_options())
+        if options.get(WRITE_TRANSACTION_OPTION):
+            connection.exec_driver_sql("BEGIN IMMEDIATE")
+        else:
+            connection.exec_driver_sql("BEGIN")

@@ -1,0 +1,142 @@
+"""The database tables of the gmmbo service, as SQLAlchemy 2 typed declarative models.
+
+``studies``
+    One row per study: its creation spec as JSON, a ``version`` bumped on every change to
+    its trials, the number the next trial gets, and an optional GP ``model_state`` (warm
+    start) tagged with the version of the data it was fitted to.
+``trials``
+    One row per trial, numbered ``0..n-1`` within its study.
+
+The Alembic migrations in ``migrations/versions`` create exactly these tables; a test
+compares the migrated database with this metadata. Change both together: edit the models,
+then add a migration (``0002_...``; an idempotency-key table for the HTTP API is planned
+next).
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any, ClassVar, Final
+
+from sqlalchemy import (
+    JSON,
+    CheckConstraint,
+    DateTime,
+    Dialect,
+    ForeignKey,
+    Index,
+    Integer,
+    MetaData,
+    String,
+    TypeDecorator,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+__all__ = [
+    "TRIAL_SOURCES",
+    "TRIAL_STATUSES",
+    "Base",
+    "StudyRow",
+    "TrialRow",
+    "UTCDateTime",
+]
+
+#: Deterministic constraint names, so that migrations can refer to them on every backend.
+NAMING_CONVENTION: Final = {
+    "ix": "ix_%(table_name)s_%(column_0_N_name)s",
+    "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+TRIAL_STATUSES: Final = ("pending", "completed", "failed")
+TRIAL_SOURCES: Final = ("ask", "attach")
+
+ID_LENGTH: Final = 32  # uuid4().hex
+NAME_LENGTH: Final = 200
+OWNER_LENGTH: Final = 128
+WORKER_ID_LENGTH: Final = 128
+
+
+class UTCDateTime(TypeDecorator[datetime]):
+    """A timezone-aware UTC datetime on every backend.
+
+    SQLite has no timezone type and returns naive datetimes; PostgreSQL returns them in the
+    session's time zone. Both come back as aware UTC datetimes.
+    """
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError("UTCDateTime: refusing a naive datetime; pass an aware one")
+        return value.astimezone(UTC)
+
+    def process_result_value(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            return value.replace(tzinfo=UTC)
+        return value.astimezone(UTC)
+
+
+class Base(DeclarativeBase):
+    """Declarative base of the service's tables."""
+
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+    type_annotation_map: ClassVar[dict[Any, Any]] = {
+        dict[str, Any]: JSON,
+        datetime: UTCDateTime,
+    }
+
+
+class StudyRow(Base):
+    """A study: what is optimised over (``spec``) and the state shared by its trials."""
+
+    __tablename__ = "studies"
+
+    id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
+    name: Mapped[str] = mapped_column(String(NAME_LENGTH))
+    owner: Mapped[str | None] = mapped_column(String(OWNER_LENGTH), index=True)
+    #: ``StudyCreate`` minus ``name``: space, objective, kernel, n_initial, seed.
+    spec: Mapped[dict[str, Any]]
+    created_at: Mapped[datetime]
+    #: Bumped on every change to the study's trials (insert, finish); starts at 0.
+    version: Mapped[int] = mapped_column(Integer, default=0)
+    #: The number the next trial gets; also the number of trials so far.
+    next_trial_number: Mapped[int] = mapped_column(Integer, default=0)
+    #: GP hyperparameters for a warm start, fitted to the data at ``model_state_version``.
+    model_state: Mapped[dict[str, Any] | None]
+    model_state_version: Mapped[int | None] = mapped_column(Integer)
+
+
+class TrialRow(Base):
+    """A trial: one policy proposed by an ask (or attached), and its result once told."""
+
+    __tablename__ = "trials"
+    __table_args__ = (
+        UniqueConstraint("study_id", "number"),
+        Index(None, "study_id", "status", "worker_id"),
+        CheckConstraint(f"status IN {TRIAL_STATUSES!r}", name="status"),
+        CheckConstraint(f"source IN {TRIAL_SOURCES!r}", name="source"),
+    )
+
+    id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
+    study_id: Mapped[str] = mapped_column(
+        String(ID_LENGTH), ForeignKey("studies.id", ondelete="CASCADE")
+    )
+    number: Mapped[int] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(16))
+    worker_id: Mapped[str | None] = mapped_column(String(WORKER_ID_LENGTH))
+    policy: Mapped[dict[str, Any]]
+    values: Mapped[dict[str, Any] | None]
+    source: Mapped[str] = mapped_column(String(16))
+    created_at: Mapped[datetime]
+    finished_at: Mapped[datetime | None]
+    #: Last sign of life from the worker evaluating a pending trial (for leases).
+    heartbeat_at: Mapped[datetime | None]

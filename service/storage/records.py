@@ -1,0 +1,182 @@
+"""Immutable snapshots of stored studies and trials, as the storage returns them.
+
+Records are frozen dataclasses whose JSON fields are frozen too (mappings are read-only
+``MappingProxyType`` views, lists are tuples), so a record can be shared between threads
+and cached without anyone changing it behind the storage's back. ``to_public()`` converts a
+record to the wire schema.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from datetime import datetime
+from types import MappingProxyType
+from typing import Any, Literal, NamedTuple
+
+from client.schema import StudyCreate, StudyPublic, TrialPublic, TrialStatus
+from service.errors import InvalidInputError
+
+__all__ = [
+    "AskedTrials",
+    "FrozenJSON",
+    "StudyRecord",
+    "StudySnapshot",
+    "TrialRecord",
+    "TrialSource",
+    "freeze_json",
+    "json_copy",
+    "thaw_json",
+]
+
+TrialSource = Literal["ask", "attach"]
+
+#: A read-only JSON object: nested mappings are ``MappingProxyType``, arrays are tuples.
+FrozenJSON = Mapping[str, Any]
+
+
+def json_copy(value: Any, *, field: str) -> Any:
+    """A deep copy of ``value`` through JSON, refusing what JSON cannot hold.
+
+    Used on everything the storage writes, so that a caller's later changes to its own
+    objects never reach the database and NaN or infinity never enter it.
+
+    Raises:
+        InvalidInputError: ``value`` holds NaN, an infinity or a non-JSON type.
+    """
+    try:
+        return json.loads(json.dumps(value, allow_nan=False))
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{field}: not storable as JSON ({exc})", field=field) from exc
+
+
+def freeze_json(value: Any) -> Any:
+    """A read-only view of a JSON value: dicts become mapping proxies, lists become tuples."""
+    if isinstance(value, Mapping):
+        return MappingProxyType({key: freeze_json(item) for key, item in value.items()})
+    if isinstance(value, list | tuple):
+        return tuple(freeze_json(item) for item in value)
+    return value
+
+
+def thaw_json(value: Any) -> Any:
+    """A fresh, mutable copy of a frozen JSON value (the inverse of ``freeze_json``)."""
+    if isinstance(value, Mapping):
+        return {key: thaw_json(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [thaw_json(item) for item in value]
+    return value
+
+
+@dataclass(frozen=True, slots=True)
+class StudyRecord:
+    """A study as stored, at one moment.
+
+    Attributes:
+        id: uuid4 hex string.
+        name: The study's name.
+        owner: Who may see the study (an API key's owner), or ``None``.
+        spec: ``StudyCreate`` without ``name`` (space, objective, kernel, n_initial, seed).
+        created_at: When the study was created (aware, UTC).
+        version: Bumped on every change to the study's trials; starts at 0.
+        n_trials: Number of trials; also the number the next trial gets.
+        n_completed: Number of completed trials.
+        n_pending: Number of pending trials.
+        model_state: GP hyperparameters saved for a warm start, or ``None``.
+        model_state_version: The ``version`` whose data ``model_state`` was fitted to.
+    """
+
+    id: str
+    name: str
+    owner: str | None
+    spec: FrozenJSON
+    created_at: datetime
+    version: int
+    n_trials: int
+    n_completed: int
+    n_pending: int
+    model_state: FrozenJSON | None
+    model_state_version: int | None
+
+    def spec_model(self) -> StudyCreate:
+        """The study's creation request, parsed anew (a fresh, mutable object each call)."""
+        return StudyCreate.model_validate({"name": self.name, **thaw_json(self.spec)})
+
+    def to_public(self) -> StudyPublic:
+        """The study in the wire schema."""
+        return StudyPublic.model_validate(
+            {
+                "id": self.id,
+                "name": self.name,
+                **thaw_json(self.spec),
+                "created_at": self.created_at,
+                "n_trials": self.n_trials,
+                "n_completed": self.n_completed,
+            }
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class TrialRecord:
+    """A trial as stored, at one moment.
+
+    Attributes:
+        id: uuid4 hex string.
+        study_id: The study the trial belongs to.
+        number: Position in the study, ``0..n-1`` without gaps.
+        status: ``"pending"``, ``"completed"`` or ``"failed"``.
+        worker_id: The worker that asked for the trial, or ``None``.
+        policy: The GMM policy (``GMMPolicy`` as JSON).
+        values: Reported metrics of a completed trial, else ``None``.
+        source: ``"ask"`` (suggested by the service) or ``"attach"`` (evaluated elsewhere).
+        created_at: When the trial was created (aware, UTC).
+        finished_at: When it was completed or failed, else ``None``.
+        heartbeat_at: Last sign of life of its worker while pending, else ``None``.
+    """
+
+    id: str
+    study_id: str
+    number: int
+    status: TrialStatus
+    worker_id: str | None
+    policy: FrozenJSON
+    values: FrozenJSON | None
+    source: TrialSource
+    created_at: datetime
+    finished_at: datetime | None
+    heartbeat_at: datetime | None
+
+    @property
+    def is_finished(self) -> bool:
+        """Whether the trial is completed or failed (and so immutable)."""
+        return self.status != "pending"
+
+    def to_public(self) -> TrialPublic:
+        """The trial in the wire schema."""
+        return TrialPublic.model_validate(
+            {
+                "id": self.id,
+                "number": self.number,
+                "status": self.status,
+                "worker_id": self.worker_id,
+                "policy": thaw_json(self.policy),
+                "values": thaw_json(self.values),
+                "created_at": self.created_at,
+                "finished_at": self.finished_at,
+            }
+        )
+
+
+class StudySnapshot(NamedTuple):
+    """A study and all its trials (ordered by number), read in one transaction."""
+
+    study: StudyRecord
+    trials: tuple[TrialRecord, ...]
+
+
+class AskedTrials(NamedTuple):
+    """The trials an ask returns; ``created`` is false when a retried ask found them pending."""
+
+    trials: tuple[TrialRecord, ...]
+    created: bool
