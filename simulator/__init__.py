@@ -1,0 +1,44 @@
+"""The planar two-link arm of the paper's Fig. 3, simulated in pymunk and driven by GMM policies.
+
+Public API::
+
+    from simulator import default_task
+    task = default_task()                       # the ReachingTask of simulator.task
+    space = task.space()                        # client.schema.SpaceSpec of a study
+    policy = task.sample_policy(np.random.default_rng(0))
+    result = task.rollout(policy)               # RolloutResult: f1, f2, diagnostics, arrays
+    result = task.rollout(policy, stochastic=True, seed=3)
+
+Pictures: ``simulator.picture.draw_rollout`` (imports matplotlib on first use only).
+"""
+
+from simulator.arm import ArmConfig, PlanarArm
+from simulator.control import ControllerConfig
+from simulator.errors import (
+    InvalidConfigError,
+    InvalidPolicyError,
+    SimulationError,
+    SimulatorError,
+)
+from simulator.rollout import RolloutConfig, RolloutDiagnostics, RolloutResult, rollout
+from simulator.sampling import SpaceSampler, sample_policy
+from simulator.task import ReachingTask, TaskConfig, default_task
+
+__all__ = [
+    "ArmConfig",
+    "ControllerConfig",
+    "InvalidConfigError",
+    "InvalidPolicyError",
+    "PlanarArm",
+    "ReachingTask",
+    "RolloutConfig",
+    "RolloutDiagnostics",
+    "RolloutResult",
+    "SimulationError",
+    "SimulatorError",
+    "SpaceSampler",
+    "TaskConfig",
+    "default_task",
+    "rollout",
+    "sample_policy",
+]
