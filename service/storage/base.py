@@ -135,6 +135,8 @@ class Storage(abc.ABC):
         policies: Sequence[Mapping[str, Any]],
         worker_id: str | None,
         expected_version: int | None,
+        *,
+        expected_n_trials: int | None = None,
     ) -> AskedTrials:
         """Insert pending trials suggested by an ask, with consecutive numbers.
 
@@ -144,6 +146,9 @@ class Storage(abc.ABC):
            ``created=False`` and insert nothing (a retried ask).
         2. If ``expected_version`` is given and differs from the study's version, raise
            ``StaleStateError``: the study changed since the caller computed ``policies``.
+           Likewise if ``expected_n_trials`` is given and differs from the study's number
+           of trials: a trial was asked or attached since (a finished trial does not count,
+           it does not change which policies are taken).
         3. Insert one pending trial per policy and bump the version once.
 
         Args:
@@ -152,10 +157,13 @@ class Storage(abc.ABC):
             worker_id: Who asks; ``None`` for an anonymous ask (never treated as a retry).
             expected_version: The study version the policies were computed from, or
                 ``None`` to insert regardless.
+            expected_n_trials: The number of trials the policies were computed from, or
+                ``None``.
 
         Raises:
             NotFoundError: No such study.
-            StaleStateError: ``expected_version`` is not the study's version.
+            StaleStateError: ``expected_version`` is not the study's version, or
+                ``expected_n_trials`` not its number of trials.
             InvalidInputError: No policies, or a policy is not JSON.
         """
 

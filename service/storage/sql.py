@@ -240,6 +240,8 @@ class SQLStorage(Storage):
         policies: Sequence[Mapping[str, Any]],
         worker_id: str | None,
         expected_version: int | None,
+        *,
+        expected_n_trials: int | None = None,
     ) -> AskedTrials:
         if not policies:
             raise InvalidInputError("policies: at least one policy is needed", field="policies")
@@ -258,6 +260,13 @@ class SQLStorage(Storage):
                 raise StaleStateError(
                     f"study {study_id} changed: version {study.version}, "
                     f"expected {expected_version}",
+                    expected_version=expected_version,
+                    current_version=study.version,
+                )
+            if expected_n_trials is not None and expected_n_trials != study.next_trial_number:
+                raise StaleStateError(
+                    f"study {study_id} has {study.next_trial_number} trials, "
+                    f"expected {expected_n_trials}",
                     expected_version=expected_version,
                     current_version=study.version,
                 )

@@ -356,6 +356,23 @@ def test_stale_expected_version_raises_and_inserts_nothing(storage: Storage) -> 
     assert created and [t.number for t in trials] == [1]
 
 
+def test_expected_n_trials_ignores_finishes_but_not_new_trials(storage: Storage) -> None:
+    study = storage.create_study(make_spec())
+    (first,), _ = storage.insert_asked_trials(study.id, [make_policy()], "w1", None)
+    # A tell between the caller's read and its insert changes no trial count: not stale.
+    storage.finish_trial(study.id, first.id, "completed", {"cost": 1.0})
+    trials, created = storage.insert_asked_trials(
+        study.id, [make_policy(0.1)], "w2", None, expected_n_trials=1
+    )
+    assert created and [t.number for t in trials] == [1]
+    # A trial attached or asked since the read is: the caller must recompute.
+    storage.attach_trial(study.id, make_policy(0.2), {"cost": 2.0})
+    with pytest.raises(StaleStateError):
+        storage.insert_asked_trials(study.id, [make_policy(0.3)], "w3", None, expected_n_trials=2)
+    assert storage.pending_trials_of(study.id, "w3") == ()
+    assert storage.get_study(study.id).n_trials == 3
+
+
 @pytest.mark.parametrize(
     ("policies", "worker_id", "field"),
     [
