@@ -14,6 +14,7 @@ from typing import ClassVar
 
 #: subcommand -> (module with add_arguments(parser) and run(args) -> exit status, summary)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "serve": ("service.cli", "Run the ask/tell service (HTTP API, one GP per study)."),
     "rollout": ("simulator.cli", "Roll out a GMM policy on the planar arm and print f1, f2."),
 }
 

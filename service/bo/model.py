@@ -115,6 +115,7 @@ class FittedModel:
         model: the BoTorch model (in eval mode).
         log_marginal_likelihood: per-point MLL plus log priors at the optimum.
         state: the raw hyperparameters, for warm starts.
+        fitted: whether the hyperparameters were fitted to this model's data.
     """
 
     space: PolicySpace
@@ -122,6 +123,7 @@ class FittedModel:
     model: SingleTaskGP
     log_marginal_likelihood: float
     state: HyperparameterState = field(default_factory=dict)
+    fitted: bool = True  # False: hyperparameters carried over from an earlier fit
 
     @property
     def n_observations(self) -> int:
@@ -196,6 +198,26 @@ def _mll_value(mll: ExactMarginalLogLikelihood) -> float:
         output = model(*model.train_inputs)
         value = mll(output, model.train_targets)
     return float(value.sum())
+
+
+def model_with_hyperparameters(
+    space: PolicySpace,
+    kernel: KernelName,
+    train_x: Tensor,
+    train_y: Tensor,
+    state: HyperparameterState,
+) -> FittedModel | None:
+    """A GP on new data with given hyperparameters, without a fit; ``None`` if they don't fit.
+
+    The exact posterior given the data; only the hyperparameters may lag one fit behind.
+    This is what keeps a fit off the ask path: hyperparameters change slowly from one
+    observation to the next, and a background refit catches up.
+    """
+    model = build_model(space, kernel, train_x, train_y)
+    if not load_hyperparameters(model, state):
+        return None
+    model.eval()
+    return FittedModel(space, kernel, model, math.nan, state, fitted=False)
 
 
 def fit_model(

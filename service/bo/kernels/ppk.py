@@ -222,14 +222,30 @@ class DistanceTerms:
 
 
 def distance_terms(
-    space: PolicySpace, x1: Tensor, x2: Tensor, *, diag: bool = False
+    space: PolicySpace,
+    x1: Tensor,
+    x2: Tensor,
+    *,
+    diag: bool = False,
+    known_b: tuple[GMMTensors, PairTerms] | None = None,
 ) -> DistanceTerms:
-    """Decode ``batch x n x d`` and ``batch x m x d`` vectors into :class:`DistanceTerms`."""
-    a, b = space.decode(x1), space.decode(x2)
+    """Decode ``batch x n x d`` and ``batch x m x d`` vectors into :class:`DistanceTerms`.
+
+    Args:
+        known_b: ``x2`` already decoded, with its self terms (the training points, while an
+            acquisition function is optimised); their batch shape may be just ``m``.
+    """
+    a = space.decode(x1)
+    if known_b is None:
+        b = space.decode(x2)
+        self_b = None
+    else:
+        b, self_b = known_b
     cross = pair_terms(a, b) if diag else pair_terms(_expand_pairs(a, -1), _expand_pairs(b, -2))
     same = x1.shape == x2.shape and bool(torch.equal(x1, x2))
     self_a = pair_terms(a, a)
-    self_b = self_a if same else pair_terms(b, b)
+    if self_b is None:
+        self_b = self_a if same else pair_terms(b, b)
     return DistanceTerms(cross, self_a, self_b, diag, same)
 
 
@@ -357,6 +373,7 @@ class ProbabilityProductKernel(Kernel):
         # The last inputs' DistanceTerms: a fit calls forward on the same training inputs
         # hundreds of times, and only the lengthscales change between calls.
         self._cached: _CacheEntry | None = None
+        self._side: tuple[Tensor, GMMTensors, PairTerms] | None = None
         if ard:
             reference = component_lengthscale_reference(space)
             if component_lengthscale_prior is None:
@@ -398,9 +415,32 @@ class ProbabilityProductKernel(Kernel):
             )
         )
 
+    def _known_side(self, x2: Tensor) -> tuple[GMMTensors, PairTerms] | None:
+        """``x2`` decoded with its self terms, if ``x2`` is (a broadcast of) the training set.
+
+        While an acquisition function is optimised, every call compares new candidates with
+        the same training points; decoding them and their self products once saves a third
+        of each call.
+        """
+        if x2.requires_grad or x2.dim() < 2:
+            return None
+        side = self._side
+        rows = x2.shape[-2:]
+        if side is None or side[0].shape != rows or not torch.equal(side[0].expand_as(x2), x2):
+            flat = x2.reshape(-1, *rows)
+            if not torch.equal(flat[:1].expand_as(flat), flat):
+                return None  # a genuine batch of different point sets
+            points = flat[0].detach().clone()
+            decoded = self.space.decode(points)
+            side = (points, decoded, pair_terms(decoded, decoded))
+            self._side = side
+        return side[1], side[2]
+
     def _distance_terms(self, x1: Tensor, x2: Tensor, diag: bool) -> _CacheEntry:
         if x1.requires_grad or x2.requires_grad:  # acquisition optimisation: new points each call
-            return _CacheEntry(x1, x2, distance_terms(self.space, x1, x2, diag=diag))
+            known = None if diag else self._known_side(x2)
+            terms = distance_terms(self.space, x1, x2, diag=diag, known_b=known)
+            return _CacheEntry(x1, x2, terms)
         cached = self._cached
         if (
             cached is not None
@@ -427,6 +467,12 @@ class ProbabilityProductKernel(Kernel):
     ) -> Tensor:
         if last_dim_is_batch:
             raise NotImplementedError("ProbabilityProductKernel has no last_dim_is_batch mode")
+        if x1.shape[-2] == 1 and x1.shape == x2.shape and torch.equal(x1, x2):
+            # One policy with itself (a posterior variance at a candidate): d² is 0 by
+            # definition, so k = 1; skipping the terms saves a third of each acquisition
+            # step. The zero term keeps the result in the graph (its gradient is 0).
+            ones = 1.0 + 0.0 * x1[..., :1].sum(-1, keepdim=True)  # batch x 1 x 1
+            return ones.squeeze(-1) if diag else ones
         entry = self._distance_terms(x1, x2, diag)
         if self.ard:
             mean_scale = 1.0 / self.component_lengthscale

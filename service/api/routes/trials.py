@@ -1,0 +1,113 @@
+"""Ask/tell and the study's trials, model and predictions."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from fastapi import APIRouter, Request, status
+
+from client.schema import (
+    AskRequest,
+    AskResponse,
+    AttachRequest,
+    ErrorBody,
+    ModelSummary,
+    PredictRequest,
+    PredictResponse,
+    TellRequest,
+    TrialList,
+    TrialPublic,
+)
+from service.api.deps import OperationsDep, OwnerDep
+
+router = APIRouter(prefix="/v1/studies/{study_id}", tags=["trials"])
+
+ERRORS: dict[int | str, dict[str, Any]] = {
+    404: {"model": ErrorBody, "description": "No such study or trial"},
+    409: {"model": ErrorBody, "description": "Conflicts with the stored state"},
+    422: {"model": ErrorBody, "description": "Invalid input; `field` names it"},
+}
+
+
+@router.post(
+    "/ask",
+    response_model=AskResponse,
+    responses=ERRORS,
+    openapi_extra={
+        "requestBody": {
+            "content": {"application/json": {"example": {"count": 1, "worker_id": "robot-1"}}}
+        }
+    },
+)
+def ask(
+    study_id: str, body: AskRequest, request: Request, operations: OperationsDep, owner: OwnerDep
+) -> AskResponse:
+    """Policies to evaluate next. Asking again with the same `worker_id` while that worker's
+    trials are pending returns those same trials: a retried request never creates new ones."""
+    start = time.perf_counter()
+    result = operations.ask(study_id, body.count, body.worker_id, owner)
+    if result.source is not None:
+        elapsed = time.perf_counter() - start
+        request.app.state.metrics.ask_seconds.labels(result.source).observe(elapsed)
+    return AskResponse(trials=[t.to_public() for t in result.trials])
+
+
+@router.post(
+    "/tell",
+    response_model=TrialPublic,
+    responses=ERRORS,
+    openapi_extra={
+        "requestBody": {
+            "content": {
+                "application/json": {
+                    "example": {"trial_id": "3f2a9c...", "values": {"f2": 0.042, "f1": 0.31}}
+                }
+            }
+        }
+    },
+)
+def tell(
+    study_id: str, body: TellRequest, operations: OperationsDep, owner: OwnerDep
+) -> TrialPublic:
+    """Report a trial's result (`values`, which must hold the objective's metric) or its
+    failure (`status: "failed"`). An identical repeated tell returns the same trial; a
+    different tell on a finished trial is 409."""
+    return operations.tell(study_id, body, owner).to_public()
+
+
+@router.post(
+    "/trials", status_code=status.HTTP_201_CREATED, response_model=TrialPublic, responses=ERRORS
+)
+def attach_trial(
+    study_id: str, body: AttachRequest, operations: OperationsDep, owner: OwnerDep
+) -> TrialPublic:
+    """Attach a policy evaluated elsewhere (warm start from data you already have)."""
+    return operations.attach(study_id, body, owner).to_public()
+
+
+@router.get("/trials", response_model=TrialList, responses=ERRORS)
+def list_trials(study_id: str, operations: OperationsDep, owner: OwnerDep) -> TrialList:
+    """Every trial of the study, by number."""
+    return TrialList(trials=[t.to_public() for t in operations.trials(study_id, owner)])
+
+
+@router.get("/best", response_model=TrialPublic, responses=ERRORS)
+def best_trial(study_id: str, operations: OperationsDep, owner: OwnerDep) -> TrialPublic:
+    """The best completed trial (404 while there is none)."""
+    return operations.best(study_id, owner).to_public()
+
+
+@router.get("/model", response_model=ModelSummary, responses=ERRORS)
+def model(study_id: str, operations: OperationsDep, owner: OwnerDep) -> ModelSummary:
+    """The fitted GP: its hyperparameters and which mixture component the objective depends
+    on (`component_relevance`). 409 while fewer than 2 trials are completed."""
+    return operations.model_summary(study_id, owner)
+
+
+@router.post("/predict", response_model=PredictResponse, responses=ERRORS)
+def predict(
+    study_id: str, body: PredictRequest, operations: OperationsDep, owner: OwnerDep
+) -> PredictResponse:
+    """The posterior mean and standard deviation at these policies, in the objective's units."""
+    return operations.predict(study_id, body.policies, owner)

@@ -1,0 +1,227 @@
+"""The suggestion policy: study data in, the next policies out. Pure: no HTTP, no database.
+
+* The first ``n_initial`` trials are points of a scrambled Sobol sequence over the space,
+  numbered by trial: trial ``i`` gets point ``i``, so a study's design is reproducible from
+  its seed whatever the order of asks.
+* Then a GP is fitted (``service.bo.model.fit_model``) and an acquisition function is
+  optimised over the unit cube: LogEI for a single trial with nothing pending, qLogNEI
+  otherwise, with every pending trial as ``X_pending`` so that parallel workers never get
+  the same or a near-same policy. Batches are built greedily (sequential optimisation).
+* A candidate that lands on an existing or pending point (within ``DUPLICATE_TOLERANCE`` in
+  the unit cube) is replaced by a fresh Sobol point: a duplicate rollout teaches nothing.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from botorch.acquisition import (
+    AcquisitionFunction,
+    LogExpectedImprovement,
+    qLogNoisyExpectedImprovement,
+)
+from botorch.acquisition.objective import LinearMCObjective
+from botorch.exceptions.warnings import BadInitialCandidatesWarning, OptimizationWarning
+from botorch.optim import optimize_acqf
+from botorch.sampling import SobolQMCNormalSampler
+from torch import Tensor
+
+from service.bo.model import FittedModel, HyperparameterState, KernelName, fit_model
+from service.bo.space import DTYPE, PolicySpace
+
+Goal = Literal["minimize", "maximize"]
+
+#: Two unit-cube points closer than this (max-norm) are the same policy.
+DUPLICATE_TOLERANCE = 1e-6
+#: Completed trials needed before a GP is fitted.
+MIN_OBSERVATIONS = 2
+
+
+@dataclass(frozen=True)
+class AcquisitionSettings:
+    """How hard the acquisition optimiser works: the main lever on ask latency."""
+
+    num_restarts: int = 4
+    raw_samples: int = 256
+    max_iterations: int = 50
+    mc_samples: int = 128
+    fit_restarts: int = 2
+
+
+@dataclass(frozen=True)
+class StudyData:
+    """What the policy reads about a study.
+
+    Attributes:
+        completed_x: ``n x d`` unit-cube vectors of completed trials.
+        completed_y: ``n`` objective values, in the objective's units.
+        pending_x: ``p x d`` vectors of pending trials.
+        n_trials: trials created so far, any status: the next Sobol index.
+    """
+
+    space: PolicySpace
+    kernel: KernelName
+    goal: Goal
+    n_initial: int
+    seed: int
+    completed_x: Tensor
+    completed_y: Tensor
+    pending_x: Tensor
+    n_trials: int
+
+    @property
+    def sign(self) -> float:
+        """+1 to maximise, −1 to minimise: acquisition always maximises ``sign · y``."""
+        return 1.0 if self.goal == "maximize" else -1.0
+
+
+@dataclass
+class Suggestion:
+    """The next ``count`` policies, as ``count x d`` unit-cube vectors."""
+
+    x: Tensor
+    source: Literal["sobol", "gp"]
+    model: FittedModel | None = None
+
+
+def uses_sobol(data: StudyData) -> bool:
+    """Whether the next trial comes from the initial design."""
+    return data.n_trials < data.n_initial or data.completed_y.numel() < MIN_OBSERVATIONS
+
+
+def sobol_points(data: StudyData, count: int, *, skip: int | None = None) -> Tensor:
+    """Trials ``skip .. skip + count − 1`` of the study's Sobol sequence (``count x d``)."""
+    start = data.n_trials if skip is None else skip
+    return data.space.sobol(count, seed=data.seed, skip=start)
+
+
+def fit_study_model(
+    data: StudyData,
+    *,
+    warm_start: HyperparameterState | None = None,
+    settings: AcquisitionSettings | None = None,
+) -> FittedModel:
+    """Fit the study's GP on its completed trials."""
+    settings = settings or AcquisitionSettings()
+    return fit_model(
+        data.space,
+        data.kernel,
+        data.completed_x,
+        data.completed_y.unsqueeze(-1),
+        warm_start=warm_start,
+        n_restarts=settings.fit_restarts,
+        seed=data.seed,
+    )
+
+
+def _acquisition(
+    data: StudyData, model: FittedModel, count: int, settings: AcquisitionSettings
+) -> AcquisitionFunction:
+    if count == 1 and data.pending_x.shape[0] == 0:
+        best = (data.sign * data.completed_y).max() * data.sign
+        return LogExpectedImprovement(model.model, best_f=best, maximize=data.goal == "maximize")
+    sampler = SobolQMCNormalSampler(
+        sample_shape=torch.Size([settings.mc_samples]), seed=data.seed + data.n_trials
+    )
+    return qLogNoisyExpectedImprovement(
+        model.model,
+        X_baseline=data.completed_x,
+        sampler=sampler,
+        objective=LinearMCObjective(torch.tensor([data.sign], dtype=DTYPE)),
+        X_pending=data.pending_x if data.pending_x.shape[0] else None,
+        prune_baseline=True,
+        cache_root=False,
+    )
+
+
+def _replace_duplicates(data: StudyData, candidates: Tensor) -> Tensor:
+    """Swap candidates that repeat a known or an earlier candidate for fresh Sobol points."""
+    known = torch.cat([data.completed_x, data.pending_x])
+    out = candidates.clone()
+    spare = 0
+    for i in range(out.shape[0]):
+        others = torch.cat([known, out[:i]])
+        while others.shape[0] and (others - out[i]).abs().amax(-1).min() < DUPLICATE_TOLERANCE:
+            # Points past the trial numbers in use: never a point the design already gave.
+            out[i] = sobol_points(data, 1, skip=data.n_trials + 1000 + spare)[0]
+            spare += 1
+    return out
+
+
+def suggest(
+    data: StudyData,
+    count: int = 1,
+    *,
+    model: FittedModel | None = None,
+    warm_start: HyperparameterState | None = None,
+    settings: AcquisitionSettings | None = None,
+) -> Suggestion:
+    """The next ``count`` policies of a study.
+
+    Args:
+        data: the study's trials.
+        count: how many policies (a batch for parallel workers).
+        model: a GP already fitted on exactly ``data``'s completed trials (reused as is).
+        warm_start: hyperparameters to start a new fit from.
+        settings: the optimiser's effort.
+
+    Returns:
+        ``count x d`` unit-cube vectors, where they came from, and the model used.
+    """
+    settings = settings or AcquisitionSettings()
+    if uses_sobol(data):
+        return Suggestion(sobol_points(data, count), "sobol")
+    if model is None:
+        model = fit_study_model(data, warm_start=warm_start, settings=settings)
+    acquisition = _acquisition(data, model, count, settings)
+    torch_state = torch.random.get_rng_state()
+    torch.manual_seed(data.seed + data.n_trials)  # reproducible raw samples
+    try:
+        with warnings.catch_warnings():
+            # Flat acquisition surfaces (e.g. a saturated kernel early on) are expected; the
+            # optimiser still returns its best point and we check it for duplicates below.
+            warnings.simplefilter("ignore", BadInitialCandidatesWarning)
+            warnings.simplefilter("ignore", OptimizationWarning)
+            warnings.simplefilter("ignore", RuntimeWarning)
+            candidates, _ = optimize_acqf(
+                acquisition,
+                bounds=data.space.bounds,
+                q=count,
+                num_restarts=settings.num_restarts,
+                raw_samples=settings.raw_samples,
+                options={
+                    "maxiter": settings.max_iterations,
+                    # All restarts in one batched L-BFGS-B; all raw samples in one call:
+                    # per-call overhead, not arithmetic, dominates at these sizes.
+                    "batch_limit": settings.num_restarts,
+                    "init_batch_limit": settings.raw_samples,
+                    "sample_around_best": True,
+                },
+                sequential=count > 1,
+                retry_on_optimization_warning=False,
+            )
+    finally:
+        torch.random.set_rng_state(torch_state)
+    candidates = candidates.detach().reshape(count, data.space.dim).clamp(0.0, 1.0)
+    if not torch.isfinite(candidates).all():  # pragma: no cover - defensive
+        candidates = sobol_points(data, count, skip=data.n_trials + 1000)
+    return Suggestion(_replace_duplicates(data, candidates), "gp", model)
+
+
+def best_observed(goal: Goal, values: Tensor) -> int:
+    """Index of the best value (``values`` non-empty)."""
+    return int(values.argmin() if goal == "minimize" else values.argmax())
+
+
+__all__ = [
+    "AcquisitionSettings",
+    "StudyData",
+    "Suggestion",
+    "best_observed",
+    "fit_study_model",
+    "suggest",
+    "uses_sobol",
+]

@@ -1,0 +1,92 @@
+"""``gmmbo serve``: run the service with uvicorn."""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import sys
+
+from pydantic import ValidationError
+
+DESCRIPTION = """\
+Run the gmmbo service: the HTTP ask/tell API, with one GP per study, persisted in SQLite
+(default: ./gmmbo.db) or PostgreSQL. Every option can also be set by an environment
+variable GMMBO_<OPTION> (e.g. GMMBO_DATABASE_URL); a flag wins over the variable.
+"""
+
+EPILOG = """\
+examples:
+  gmmbo serve                                  # 127.0.0.1:8000, ./gmmbo.db
+  gmmbo serve --port 9000 --database-url sqlite:////tmp/studies.db
+  GMMBO_API_KEYS=$(python -c 'import secrets; print(secrets.token_urlsafe(32))') \\
+    gmmbo serve --host 0.0.0.0 --database-url postgresql://gmmbo@db/gmmbo
+"""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--host", help="interface to listen on (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, help="TCP port (default 8000; 0 picks a free one)")
+    parser.add_argument(
+        "--database-url",
+        help="sqlite:///path/to/file.db (default sqlite:///./gmmbo.db) or postgresql://...",
+    )
+    parser.add_argument("--log-level", help="debug, info (default), warning, error")
+    parser.add_argument(
+        "--allow-open",
+        action="store_true",
+        help="listen on a non-loopback address without API keys (anyone who can reach it "
+        "can read and change every study)",
+    )
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    overrides = {
+        key: value
+        for key, value in {
+            "host": args.host,
+            "port": args.port,
+            "database_url": args.database_url,
+            "log_level": args.log_level,
+        }.items()
+        if value is not None
+    }
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        for error in exc.errors():
+            field = ".".join(str(p) for p in error["loc"]) or "settings"
+            print(f"gmmbo serve: {field}: {error['msg']}", file=sys.stderr)
+        return 2
+    if settings.api_keys is None and not is_loopback(settings.host) and not args.allow_open:
+        print(
+            f"gmmbo serve: refusing to listen on {settings.host} without API keys: set "
+            "GMMBO_API_KEYS, or pass --allow-open if the network is trusted",
+            file=sys.stderr,
+        )
+        return 2
+    app = create_app(settings)
+    config = uvicorn.Config(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level,
+        timeout_graceful_shutdown=30,
+        access_log=False,
+    )
+    server = uvicorn.Server(config)
+    server.run()
+    return 0

@@ -1,0 +1,38 @@
+"""Prometheus metrics of one service process (its own registry, so apps don't collide)."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Gauge, Histogram
+
+LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30)
+
+
+class ServiceMetrics:
+    """Request and ask latency, GP fit time, studies and trials."""
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        self.request_seconds = Histogram(
+            "gmmbo_request_seconds",
+            "HTTP request latency by route",
+            ["method", "route", "status"],
+            buckets=LATENCY_BUCKETS,
+            registry=self.registry,
+        )
+        self.ask_seconds = Histogram(
+            "gmmbo_ask_seconds",
+            "Latency of asks that created trials, by where they came from",
+            ["source"],
+            buckets=LATENCY_BUCKETS,
+            registry=self.registry,
+        )
+        self.fit_seconds = Histogram(
+            "gmmbo_gp_fit_seconds",
+            "Marginal-likelihood fit time of a study's GP",
+            buckets=LATENCY_BUCKETS,
+            registry=self.registry,
+        )
+        self.studies = Gauge("gmmbo_studies", "Studies in the database", registry=self.registry)
+        self.trials = Gauge(
+            "gmmbo_trials", "Trials in the database by status", ["status"], registry=self.registry
+        )

@@ -1,0 +1,478 @@
+"""Study operations: what the HTTP routes call. Transactions, locks and caches live here.
+
+The routes parse and serialise; the BO engine (``service.bo``) computes; the storage
+persists. This layer joins them:
+
+* **ask** returns a worker's pending trials if it has any (a retried ask creates nothing);
+  otherwise it reads a snapshot, computes a suggestion with every pending trial as
+  ``X_pending``, and inserts it only if no trial was created in between
+  (``expected_n_trials``); if one was, it recomputes. Asks on one study are serialised
+  within a process (a lock per study), and across replicas by that check.
+* **GP fits move off the request path**: after a tell or an attach, a background thread
+  refits the study's GP on the new data, warm-started from the last fit, so that the next
+  ask finds a fitted model. An ask that arrives first waits for that fit rather than
+  starting a second one. Fitted models live in a bounded LRU cache; their hyperparameters
+  are saved in the database, so after a restart the first fit is warm-started too.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import torch
+
+from client.schema import (
+    AttachRequest,
+    GMMPolicy,
+    ModelSummary,
+    PredictResponse,
+    StudyCreate,
+    TellRequest,
+)
+from service.bo.errors import BOError, InvalidPolicyError
+from service.bo.model import FittedModel, HyperparameterState, model_with_hyperparameters
+from service.bo.relevance import component_relevance
+from service.bo.space import DTYPE, PolicySpace
+from service.bo.suggest import (
+    AcquisitionSettings,
+    StudyData,
+    fit_study_model,
+    suggest,
+    uses_sobol,
+)
+from service.errors import ConflictError, InvalidInputError, NotFoundError, StaleStateError
+from service.settings import Settings
+from service.storage import Storage, StudyRecord, StudySnapshot, TrialRecord
+from service.storage.records import thaw_json
+
+logger = logging.getLogger("gmmbo.operations")
+
+#: How often an ask recomputes after losing the race to another ask, before it gives up.
+MAX_ASK_ATTEMPTS = 8
+
+
+def _data_key(trials: Sequence[TrialRecord], metric: str) -> str:
+    """A digest of the completed trials and their values: the data a GP is fitted on."""
+    digest = hashlib.blake2b(digest_size=16)
+    for trial in trials:
+        if trial.status == "completed" and trial.values is not None:
+            digest.update(f"{trial.id}={trial.values[metric]!r};".encode())
+    return digest.hexdigest()
+
+
+@dataclass(frozen=True)
+class AskResult:
+    """What an ask returns: the trials, whether this call created them, and from where."""
+
+    trials: tuple[TrialRecord, ...]
+    created: bool
+    source: str | None  # "sobol" or "gp" when created
+
+
+@dataclass
+class _StudyCache:
+    """What one study keeps in memory between requests (all of it can be rebuilt)."""
+
+    space: PolicySpace
+    encoded: dict[str, torch.Tensor] = field(default_factory=dict)  # trial id -> d
+    model_key: str | None = None
+    model: FittedModel | None = None
+    summary: ModelSummary | None = None
+    fitting: dict[str, Future[FittedModel]] = field(default_factory=dict)
+
+
+class StudyOperations:
+    """The service's use cases over one storage.
+
+    Args:
+        storage: where studies and trials live.
+        settings: limits and cache sizes.
+        acquisition: the optimiser's effort (tests turn it down).
+        background_fits: refit after tells on a background thread (off for deterministic
+            tests of the synchronous path).
+    """
+
+    def __init__(
+        self,
+        storage: Storage,
+        settings: Settings,
+        *,
+        acquisition: AcquisitionSettings | None = None,
+        background_fits: bool = True,
+    ) -> None:
+        self.storage = storage
+        self.settings = settings
+        self.acquisition = acquisition or AcquisitionSettings()
+        self._caches: OrderedDict[str, _StudyCache] = OrderedDict()
+        self._caches_lock = threading.Lock()
+        self._study_locks: dict[str, threading.Lock] = {}
+        self._queued_fits: set[str] = set()
+        self._executor = (
+            ThreadPoolExecutor(max_workers=1, thread_name_prefix="gmmbo-fit")
+            if background_fits
+            else None
+        )
+        self.on_fit: Callable[[float], None] | None = None  # metrics hook: seconds per fit
+
+    def close(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+
+    # ------------------------------------------------------------------ caches and locks
+
+    def _cache(self, study: StudyRecord) -> _StudyCache:
+        with self._caches_lock:
+            cache = self._caches.get(study.id)
+            if cache is None:
+                space = PolicySpace.from_spec(study.spec_model().space)
+                cache = _StudyCache(space)
+                self._caches[study.id] = cache
+                while len(self._caches) > max(1, self.settings.gp_cache_size):
+                    self._caches.popitem(last=False)
+            self._caches.move_to_end(study.id)
+            return cache
+
+    @contextmanager
+    def _study_lock(self, study_id: str) -> Iterator[None]:
+        with self._caches_lock:
+            lock = self._study_locks.setdefault(study_id, threading.Lock())
+        with lock:
+            yield
+
+    def _forget(self, study_id: str) -> None:
+        with self._caches_lock:
+            self._caches.pop(study_id, None)
+            self._study_locks.pop(study_id, None)
+
+    # ------------------------------------------------------------------ studies
+
+    def create_study(self, spec: StudyCreate, owner: str | None = None) -> StudyRecord:
+        try:
+            PolicySpace.from_spec(spec.space)
+        except BOError as exc:
+            raise InvalidInputError(
+                exc.message, field=f"space.{exc.field or ''}".rstrip(".")
+            ) from exc
+        return self.storage.create_study(spec, owner)
+
+    def get_study(self, study_id: str, owner: str | None = None) -> StudyRecord:
+        return self.storage.get_study(study_id, owner)
+
+    def list_studies(self, owner: str | None = None) -> tuple[StudyRecord, ...]:
+        return self.storage.list_studies(owner)
+
+    def delete_study(self, study_id: str, owner: str | None = None) -> None:
+        self.storage.delete_study(study_id, owner)
+        self._forget(study_id)
+
+    # ------------------------------------------------------------------ data for the engine
+
+    def _study_data(self, snapshot: StudySnapshot, cache: _StudyCache) -> StudyData:
+        spec = snapshot.study.spec_model()
+        metric = spec.objective.metric
+        completed = [t for t in snapshot.trials if t.status == "completed" and t.values]
+        pending = [t for t in snapshot.trials if t.status == "pending"]
+        seed = spec.seed if spec.seed is not None else _seed_from_id(snapshot.study.id)
+        return StudyData(
+            space=cache.space,
+            kernel=spec.kernel,
+            goal=spec.objective.goal,
+            n_initial=spec.n_initial,
+            seed=seed,
+            completed_x=self._encode_trials(completed, cache),
+            completed_y=torch.tensor(
+                [float(t.values[metric]) for t in completed],  # type: ignore[index]
+                dtype=DTYPE,
+            ),
+            pending_x=self._encode_trials(pending, cache),
+            n_trials=snapshot.study.n_trials,
+        )
+
+    def _encode_trials(self, trials: Sequence[TrialRecord], cache: _StudyCache) -> torch.Tensor:
+        rows = []
+        for trial in trials:
+            vector = cache.encoded.get(trial.id)
+            if vector is None:
+                # Stored policies were checked against the space when they were stored.
+                policy = GMMPolicy.model_validate(thaw_json(trial.policy))
+                vector = cache.space.encode(policy)
+                cache.encoded[trial.id] = vector
+            rows.append(vector)
+        if not rows:
+            return torch.empty(0, cache.space.dim, dtype=DTYPE)
+        return torch.stack(rows)
+
+    # ------------------------------------------------------------------ models
+
+    def _fitted_model(
+        self, study: StudyRecord, data: StudyData, key: str, cache: _StudyCache
+    ) -> FittedModel:
+        """The GP on ``data``, as cheaply as it can be had:
+
+        1. the cached model, if it was built on exactly these data;
+        2. the last fit's hyperparameters on these data (no fit: the exact posterior with
+           hyperparameters one fit behind), while a background refit catches up;
+        3. a fit now, warm-started from the database's saved hyperparameters if any.
+        """
+        with self._caches_lock:
+            if cache.model_key == key and cache.model is not None:
+                return cache.model
+            future = cache.fitting.get(key)
+            previous = cache.model
+        if future is not None and previous is None:
+            return future.result()
+        state = previous.state if previous is not None else _saved_state(study)
+        if state is not None and self._executor is not None:
+            model = model_with_hyperparameters(
+                data.space,
+                data.kernel,
+                data.completed_x,
+                data.completed_y.unsqueeze(-1),
+                state,
+            )
+            if model is not None:
+                with self._caches_lock:
+                    if cache.model_key != key:
+                        cache.model_key, cache.model, cache.summary = key, model, None
+                self._schedule_fit(study.id)
+                return model
+        return self._fit(study, data, key, cache)
+
+    def _fit(
+        self, study: StudyRecord, data: StudyData, key: str, cache: _StudyCache
+    ) -> FittedModel:
+        warm = cache.model.state if cache.model is not None else _saved_state(study)
+        start = time.perf_counter()
+        model = fit_study_model(data, warm_start=warm, settings=self.acquisition)
+        elapsed = time.perf_counter() - start
+        if self.on_fit is not None:
+            self.on_fit(elapsed)
+        logger.info(
+            "fitted GP",
+            extra={"study_id": study.id, "n": model.n_observations, "seconds": round(elapsed, 3)},
+        )
+        with self._caches_lock:
+            # A fit finishing late must not replace a model built on newer data.
+            if cache.model_key in (None, key) or cache.model is None or not cache.model.fitted:
+                cache.model_key, cache.model, cache.summary = key, model, None
+        self.storage.save_model_state(study.id, model.state, study.version)
+        return model
+
+    def _schedule_fit(self, study_id: str) -> None:
+        """Refit in the background on the study's new data (after a tell or an attach).
+
+        Only a study id is queued: the tell returns at once, and the background thread reads
+        the data itself. Several tells in a row queue the study once.
+        """
+        if self._executor is None:
+            return
+        with self._caches_lock:
+            if study_id in self._queued_fits:
+                return
+            self._queued_fits.add(study_id)
+        self._executor.submit(self._refit, study_id)
+
+    def _refit(self, study_id: str) -> None:
+        with self._caches_lock:
+            self._queued_fits.discard(study_id)
+        try:
+            snapshot = self.storage.snapshot(study_id)
+        except NotFoundError:
+            return  # deleted meanwhile
+        cache = self._cache(snapshot.study)
+        data = self._study_data(snapshot, cache)
+        if data.completed_y.numel() < 2 or data.n_trials + 1 < data.n_initial:
+            return  # the next ask still comes from the initial design
+        key = _data_key(snapshot.trials, snapshot.study.spec_model().objective.metric)
+        with self._caches_lock:
+            current = cache.model_key == key and cache.model is not None and cache.model.fitted
+            if current or key in cache.fitting:
+                return
+            future: Future[FittedModel] = Future()
+            cache.fitting[key] = future
+        try:
+            future.set_result(self._fit(snapshot.study, data, key, cache))
+        except Exception as exc:  # the ask waiting on it re-raises it
+            logger.exception("background fit failed", extra={"study_id": study_id})
+            future.set_exception(exc)
+        finally:
+            with self._caches_lock:
+                cache.fitting.pop(key, None)
+
+    # ------------------------------------------------------------------ ask / tell
+
+    def ask(
+        self, study_id: str, count: int, worker_id: str | None, owner: str | None = None
+    ) -> AskResult:
+        """Pending trials for a worker: its existing ones, or ``count`` new suggestions."""
+        study = self.storage.get_study(study_id, owner)
+        if count > self.settings.max_ask_count:
+            raise InvalidInputError(
+                f"count: at most {self.settings.max_ask_count} trials per ask, got {count}",
+                field="count",
+            )
+        if worker_id is not None:
+            pending = self.storage.pending_trials_of(study_id, worker_id)
+            if pending:
+                return AskResult(pending, created=False, source=None)
+        with self._study_lock(study_id):
+            for _ in range(MAX_ASK_ATTEMPTS):
+                snapshot = self.storage.snapshot(study_id)
+                if snapshot.study.n_pending + count > self.settings.max_pending_per_study:
+                    raise ConflictError(
+                        f"count: the study has {snapshot.study.n_pending} pending trials and "
+                        f"allows {self.settings.max_pending_per_study}; tell or fail some first",
+                        code="too_many_pending",
+                    )
+                cache = self._cache(snapshot.study)
+                data = self._study_data(snapshot, cache)
+                model = None
+                if not uses_sobol(data):
+                    key = _data_key(snapshot.trials, study.spec_model().objective.metric)
+                    model = self._fitted_model(snapshot.study, data, key, cache)
+                suggestion = suggest(data, count, model=model, settings=self.acquisition)
+                policies = cache.space.to_policies(suggestion.x)
+                try:
+                    trials, created = self.storage.insert_asked_trials(
+                        study_id,
+                        [p.model_dump() for p in policies],
+                        worker_id,
+                        None,
+                        expected_n_trials=snapshot.study.n_trials,
+                    )
+                except StaleStateError:
+                    continue  # another ask or attach got in first: recompute with it pending
+                for trial, x in zip(trials, suggestion.x, strict=True):
+                    cache.encoded[trial.id] = x.clone()
+                return AskResult(trials, created, suggestion.source if created else None)
+        raise ConflictError(
+            "the study is busy: other asks kept changing it; retry", code="study_busy"
+        )
+
+    def tell(self, study_id: str, request: TellRequest, owner: str | None = None) -> TrialRecord:
+        study = self.storage.get_study(study_id, owner)
+        metric = study.spec_model().objective.metric
+        values = request.values
+        if request.status == "completed":
+            assert values is not None  # TellRequest's validator
+            if metric not in values:
+                raise InvalidInputError(
+                    f"values: must contain the objective's metric {metric!r}",
+                    field=f"values.{metric}",
+                )
+        trial = self.storage.finish_trial(study_id, request.trial_id, request.status, values)
+        if request.status == "completed":
+            self._schedule_fit(study_id)
+        return trial
+
+    def attach(
+        self, study_id: str, request: AttachRequest, owner: str | None = None
+    ) -> TrialRecord:
+        study = self.storage.get_study(study_id, owner)
+        spec = study.spec_model()
+        if spec.objective.metric not in request.values:
+            raise InvalidInputError(
+                f"values: must contain the objective's metric {spec.objective.metric!r}",
+                field=f"values.{spec.objective.metric}",
+            )
+        cache = self._cache(study)
+        vector = self._checked_encoding(cache.space, request.policy, "policy")
+        trial = self.storage.attach_trial(study_id, request.policy.model_dump(), request.values)
+        cache.encoded[trial.id] = vector
+        self._schedule_fit(study_id)
+        return trial
+
+    @staticmethod
+    def _checked_encoding(space: PolicySpace, policy: GMMPolicy, where: str) -> torch.Tensor:
+        try:
+            return space.encode(policy)
+        except InvalidPolicyError as exc:
+            field = f"{where}.{exc.field}" if exc.field else where
+            raise InvalidInputError(f"{where}.{exc.message}", field=field) from exc
+
+    # ------------------------------------------------------------------ reads
+
+    def trials(self, study_id: str, owner: str | None = None) -> tuple[TrialRecord, ...]:
+        self.storage.get_study(study_id, owner)
+        return self.storage.list_trials(study_id)
+
+    def best(self, study_id: str, owner: str | None = None) -> TrialRecord:
+        study = self.storage.get_study(study_id, owner)
+        objective = study.spec_model().objective
+        completed = [
+            t for t in self.storage.list_trials(study_id) if t.status == "completed" and t.values
+        ]
+        if not completed:
+            raise NotFoundError(
+                f"study {study_id} has no completed trials yet",
+                resource="trial",
+                code="no_completed_trials",
+            )
+        sign = 1.0 if objective.goal == "maximize" else -1.0
+        return max(completed, key=lambda t: (sign * float(t.values[objective.metric]), -t.number))  # type: ignore[index]
+
+    def _current_model(self, study_id: str, owner: str | None) -> tuple[FittedModel, _StudyCache]:
+        study = self.storage.get_study(study_id, owner)
+        snapshot = self.storage.snapshot(study_id)
+        cache = self._cache(study)
+        data = self._study_data(snapshot, cache)
+        if data.completed_y.numel() < 2:
+            raise ConflictError(
+                f"the study has {data.completed_y.numel()} completed trials; a GP needs 2",
+                code="no_model_yet",
+            )
+        key = _data_key(snapshot.trials, study.spec_model().objective.metric)
+        return self._fitted_model(snapshot.study, data, key, cache), cache
+
+    def model_summary(self, study_id: str, owner: str | None = None) -> ModelSummary:
+        model, cache = self._current_model(study_id, owner)
+        with self._caches_lock:
+            if cache.summary is not None and cache.model is model:
+                return cache.summary
+        relevance = component_relevance(model.predict_mean, cache.space)
+        hyper = model.hyperparameters()
+        summary = ModelSummary(
+            kernel=model.kernel,
+            n_observations=model.n_observations,
+            component_relevance=relevance.tolist(),
+            component_lengthscales=hyper["component_lengthscales"],
+            lengthscales=hyper["lengthscales"],
+            outputscale=hyper["outputscale"],
+            noise=hyper["noise"],
+        )
+        with self._caches_lock:
+            if cache.model is model:
+                cache.summary = summary
+        return summary
+
+    def predict(
+        self, study_id: str, policies: Sequence[GMMPolicy], owner: str | None = None
+    ) -> PredictResponse:
+        model, cache = self._current_model(study_id, owner)
+        x = torch.stack(
+            [
+                self._checked_encoding(cache.space, policy, f"policies[{i}]")
+                for i, policy in enumerate(policies)
+            ]
+        )
+        mean, std = model.predict(x)
+        return PredictResponse(mean=mean.tolist(), std=std.tolist())
+
+
+def _saved_state(study: StudyRecord) -> HyperparameterState | None:
+    """Hyperparameters saved in the database by an earlier fit (survives restarts)."""
+    if study.model_state is None:
+        return None
+    return {k: list(v) for k, v in thaw_json(study.model_state).items()}
+
+
+def _seed_from_id(study_id: str) -> int:
+    return int(hashlib.blake2b(study_id.encode(), digest_size=4).hexdigest(), 16) % (2**31 - 1)
