@@ -18,17 +18,14 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
-from botorch.acquisition import (
-    AcquisitionFunction,
-    LogExpectedImprovement,
-    qLogNoisyExpectedImprovement,
-)
+from botorch.acquisition import AcquisitionFunction, qLogNoisyExpectedImprovement
 from botorch.acquisition.objective import LinearMCObjective
 from botorch.exceptions.warnings import BadInitialCandidatesWarning, OptimizationWarning
 from botorch.optim import optimize_acqf
 from botorch.sampling import SobolQMCNormalSampler
 from torch import Tensor
 
+from service.bo.acquisition import CachedPosteriorLogEI
 from service.bo.model import FittedModel, HyperparameterState, KernelName, fit_model
 from service.bo.space import DTYPE, PolicySpace
 
@@ -122,7 +119,7 @@ def _acquisition(
 ) -> AcquisitionFunction:
     if count == 1 and data.pending_x.shape[0] == 0:
         best = (data.sign * data.completed_y).max() * data.sign
-        return LogExpectedImprovement(model.model, best_f=best, maximize=data.goal == "maximize")
+        return CachedPosteriorLogEI(model.model, best_f=best, maximize=data.goal == "maximize")
     sampler = SobolQMCNormalSampler(
         sample_shape=torch.Size([settings.mc_samples]), seed=data.seed + data.n_trials
     )

@@ -236,17 +236,55 @@ def distance_terms(
             acquisition function is optimised); their batch shape may be just ``m``.
     """
     a = space.decode(x1)
-    if known_b is None:
-        b = space.decode(x2)
-        self_b = None
-    else:
-        b, self_b = known_b
-    cross = pair_terms(a, b) if diag else pair_terms(_expand_pairs(a, -1), _expand_pairs(b, -2))
     same = x1.shape == x2.shape and bool(torch.equal(x1, x2))
+    if known_b is not None and not diag:
+        # One pass for the cross terms and a's own: compare a with [b; a] and read a's self
+        # terms off the diagonal of the last block. Per-operation overhead, not arithmetic,
+        # dominates at acquisition sizes, so one pass instead of two halves the cost.
+        b, self_b = known_b
+        n_b = b.means.shape[-3]
+        both = pair_terms(_expand_pairs(a, -1), _expand_pairs(_concat_points(b, a), -2))
+        cross = _slice_points(both, slice(0, n_b))
+        block = _slice_points(both, slice(n_b, None))  # ... x n_a x n_a x K x K
+        self_a = PairTerms(*(_point_diagonal(t) for t in _fields(block)))
+        return DistanceTerms(cross, self_a, self_b, diag, same)
+    b = space.decode(x2)
+    cross = pair_terms(a, b) if diag else pair_terms(_expand_pairs(a, -1), _expand_pairs(b, -2))
     self_a = pair_terms(a, a)
-    if self_b is None:
-        self_b = self_a if same else pair_terms(b, b)
+    self_b = self_a if same else pair_terms(b, b)
     return DistanceTerms(cross, self_a, self_b, diag, same)
+
+
+def _fields(terms: PairTerms) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    return terms.log_const, terms.aa, terms.bb, terms.ab
+
+
+def _slice_points(terms: PairTerms, points: slice) -> PairTerms:
+    """Select along the second point axis of ``... x n x m x K x K`` terms."""
+    return PairTerms(*(t[..., points, :, :] for t in _fields(terms)))
+
+
+def _point_diagonal(t: Tensor) -> Tensor:
+    """``... x n x n x K x K`` -> ``... x n x K x K``: each point with itself."""
+    return torch.diagonal(t, dim1=-4, dim2=-3).movedim(-1, -3)
+
+
+def _concat_points(b: GMMTensors, a: GMMTensors) -> GMMTensors:
+    """``b``'s points, broadcast to ``a``'s batch, followed by ``a``'s: ``... x (m + n)``."""
+    batch = a.means.shape[:-3]
+
+    def cat(tb: Tensor | None, ta: Tensor | None, tail: int) -> Tensor | None:
+        if tb is None or ta is None:
+            return None
+        tb = tb.expand(*batch, *tb.shape[-(tail + 1) :])
+        return torch.cat([tb, ta], dim=-(tail + 1))
+
+    return GMMTensors(
+        log_weights=cat(b.log_weights, a.log_weights, 1),  # type: ignore[arg-type]
+        means=cat(b.means, a.means, 2),  # type: ignore[arg-type]
+        stds=cat(b.stds, a.stds, 2),  # type: ignore[arg-type]
+        corr_cholesky=cat(b.corr_cholesky, a.corr_cholesky, 3),
+    )
 
 
 def distance_from_terms(

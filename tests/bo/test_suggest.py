@@ -1,0 +1,103 @@
+"""The suggestion policy: Sobol design, GP suggestions, pending-aware batches."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from botorch.acquisition import LogExpectedImprovement
+
+from service.bo.acquisition import CachedPosteriorLogEI
+from service.bo.kernels.ppk import ProbabilityProductKernel
+from service.bo.model import KERNEL_NAMES, fit_model
+from service.bo.space import DTYPE, PolicySpace
+from service.bo.suggest import AcquisitionSettings, StudyData, suggest
+from tests.bo.conftest import make_space
+
+FAST = AcquisitionSettings(
+    num_restarts=2, raw_samples=32, max_iterations=15, mc_samples=32, fit_restarts=1
+)
+
+
+def objective(space: PolicySpace, x: torch.Tensor) -> torch.Tensor:
+    means = space.decode(x).means
+    return ((means[..., 1, :] - 0.3) ** 2).sum(-1)
+
+
+def study_data(space: PolicySpace, n_completed: int, n_pending: int = 0, **kw: object) -> StudyData:
+    x = space.sample(n_completed + n_pending, seed=11)
+    base = {
+        "space": space,
+        "kernel": "gmm-ard",
+        "goal": "minimize",
+        "n_initial": 4,
+        "seed": 3,
+        "completed_x": x[:n_completed],
+        "completed_y": objective(space, x[:n_completed]),
+        "pending_x": x[n_completed:],
+        "n_trials": n_completed + n_pending,
+    }
+    base.update(kw)
+    return StudyData(**base)  # type: ignore[arg-type]
+
+
+def test_initial_trials_follow_the_study_sobol_sequence() -> None:
+    space = make_space(n_components=2, n_dims=2)
+    first = suggest(study_data(space, 0, n_trials=0), 2, settings=FAST)
+    again = suggest(study_data(space, 0, n_trials=1), 1, settings=FAST)
+    assert first.source == again.source == "sobol"
+    assert torch.equal(first.x[1], again.x[0])  # trial 1 gets point 1 whatever the asks
+    assert not torch.equal(first.x[0], first.x[1])
+
+
+@pytest.mark.parametrize("kernel", KERNEL_NAMES)
+def test_cached_posterior_log_ei_equals_botorch_log_ei(kernel: str) -> None:
+    space = make_space(n_components=3, n_dims=3, covariance="full", weights="learned")
+    x = space.sample(20, seed=0)
+    y = objective(space, x).unsqueeze(-1)
+    model = fit_model(space, kernel, x, y, n_restarts=1).model  # type: ignore[arg-type]
+    candidates = space.sample(6, seed=1).unsqueeze(-2)
+    for maximize in (True, False):
+        expected = LogExpectedImprovement(model, best_f=y.min(), maximize=maximize)(candidates)
+        actual = CachedPosteriorLogEI(model, best_f=y.min(), maximize=maximize)(candidates)
+        assert torch.allclose(actual, expected, rtol=1e-9, atol=1e-9)
+
+
+def test_the_acquisition_fast_path_has_the_same_gradient() -> None:
+    space = make_space(n_components=3, n_dims=3, covariance="full", weights="learned")
+    train = space.sample(12, seed=0)
+    kernel = ProbabilityProductKernel(space, ard=True).to(DTYPE)
+    start = space.sample(3, seed=1)
+
+    def gradient(use_known_side: bool) -> torch.Tensor:
+        if not use_known_side:
+            kernel._known_side = lambda x2: None  # type: ignore[method-assign]
+        x = start.clone().requires_grad_(True)
+        kernel(x, train).to_dense().sum().backward()
+        if not use_known_side:
+            del kernel._known_side
+        assert x.grad is not None
+        return x.grad
+
+    assert torch.allclose(gradient(True), gradient(False), rtol=1e-10, atol=1e-12)
+
+
+def test_gp_suggestions_stay_in_the_box_and_avoid_known_points() -> None:
+    space = make_space(n_components=2, n_dims=2, covariance="diagonal", weights="equal")
+    data = study_data(space, 10)
+    suggestion = suggest(data, 1, settings=FAST)
+    assert suggestion.source == "gp" and suggestion.model is not None
+    assert suggestion.x.shape == (1, space.dim)
+    assert ((suggestion.x >= 0) & (suggestion.x <= 1)).all()
+    assert (suggestion.x - data.completed_x).abs().amax(-1).min() > 1e-6
+
+
+def test_a_batch_with_pending_trials_gives_distinct_new_policies() -> None:
+    space = make_space(n_components=2, n_dims=2, covariance="diagonal", weights="equal")
+    data = study_data(space, 10, n_pending=3)
+    suggestion = suggest(data, 4, settings=FAST)
+    x = suggestion.x
+    assert x.shape == (4, space.dim)
+    known = torch.cat([data.completed_x, data.pending_x])
+    gaps = torch.cdist(x, torch.cat([known, x]), p=float("inf"))
+    gaps[:, known.shape[0] :].fill_diagonal_(float("inf"))
+    assert gaps.min() > 1e-6
