@@ -17,6 +17,7 @@ persists. This layer joins them:
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
 import threading
@@ -37,18 +38,18 @@ from client.schema import (
     StudyCreate,
     TellRequest,
 )
-from service.bo.errors import BOError, InvalidPolicyError
+from service.bo.errors import BOError, InvalidPolicyError, ModelFittingError
 from service.bo.model import FittedModel, HyperparameterState, model_with_hyperparameters
 from service.bo.relevance import component_relevance
 from service.bo.space import DTYPE, PolicySpace
 from service.bo.suggest import (
     AcquisitionSettings,
     StudyData,
-    fit_study_model,
     suggest,
     uses_sobol,
 )
 from service.errors import ConflictError, InvalidInputError, NotFoundError, StaleStateError
+from service.fitting import FitRunner
 from service.settings import Settings
 from service.storage import Storage, StudyRecord, StudySnapshot, TrialRecord
 from service.storage.records import thaw_json
@@ -120,11 +121,13 @@ class StudyOperations:
             if background_fits
             else None
         )
+        self._fits = FitRunner(settings.gp_fit_mode, settings.torch_threads)
         self.on_fit: Callable[[float], None] | None = None  # metrics hook: seconds per fit
 
     def close(self) -> None:
         if self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
+        self._fits.close()
 
     # ------------------------------------------------------------------ caches and locks
 
@@ -251,7 +254,21 @@ class StudyOperations:
     ) -> FittedModel:
         warm = cache.model.state if cache.model is not None else _saved_state(study)
         start = time.perf_counter()
-        model = fit_study_model(data, warm_start=warm, settings=self.acquisition)
+        state = self._fits.fit(
+            study.spec_model().space,
+            data.kernel,
+            data.completed_x,
+            data.completed_y,
+            warm_start=warm,
+            n_restarts=self.acquisition.fit_restarts,
+            seed=data.seed,
+        )
+        rebuilt = model_with_hyperparameters(
+            data.space, data.kernel, data.completed_x, data.completed_y.unsqueeze(-1), state
+        )
+        if rebuilt is None:  # pragma: no cover - the worker fitted this very model
+            raise ModelFittingError("the fitted hyperparameters do not fit the model")
+        model = dataclasses.replace(rebuilt, fitted=True)
         elapsed = time.perf_counter() - start
         if self.on_fit is not None:
             self.on_fit(elapsed)

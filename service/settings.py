@@ -53,6 +53,8 @@ class Settings(BaseSettings):
             ``None``: pending trials never expire.
         gp_cache_size: How many studies' fitted GPs are kept in memory (0: none).
         torch_threads: Threads torch may use per process.
+        gp_fit_mode: Where background GP fits run: ``"process"`` (a worker process, so a
+            fit never competes with asks for the interpreter lock) or ``"thread"``.
         api_keys: Keys accepted in requests; ``None``: no authentication. From the
             environment either a JSON list or a comma-separated string.
         sqlite_busy_timeout_ms: How long a SQLite writer waits for the write lock held by
@@ -77,6 +79,7 @@ class Settings(BaseSettings):
     trial_lease_seconds: float | None = Field(default=None, gt=0)
     gp_cache_size: int = Field(default=64, ge=0)
     torch_threads: int = Field(default=1, ge=1)
+    gp_fit_mode: Literal["process", "thread"] = "process"
     api_keys: Annotated[list[SecretStr] | None, NoDecode] = None
     sqlite_busy_timeout_ms: int = Field(default=DEFAULT_SQLITE_BUSY_TIMEOUT_MS, ge=0)
 

@@ -42,8 +42,8 @@ class AcquisitionSettings:
     """How hard the acquisition optimiser works: the main lever on ask latency."""
 
     num_restarts: int = 4
-    raw_samples: int = 256
-    max_iterations: int = 50
+    raw_samples: int = 512
+    max_iterations: int = 30
     mc_samples: int = 128
     fit_restarts: int = 2
 

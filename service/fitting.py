@@ -1,0 +1,120 @@
+"""Where GP fits run: a worker process by default, so they never slow an ask down.
+
+The GP code here is bound by per-operation overhead in the interpreter, not by arithmetic,
+so a fit on a background *thread* takes the interpreter lock from the asks it was meant to
+get out of the way of (measured: asks about 2x slower while a fit runs). A fit in a worker
+process runs on the second core instead. Only the data and hyperparameters cross the
+process boundary: ``n x d`` floats in, a dict of lists out.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import threading
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any, Literal
+
+import torch
+
+from client.schema import SpaceSpec
+from service.bo.model import HyperparameterState, KernelName, fit_model
+from service.bo.space import DTYPE, PolicySpace
+
+logger = logging.getLogger("gmmbo.fitting")
+
+
+def _init_worker(torch_threads: int) -> None:
+    torch.set_num_threads(torch_threads)
+
+
+def fit_hyperparameters(
+    space: dict[str, Any],
+    kernel: KernelName,
+    train_x: list[list[float]],
+    train_y: list[float],
+    warm_start: HyperparameterState | None,
+    n_restarts: int,
+    seed: int,
+) -> HyperparameterState:
+    """Fit a GP and return its hyperparameters (runs in the worker; plain data in and out).
+
+    Args:
+        space: the study's ``SpaceSpec`` as JSON.
+        train_x: ``n x d`` unit-cube vectors.
+        train_y: ``n`` objective values.
+    """
+    policy_space = PolicySpace.from_spec(SpaceSpec.model_validate(space))
+    x = torch.tensor(train_x, dtype=DTYPE).reshape(-1, policy_space.dim)
+    y = torch.tensor(train_y, dtype=DTYPE).unsqueeze(-1)
+    fitted = fit_model(
+        policy_space, kernel, x, y, warm_start=warm_start, n_restarts=n_restarts, seed=seed
+    )
+    return fitted.state
+
+
+class FitRunner:
+    """Runs ``fit_hyperparameters`` in a worker process (or inline, in ``thread`` mode).
+
+    The process is started on the first fit, and started again if it dies.
+    """
+
+    def __init__(self, mode: Literal["process", "thread"], torch_threads: int = 1) -> None:
+        self.mode = mode
+        self.torch_threads = torch_threads
+        self._pool: ProcessPoolExecutor | None = None
+        self._lock = threading.Lock()
+
+    def _executor(self) -> ProcessPoolExecutor:
+        with self._lock:
+            if self._pool is None:
+                # spawn: a forked child would inherit torch's thread pools in a broken state.
+                self._pool = ProcessPoolExecutor(
+                    max_workers=1,
+                    mp_context=multiprocessing.get_context("spawn"),
+                    initializer=_init_worker,
+                    initargs=(self.torch_threads,),
+                )
+            return self._pool
+
+    def fit(
+        self,
+        space: SpaceSpec,
+        kernel: KernelName,
+        train_x: torch.Tensor,
+        train_y: torch.Tensor,
+        *,
+        warm_start: HyperparameterState | None,
+        n_restarts: int,
+        seed: int,
+    ) -> HyperparameterState:
+        """Fit and return the hyperparameters; blocks the calling thread (not the GIL)."""
+        args = (
+            space.model_dump(),
+            kernel,
+            train_x.tolist(),
+            train_y.reshape(-1).tolist(),
+            warm_start,
+            n_restarts,
+            seed,
+        )
+        if self.mode == "thread":
+            return fit_hyperparameters(*args)
+        for attempt in range(2):
+            try:
+                future: Future[HyperparameterState] = self._executor().submit(
+                    fit_hyperparameters, *args
+                )
+                return future.result()
+            except BrokenProcessPool:
+                logger.warning("fit worker died; starting a new one", extra={"attempt": attempt})
+                with self._lock:
+                    self._pool = None
+        return fit_hyperparameters(*args)  # the worker keeps dying: fit here
+
+    def close(self) -> None:
+        with self._lock:
+            if self._pool is not None:
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = None
