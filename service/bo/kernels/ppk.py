@@ -212,6 +212,9 @@ class DistanceTerms:
             (``batch x n x K x K`` in diag mode).
         self_a, self_b: each policy with itself, ``batch x n x K x K`` and ``batch x m x K x K``.
         same_points: ``x1`` and ``x2`` are the same points (d² is then 0 on the diagonal).
+        upper: for a Gram matrix of one set with itself, the ``(rows, cols)`` indices of the
+            pairs ``i < j`` that ``cross`` holds (``batch x P x K x K``): d² is symmetric, so
+            only half of it is computed and stored.
     """
 
     cross: PairTerms
@@ -219,6 +222,7 @@ class DistanceTerms:
     self_b: PairTerms
     diag: bool
     same_points: bool
+    upper: tuple[Tensor, Tensor] | None = None
 
 
 def distance_terms(
@@ -248,11 +252,27 @@ def distance_terms(
         block = _slice_points(both, slice(n_b, None))  # ... x n_a x n_a x K x K
         self_a = PairTerms(*(_point_diagonal(t) for t in _fields(block)))
         return DistanceTerms(cross, self_a, self_b, diag, same)
+    if same and not diag and x1.shape[-2] > 1:
+        n = x1.shape[-2]
+        rows, cols = torch.triu_indices(n, n, offset=1, device=x1.device)
+        cross = pair_terms(_take_points(a, rows), _take_points(a, cols))
+        self_a = pair_terms(a, a)
+        return DistanceTerms(cross, self_a, self_a, diag, same, upper=(rows, cols))
     b = space.decode(x2)
     cross = pair_terms(a, b) if diag else pair_terms(_expand_pairs(a, -1), _expand_pairs(b, -2))
     self_a = pair_terms(a, a)
     self_b = self_a if same else pair_terms(b, b)
     return DistanceTerms(cross, self_a, self_b, diag, same)
+
+
+def _take_points(gmm: GMMTensors, index: Tensor) -> GMMTensors:
+    """The GMMs at ``index`` along the point axis: ``... x n`` -> ``... x len(index)``."""
+    return GMMTensors(
+        log_weights=gmm.log_weights[..., index, :],
+        means=gmm.means[..., index, :, :],
+        stds=gmm.stds[..., index, :, :],
+        corr_cholesky=None if gmm.corr_cholesky is None else gmm.corr_cholesky[..., index, :, :, :],
+    )
 
 
 def _fields(terms: PairTerms) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -311,6 +331,14 @@ def distance_from_terms(
         return (
             d2.masked_fill(torch.ones_like(d2, dtype=torch.bool), 0.0) if terms.same_points else d2
         )
+    if terms.upper is not None:
+        rows, cols = terms.upper
+        cross = log_inner_from_terms(terms.cross, point_scale, point_scale) - log_norm
+        upper = (self_a[..., rows] + self_a[..., cols] - 2.0 * cross.exp()).clamp_min(0.0)
+        n = self_a.shape[-1]
+        flat = upper.new_zeros(*upper.shape[:-1], n * n)
+        flat = flat.index_copy(-1, rows * n + cols, upper).index_copy(-1, cols * n + rows, upper)
+        return flat.reshape(*upper.shape[:-1], n, n)
     pair_scale = None if point_scale is None else point_scale.unsqueeze(-2)  # ... x 1 x 1 x K
     cross = log_inner_from_terms(terms.cross, pair_scale, pair_scale) - log_norm
     d2 = (self_a.unsqueeze(-1) + self_b.unsqueeze(-2) - 2.0 * cross.exp()).clamp_min(0.0)
