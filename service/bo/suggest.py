@@ -42,7 +42,7 @@ class AcquisitionSettings:
     """How hard the acquisition optimiser works: the main lever on ask latency."""
 
     num_restarts: int = 4
-    raw_samples: int = 512
+    raw_samples: int = 256
     max_iterations: int = 30
     mc_samples: int = 128
     fit_restarts: int = 2
