@@ -48,7 +48,13 @@ from service.bo.suggest import (
     suggest,
     uses_sobol,
 )
-from service.errors import ConflictError, InvalidInputError, NotFoundError, StaleStateError
+from service.errors import (
+    ConflictError,
+    InvalidInputError,
+    NotFoundError,
+    StaleStateError,
+    UnavailableError,
+)
 from service.fitting import FitRunner
 from service.settings import Settings
 from service.storage import Storage, StudyRecord, StudySnapshot, TrialRecord
@@ -317,6 +323,8 @@ class StudyOperations:
             cache.fitting[key] = future
         try:
             future.set_result(self._fit(snapshot.study, data, key, cache))
+        except NotFoundError as exc:  # the study was deleted while it was being fitted
+            future.set_exception(exc)
         except Exception as exc:  # the ask waiting on it re-raises it
             logger.exception("background fit failed", extra={"study_id": study_id})
             future.set_exception(exc)
@@ -370,7 +378,7 @@ class StudyOperations:
                 for trial, x in zip(trials, suggestion.x, strict=True):
                     cache.encoded[trial.id] = x.clone()
                 return AskResult(trials, created, suggestion.source if created else None)
-        raise ConflictError(
+        raise UnavailableError(
             "the study is busy: other asks kept changing it; retry", code="study_busy"
         )
 
