@@ -69,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         for error in exc.errors():
             field = ".".join(str(p) for p in error["loc"]) or "settings"
-            print(f"gmmbo serve: {field}: {error['msg']}", file=sys.stderr)
+            message = str(error["msg"]).removeprefix("Value error, ")
+            print(f"gmmbo serve: {field}: {message}", file=sys.stderr)
         return 2
     if settings.api_keys is None and not is_loopback(settings.host) and not args.allow_open:
         print(

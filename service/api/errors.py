@@ -20,6 +20,7 @@ anything else                      500     a bug: logged with its traceback
 from __future__ import annotations
 
 import logging
+import re
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -88,6 +89,29 @@ def _location(loc: tuple[int | str, ...]) -> str:
     return "".join(parts)
 
 
+def _field_and_detail(field: str | None, message: str) -> tuple[str | None, str]:
+    """Join pydantic's location with our validators' messages, which name the field.
+
+    Our validators say e.g. ``"covariances[1]: not positive definite"`` where pydantic's
+    location is ``policy.covariances``: the result is the field ``policy.covariances[1]``
+    and the detail ``"policy.covariances[1]: not positive definite"``.
+    """
+    named, sep, rest = message.partition(":")
+    if field is None:  # a validator of the whole body
+        return (named if sep and _NAMED_FIELD.fullmatch(named) else None), message
+    parent, _, last = field.rpartition(".")
+    if sep and _NAMED_FIELD.fullmatch(named):
+        if named == last or named.startswith(last + "["):  # a field validator: same field
+            full = f"{parent}.{named}" if parent else named
+        else:  # a model validator: the field names a child of the model at `field`
+            full = f"{field}.{named}"
+        return full, f"{full}:{rest}"
+    return field, f"{field}: {message}"
+
+
+_NAMED_FIELD = re.compile(r"[A-Za-z_]\w*(\[[^\]]*\])*")
+
+
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(GmmboError)
     async def gmmbo_error(_: Request, exc: GmmboError) -> JSONResponse:
@@ -103,12 +127,7 @@ def install_error_handlers(app: FastAPI) -> None:
         first = errors[0] if errors else {"loc": (), "msg": "invalid request"}
         field = _location(tuple(first.get("loc", ()))) or None
         message = str(first.get("msg", "invalid request")).removeprefix("Value error, ")
-        # Messages of our own validators already start with the field they name.
-        detail = (
-            message
-            if field is None or message.startswith(field.split(".")[-1])
-            else f"{field}: {message}"
-        )
+        field, detail = _field_and_detail(field, message)
         if len(errors) > 1:
             detail += f" (and {len(errors) - 1} more problem{'s' if len(errors) > 2 else ''})"
         return error_response(422, "invalid_input", detail, field)
