@@ -122,6 +122,7 @@ class StudyOperations:
         self._caches_lock = threading.Lock()
         self._study_locks: dict[str, threading.Lock] = {}
         self._queued_fits: set[str] = set()
+        self._specs: OrderedDict[str, tuple[str | None, StudyCreate]] = OrderedDict()
         self._executor = (
             ThreadPoolExecutor(max_workers=1, thread_name_prefix="gmmbo-fit")
             if background_fits
@@ -156,10 +157,33 @@ class StudyOperations:
         with lock:
             yield
 
+    def _spec(self, study_id: str, owner: str | None) -> StudyCreate:
+        """A study's creation spec, which never changes: read once, then from memory.
+
+        Saves the tell path a read transaction. A study deleted by another replica is
+        still refused by the storage call that follows.
+        """
+        with self._caches_lock:
+            known = self._specs.get(study_id)
+        if known is None:
+            study = self.storage.get_study(study_id, owner)
+            known = (study.owner, study.spec_model())
+            with self._caches_lock:
+                self._specs[study_id] = known
+                while len(self._specs) > 16 * max(1, self.settings.gp_cache_size):
+                    self._specs.popitem(last=False)
+        study_owner, spec = known
+        if owner is not None and study_owner != owner:
+            raise NotFoundError(
+                f"no study with id {study_id!r}", resource="study", resource_id=study_id
+            )
+        return spec
+
     def _forget(self, study_id: str) -> None:
         with self._caches_lock:
             self._caches.pop(study_id, None)
             self._study_locks.pop(study_id, None)
+            self._specs.pop(study_id, None)
 
     # ------------------------------------------------------------------ studies
 
@@ -383,8 +407,7 @@ class StudyOperations:
         )
 
     def tell(self, study_id: str, request: TellRequest, owner: str | None = None) -> TrialRecord:
-        study = self.storage.get_study(study_id, owner)
-        metric = study.spec_model().objective.metric
+        metric = self._spec(study_id, owner).objective.metric
         values = request.values
         if request.status == "completed":
             assert values is not None  # TellRequest's validator
