@@ -16,6 +16,8 @@ from typing import ClassVar
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("service.cli", "Run the ask/tell service (HTTP API, one GP per study)."),
     "rollout": ("simulator.cli", "Roll out a GMM policy on the planar arm and print f1, f2."),
+    "optimize": ("client.optimize", "Search the arm task for a policy with the service."),
+    "demo": ("client.demo", "A short f2 search on a local service, with pictures."),
 }
 
 
@@ -59,7 +61,7 @@ class _MissingExtra:
         self.DESCRIPTION = f"(needs: pip install 'gmmbo[{self.extra}]')"
 
     def add_arguments(self, parser: argparse.ArgumentParser) -> None:
-        parser.add_argument("args", nargs=argparse.REMAINDER)
+        parser.add_argument("args", nargs="*", help=argparse.SUPPRESS)
 
     def run(self, args: argparse.Namespace) -> int:
         print(
@@ -72,7 +74,9 @@ class _MissingExtra:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown and not isinstance(getattr(args._run, "__self__", None), _MissingExtra):
+        parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     run: Callable[[argparse.Namespace], int] = args._run
     return run(args)
 

@@ -116,5 +116,7 @@ class FitRunner:
     def close(self) -> None:
         with self._lock:
             if self._pool is not None:
-                self._pool.shutdown(wait=False, cancel_futures=True)
+                # Wait for the worker to exit (a fit in progress finishes first), so that its
+                # semaphores are released and nothing outlives the service.
+                self._pool.shutdown(wait=True, cancel_futures=True)
                 self._pool = None

@@ -467,7 +467,11 @@ class StudyOperations:
         sign = 1.0 if objective.goal == "maximize" else -1.0
         return max(completed, key=lambda t: (sign * float(t.values[objective.metric]), -t.number))  # type: ignore[index]
 
-    def _current_model(self, study_id: str, owner: str | None) -> tuple[FittedModel, _StudyCache]:
+    def _current_model(
+        self, study_id: str, owner: str | None, *, fitted: bool = False
+    ) -> tuple[FittedModel, _StudyCache]:
+        """The GP on the study's current data; with ``fitted``, one whose hyperparameters
+        were fitted to exactly these data (waits for the fit in flight, or fits now)."""
         study = self.storage.get_study(study_id, owner)
         snapshot = self.storage.snapshot(study_id)
         cache = self._cache(study)
@@ -478,10 +482,19 @@ class StudyOperations:
                 code="no_model_yet",
             )
         key = _data_key(snapshot.trials, study.spec_model().objective.metric)
-        return self._fitted_model(snapshot.study, data, key, cache), cache
+        model = self._fitted_model(snapshot.study, data, key, cache)
+        if fitted and not model.fitted:
+            with self._caches_lock:
+                future = cache.fitting.get(key)
+            model = future.result() if future is not None else None  # type: ignore[assignment]
+            if model is None or not model.fitted:
+                model = self._fit(snapshot.study, data, key, cache)
+        return model, cache
 
     def model_summary(self, study_id: str, owner: str | None = None) -> ModelSummary:
-        model, cache = self._current_model(study_id, owner)
+        # What a user reads off the model (relevance, lengthscales) must describe a fit to
+        # all the data, not hyperparameters carried over while a refit runs.
+        model, cache = self._current_model(study_id, owner, fitted=True)
         with self._caches_lock:
             if cache.summary is not None and cache.model is model:
                 return cache.summary

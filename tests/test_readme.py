@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -9,32 +10,66 @@ from pathlib import Path
 
 import pytest
 
+from client.local_service import LocalService
+
 README = Path(__file__).resolve().parents[1] / "README.md"
-EXAMPLE = re.compile(r"<!-- readme-test: (?P<name>[\w-]+) -->\s*```python\n(?P<code>.*?)```", re.S)
+EXAMPLE = re.compile(
+    r"<!-- readme-test: (?P<name>[\w-]+)(?P<server> \(needs a server\))? -->\s*"
+    r"```python\n(?P<code>.*?)```",
+    re.S,
+)
 
 
-def readme_examples() -> dict[str, str]:
-    return {m["name"]: m["code"] for m in EXAMPLE.finditer(README.read_text())}
+def readme_examples() -> dict[str, tuple[str, bool]]:
+    return {m["name"]: (m["code"], bool(m["server"])) for m in EXAMPLE.finditer(README.read_text())}
 
 
-def test_the_readme_has_its_examples() -> None:
-    assert "kernel-example" in readme_examples()
+def test_the_readme_has_its_examples_and_commands() -> None:
+    text = README.read_text()
+    assert {"kernel-example", "sdk-example"} <= set(readme_examples())
+    assert "make demo" in text and "make test" in text
 
 
-@pytest.mark.parametrize("name", sorted(readme_examples()))
-def test_readme_example_runs(name: str, tmp_path: Path) -> None:
-    script = tmp_path / f"{name}.py"
-    script.write_text(readme_examples()[name])
-    result = subprocess.run(
+def run_example(code: str, tmp_path: Path, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    script = tmp_path / "example.py"
+    script.write_text(code)
+    return subprocess.run(
         [sys.executable, str(script)],
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=600,
         cwd=tmp_path,
+        env=env,
     )
+
+
+def test_the_kernel_example_names_the_component_the_objective_depends_on(tmp_path: Path) -> None:
+    code, _ = readme_examples()["kernel-example"]
+    result = run_example(code, tmp_path, dict(os.environ))
     assert result.returncode == 0, result.stderr
-    if name == "kernel-example":
-        relevance = re.search(r"component relevance:\s*\[(.*)\]", result.stdout)
-        assert relevance is not None, result.stdout
-        values = [float(v) for v in relevance.group(1).split(",")]
-        assert max(values) == values[-1]  # the objective depends on the last component
+    relevance = re.search(r"component relevance:\s*\[(.*)\]", result.stdout)
+    assert relevance is not None, result.stdout
+    values = [float(v) for v in relevance.group(1).split(",")]
+    assert max(values) == values[-1]  # the objective depends on the last component
+
+
+def test_the_sdk_example_runs_against_a_real_service(tmp_path: Path) -> None:
+    code, needs_server = readme_examples()["sdk-example"]
+    assert needs_server
+    (tmp_path / "service").mkdir()
+    with LocalService(tmp_path / "service") as service:
+        env = {**os.environ, "GMMBO_URL": service.url}
+        env.pop("GMMBO_API_KEY", None)
+        result = run_example(code, tmp_path, env)
+    assert result.returncode == 0, result.stderr
+    numbers = sorted(int(n) for n in re.findall(r"^trial +(\d+) by ", result.stdout, re.M))
+    assert numbers == list(range(16))
+    assert re.search(r"^best cost [0-9.e+-]+ at trial \d+$", result.stdout, re.M), result.stdout
+
+
+@pytest.mark.parametrize(
+    "path", ["docs/kernels.md", "docs/latency.md", "docs/simulator.md", "docs/client.md"]
+)
+def test_the_docs_the_readme_links_exist(path: str) -> None:
+    assert path in README.read_text()
+    assert (README.parent / path).is_file()

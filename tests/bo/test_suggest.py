@@ -101,3 +101,15 @@ def test_a_batch_with_pending_trials_gives_distinct_new_policies() -> None:
     gaps = torch.cdist(x, torch.cat([known, x]), p=float("inf"))
     gaps[:, known.shape[0] :].fill_diagonal_(float("inf"))
     assert gaps.min() > 1e-6
+
+
+@pytest.mark.parametrize("strategy", ["believer", "qlognei"])
+def test_a_single_ask_with_pending_trials_avoids_them(strategy: str) -> None:
+    space = make_space(n_components=2, n_dims=2, covariance="diagonal", weights="equal")
+    first = suggest(study_data(space, 10), 1, settings=FAST)
+    # The same data with that suggestion pending: the next single ask must go elsewhere.
+    data = study_data(space, 10)
+    pending = StudyData(**{**data.__dict__, "pending_x": first.x, "n_trials": 11})
+    settings = AcquisitionSettings(**{**FAST.__dict__, "pending_strategy": strategy})
+    second = suggest(pending, 1, settings=settings)
+    assert (second.x - first.x).abs().amax() > 1e-3

@@ -1,0 +1,213 @@
+"""``AsyncClient``: the asynchronous SDK of the gmmbo HTTP API (over ``httpx.AsyncClient``).
+
+Example::
+
+    from client import AsyncClient
+
+    async with AsyncClient("http://127.0.0.1:8000") as client:
+        study = await client.create_study("reach", space, metric="f2", n_initial=8)
+        (trial,) = await client.ask(study.id, worker_id="robot-1")
+        await client.tell(study.id, trial.id, {"f2": 0.04})
+
+The call logic (request building, response parsing, error mapping, when to retry) lives in
+``client._base``, shared with :class:`client.Client`; this module only sends. It runs on
+asyncio or trio (the waits between retries are ``anyio.sleep``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from types import TracebackType
+from typing import Any, TypeVar
+
+import anyio
+import httpx
+
+from client._base import DEFAULT_TIMEOUT, BaseClient, Call, RetryPolicy, transport_error
+from client.schema import (
+    GMMPolicy,
+    Goal,
+    KernelName,
+    ModelSummary,
+    PredictResponse,
+    SpaceSpec,
+    StudyPublic,
+    TrialPublic,
+)
+
+__all__ = ["AsyncClient"]
+
+T = TypeVar("T")
+
+
+class AsyncClient(BaseClient):
+    """An asynchronous client of the gmmbo service; tasks may share one.
+
+    Args:
+        base_url: The service, e.g. ``"http://127.0.0.1:8000"`` (default: ``GMMBO_URL``,
+            else ``http://127.0.0.1:8000``). A path prefix is kept.
+        api_key: Sent as ``Authorization: Bearer KEY`` (default: ``GMMBO_API_KEY``, else
+            none).
+        timeout: Seconds, or an ``httpx.Timeout`` (default: 5 s to connect, 60 s to answer;
+            ``None``: wait forever).
+        retries: Retries after a failed attempt, when safe (see ``client._base``): an int
+            (that many, with the default backoff) or a :class:`client.RetryPolicy`
+            (default: ``RetryPolicy()``, up to 3 retries); ``0`` never retries.
+        transport: The httpx transport (default: a fresh ``httpx.AsyncHTTPTransport``); tests
+            inject one to drop responses or fake failures.
+        headers: Extra headers sent with every request.
+
+    Every method raises a :mod:`client.exceptions` error when the call fails.
+    """
+
+    def __init__(
+        self,
+        base_url: str | httpx.URL | None = None,
+        *,
+        api_key: str | None = None,
+        timeout: float | httpx.Timeout | None = DEFAULT_TIMEOUT,
+        retries: int | RetryPolicy | None = None,
+        transport: httpx.AsyncBaseTransport | None = None,
+        headers: Mapping[str, str] | None = None,
+    ) -> None:
+        super().__init__(
+            base_url, api_key=api_key, timeout=timeout, retries=retries, headers=headers
+        )
+        self._http = httpx.AsyncClient(
+            base_url=self.base_url,
+            headers=self._headers,
+            timeout=self.timeout,
+            transport=transport,
+        )
+
+    async def aclose(self) -> None:
+        """Close the connections (``async with AsyncClient(...) as client:`` does it)."""
+        await self._http.aclose()
+
+    async def __aenter__(self) -> AsyncClient:
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        await self.aclose()
+
+    async def _send(self, call: Call[T]) -> T:
+        request = self._http.build_request(call.method, call.path, json=call.body)
+        attempt = 1
+        while True:
+            try:
+                response = await self._http.send(request)
+            except httpx.TransportError as exc:
+                delay = self._retry_delay(call, attempt, error=exc)
+                if delay is None:
+                    raise transport_error(exc, request) from exc
+            else:
+                delay = self._retry_delay(call, attempt, response=response)
+                if delay is None:
+                    return self._result(call, response, attempt)
+            await anyio.sleep(delay)
+            attempt += 1
+
+    # ------------------------------------------------------------------ studies
+
+    async def create_study(
+        self,
+        name: str,
+        space: SpaceSpec | Mapping[str, Any],
+        *,
+        metric: str = "cost",
+        goal: Goal = "minimize",
+        kernel: KernelName = "gmm-ard",
+        n_initial: int = 8,
+        seed: int | None = None,
+    ) -> StudyPublic:
+        """Create a study (``POST /v1/studies``).
+
+        Args:
+            name: A name for people (not unique).
+            space: The policy space (a ``SpaceSpec`` or its JSON).
+            metric: The reported metric the study optimises.
+            goal: ``"minimize"`` or ``"maximize"`` it.
+            kernel: ``"gmm-ard"`` (eq. 4), ``"gmm"`` (eq. 2) or ``"euclidean"``.
+            n_initial: Sobol trials before the GP takes over.
+            seed: Seed of the Sobol sequence and the GP fits (``None``: from the id).
+
+        Not retried after a timeout or a dropped response (it would create a second study).
+        """
+        return await self._send(
+            self._create_study(name, space, metric, goal, kernel, n_initial, seed)
+        )
+
+    async def get_study(self, study_id: str) -> StudyPublic:
+        """One study with its trial counts (``NotFoundError`` if there is none)."""
+        return await self._send(self._get_study(study_id))
+
+    async def list_studies(self) -> list[StudyPublic]:
+        """Every study this API key can see, oldest first."""
+        return await self._send(self._list_studies())
+
+    async def delete_study(self, study_id: str) -> None:
+        """Delete a study and its trials."""
+        await self._send(self._delete_study(study_id))
+
+    # ------------------------------------------------------------------ trials
+
+    async def ask(
+        self, study_id: str, count: int = 1, worker_id: str | None = None
+    ) -> list[TrialPublic]:
+        """Policies to evaluate next (``count`` pending trials).
+
+        With a ``worker_id``, asking again while that worker has pending trials returns
+        those same trials, so the call is retried safely; without one, only when the
+        request was not sent.
+        """
+        return await self._send(self._ask(study_id, count, worker_id))
+
+    async def tell(
+        self,
+        study_id: str,
+        trial_id: str,
+        values: Mapping[str, float] | None = None,
+        *,
+        failed: bool = False,
+    ) -> TrialPublic:
+        """Report a trial's metrics (``values``, which must hold the objective's metric) or
+        its failure (``failed=True``, no values). An identical repeated tell returns the same
+        trial; a different one on a finished trial is a ``ConflictError``."""
+        return await self._send(self._tell(study_id, trial_id, values, failed))
+
+    async def attach(
+        self,
+        study_id: str,
+        policy: GMMPolicy | Mapping[str, Any],
+        values: Mapping[str, float],
+    ) -> TrialPublic:
+        """Add a policy evaluated elsewhere, with its metrics (a warm start)."""
+        return await self._send(self._attach(study_id, policy, values))
+
+    async def trials(self, study_id: str) -> list[TrialPublic]:
+        """Every trial of the study, by number."""
+        return await self._send(self._trials(study_id))
+
+    async def best(self, study_id: str) -> TrialPublic:
+        """The best completed trial (``NotFoundError`` with code ``"no_completed_trials"``
+        while there is none)."""
+        return await self._send(self._best(study_id))
+
+    # ------------------------------------------------------------------ the model
+
+    async def model(self, study_id: str) -> ModelSummary:
+        """The fitted GP: hyperparameters and each component's relevance
+        (``ConflictError`` with code ``"no_model_yet"`` below 2 completed trials)."""
+        return await self._send(self._model(study_id))
+
+    async def predict(
+        self, study_id: str, policies: Iterable[GMMPolicy | Mapping[str, Any]]
+    ) -> PredictResponse:
+        """The GP's posterior mean and standard deviation at ``policies``, in the objective's
+        units."""
+        return await self._send(self._predict(study_id, policies))

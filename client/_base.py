@@ -1,0 +1,394 @@
+"""What ``Client`` and ``AsyncClient`` share: request building, response parsing, error
+mapping and the retry policy.
+
+Like httpx's ``BaseClient``, everything that does not wait on the network lives here, once.
+Each API call is described by a :class:`Call`: its method, path, JSON body, how to parse a
+success, and whether repeating it is safe. ``Client._send`` and ``AsyncClient._send`` only
+carry a call out: send, ask :meth:`BaseClient._retry_delay` whether to try again, sleep
+(``time.sleep`` or ``anyio.sleep``), and finally :meth:`BaseClient._result`.
+
+When is a retry safe? A request that never reached the service (connect errors, a pool
+timeout) can always be sent again. One that may have reached it (a timeout, a dropped
+response, a 503) is sent again only if repeating it changes nothing:
+
+* reads (``GET``, ``predict``);
+* ``ask`` with a ``worker_id``: the service returns that worker's pending trials instead of
+  creating new ones, so a retried ask yields the trials of the first;
+* ``tell``: an identical repeated tell returns the same trial;
+* ``delete_study``: a retried delete that finds the study gone has done its job.
+
+``create_study``, ``attach`` and ``ask`` without ``worker_id`` would create a second study
+or trial, so they are retried only when the request was not sent. 4xx answers are never
+retried: the same request would get the same answer.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Generic, Literal, TypeVar
+from urllib.parse import quote
+
+import httpx
+from pydantic import BaseModel
+from pydantic import ValidationError as PydanticValidationError
+
+from client import exceptions
+from client.schema import (
+    AskRequest,
+    AskResponse,
+    AttachRequest,
+    ErrorBody,
+    GMMPolicy,
+    Goal,
+    KernelName,
+    ModelSummary,
+    ObjectiveSpec,
+    PredictRequest,
+    PredictResponse,
+    SpaceSpec,
+    StudyCreate,
+    StudyList,
+    StudyPublic,
+    TellRequest,
+    TrialList,
+    TrialPublic,
+)
+
+__all__ = [
+    "API_KEY_VARIABLE",
+    "DEFAULT_TIMEOUT",
+    "DEFAULT_URL",
+    "URL_VARIABLE",
+    "BaseClient",
+    "Call",
+    "RetryPolicy",
+]
+
+T = TypeVar("T")
+
+#: Where the service is when neither ``base_url`` nor ``GMMBO_URL`` says.
+DEFAULT_URL = "http://127.0.0.1:8000"
+URL_VARIABLE = "GMMBO_URL"
+API_KEY_VARIABLE = "GMMBO_API_KEY"
+#: 5 s to connect; 60 s for an answer (an ask that fits a GP can take seconds).
+DEFAULT_TIMEOUT = httpx.Timeout(60.0, connect=5.0)
+USER_AGENT = f"gmmbo-client/0.1.0 httpx/{httpx.__version__}"
+
+#: httpx errors after which the request had provably not been sent.
+_UNSENT = (httpx.ConnectError, httpx.ConnectTimeout, httpx.PoolTimeout)
+#: httpx errors after which the service may have acted on the request.
+_MAYBE_SENT = (httpx.TimeoutException, httpx.NetworkError, httpx.RemoteProtocolError)
+
+
+@dataclass(frozen=True)
+class RetryPolicy:
+    """How often and how patiently a call is retried (when it is safe, see the module).
+
+    The wait before retry ``n`` (1, 2, ...) is ``min(max_backoff, backoff * 2**(n-1))``
+    shortened by a random fraction of up to ``jitter`` (so that many workers do not retry in
+    step), and never shorter than the service's ``Retry-After`` (capped at ``max_backoff``).
+
+    Attributes:
+        max_attempts: Attempts in all, the first included (1: never retry).
+        backoff: Seconds before the first retry.
+        max_backoff: Longest wait between two attempts.
+        jitter: Largest fraction (0 to 1) cut at random from each wait.
+    """
+
+    max_attempts: int = 4
+    backoff: float = 0.5
+    max_backoff: float = 8.0
+    jitter: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.max_attempts < 1:
+            raise ValueError("max_attempts: at least 1 (the first attempt)")
+        if self.backoff < 0 or self.max_backoff < 0:
+            raise ValueError("backoff, max_backoff: must be non-negative")
+        if not 0.0 <= self.jitter <= 1.0:
+            raise ValueError("jitter: must lie in [0, 1]")
+
+    def delay(self, retry: int, retry_after: float | None, rng: random.Random) -> float:
+        """Seconds to wait before retry number ``retry`` (1-based)."""
+        wait = min(self.max_backoff, self.backoff * 2.0 ** (retry - 1))
+        wait *= 1.0 - self.jitter * rng.random()
+        if retry_after is not None:
+            wait = max(wait, min(retry_after, self.max_backoff))
+        return wait
+
+
+#: ``retries=None`` and no argument: three retries, 0.5 s, 1 s, 2 s (less jitter) apart.
+DEFAULT_RETRIES = RetryPolicy()
+
+Method = Literal["GET", "POST", "DELETE"]
+
+
+@dataclass(frozen=True)
+class Call(Generic[T]):
+    """One API call, described without sending it.
+
+    Attributes:
+        method: The HTTP method.
+        path: The path below the base URL (ids already quoted).
+        parse: Turns a success response into the call's result.
+        body: The JSON body, if any.
+        idempotent: Whether sending it twice has the effect of sending it once (then it is
+            retried after timeouts, dropped responses and 503s, not only connect errors).
+        gone_is_done: A 404 on a retry means the first attempt did the job (delete).
+    """
+
+    method: Method
+    path: str
+    parse: Callable[[httpx.Response], T]
+    body: dict[str, Any] | None = None
+    idempotent: bool = True
+    gone_is_done: bool = False
+    expect: tuple[int, ...] = field(default=(200,))
+
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def _parser(model: type[M]) -> Callable[[httpx.Response], M]:
+    def parse(response: httpx.Response) -> M:
+        return model.model_validate_json(response.content)
+
+    return parse
+
+
+def _studies(response: httpx.Response) -> list[StudyPublic]:
+    return StudyList.model_validate_json(response.content).studies
+
+
+def _trials(response: httpx.Response) -> list[TrialPublic]:
+    return TrialList.model_validate_json(response.content).trials
+
+
+def _asked(response: httpx.Response) -> list[TrialPublic]:
+    return AskResponse.model_validate_json(response.content).trials
+
+
+def _nothing(response: httpx.Response) -> None:
+    return None
+
+
+def _segment(value: str) -> str:
+    """``value`` as one URL path segment (an id can never climb out of its route)."""
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"expected a non-empty id string, got {value!r}")
+    return quote(value, safe="")
+
+
+def _body(model: BaseModel) -> dict[str, Any]:
+    return model.model_dump(mode="json", exclude_none=True)
+
+
+def _policy(policy: GMMPolicy | Mapping[str, Any]) -> GMMPolicy:
+    return policy if isinstance(policy, GMMPolicy) else GMMPolicy.model_validate(policy)
+
+
+class BaseClient:
+    """The configuration and the call logic of :class:`client.Client` and
+    :class:`client.AsyncClient` (see their docstrings for the arguments)."""
+
+    def __init__(
+        self,
+        base_url: str | httpx.URL | None = None,
+        *,
+        api_key: str | None = None,
+        timeout: float | httpx.Timeout | None = DEFAULT_TIMEOUT,
+        retries: int | RetryPolicy | None = None,
+        headers: Mapping[str, str] | None = None,
+    ) -> None:
+        url = base_url if base_url is not None else os.environ.get(URL_VARIABLE) or DEFAULT_URL
+        self.base_url = httpx.URL(str(url))
+        if self.base_url.scheme not in ("http", "https") or not self.base_url.host:
+            raise ValueError(f"base_url: expected http(s)://host[:port][/prefix], got {url!r}")
+        key = api_key if api_key is not None else os.environ.get(API_KEY_VARIABLE) or None
+        self.timeout = timeout if isinstance(timeout, httpx.Timeout) else httpx.Timeout(timeout)
+        if retries is None:
+            self.retries = DEFAULT_RETRIES
+        elif isinstance(retries, int):
+            self.retries = RetryPolicy(max_attempts=retries + 1)
+        else:
+            self.retries = retries
+        self._headers = {"User-Agent": USER_AGENT, "Accept": "application/json"}
+        if key:
+            self._headers["Authorization"] = f"Bearer {key}"
+        self._headers.update(headers or {})
+        self._rng = random.Random()
+
+    def __repr__(self) -> str:  # never shows the key
+        return f"{type(self).__name__}({str(self.base_url)!r})"
+
+    # ------------------------------------------------------------------ the calls
+
+    def _create_study(
+        self,
+        name: str,
+        space: SpaceSpec | Mapping[str, Any],
+        metric: str,
+        goal: Goal,
+        kernel: KernelName,
+        n_initial: int,
+        seed: int | None,
+    ) -> Call[StudyPublic]:
+        body = StudyCreate(
+            name=name,
+            space=space if isinstance(space, SpaceSpec) else SpaceSpec.model_validate(space),
+            objective=ObjectiveSpec(metric=metric, goal=goal),
+            kernel=kernel,
+            n_initial=n_initial,
+            seed=seed,
+        )
+        return Call(
+            "POST",
+            "/v1/studies",
+            _parser(StudyPublic),
+            _body(body),
+            idempotent=False,
+            expect=(201,),
+        )
+
+    def _get_study(self, study_id: str) -> Call[StudyPublic]:
+        return Call("GET", f"/v1/studies/{_segment(study_id)}", _parser(StudyPublic))
+
+    def _list_studies(self) -> Call[list[StudyPublic]]:
+        return Call("GET", "/v1/studies", _studies)
+
+    def _delete_study(self, study_id: str) -> Call[None]:
+        path = f"/v1/studies/{_segment(study_id)}"
+        return Call("DELETE", path, _nothing, gone_is_done=True, expect=(204,))
+
+    def _ask(self, study_id: str, count: int, worker_id: str | None) -> Call[list[TrialPublic]]:
+        body = AskRequest(count=count, worker_id=worker_id)
+        path = f"/v1/studies/{_segment(study_id)}/ask"
+        # Without a worker id, a repeated ask would create a second set of trials.
+        return Call("POST", path, _asked, _body(body), idempotent=worker_id is not None)
+
+    def _tell(
+        self,
+        study_id: str,
+        trial_id: str,
+        values: Mapping[str, float] | None,
+        failed: bool,
+    ) -> Call[TrialPublic]:
+        if failed:
+            body = TellRequest(trial_id=trial_id, status="failed", values=None)
+            if values is not None:
+                raise ValueError("values: a failed trial carries no values")
+        else:
+            body = TellRequest(trial_id=trial_id, values=dict(values) if values else None)
+        path = f"/v1/studies/{_segment(study_id)}/tell"
+        return Call("POST", path, _parser(TrialPublic), _body(body))
+
+    def _attach(
+        self,
+        study_id: str,
+        policy: GMMPolicy | Mapping[str, Any],
+        values: Mapping[str, float],
+    ) -> Call[TrialPublic]:
+        body = AttachRequest(policy=_policy(policy), values=dict(values))
+        path = f"/v1/studies/{_segment(study_id)}/trials"
+        return Call(
+            "POST", path, _parser(TrialPublic), _body(body), idempotent=False, expect=(201,)
+        )
+
+    def _trials(self, study_id: str) -> Call[list[TrialPublic]]:
+        return Call("GET", f"/v1/studies/{_segment(study_id)}/trials", _trials)
+
+    def _best(self, study_id: str) -> Call[TrialPublic]:
+        return Call("GET", f"/v1/studies/{_segment(study_id)}/best", _parser(TrialPublic))
+
+    def _model(self, study_id: str) -> Call[ModelSummary]:
+        return Call("GET", f"/v1/studies/{_segment(study_id)}/model", _parser(ModelSummary))
+
+    def _predict(
+        self, study_id: str, policies: Iterable[GMMPolicy | Mapping[str, Any]]
+    ) -> Call[PredictResponse]:
+        body = PredictRequest(policies=[_policy(p) for p in policies])
+        path = f"/v1/studies/{_segment(study_id)}/predict"
+        return Call("POST", path, _parser(PredictResponse), _body(body))
+
+    # ------------------------------------------------------------------ sending, shared
+
+    def _retry_delay(
+        self,
+        call: Call[Any],
+        attempt: int,
+        *,
+        error: httpx.TransportError | None = None,
+        response: httpx.Response | None = None,
+    ) -> float | None:
+        """Seconds to wait before attempt ``attempt + 1``, or ``None``: do not retry."""
+        if attempt >= self.retries.max_attempts:
+            return None
+        retry_after = None
+        if response is not None:
+            if response.status_code != 503 or not call.idempotent:
+                return None
+            retry_after = exceptions.retry_after_seconds(response)
+        elif not isinstance(error, _UNSENT) and not (
+            call.idempotent and isinstance(error, _MAYBE_SENT)
+        ):
+            return None
+        return self.retries.delay(attempt, retry_after, self._rng)
+
+    def _result(self, call: Call[T], response: httpx.Response, attempt: int) -> T:
+        """The call's result from its (last) response, or the API error it carries."""
+        request = response.request
+        if response.status_code == 404 and call.gone_is_done and attempt > 1:
+            return call.parse(response)  # an earlier attempt did it; its answer was lost
+        if response.status_code >= 400:
+            raise _api_error(response)
+        if response.status_code not in call.expect:
+            raise exceptions.UnexpectedResponseError(
+                f"{call.method} {call.path}: expected status {call.expect[0]}, "
+                f"got {response.status_code}",
+                request=request,
+                response=response,
+            )
+        try:
+            return call.parse(response)
+        except (PydanticValidationError, ValueError) as exc:
+            raise exceptions.UnexpectedResponseError(
+                f"{call.method} {call.path}: the response does not match the wire schema "
+                f"(a service of another version?): {exc}",
+                request=request,
+                response=response,
+            ) from exc
+
+
+def _api_error(response: httpx.Response) -> exceptions.APIError:
+    status = response.status_code
+    try:
+        body = ErrorBody.model_validate_json(response.content)
+        code, detail, field_name = body.error, body.detail, body.field
+    except (PydanticValidationError, ValueError):  # not the service's body: a proxy, say
+        code = "http_error"
+        detail = response.text.strip()[:300] or response.reason_phrase
+        field_name = None
+    cls = exceptions.ERROR_OF_STATUS.get(status)
+    if cls is None:
+        cls = exceptions.ServerError if status >= 500 else exceptions.APIError
+    return cls(status, code, detail, field_name, request=response.request, response=response)
+
+
+def transport_error(
+    error: httpx.TransportError, request: httpx.Request
+) -> exceptions.TransportError:
+    """The SDK's error for an httpx transport error (raise it ``from error``)."""
+    message = f"{request.method} {request.url}: {type(error).__name__}: {error}"
+    cls: type[exceptions.TransportError]
+    if isinstance(error, httpx.ConnectError | httpx.ConnectTimeout):
+        cls = exceptions.ConnectError
+    elif isinstance(error, httpx.TimeoutException):
+        cls = exceptions.RequestTimeoutError
+    elif isinstance(error, httpx.NetworkError | httpx.RemoteProtocolError):
+        cls = exceptions.NetworkError
+    else:
+        cls = exceptions.TransportError
+    return cls(message, request=request)

@@ -1,0 +1,56 @@
+"""``gmmbo demo``: a short f2 search on a local service, and where its pictures are.
+
+What ``make demo`` runs. It is ``gmmbo optimize --task f2`` with a small budget, the
+``gmm-ard`` kernel and a fixed seed (see ``client/optimize.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from client.optimize import SearchOptions, add_search_arguments, run_search
+
+DEFAULT_BUDGET = 30
+DEFAULT_OUT = Path("gmmbo-demo")
+
+DESCRIPTION = """\
+A short demonstration: start a local gmmbo service (on a temporary SQLite database), search
+the simulator's default task for the GMM policy whose final hand position is closest to the
+target (f2 = ||x_T - x_hat||, minimised) in 30 rollouts with the gmm-ard kernel, then
+print where the pictures are: the best cost so far, the best policy's rollout, and which
+mixture component the GP found f2 to depend on (it should be the last one, whose box holds
+the target). Takes about a minute.
+
+It is `gmmbo optimize --task f2` with fewer choices; see `gmmbo optimize --help`."""
+
+EPILOG = """\
+examples:
+  gmmbo demo                       # writes ./gmmbo-demo/
+  gmmbo demo --out /tmp/demo --budget 50 --seed 1"""
+
+PROG = "gmmbo demo"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``gmmbo demo`` to ``parser``."""
+    add_search_arguments(parser, budget=DEFAULT_BUDGET, out=DEFAULT_OUT)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``gmmbo demo``; returns the exit status."""
+    options = SearchOptions(
+        task="f2",
+        budget=args.budget,
+        workers=args.workers,
+        kernel="gmm-ard",
+        seed=args.seed,
+        out=args.out,
+    )
+    status, outcome = run_search(options, PROG)
+    if outcome is not None:
+        print("pictures:")
+        for path in outcome.written:
+            if path.suffix == ".png":
+                print(f"  {path}")
+    return status

@@ -1,0 +1,378 @@
+"""``Study``: one study of the service, with an Optuna-like ``optimize`` loop.
+
+Example::
+
+    from client import Client, GMMPolicy, Study
+
+    def evaluate(policy: GMMPolicy) -> float:
+        return run_on_the_robot(policy)            # the cost of one rollout
+
+    with Client("http://127.0.0.1:8000") as client:
+        study = Study.create(client, "reach", space, metric="cost", n_initial=8)
+        best = study.optimize(evaluate, n_trials=40, n_workers=4)
+        print(best.number, best.values, best.policy)
+
+``optimize`` runs ``n_workers`` threads; each has its own ``worker_id`` and repeats
+ask -> ``evaluate(policy)`` -> tell until ``n_trials`` trials have been started. An
+``evaluate`` that raises (or returns something that is not a finite number or a dict of
+them holding the objective's metric) is told as a failed trial and the loop goes on. An
+error of the service (after the client's retries) stops every worker and is raised.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import socket
+import threading
+import uuid
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from numbers import Real
+from typing import Any
+
+from client.exceptions import NotFoundError
+from client.schema import (
+    GMMPolicy,
+    Goal,
+    KernelName,
+    ModelSummary,
+    PredictResponse,
+    SpaceSpec,
+    StudyPublic,
+    TellRequest,
+    TrialPublic,
+)
+from client.sync import Client
+
+__all__ = ["Evaluate", "Progress", "Study"]
+
+logger = logging.getLogger("gmmbo.client.study")
+
+#: What ``evaluate`` returns: the objective, or a dict of metrics that holds it.
+EvaluateResult = float | Mapping[str, float]
+Evaluate = Callable[[GMMPolicy], EvaluateResult]
+
+
+@dataclass(frozen=True)
+class Progress:
+    """What ``optimize``'s ``progress`` callback receives after each tell.
+
+    Attributes:
+        trial: The trial as told (``status`` ``"completed"`` or ``"failed"``).
+        worker_id: The worker that evaluated it.
+        n_done: Trials finished by this ``optimize`` call so far (this one included).
+        n_failed: How many of them failed.
+        n_trials: The ``n_trials`` asked for.
+        best: The study's best completed trial so far (``None`` while there is none).
+        error: Why the trial failed (the exception ``evaluate`` raised), else ``None``.
+    """
+
+    trial: TrialPublic
+    worker_id: str
+    n_done: int
+    n_failed: int
+    n_trials: int
+    best: TrialPublic | None
+    error: BaseException | None
+
+
+class Study:
+    """A handle on one study of the service, through a :class:`client.Client`.
+
+    Make one with :meth:`create` or :meth:`load`. ``info`` is the study as last read
+    (:meth:`refresh` reads it again); ``best_trial`` is the best trial ``optimize`` found.
+    """
+
+    def __init__(self, client: Client, info: StudyPublic) -> None:
+        self.client = client
+        self.info = info
+        self.best_trial: TrialPublic | None = None
+
+    @classmethod
+    def create(
+        cls,
+        client: Client,
+        name: str,
+        space: SpaceSpec | Mapping[str, Any],
+        *,
+        metric: str = "cost",
+        goal: Goal = "minimize",
+        kernel: KernelName = "gmm-ard",
+        n_initial: int = 8,
+        seed: int | None = None,
+    ) -> Study:
+        """Create a study on the service (see :meth:`client.Client.create_study`)."""
+        info = client.create_study(
+            name, space, metric=metric, goal=goal, kernel=kernel, n_initial=n_initial, seed=seed
+        )
+        return cls(client, info)
+
+    @classmethod
+    def load(cls, client: Client, study_id: str) -> Study:
+        """The study with this id (``NotFoundError`` if there is none)."""
+        return cls(client, client.get_study(study_id))
+
+    def __repr__(self) -> str:
+        return f"Study(id={self.id!r}, name={self.name!r}, {self.goal} {self.metric!r})"
+
+    # ------------------------------------------------------------------ what it is
+
+    @property
+    def id(self) -> str:
+        return self.info.id
+
+    @property
+    def name(self) -> str:
+        return self.info.name
+
+    @property
+    def metric(self) -> str:
+        """The objective's metric."""
+        return self.info.objective.metric
+
+    @property
+    def goal(self) -> Goal:
+        return self.info.objective.goal
+
+    @property
+    def space(self) -> SpaceSpec:
+        return self.info.space
+
+    def refresh(self) -> StudyPublic:
+        """Read the study again (its trial counts change)."""
+        self.info = self.client.get_study(self.id)
+        return self.info
+
+    def delete(self) -> None:
+        """Delete the study and its trials on the service."""
+        self.client.delete_study(self.id)
+
+    # ------------------------------------------------------------------ ask / tell
+
+    def ask(self, count: int = 1, worker_id: str | None = None) -> list[TrialPublic]:
+        """Policies to evaluate next (see :meth:`client.Client.ask`)."""
+        return self.client.ask(self.id, count, worker_id)
+
+    def tell(
+        self,
+        trial: TrialPublic | str,
+        value: float | Mapping[str, float] | None = None,
+        *,
+        failed: bool = False,
+    ) -> TrialPublic:
+        """Report a trial's result: the objective as a number, or a dict of metrics that
+        holds it; or ``failed=True``."""
+        trial_id = trial if isinstance(trial, str) else trial.id
+        values = None if value is None else self._values(value)
+        return self.client.tell(self.id, trial_id, values, failed=failed)
+
+    def attach(
+        self, policy: GMMPolicy | Mapping[str, Any], value: float | Mapping[str, float]
+    ) -> TrialPublic:
+        """Add a policy evaluated elsewhere (a warm start)."""
+        return self.client.attach(self.id, policy, self._values(value))
+
+    def trials(self) -> list[TrialPublic]:
+        """Every trial, by number."""
+        return self.client.trials(self.id)
+
+    def best(self) -> TrialPublic | None:
+        """The best completed trial, or ``None`` while there is none."""
+        try:
+            return self.client.best(self.id)
+        except NotFoundError as exc:
+            if exc.code == "no_completed_trials":
+                return None
+            raise
+
+    def model(self) -> ModelSummary:
+        """The fitted GP (see :meth:`client.Client.model`)."""
+        return self.client.model(self.id)
+
+    def predict(self, policies: Iterable[GMMPolicy | Mapping[str, Any]]) -> PredictResponse:
+        """The GP's posterior at ``policies`` (see :meth:`client.Client.predict`)."""
+        return self.client.predict(self.id, policies)
+
+    def objective_of(self, trial: TrialPublic) -> float | None:
+        """The trial's objective value (``None`` unless it completed)."""
+        if trial.status != "completed" or trial.values is None:
+            return None
+        value = trial.values.get(self.metric)
+        return None if value is None else float(value)
+
+    def is_better(self, a: TrialPublic, b: TrialPublic | None) -> bool:
+        """Whether completed trial ``a`` beats ``b`` (ties: the earlier trial wins)."""
+        value = self.objective_of(a)
+        if value is None:
+            return False
+        if b is None or (other := self.objective_of(b)) is None:
+            return True
+        if value == other:
+            return a.number < b.number
+        return value < other if self.goal == "minimize" else value > other
+
+    def _values(self, value: float | Mapping[str, float]) -> dict[str, float]:
+        """``evaluate``'s result as the values of a tell; ``ValueError``/``TypeError`` if it
+        is not one."""
+        if isinstance(value, Mapping):
+            values = {str(k): _finite(v, str(k)) for k, v in value.items()}
+            if self.metric not in values:
+                raise ValueError(
+                    f"the metrics {sorted(values)} lack the objective's metric {self.metric!r}"
+                )
+        else:
+            values = {self.metric: _finite(value, self.metric)}
+        TellRequest(trial_id="-", values=values)  # metric names and counts, as the API checks
+        return values
+
+    # ------------------------------------------------------------------ the loop
+
+    def optimize(
+        self,
+        evaluate: Evaluate,
+        n_trials: int,
+        *,
+        n_workers: int = 1,
+        worker_prefix: str | None = None,
+        progress: Callable[[Progress], None] | None = None,
+    ) -> TrialPublic | None:
+        """Run ask -> ``evaluate`` -> tell for ``n_trials`` trials on ``n_workers`` threads.
+
+        Args:
+            evaluate: Takes a policy, returns its objective (a float) or a dict of metrics
+                holding the objective's metric. Called from the worker threads, up to
+                ``n_workers`` at a time. Whatever it raises (an ``Exception``) fails the
+                trial, which is logged and told ``failed``; the loop goes on.
+            n_trials: Trials to start in all (failed ones count).
+            n_workers: Parallel workers; worker ``i`` asks as ``f"{worker_prefix}-{i}"``.
+            worker_prefix: Default: unique per call (host, process, random), so two loops
+                never share a worker's pending trials. Reusing the prefix of an interrupted
+                loop makes its workers first evaluate the trials left pending.
+            progress: Called after each tell with a :class:`Progress`, one call at a time
+                (from the worker threads). What it raises stops the loop and is raised.
+
+        Returns:
+            The study's best completed trial (also kept in ``best_trial``), ``None`` if no
+            trial has completed.
+
+        Raises:
+            client.exceptions.GmmboClientError: a call to the service failed (after the
+                client's retries); the other workers stop after their current trial.
+        """
+        if n_trials < 0:
+            raise ValueError(f"n_trials: must be non-negative, got {n_trials}")
+        if n_workers < 1:
+            raise ValueError(f"n_workers: at least 1, got {n_workers}")
+        prefix = worker_prefix or _unique_prefix()
+        loop = _Loop(self, evaluate, n_trials, progress, self.best())
+        threads = [
+            threading.Thread(
+                target=loop.work,
+                args=(f"{prefix}-{i}",),
+                name=f"gmmbo-worker-{i}",
+                daemon=True,  # a Ctrl-C must not wait for an evaluate to return
+            )
+            for i in range(min(n_workers, max(n_trials, 1)))
+        ]
+        try:
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                while thread.is_alive():
+                    thread.join(timeout=0.2)  # stay responsive to Ctrl-C
+        except BaseException:
+            loop.stop.set()
+            raise
+        if loop.error is not None:
+            raise loop.error
+        self.best_trial = self.best()
+        return self.best_trial
+
+
+class _Loop:
+    """The state the workers of one ``optimize`` call share (guarded by ``lock``)."""
+
+    def __init__(
+        self,
+        study: Study,
+        evaluate: Evaluate,
+        n_trials: int,
+        progress: Callable[[Progress], None] | None,
+        best: TrialPublic | None,
+    ) -> None:
+        self.study = study
+        self.evaluate = evaluate
+        self.n_trials = n_trials
+        self.progress = progress
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self.to_start = n_trials
+        self.n_done = 0
+        self.n_failed = 0
+        self.best = best
+        self.error: BaseException | None = None
+
+    def _claim(self) -> bool:
+        with self.lock:
+            if self.stop.is_set() or self.to_start == 0:
+                return False
+            self.to_start -= 1
+            return True
+
+    def work(self, worker_id: str) -> None:
+        try:
+            while self._claim():
+                self._one_trial(worker_id)
+        except BaseException as exc:
+            with self.lock:
+                if self.error is None:
+                    self.error = exc
+            self.stop.set()
+
+    def _one_trial(self, worker_id: str) -> None:
+        study = self.study
+        # A worker has at most one pending trial here; an ask returns it again if a tell
+        # was lost, and the pending trials of a reused worker id first.
+        trial = study.ask(1, worker_id)[0]
+        error: BaseException | None = None
+        values: dict[str, float] | None = None
+        try:
+            values = study._values(self.evaluate(trial.policy))
+        except Exception as exc:
+            error = exc
+            logger.warning(
+                "trial %d failed: %s: %s", trial.number, type(exc).__name__, exc, exc_info=exc
+            )
+        told = study.tell(trial, values, failed=values is None)
+        with self.lock:
+            self.n_done += 1
+            self.n_failed += told.status == "failed"
+            if study.is_better(told, self.best):
+                self.best = told
+            if self.progress is not None:
+                self.progress(
+                    Progress(
+                        trial=told,
+                        worker_id=worker_id,
+                        n_done=self.n_done,
+                        n_failed=self.n_failed,
+                        n_trials=self.n_trials,
+                        best=self.best,
+                        error=error,
+                    )
+                )
+
+
+def _finite(value: Any, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, Real):
+        raise TypeError(f"{name}: expected a number, got {type(value).__name__}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise ValueError(f"{name}: expected a finite number, got {number}")
+    return number
+
+
+def _unique_prefix() -> str:
+    return f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"

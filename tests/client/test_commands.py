@@ -1,0 +1,209 @@
+"""``gmmbo optimize`` and ``gmmbo demo`` end to end, as subprocesses, and every command's help.
+
+``optimize`` runs against the session's service (``--server``, the key from
+``GMMBO_API_KEY``); ``demo`` and the interrupted run start their own local service, and the
+tests check that it is gone afterwards.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from client import Client
+from client.cli import SUBCOMMANDS, main
+from client.local_service import LocalService
+from client.schema import ModelSummary, StudyPublic, TrialPublic
+from tests.client.conftest import API_KEY
+
+ROOT = Path(__file__).resolve().parents[2]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def gmmbo(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "client.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+        env={**os.environ, **(env or {})},
+    )
+
+
+def check_results(out: Path, *, n_trials: int, metric: str, goal: str) -> list[TrialPublic]:
+    """The files of a finished search: they parse and agree with each other."""
+    body = json.loads((out / "trials.json").read_text())
+    study = StudyPublic.model_validate(body["study"])
+    assert (study.objective.metric, study.objective.goal) == (metric, goal)
+    assert study.space.n_components == 4
+    trials = [TrialPublic.model_validate(t) for t in body["trials"]]
+    assert [t.number for t in trials] == list(range(n_trials))
+    for trial in trials:
+        assert trial.status == "completed"
+        assert trial.values is not None
+        assert set(trial.values) == {"f1", "f2"}  # both costs are reported
+
+    with (out / "trials.csv").open(newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == n_trials
+    assert [int(r["number"]) for r in rows] == list(range(n_trials))
+    assert [float(r[metric]) for r in rows] == [t.values[metric] for t in trials if t.values]
+    best_so_far = [float(r[f"{metric}_best_so_far"]) for r in rows]
+    expected = sorted(best_so_far, reverse=goal == "minimize")
+    assert best_so_far == expected  # monotone in the right direction
+    pick = min if goal == "minimize" else max
+    assert best_so_far[-1] == pick(float(r[metric]) for r in rows)
+    assert body["best_trial"] == [float(r[metric]) for r in rows].index(best_so_far[-1])
+
+    for name in ("best_so_far.png", "best_rollout.png", "relevance.png"):
+        data = (out / name).read_bytes()
+        assert data.startswith(PNG_MAGIC), name
+        assert len(data) > 5000, name
+    model = ModelSummary.model_validate_json((out / "model.json").read_text())
+    assert len(model.component_relevance) == 4
+    assert sum(model.component_relevance) == pytest.approx(1.0, abs=1e-6)
+    return trials
+
+
+def test_optimize_f2_end_to_end(service: LocalService, tmp_path: Path) -> None:
+    out = tmp_path / "f2"
+    result = gmmbo(
+        "optimize", "--task", "f2", "--budget", "6", "--n-initial", "3", "--workers", "2",
+        "--seed", "1", "--server", service.url, "--out", str(out), "--name", "cli-f2",
+        env={"GMMBO_API_KEY": API_KEY},
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    trials = check_results(out, n_trials=6, metric="f2", goal="minimize")
+    assert re.search(r"best f2 = [0-9.e-]+ m \(trial \d of 6\)", result.stdout), result.stdout
+    assert len({t.worker_id for t in trials}) <= 2
+    with Client(service.url, api_key=API_KEY) as client:
+        (study,) = [s for s in client.list_studies() if s.name == "cli-f2"]
+        assert (study.kernel, study.n_initial, study.seed) == ("gmm-ard", 3, 1)
+        assert study.n_completed == 6
+        assert (
+            ModelSummary.model_validate_json((out / "model.json").read_text()).kernel == "gmm-ard"
+        )
+
+
+def test_optimize_f1_is_maximised(service: LocalService, tmp_path: Path) -> None:
+    out = tmp_path / "f1"
+    result = gmmbo(
+        "optimize", "--task", "f1", "--budget", "3", "--kernel", "euclidean",
+        "--server", service.url, "--out", str(out),
+        env={"GMMBO_API_KEY": API_KEY},
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    check_results(out, n_trials=3, metric="f1", goal="maximize")
+    model = json.loads((out / "model.json").read_text())
+    assert model["kernel"] == "euclidean"
+    assert model["component_lengthscales"] is None
+
+
+def test_optimize_without_the_key_fails_with_the_services_message(
+    service: LocalService, tmp_path: Path
+) -> None:
+    env = {k: v for k, v in os.environ.items() if k != "GMMBO_API_KEY"}
+    result = subprocess.run(
+        [sys.executable, "-m", "client.cli", "optimize", "--budget", "2",
+         "--server", service.url, "--out", str(tmp_path / "x")],
+        capture_output=True, text=True, timeout=120, cwd=ROOT, env=env,
+    )  # fmt: skip
+    assert result.returncode == 1
+    assert "401 unauthorized" in result.stderr
+
+
+def test_demo_runs_on_a_local_service_and_stops_it(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    result = gmmbo("demo", "--budget", "4", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    check_results(out, n_trials=4, metric="f2", goal="minimize")
+    assert "pictures:" in result.stdout
+    for name in ("best_so_far.png", "best_rollout.png", "relevance.png"):
+        assert str(out / name) in result.stdout
+    url = re.search(r"local service at (http://127\.0\.0\.1:\d+)", result.stderr)
+    assert url is not None, result.stderr
+    with pytest.raises(httpx.ConnectError):
+        httpx.get(f"{url.group(1)}/healthz", timeout=5.0)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_an_interrupted_search_stops_its_service_and_keeps_its_trials(
+    tmp_path: Path, sig: signal.Signals
+) -> None:
+    out = tmp_path / "interrupted"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "client.cli", "optimize", "--budget", "1000", "--n-initial",
+         "1000", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+    )  # fmt: skip
+    try:
+        assert process.stderr is not None
+        url = None
+        for line in process.stderr:
+            match = re.search(r"local service at (http://127\.0\.0\.1:\d+)", line)
+            if match:
+                url = match.group(1)
+                break
+        assert url is not None
+        deadline = time.monotonic() + 120
+        with Client(url) as client:
+            while time.monotonic() < deadline:
+                studies = client.list_studies()
+                if studies and studies[0].n_completed >= 3:
+                    break
+                time.sleep(0.2)
+        process.send_signal(sig)
+        _, stderr = process.communicate(timeout=120)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 130, stderr
+    assert "interrupted" in stderr
+    with (out / "trials.csv").open(newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert 3 <= len(rows) < 1000
+    assert json.loads((out / "trials.json").read_text())["trials"]
+    with pytest.raises(httpx.ConnectError):
+        httpx.get(f"{url}/healthz", timeout=5.0)
+
+
+@pytest.mark.parametrize("command", sorted(SUBCOMMANDS))
+def test_every_command_says_what_it_does_with_an_example(
+    command: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main([command, "--help"])
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    assert f"gmmbo {command}" in text
+    assert "example" in text
+    assert re.search(rf"^\s+gmmbo {command}\b", text, re.M), text  # an example line
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--budget", "0"], "--budget"),
+        (["--workers", "0"], "--workers"),
+        (["--n-initial", "0"], "--n-initial"),
+    ],
+)
+def test_bad_options_are_refused_before_anything_starts(
+    args: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    status = main(["optimize", *args, "--out", str(tmp_path / "never")])
+    assert status == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "never").exists()

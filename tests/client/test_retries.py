@@ -1,0 +1,236 @@
+"""Retries: only where repeating a request is safe, and then they leave no duplicates.
+
+A dropped response is the interesting case: the service has acted and committed, the client
+does not know. ``DropResponse`` forwards the request to the real service, then raises instead
+of returning the answer; the trial counts are read back from the service.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Iterator
+
+import httpx
+import pytest
+
+from client import (
+    Client,
+    ConnectError,
+    NetworkError,
+    NotFoundError,
+    RequestTimeoutError,
+    RetryPolicy,
+    ServerError,
+    UnavailableError,
+    UnexpectedResponseError,
+)
+from client.local_service import LocalService, free_port
+from client.schema import StudyPublic
+from tests.client.conftest import API_KEY, FAST_RETRIES, tiny_policy, tiny_space
+from tests.client.transports import Counting, DropResponse, FakeStatus, on
+
+
+@pytest.fixture
+def reader(service: LocalService) -> Iterator[Client]:
+    """A plain client to read the service's state with."""
+    with Client(service.url, api_key=API_KEY) as c:
+        yield c
+
+
+def _client(service: LocalService, transport: httpx.BaseTransport) -> Client:
+    return Client(service.url, api_key=API_KEY, retries=FAST_RETRIES, transport=transport)
+
+
+@pytest.mark.parametrize(
+    "error", [httpx.ReadError, httpx.ReadTimeout, httpx.RemoteProtocolError], ids=str
+)
+def test_a_retried_ask_yields_one_trial(
+    service: LocalService, reader: Client, study: StudyPublic, error: type[httpx.TransportError]
+) -> None:
+    transport = DropResponse(on("POST", "/ask"), error=error)
+    with _client(service, transport) as client:
+        trials = client.ask(study.id, worker_id="robot-1")
+    assert transport.faked == 1
+    assert transport.count("POST", "/ask") == 2  # dropped once, then retried
+    on_server = reader.trials(study.id)
+    assert len(on_server) == 1
+    assert reader.get_study(study.id).n_trials == 1
+    assert [t.id for t in trials] == [on_server[0].id]
+
+
+def test_a_retried_tell_yields_one_result(
+    service: LocalService, reader: Client, study: StudyPublic
+) -> None:
+    (trial,) = reader.ask(study.id, worker_id="robot-1")
+    transport = DropResponse(on("POST", "/tell"))
+    with _client(service, transport) as client:
+        told = client.tell(study.id, trial.id, {"cost": 0.25})
+    assert transport.count("POST", "/tell") == 2
+    assert (told.id, told.status, told.values) == (trial.id, "completed", {"cost": 0.25})
+    on_server = reader.trials(study.id)
+    assert [(t.id, t.status, t.values) for t in on_server] == [
+        (trial.id, "completed", {"cost": 0.25})
+    ]
+    assert reader.get_study(study.id).n_completed == 1
+
+
+def test_a_retried_failed_tell_yields_one_failure(
+    service: LocalService, reader: Client, study: StudyPublic
+) -> None:
+    (trial,) = reader.ask(study.id, worker_id="robot-1")
+    transport = DropResponse(on("POST", "/tell"))
+    with _client(service, transport) as client:
+        assert client.tell(study.id, trial.id, failed=True).status == "failed"
+    assert [t.status for t in reader.trials(study.id)] == ["failed"]
+
+
+def test_an_ask_without_worker_id_is_not_retried_after_a_drop(
+    service: LocalService, reader: Client, study: StudyPublic
+) -> None:
+    transport = DropResponse(on("POST", "/ask"))
+    with _client(service, transport) as client, pytest.raises(NetworkError) as info:
+        client.ask(study.id)  # a retry would create a second trial
+    assert isinstance(info.value.__cause__, httpx.ReadError)
+    assert transport.count("POST", "/ask") == 1
+    assert reader.get_study(study.id).n_trials == 1  # the service did create one
+
+
+@pytest.mark.parametrize("call", ["create_study", "attach"])
+def test_creating_calls_are_not_retried_after_a_drop(
+    service: LocalService, reader: Client, study: StudyPublic, call: str
+) -> None:
+    path = "/v1/studies" if call == "create_study" else "/trials"
+    transport = DropResponse(on("POST", path))
+    with _client(service, transport) as client, pytest.raises(NetworkError):
+        if call == "create_study":
+            client.create_study("once", tiny_space())
+        else:
+            client.attach(study.id, tiny_policy(), {"cost": 1.0})
+    assert transport.count("POST", path) == 1
+    if call == "create_study":
+        assert [s.name for s in reader.list_studies()].count("once") == 1
+    else:
+        assert reader.get_study(study.id).n_trials == 1
+
+
+def test_a_timeout_is_raised_as_such_when_not_retried(
+    service: LocalService, study: StudyPublic
+) -> None:
+    transport = DropResponse(on("POST", "/trials"), error=httpx.ReadTimeout)
+    with _client(service, transport) as client, pytest.raises(RequestTimeoutError):
+        client.attach(study.id, tiny_policy(), {"cost": 1.0})
+
+
+def test_a_retried_delete_that_finds_the_study_gone_succeeds(
+    service: LocalService, reader: Client
+) -> None:
+    doomed = reader.create_study("doomed", tiny_space())
+    transport = DropResponse(on("DELETE", f"/v1/studies/{doomed.id}"))
+    with _client(service, transport) as client:
+        client.delete_study(doomed.id)  # no error: the first attempt deleted it
+        assert transport.count("DELETE", doomed.id) == 2
+        with pytest.raises(NotFoundError):  # a first-attempt 404 still is one
+            client.delete_study(doomed.id)
+    with pytest.raises(NotFoundError):
+        reader.get_study(doomed.id)
+
+
+def test_503_is_retried(service: LocalService, reader: Client, study: StudyPublic) -> None:
+    transport = FakeStatus(on("POST", "/ask"), times=2, status=503)
+    with _client(service, transport) as client:
+        (trial,) = client.ask(study.id, worker_id="robot-1")
+    assert transport.count("POST", "/ask") == 3
+    assert [t.id for t in reader.trials(study.id)] == [trial.id]
+
+
+def test_503_is_raised_once_the_attempts_are_used_up(
+    service: LocalService, study: StudyPublic
+) -> None:
+    transport = FakeStatus(on("GET", "/trials"), times=99, headers={"Retry-After": "0"})
+    with _client(service, transport) as client, pytest.raises(UnavailableError) as info:
+        client.trials(study.id)
+    assert transport.count("GET", "/trials") == FAST_RETRIES.max_attempts
+    assert (info.value.status, info.value.retry_after) == (503, 0.0)
+
+
+def test_503_on_a_creating_call_is_not_retried(service: LocalService) -> None:
+    transport = FakeStatus(on("POST", "/v1/studies"), times=1)
+    with _client(service, transport) as client, pytest.raises(UnavailableError):
+        client.create_study("once", tiny_space())
+    assert transport.count("POST", "/v1/studies") == 1
+
+
+@pytest.mark.parametrize(
+    ("status", "code"), [(400, "bad_request"), (409, "conflict"), (429, "too_many"), (500, "bug")]
+)
+def test_other_error_statuses_are_not_retried(
+    service: LocalService, study: StudyPublic, status: int, code: str
+) -> None:
+    transport = FakeStatus(on("GET", "/trials"), times=99, status=status, code=code, headers={})
+    with _client(service, transport) as client, pytest.raises(Exception) as info:
+        client.trials(study.id)
+    assert transport.count("GET", "/trials") == 1
+    assert getattr(info.value, "code", None) == code
+    assert isinstance(info.value, ServerError) == (status >= 500)
+
+
+def test_connect_errors_are_retried_even_for_creating_calls() -> None:
+    transport = Counting()
+    url = f"http://127.0.0.1:{free_port()}"  # nothing listens there
+    client = Client(url, retries=FAST_RETRIES, transport=transport)
+    with client, pytest.raises(ConnectError) as info:
+        client.create_study("nowhere", tiny_space())
+    assert isinstance(info.value.__cause__, httpx.ConnectError)
+    assert len(transport.requests) == FAST_RETRIES.max_attempts
+    assert info.value.request.url.path == "/v1/studies"
+
+
+def test_retries_zero_means_one_attempt() -> None:
+    transport = Counting()
+    client = Client(f"http://127.0.0.1:{free_port()}", retries=0, transport=transport)
+    with client, pytest.raises(ConnectError):
+        client.list_studies()
+    assert len(transport.requests) == 1
+
+
+def test_a_success_that_is_not_the_schema_is_an_unexpected_response() -> None:
+    def handler(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(200, json={"studies": "not a list"})
+
+    client = Client("http://gmmbo.invalid", transport=httpx.MockTransport(handler))
+    with client, pytest.raises(UnexpectedResponseError) as info:
+        client.list_studies()
+    assert info.value.response.status_code == 200
+
+
+def test_an_error_without_the_error_body_keeps_its_status() -> None:
+    def handler(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(502, text="<html>Bad Gateway</html>")
+
+    client = Client("http://gmmbo.invalid", transport=httpx.MockTransport(handler))
+    with client, pytest.raises(ServerError) as info:
+        client.list_studies()
+    assert (info.value.status, info.value.code) == (502, "http_error")
+    assert "Bad Gateway" in info.value.detail
+
+
+def test_backoff_doubles_up_to_its_cap_with_jitter_below() -> None:
+    policy = RetryPolicy(max_attempts=10, backoff=0.5, max_backoff=4.0, jitter=0.5)
+    rng = random.Random(0)
+    for retry, full in [(1, 0.5), (2, 1.0), (3, 2.0), (4, 4.0), (5, 4.0), (9, 4.0)]:
+        waits = [policy.delay(retry, None, rng) for _ in range(200)]
+        assert all(full * 0.5 <= w <= full for w in waits)
+        assert max(waits) - min(waits) > 0.2 * full  # jittered, not constant
+
+
+def test_backoff_honours_retry_after_up_to_the_cap() -> None:
+    policy = RetryPolicy(backoff=0.1, max_backoff=5.0)
+    rng = random.Random(1)
+    assert policy.delay(1, 2.0, rng) >= 2.0
+    assert policy.delay(1, 60.0, rng) == 5.0
+
+
+@pytest.mark.parametrize("bad", [{"max_attempts": 0}, {"backoff": -1.0}, {"jitter": 1.5}], ids=str)
+def test_a_bad_retry_policy_is_refused(bad: dict[str, float]) -> None:
+    with pytest.raises(ValueError):
+        RetryPolicy(**bad)  # type: ignore[arg-type]

@@ -1,0 +1,137 @@
+"""``Study`` and its ``optimize`` loop against the real service."""
+
+from __future__ import annotations
+
+import math
+import threading
+from typing import Any
+
+import pytest
+
+from client import Client, GMMPolicy, NotFoundError, Progress, Study
+from tests.client.conftest import cost_of, tiny_policy, tiny_space
+
+
+def test_optimize_with_four_workers_loses_and_duplicates_no_trial(client: Client) -> None:
+    study = Study.create(client, "parallel", tiny_space(), n_initial=3, seed=2)
+    reports: list[Progress] = []
+    running, most_running = 0, 0
+    lock = threading.Lock()
+
+    def evaluate(policy: GMMPolicy) -> float:
+        nonlocal running, most_running
+        with lock:
+            running += 1
+            most_running = max(most_running, running)
+        try:
+            return cost_of(policy)
+        finally:
+            with lock:
+                running -= 1
+
+    best = study.optimize(
+        evaluate, n_trials=12, n_workers=4, worker_prefix="t", progress=reports.append
+    )
+
+    trials = study.trials()
+    assert [t.number for t in trials] == list(range(12))
+    assert len({t.id for t in trials}) == 12
+    assert all(t.status == "completed" for t in trials)
+    assert {t.worker_id for t in trials} <= {"t-0", "t-1", "t-2", "t-3"}
+    for trial in trials:
+        assert trial.values == {"cost": pytest.approx(cost_of(trial.policy))}
+    assert study.refresh().n_completed == 12
+    assert most_running <= 4
+
+    assert best is not None
+    assert best == study.best_trial == study.best()
+    assert best.values is not None
+    assert best.values["cost"] == min(t.values["cost"] for t in trials if t.values)
+
+    assert sorted(r.n_done for r in reports) == list(range(1, 13))
+    assert sorted(r.trial.id for r in reports) == sorted(t.id for t in trials)
+    ordered = sorted(reports, key=lambda r: r.n_done)
+    bests = [r.best.values["cost"] for r in ordered if r.best and r.best.values]
+    assert bests == sorted(bests, reverse=True)  # the best so far never gets worse
+    assert ordered[-1].best == best
+
+
+def test_failed_evaluations_become_failed_trials_and_the_loop_goes_on(client: Client) -> None:
+    study = Study.create(client, "failing", tiny_space(), n_initial=10, seed=3)
+    outcomes: list[Any] = [
+        RuntimeError("the robot fell over"),
+        0.5,
+        math.nan,  # not a cost
+        {"cost": 0.25, "f1": 1.0},
+        {"other": 1.0},  # lacks the objective's metric
+        0.75,
+    ]
+    lock = threading.Lock()
+
+    def evaluate(policy: GMMPolicy) -> Any:
+        with lock:
+            outcome = outcomes.pop(0)
+        if isinstance(outcome, Exception):
+            raise outcome
+        return outcome
+
+    reports: list[Progress] = []
+    best = study.optimize(evaluate, n_trials=6, n_workers=2, progress=reports.append)
+
+    trials = study.trials()
+    assert [t.number for t in trials] == list(range(6))
+    assert sorted(t.status for t in trials) == ["completed"] * 3 + ["failed"] * 3
+    completed = sorted(t.values["cost"] for t in trials if t.values)
+    assert completed == [0.25, 0.5, 0.75]
+    assert {"cost": 0.25, "f1": 1.0} in [t.values for t in trials]
+    assert best is not None
+    assert best.values == {"cost": 0.25, "f1": 1.0}
+    errors = [r.error for r in reports if r.error is not None]
+    assert len(errors) == 3
+    assert any(isinstance(e, RuntimeError) for e in errors)
+    assert max(r.n_failed for r in reports) == 3
+
+
+def test_an_error_of_the_service_stops_the_loop_and_is_raised(client: Client) -> None:
+    study = Study.create(client, "doomed", tiny_space(), n_initial=10)
+    calls = 0
+
+    def evaluate(policy: GMMPolicy) -> float:
+        nonlocal calls
+        calls += 1
+        study.delete()  # the tell that follows finds no study
+        return 1.0
+
+    with pytest.raises(NotFoundError):
+        study.optimize(evaluate, n_trials=8, n_workers=1)
+    assert calls == 1
+
+
+def test_the_study_handle(client: Client) -> None:
+    study = Study.create(client, "handle", tiny_space(), metric="f2", goal="maximize")
+    assert (study.metric, study.goal, study.space) == ("f2", "maximize", tiny_space())
+    assert Study.load(client, study.id).info == study.info
+    assert study.best() is None
+    (trial,) = study.ask(worker_id="w")
+    told = study.tell(trial, 0.5)  # a number is the objective
+    assert told.values == {"f2": 0.5}
+    study.attach(tiny_policy(), {"f2": 0.75, "f1": 0.1})
+    best = study.best()
+    assert best is not None
+    assert best.values == {"f2": 0.75, "f1": 0.1}  # maximised
+    assert study.refresh().n_completed == 2
+    with pytest.raises(ValueError, match="lack the objective's metric"):
+        study.tell(trial, {"f1": 1.0})
+    with pytest.raises(TypeError):
+        study.tell(trial, "0.5")  # type: ignore[arg-type]
+    assert "handle" in repr(study)
+
+
+def test_optimize_refuses_bad_arguments(client: Client, study: Any) -> None:
+    handle = Study.load(client, study.id)
+    with pytest.raises(ValueError, match="n_workers"):
+        handle.optimize(cost_of, n_trials=1, n_workers=0)
+    with pytest.raises(ValueError, match="n_trials"):
+        handle.optimize(cost_of, n_trials=-1)
+    assert handle.optimize(cost_of, n_trials=0) is None
+    assert handle.trials() == []
