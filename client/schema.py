@@ -49,6 +49,16 @@ class WireModel(BaseModel):
 Bound = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)]
 
 
+def _no_control_characters(value: str) -> str:
+    if any(ord(c) < 32 and c not in "\t" for c in value):
+        raise ValueError("must not contain control characters (such as NUL or newlines)")
+    return value
+
+
+#: A string that every database can store and every log line can show.
+PlainStr = Annotated[str, AfterValidator(_no_control_characters)]
+
+
 def _check_bound(pair: list[float], where: str, *, positive: bool = False) -> None:
     low, high = pair
     if low > high:
@@ -273,7 +283,7 @@ class ObjectiveSpec(WireModel):
 class StudyCreate(WireModel):
     """Body of ``POST /v1/studies``."""
 
-    name: str = Field(min_length=1, max_length=200, examples=["reach-f2"])
+    name: PlainStr = Field(min_length=1, max_length=200, examples=["reach-f2"])
     space: SpaceSpec
     objective: ObjectiveSpec
     kernel: KernelName = "gmm-ard"
@@ -304,7 +314,7 @@ class StudyList(WireModel):
 # Trials
 # --------------------------------------------------------------------------------------------
 
-WorkerId = Annotated[str, Field(min_length=1, max_length=128)]
+WorkerId = Annotated[PlainStr, Field(min_length=1, max_length=128)]
 MetricValues = Annotated[dict[MetricName, FiniteFloat], Field(min_length=1, max_length=64)]
 
 
@@ -337,7 +347,7 @@ class TellRequest(WireModel):
     """Body of ``POST /v1/studies/{id}/tell``: either ``values`` (completed) or
     ``status: "failed"``."""
 
-    trial_id: str = Field(min_length=1, max_length=64)
+    trial_id: PlainStr = Field(min_length=1, max_length=64)
     values: MetricValues | None = None
     status: Literal["completed", "failed"] = "completed"
 

@@ -70,8 +70,10 @@ class FitRunner:
         with self._lock:
             if self._pool is None:
                 # spawn: a forked child would inherit torch's thread pools in a broken state.
+                # Two workers: an ask that needs a fit now need not queue behind a
+                # background refit of older data.
                 self._pool = ProcessPoolExecutor(
-                    max_workers=1,
+                    max_workers=2,
                     mp_context=multiprocessing.get_context("spawn"),
                     initializer=_init_worker,
                     initargs=(self.torch_threads,),

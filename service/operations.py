@@ -62,6 +62,10 @@ from service.storage.records import thaw_json
 
 logger = logging.getLogger("gmmbo.operations")
 
+#: Hyperparameters fitted on at least (1 − MAX_FIT_LAG) of the observations are reused by
+#: asks while a refit runs; staler ones make the ask wait for a fit.
+MAX_FIT_LAG = 0.1
+
 #: How often an ask recomputes after losing the race to another ask, before it gives up.
 MAX_ASK_ATTEMPTS = 8
 
@@ -93,6 +97,7 @@ class _StudyCache:
     model_key: str | None = None
     model: FittedModel | None = None
     summary: ModelSummary | None = None
+    fitted_n: int | None = None  # observations of the newest fit
     fitting: dict[str, Future[FittedModel]] = field(default_factory=dict)
 
 
@@ -252,18 +257,26 @@ class StudyOperations:
 
         1. the cached model, if it was built on exactly these data;
         2. the last fit's hyperparameters on these data (no fit: the exact posterior with
-           hyperparameters one fit behind), while a background refit catches up;
+           hyperparameters one fit behind), while a background refit catches up, as long
+           as that fit saw all but ``MAX_FIT_LAG`` of the observations;
         3. a fit now, warm-started from the database's saved hyperparameters if any.
         """
+        n = int(data.completed_y.numel())
         with self._caches_lock:
             if cache.model_key == key and cache.model is not None:
                 return cache.model
             future = cache.fitting.get(key)
             previous = cache.model
-        if future is not None and previous is None:
-            return future.result()
+            fitted_n = cache.fitted_n
+        # Carried-over hyperparameters are only as good as the data they were fitted on:
+        # within a tenth of the observations they barely move, but early on a few points
+        # change them a lot (measured: with fits lagging 4-5 observations at n < 30, BO on
+        # an instant objective was no better than random search).
+        lag_ok = fitted_n is not None and n - fitted_n <= int(MAX_FIT_LAG * n)
+        if future is not None and (previous is None or not lag_ok):
+            return future.result()  # a fit on exactly these data is running: wait for it
         state = previous.state if previous is not None else _saved_state(study)
-        if state is not None and self._executor is not None:
+        if state is not None and self._executor is not None and lag_ok:
             model = model_with_hyperparameters(
                 data.space,
                 data.kernel,
@@ -307,6 +320,7 @@ class StudyOperations:
             extra={"study_id": study.id, "n": model.n_observations, "seconds": round(elapsed, 3)},
         )
         with self._caches_lock:
+            cache.fitted_n = max(cache.fitted_n or 0, model.n_observations)
             # A fit finishing late must not replace a model built on newer data.
             if cache.model_key in (None, key) or cache.model is None or not cache.model.fitted:
                 cache.model_key, cache.model, cache.summary = key, model, None

@@ -125,6 +125,12 @@ def install_error_handlers(app: FastAPI) -> None:
     async def validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
         errors = exc.errors()
         first = errors[0] if errors else {"loc": (), "msg": "invalid request"}
+        if first.get("type") == "json_invalid":
+            where = first.get("loc", ())
+            position = (
+                f" (at character {where[-1]})" if where and isinstance(where[-1], int) else ""
+            )
+            return error_response(422, "invalid_json", f"the body is not valid JSON{position}")
         field = _location(tuple(first.get("loc", ()))) or None
         message = str(first.get("msg", "invalid request")).removeprefix("Value error, ")
         field, detail = _field_and_detail(field, message)

@@ -18,6 +18,7 @@ PostgreSQL and nothing on SQLite, where the lock is already held.
 
 from __future__ import annotations
 
+import re
 import uuid
 from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
@@ -27,7 +28,7 @@ from typing import TYPE_CHECKING, Any, cast
 
 from sqlalchemy import ColumnElement, Engine, func, select
 from sqlalchemy.engine import URL
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import DataError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from client.schema import StudyCreate, TrialStatus
@@ -134,6 +135,9 @@ class SQLStorage(Storage):
         except OperationalError as exc:
             reason = str(exc.orig).strip().splitlines()[0] if exc.orig else type(exc).__name__
             raise UnavailableError(f"the database is unavailable ({reason}); retry later") from exc
+        except DataError as exc:  # a value the database cannot store (e.g. NUL on PostgreSQL)
+            reason = str(exc.orig).strip().splitlines()[0] if exc.orig else type(exc).__name__
+            raise InvalidInputError(f"a value cannot be stored: {reason}") from exc
 
     @contextmanager
     def _reading(self) -> Iterator[Session]:
@@ -369,9 +373,17 @@ def _visible_to(owner: str | None) -> tuple[ColumnElement[bool], ...]:
     return () if owner is None else (StudyRow.owner == owner,)
 
 
+#: Study and trial ids are uuid4 hex strings (``_new_id``).
+_ID = re.compile(r"[0-9a-f]{32}")
+
+
 def _find_study(
     session: Session, study_id: str, owner: str | None, *, for_update: bool = False
 ) -> StudyRow:
+    if not _ID.fullmatch(study_id):  # not an id we hand out: no need to ask the database
+        raise NotFoundError(
+            f"no study with id {study_id!r}", resource="study", resource_id=study_id
+        )
     statement = select(StudyRow).where(StudyRow.id == study_id, *_visible_to(owner))
     if for_update:
         statement = statement.with_for_update()
@@ -384,9 +396,11 @@ def _find_study(
 
 
 def _find_trial(session: Session, study_id: str, trial_id: str) -> TrialRow:
-    row = session.scalars(
-        select(TrialRow).where(TrialRow.id == trial_id, TrialRow.study_id == study_id)
-    ).one_or_none()
+    row = None
+    if _ID.fullmatch(trial_id):
+        row = session.scalars(
+            select(TrialRow).where(TrialRow.id == trial_id, TrialRow.study_id == study_id)
+        ).one_or_none()
     if row is None:
         _find_study(session, study_id, None)  # a missing study is the better message
         raise NotFoundError(

@@ -13,7 +13,8 @@ router = APIRouter(tags=["health"])
 @router.get("/healthz")
 def healthz(operations: OperationsDep) -> dict[str, str]:
     """200 when the service and its database answer."""
-    operations.storage.list_studies("\x00health")  # a cheap query that touches the database
+    # A cheap query that touches the database: no study has this owner (owners are hex).
+    operations.storage.list_studies("-health-")
     return {"status": "ok"}
 
 

@@ -76,8 +76,30 @@ def tell(
     return operations.tell(study_id, body, owner).to_public()
 
 
+EXAMPLE_POLICY = {
+    "weights": [0.5, 0.5],
+    "means": [[0.0, 0.1, 0.5], [1.0, -0.2, 0.6]],
+    "covariances": [
+        [[0.01, 0.0, 0.0], [0.0, 0.02, 0.0], [0.0, 0.0, 0.02]],
+        [[0.01, 0.0, 0.0], [0.0, 0.02, 0.0], [0.0, 0.0, 0.02]],
+    ],
+}
+
+
 @router.post(
-    "/trials", status_code=status.HTTP_201_CREATED, response_model=TrialPublic, responses=ERRORS
+    "/trials",
+    status_code=status.HTTP_201_CREATED,
+    response_model=TrialPublic,
+    responses=ERRORS,
+    openapi_extra={
+        "requestBody": {
+            "content": {
+                "application/json": {
+                    "example": {"policy": EXAMPLE_POLICY, "values": {"f2": 0.12, "f1": 0.03}}
+                }
+            }
+        }
+    },
 )
 def attach_trial(
     study_id: str, body: AttachRequest, operations: OperationsDep, owner: OwnerDep
@@ -105,7 +127,16 @@ def model(study_id: str, operations: OperationsDep, owner: OwnerDep) -> ModelSum
     return operations.model_summary(study_id, owner)
 
 
-@router.post("/predict", response_model=PredictResponse, responses=ERRORS)
+@router.post(
+    "/predict",
+    response_model=PredictResponse,
+    responses=ERRORS,
+    openapi_extra={
+        "requestBody": {
+            "content": {"application/json": {"example": {"policies": [EXAMPLE_POLICY]}}}
+        }
+    },
+)
 def predict(
     study_id: str, body: PredictRequest, operations: OperationsDep, owner: OwnerDep
 ) -> PredictResponse:

@@ -1,0 +1,122 @@
+"""``/model`` and ``/predict``: the study's fitted GP as the API reports it."""
+
+from __future__ import annotations
+
+import math
+import random
+from collections.abc import Iterator
+from typing import Any
+
+import httpx
+import pytest
+
+from client.schema import ModelSummary, PredictResponse
+from tests.service.api.bodies import (
+    ask,
+    assert_error,
+    create_study,
+    random_policy,
+    stored_state,
+    tell,
+)
+from tests.service.api.live_server import LiveServer, live_server, service_settings
+
+
+@pytest.fixture
+def server(database_url: str) -> Iterator[LiveServer]:
+    """Fits on the request path only: the model a test reads is fitted to all its data."""
+    with live_server(service_settings(database_url), background_fits=False) as running:
+        yield running
+
+
+def cost_of(policy: dict[str, Any]) -> float:
+    """A smooth objective that depends on component 1's mean, and a little on component 0's."""
+    (x0, _), (x1, y1) = policy["means"][0], policy["means"][1]
+    return 4 * (x1 - 1.6) ** 2 + 40 * (y1 - 0.05) ** 2 + 0.1 * (x0 - 0.5) ** 2
+
+
+def attach(client: httpx.Client, study_id: str, policy: dict[str, Any], cost: float) -> None:
+    response = client.post(
+        f"/v1/studies/{study_id}/trials", json={"policy": policy, "values": {"cost": cost}}
+    )
+    assert response.status_code == 201, response.text
+
+
+def test_model_and_predict_need_two_completed_trials(client: httpx.Client) -> None:
+    study_id = create_study(client, n_initial=10)
+    policy = random_policy(random.Random(0))
+
+    def assert_no_model() -> None:
+        for response in (
+            client.get(f"/v1/studies/{study_id}/model"),
+            client.post(f"/v1/studies/{study_id}/predict", json={"policies": [policy]}),
+        ):
+            assert assert_error(response, 409).error == "no_model_yet"
+
+    assert_no_model()
+    completed, failed, _pending = ask(client, study_id, count=3)
+    tell(client, study_id, completed["id"], 1.0)
+    fail = {"trial_id": failed["id"], "status": "failed"}
+    assert client.post(f"/v1/studies/{study_id}/tell", json=fail).status_code == 200
+    before = stored_state(client, study_id)
+    assert_no_model()  # one completed trial; failed and pending ones carry no value
+    assert stored_state(client, study_id) == before
+
+
+@pytest.mark.parametrize("kernel", ["gmm-ard", "gmm", "euclidean"])
+def test_model_summary_and_predictions(client: httpx.Client, kernel: str) -> None:
+    study_id = create_study(client, kernel=kernel, n_initial=3)
+    rng = random.Random(1)
+    policies = [random_policy(rng) for _ in range(12)]
+    costs = [cost_of(p) for p in policies]
+    for policy, cost in zip(policies, costs, strict=True):
+        attach(client, study_id, policy, cost)
+    (pending,) = ask(client, study_id, worker_id="robot")  # pending: not an observation
+
+    response = client.get(f"/v1/studies/{study_id}/model")
+
+    assert response.status_code == 200, response.text
+    summary = ModelSummary.model_validate(response.json())
+    assert set(response.json()) == set(ModelSummary.model_fields)
+    assert (summary.kernel, summary.n_observations) == (kernel, 12)
+    assert len(summary.component_relevance) == 3
+    assert all(r >= 0 for r in summary.component_relevance)
+    assert math.isclose(sum(summary.component_relevance), 1.0, abs_tol=1e-6)
+    if kernel == "gmm-ard":
+        assert summary.component_lengthscales is not None
+        assert len(summary.component_lengthscales) == 3
+        assert all(ls > 0 for ls in summary.component_lengthscales)
+    else:
+        assert summary.component_lengthscales is None
+    assert summary.lengthscales and all(ls > 0 for ls in summary.lengthscales)
+    assert summary.outputscale > 0 and summary.noise > 0
+    if kernel == "gmm-ard":
+        # The objective is mostly component 1's, and the per-component lengthscales see it.
+        assert summary.component_relevance.index(max(summary.component_relevance)) == 1
+
+    probes = [*policies[:4], pending["policy"], random_policy(rng)]
+    predicted = client.post(f"/v1/studies/{study_id}/predict", json={"policies": probes})
+
+    assert predicted.status_code == 200, predicted.text
+    prediction = PredictResponse.model_validate(predicted.json())
+    assert len(prediction.mean) == len(prediction.std) == len(probes)
+    assert all(math.isfinite(m) for m in prediction.mean)
+    assert all(s >= 0 and math.isfinite(s) for s in prediction.std)
+    spread = max(costs) - min(costs)
+    for i in range(4):  # at an observed policy the posterior mean is close to its value
+        assert abs(prediction.mean[i] - costs[i]) < 0.1 * spread, (i, prediction, costs[:4])
+
+
+def test_predict_refuses_a_policy_outside_the_space(client: httpx.Client) -> None:
+    study_id = create_study(client, n_initial=3)
+    rng = random.Random(2)
+    for _ in range(3):
+        policy = random_policy(rng)
+        attach(client, study_id, policy, cost_of(policy))
+    outside = random_policy(rng)
+    outside["means"][2][0] = 0.0  # component 2's first mean lies in [-2, -1]
+    body = {"policies": [random_policy(rng), outside]}
+
+    response = client.post(f"/v1/studies/{study_id}/predict", json=body)
+
+    assert_error(response, 422, field="policies[1].means[2][0]")
