@@ -36,7 +36,6 @@ import os
 import platform
 import re
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -50,6 +49,7 @@ import httpx
 import numpy as np
 import torch
 
+from client.local_service import LocalService
 from client.schema import GMMPolicy, SpaceSpec
 from service.bo.space import DTYPE, PolicySpace
 
@@ -220,59 +220,20 @@ def descendants(pid: int) -> list[int]:
     return found
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
-
-
-class Server:
-    """``gmmbo serve`` as a subprocess on 127.0.0.1 with a fresh SQLite file in ``directory``."""
+class Server(LocalService):
+    """``gmmbo serve`` on 127.0.0.1 with a fresh SQLite file, and its CPU use (for pacing)."""
 
     def __init__(self, directory: Path) -> None:
-        self.directory = directory
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log_path = directory / "server.log"
-        env = {k: v for k, v in os.environ.items() if not k.startswith("GMMBO_")}
-        command = [
-            sys.executable,
-            "-m",
-            "client.cli",
-            "serve",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(self.port),
-            "--database-url",
-            f"sqlite:///{directory / 'latency.db'}",
-            "--log-level",
-            "warning",
-        ]
-        self._log = self.log_path.open("wb")
-        self.process = subprocess.Popen(
-            command, cwd=ROOT, env=env, stdout=self._log, stderr=subprocess.STDOUT
-        )
+        super().__init__(directory, log_level="warning")
 
-    def wait_ready(self, client: httpx.Client, timeout: float = 120.0) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                break
-            with contextlib.suppress(httpx.TransportError):
-                if client.get("/healthz").status_code == 200:
-                    return
-            time.sleep(0.1)
-        raise RuntimeError(f"gmmbo serve did not come up on {self.url}:\n{self.log_text()}")
-
-    def log_text(self) -> str:
-        self._log.flush()
-        return self.log_path.read_text(errors="replace")[-4000:]
+    @property
+    def pid(self) -> int:
+        assert self.process is not None, "the server is not running"
+        return self.process.pid
 
     def processes(self) -> list[int]:
         """The server's pid and its descendants' (e.g. a GP-fit worker process)."""
-        return [self.process.pid, *descendants(self.process.pid)]
+        return [self.pid, *descendants(self.pid)]
 
     def cpu_seconds(self) -> float | None:
         """User + system CPU time of the server and its descendants (all their threads).
@@ -282,11 +243,11 @@ class Server:
         for pid in self.processes():
             fields = _proc_stat(pid)
             if fields is None:
-                if pid == self.process.pid:
+                if pid == self.pid:
                     return None
                 continue
             total += int(fields[11]) + int(fields[12])  # utime, stime
-            if pid == self.process.pid:
+            if pid == self.pid:
                 total += int(fields[13]) + int(fields[14])  # cutime, cstime: reaped children
         return total / os.sysconf("SC_CLK_TCK")
 
@@ -309,29 +270,22 @@ class Server:
         return time.perf_counter() - start
 
     def stop(self) -> None:
-        children = descendants(self.process.pid)
-        if self.process.poll() is None:
-            self.process.terminate()
-            try:
-                self.process.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(timeout=10)
+        children = descendants(self.pid) if self.process is not None else []
+        super().stop()
         # A worker the server started and did not take down with it (only those, by pid).
         for pid in children:
             with contextlib.suppress(OSError):
                 if _proc_stat(pid) is not None:
                     os.kill(pid, signal.SIGTERM)
-        self._log.close()
 
 
 @contextlib.contextmanager
 def running_server() -> Iterator[tuple[Server, httpx.Client]]:
     with tempfile.TemporaryDirectory(prefix="gmmbo-latency-") as directory:
         server = Server(Path(directory))
+        server.start()
         try:
             with httpx.Client(base_url=server.url, timeout=600.0) as client:
-                server.wait_ready(client)
                 yield server, client
         finally:
             server.stop()
