@@ -321,8 +321,10 @@ class StudyOperations:
         )
         with self._caches_lock:
             cache.fitted_n = max(cache.fitted_n or 0, model.n_observations)
-            # A fit finishing late must not replace a model built on newer data.
-            if cache.model_key in (None, key) or cache.model is None or not cache.model.fitted:
+            # A fit finishing late must not replace a model built on newer data (a study's
+            # completed trials only ever grow, so more observations means newer data).
+            current = cache.model
+            if current is None or model.n_observations >= current.n_observations:
                 cache.model_key, cache.model, cache.summary = key, model, None
         self.storage.save_model_state(study.id, model.state, study.version)
         return model

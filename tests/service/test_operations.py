@@ -1,0 +1,71 @@
+"""Study operations: which GP an ask uses while fits run in the background."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from client.schema import AttachRequest, StudyCreate, TellRequest
+from service.bo.suggest import AcquisitionSettings
+from service.operations import MAX_FIT_LAG, StudyOperations
+from service.settings import Settings
+from service.storage import SQLStorage
+
+FAST = AcquisitionSettings(num_restarts=2, raw_samples=32, max_iterations=15, fit_restarts=1)
+
+
+def make_operations(tmp_path: Path) -> StudyOperations:
+    url = f"sqlite:///{tmp_path / 'ops.db'}"
+    storage = SQLStorage(url)
+    storage.upgrade_schema()
+    settings = Settings(database_url=url, gp_fit_mode="thread", log_level="warning")
+    return StudyOperations(storage, settings, acquisition=FAST, background_fits=True)
+
+
+SPEC = StudyCreate.model_validate(
+    {
+        "name": "lag",
+        "space": {
+            "n_components": 2,
+            "n_dims": 2,
+            "mean_bounds": [[-1, 1], [-1, 1]],
+            "std_bounds": [0.1, 0.4],
+        },
+        "objective": {"metric": "cost"},
+        "n_initial": 3,
+        "seed": 0,
+    }
+)
+
+
+def cost(policy: dict) -> float:
+    return float(sum((m - 0.3) ** 2 for m in policy["means"][1]))
+
+
+def test_an_ask_never_uses_hyperparameters_fitted_on_much_less_data(tmp_path: Path) -> None:
+    operations = make_operations(tmp_path)
+    try:
+        study = operations.create_study(SPEC)
+        for _ in range(4):  # Sobol trials, then a first GP ask (which fits)
+            (trial,) = operations.ask(study.id, 1, "w").trials
+            operations.tell(
+                study.id, TellRequest(trial_id=trial.id, values={"cost": cost(trial.policy)})
+            )
+        # Many observations arrive at once (warm start from elsewhere): the last fit saw 4.
+        space = operations._cache(operations.get_study(study.id)).space
+        for policy in space.to_policies(space.sample(16, seed=5)):
+            operations.attach(
+                study.id, AttachRequest(policy=policy, values={"cost": cost(policy.model_dump())})
+            )
+        (trial,) = operations.ask(study.id, 1, "w").trials
+        cache = operations._cache(operations.get_study(study.id))
+        assert cache.model is not None
+        assert cache.model.n_observations == 20
+        # The model the ask used was fitted on (nearly) all 20 observations, not carried
+        # over from the fit on 4.
+        assert cache.fitted_n is not None and cache.fitted_n >= 20 - int(MAX_FIT_LAG * 20)
+        assert torch.isfinite(cache.model.predict_mean(space.sample(3, seed=1))).all()
+    finally:
+        operations.close()
+        operations.storage.close()
