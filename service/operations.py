@@ -415,8 +415,9 @@ class StudyOperations:
                     )
                 except StaleStateError:
                     continue  # another ask or attach got in first: recompute with it pending
-                for trial, x in zip(trials, suggestion.x, strict=True):
-                    cache.encoded[trial.id] = x.clone()
+                if created:  # else: the worker's trials from a concurrent identical ask
+                    for trial, x in zip(trials, suggestion.x, strict=True):
+                        cache.encoded[trial.id] = x.clone()
                 return AskResult(trials, created, suggestion.source if created else None)
         raise UnavailableError(
             "the study is busy: other asks kept changing it; retry", code="study_busy"

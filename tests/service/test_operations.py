@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import torch
 
-from client.schema import AttachRequest, StudyCreate, TellRequest
+from client.schema import AttachRequest, GMMPolicy, StudyCreate, TellRequest
 from service.bo.suggest import AcquisitionSettings
 from service.operations import MAX_FIT_LAG, StudyOperations
 from service.settings import Settings
 from service.storage import SQLStorage
+from service.storage.records import thaw_json
 
 FAST = AcquisitionSettings(num_restarts=2, raw_samples=32, max_iterations=15, fit_restarts=1)
 
@@ -66,6 +68,43 @@ def test_an_ask_never_uses_hyperparameters_fitted_on_much_less_data(tmp_path: Pa
         # over from the fit on 4.
         assert cache.fitted_n is not None and cache.fitted_n >= 20 - int(MAX_FIT_LAG * 20)
         assert torch.isfinite(cache.model.predict_mean(space.sample(3, seed=1))).all()
+    finally:
+        operations.close()
+        operations.storage.close()
+
+
+def test_concurrent_identical_asks_return_one_set_of_trials_with_their_own_policies(
+    tmp_path: Path,
+) -> None:
+    """Two asks by one worker at once: both see no pending trial, both compute, the second
+    insert returns the first's trials. Their cached encodings must be the stored policies'."""
+    operations = make_operations(tmp_path)
+    try:
+        study = operations.create_study(SPEC)
+        for _ in range(4):
+            (trial,) = operations.ask(study.id, 1, "w").trials
+            operations.tell(
+                study.id, TellRequest(trial_id=trial.id, values={"cost": cost(trial.policy)})
+            )
+        results: list = []
+        barrier = threading.Barrier(2)
+
+        def ask() -> None:
+            barrier.wait()
+            results.append(operations.ask(study.id, 2, "racer"))
+
+        threads = [threading.Thread(target=ask) for _ in range(2)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        ids = [sorted(t.id for t in result.trials) for result in results]
+        assert ids[0] == ids[1] and len(ids[0]) == 2
+        assert operations.get_study(study.id).n_trials == 6
+        cache = operations._cache(operations.get_study(study.id))
+        for trial in results[0].trials:
+            stored = GMMPolicy.model_validate(thaw_json(trial.policy))
+            assert torch.allclose(cache.encoded[trial.id], cache.space.encode(stored), atol=1e-9)
     finally:
         operations.close()
         operations.storage.close()
