@@ -237,16 +237,10 @@ def suggest(
     return Suggestion(_replace_duplicates(data, candidates), "gp", model)
 
 
-def best_observed(goal: Goal, values: Tensor) -> int:
-    """Index of the best value (``values`` non-empty)."""
-    return int(values.argmin() if goal == "minimize" else values.argmax())
-
-
 __all__ = [
     "AcquisitionSettings",
     "StudyData",
     "Suggestion",
-    "best_observed",
     "fit_study_model",
     "suggest",
     "uses_sobol",
