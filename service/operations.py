@@ -378,7 +378,7 @@ class StudyOperations:
         self, study_id: str, count: int, worker_id: str | None, owner: str | None = None
     ) -> AskResult:
         """Pending trials for a worker: its existing ones, or ``count`` new suggestions."""
-        study = self.storage.get_study(study_id, owner)
+        metric = self._spec(study_id, owner).objective.metric  # visibility check, no query
         if count > self.settings.max_ask_count:
             raise InvalidInputError(
                 f"count: at most {self.settings.max_ask_count} trials per ask, got {count}",
@@ -401,7 +401,7 @@ class StudyOperations:
                 data = self._study_data(snapshot, cache)
                 model = None
                 if not uses_sobol(data):
-                    key = _data_key(snapshot.trials, study.spec_model().objective.metric)
+                    key = _data_key(snapshot.trials, metric)
                     model = self._fitted_model(snapshot.study, data, key, cache)
                 suggestion = suggest(data, count, model=model, settings=self.acquisition)
                 policies = cache.space.to_policies(suggestion.x)
