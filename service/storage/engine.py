@@ -18,6 +18,7 @@ same SQL; what differs is set up here:
 from __future__ import annotations
 
 import sqlite3
+import time
 from typing import Any, Final
 
 from sqlalchemy import Engine, create_engine, event
@@ -133,7 +134,7 @@ def _install_sqlite_transaction_control(engine: Engine, busy_timeout_ms: int) ->
             cursor.execute("PRAGMA foreign_keys = ON")
             (journal_mode,) = cursor.execute("PRAGMA journal_mode").fetchone()
             if str(journal_mode).lower() != "wal":
-                cursor.execute("PRAGMA journal_mode = WAL")
+                _switch_to_wal(cursor, busy_timeout_ms)
             # NORMAL is durable against application crashes in WAL mode and much faster.
             cursor.execute("PRAGMA synchronous = NORMAL")
         finally:
@@ -146,3 +147,21 @@ def _install_sqlite_transaction_control(engine: Engine, busy_timeout_ms: int) ->
             connection.exec_driver_sql("BEGIN IMMEDIATE")
         else:
             connection.exec_driver_sql("BEGIN")
+
+
+def _switch_to_wal(cursor: sqlite3.Cursor, busy_timeout_ms: float) -> None:
+    """``PRAGMA journal_mode = WAL``, retried while another connection holds the file.
+
+    SQLite can answer "database is locked" to a journal-mode change at once, without calling
+    the busy handler (seen with several processes migrating a fresh file together), so the
+    busy timeout is honoured here by hand.
+    """
+    deadline = time.monotonic() + max(busy_timeout_ms, 1000) / 1000
+    while True:
+        try:
+            cursor.execute("PRAGMA journal_mode = WAL")
+            return
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.02)
