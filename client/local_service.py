@@ -64,6 +64,8 @@ class LocalService:
             ``{"GMMBO_API_KEYS": "..."}``.
         startup_timeout: Seconds to wait for ``/healthz`` (importing torch is slow).
         log_level: The child's log level.
+        database_url: The database to serve (default: ``sqlite:///DIRECTORY/gmmbo.db``),
+            e.g. a PostgreSQL URL to run several services on one database.
 
     Use it as a context manager::
 
@@ -78,13 +80,14 @@ class LocalService:
         env: Mapping[str, str] | None = None,
         startup_timeout: float = 180.0,
         log_level: str = "warning",
+        database_url: str | None = None,
     ) -> None:
         self._tempdir: tempfile.TemporaryDirectory[str] | None = None
         if directory is None:
             self._tempdir = tempfile.TemporaryDirectory(prefix="gmmbo-service-")
             directory = Path(self._tempdir.name)
         self.directory = directory
-        self.database_url = f"sqlite:///{directory / 'gmmbo.db'}"
+        self.database_url = database_url or f"sqlite:///{directory / 'gmmbo.db'}"
         self.log_path = directory / "service.log"
         self.startup_timeout = startup_timeout
         self.log_level = log_level
