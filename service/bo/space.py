@@ -455,9 +455,10 @@ def partial_correlations_to_cholesky(partial: Tensor, n_dims: int) -> Tensor:
     rows, cols = torch.tril_indices(D, D, offset=-1, device=partial.device)
     z = partial.new_zeros(*partial.shape[:-1], D, D)
     z[..., rows, cols] = partial
-    # √(1 − z²) below the diagonal, 1 elsewhere; an exclusive cumulative product along a row.
-    w = torch.sqrt(1.0 - z**2)
-    prefix = torch.cumprod(torch.cat([torch.ones_like(w[..., :1]), w[..., :-1]], dim=-1), dim=-1)
+    # √(1 − z²) below the diagonal, 1 elsewhere; an exclusive cumulative product along a row,
+    # as a sum of logs (|z| < 1): cumprod's backward is many times slower than cumsum's.
+    log_w = 0.5 * torch.log1p(-(z**2))
+    prefix = torch.exp(torch.cumsum(log_w, dim=-1) - log_w)
     eye = torch.eye(D, dtype=partial.dtype, device=partial.device)
     return z * prefix + eye * prefix
 

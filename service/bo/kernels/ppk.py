@@ -225,6 +225,12 @@ class DistanceTerms:
     upper: tuple[Tensor, Tensor] | None = None
 
 
+#: Up to this many points, :func:`distance_terms` compares new points with known ones and
+#: with themselves in one pass (cheaper while per-operation overhead dominates); above it,
+#: the ``n x n`` block the pass would compute costs more than a second pass (raw samples).
+ONE_PASS_MAX_POINTS = 16
+
+
 def distance_terms(
     space: PolicySpace,
     x1: Tensor,
@@ -241,7 +247,7 @@ def distance_terms(
     """
     a = space.decode(x1)
     same = x1.shape == x2.shape and bool(torch.equal(x1, x2))
-    if known_b is not None and not diag:
+    if known_b is not None and not diag and x1.shape[-2] <= ONE_PASS_MAX_POINTS:
         # One pass for the cross terms and a's own: compare a with [b; a] and read a's self
         # terms off the diagonal of the last block. Per-operation overhead, not arithmetic,
         # dominates at acquisition sizes, so one pass instead of two halves the cost.
@@ -258,10 +264,15 @@ def distance_terms(
         cross = pair_terms(_take_points(a, rows), _take_points(a, cols))
         self_a = pair_terms(a, a)
         return DistanceTerms(cross, self_a, self_a, diag, same, upper=(rows, cols))
-    b = space.decode(x2)
+    if known_b is not None:
+        b, self_b = known_b
+    else:
+        b = space.decode(x2)
+        self_b = None
     cross = pair_terms(a, b) if diag else pair_terms(_expand_pairs(a, -1), _expand_pairs(b, -2))
     self_a = pair_terms(a, a)
-    self_b = self_a if same else pair_terms(b, b)
+    if self_b is None:
+        self_b = self_a if same else pair_terms(b, b)
     return DistanceTerms(cross, self_a, self_b, diag, same)
 
 
@@ -439,6 +450,7 @@ class ProbabilityProductKernel(Kernel):
         # The last inputs' DistanceTerms: a fit calls forward on the same training inputs
         # hundreds of times, and only the lengthscales change between calls.
         self._cached: _CacheEntry | None = None
+        self._cached_cross: _CacheEntry | None = None
         self._side: tuple[Tensor, GMMTensors, PairTerms] | None = None
         if ard:
             reference = component_lengthscale_reference(space)
@@ -507,7 +519,10 @@ class ProbabilityProductKernel(Kernel):
             known = None if diag else self._known_side(x2)
             terms = distance_terms(self.space, x1, x2, diag=diag, known_b=known)
             return _CacheEntry(x1, x2, terms)
-        cached = self._cached
+        same = x1.shape == x2.shape and bool(torch.equal(x1, x2))
+        # Two slots: the training Gram (refitting, posteriors) and the last cross matrix
+        # (e.g. raw acquisition samples), so that one does not evict the other.
+        cached = self._cached if same else self._cached_cross
         if (
             cached is not None
             and cached.terms.diag == diag
@@ -517,10 +532,16 @@ class ProbabilityProductKernel(Kernel):
             and torch.equal(cached.x2, x2)
         ):
             return cached
+        known = None if same or diag else self._known_side(x2)
         entry = _CacheEntry(
-            x1.detach().clone(), x2.detach().clone(), distance_terms(self.space, x1, x2, diag=diag)
+            x1.detach().clone(),
+            x2.detach().clone(),
+            distance_terms(self.space, x1, x2, diag=diag, known_b=known),
         )
-        self._cached = entry
+        if same:
+            self._cached = entry
+        else:
+            self._cached_cross = entry
         return entry
 
     def forward(
