@@ -264,14 +264,12 @@ def distance_terms(
         cross = pair_terms(_take_points(a, rows), _take_points(a, cols))
         self_a = pair_terms(a, a)
         return DistanceTerms(cross, self_a, self_a, diag, same, upper=(rows, cols))
-    if known_b is not None:
-        b, self_b = known_b
-    else:
-        b = space.decode(x2)
-        self_b = None
+    b = space.decode(x2) if known_b is None else known_b[0]
     cross = pair_terms(a, b) if diag else pair_terms(_expand_pairs(a, -1), _expand_pairs(b, -2))
     self_a = pair_terms(a, a)
-    if self_b is None:
+    if known_b is not None:
+        self_b = known_b[1]
+    else:
         self_b = self_a if same else pair_terms(b, b)
     return DistanceTerms(cross, self_a, self_b, diag, same)
 
