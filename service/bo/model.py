@@ -206,18 +206,34 @@ def model_with_hyperparameters(
     train_x: Tensor,
     train_y: Tensor,
     state: HyperparameterState,
+    *,
+    reuse: FittedModel | None = None,
 ) -> FittedModel | None:
     """A GP on new data with given hyperparameters, without a fit; ``None`` if they don't fit.
 
     The exact posterior given the data; only the hyperparameters may lag one fit behind.
     This is what keeps a fit off the ask path: hyperparameters change slowly from one
     observation to the next, and a background refit catches up.
+
+    Args:
+        reuse: a model whose training points are the first rows of ``train_x`` (the last
+            ask's model): the PPK kernel then computes only the pairs with the new points.
     """
     model = build_model(space, kernel, train_x, train_y)
     if not load_hyperparameters(model, state):
         return None
+    if reuse is not None:
+        new_base, old_base = _ppk_of(model), _ppk_of(reuse.model)
+        if new_base is not None and old_base is not None:
+            new_base.adopt_gram_terms(old_base)
     model.eval()
     return FittedModel(space, kernel, model, math.nan, state, fitted=False)
+
+
+def _ppk_of(model: SingleTaskGP) -> ProbabilityProductKernel | None:
+    covar = model.covar_module
+    base = covar.base_kernel if isinstance(covar, ScaleKernel) else covar
+    return base if isinstance(base, ProbabilityProductKernel) else None
 
 
 def fit_model(

@@ -147,6 +147,7 @@ def _acquisition(
             torch.cat([data.completed_x, data.pending_x]),
             torch.cat([data.completed_y, believed]).unsqueeze(-1),
             model.state,
+            reuse=model,
         )
         if believer is not None:
             return CachedPosteriorLogEI(believer.model, best_f=best, maximize=maximize)

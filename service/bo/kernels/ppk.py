@@ -259,19 +259,79 @@ def distance_terms(
         self_a = PairTerms(*(_point_diagonal(t) for t in _fields(block)))
         return DistanceTerms(cross, self_a, self_b, diag, same)
     if same and not diag and x1.shape[-2] > 1:
-        n = x1.shape[-2]
-        rows, cols = torch.triu_indices(n, n, offset=1, device=x1.device)
+        rows, cols = upper_pairs(x1.shape[-2], device=x1.device)
         cross = pair_terms(_take_points(a, rows), _take_points(a, cols))
         self_a = pair_terms(a, a)
         return DistanceTerms(cross, self_a, self_a, diag, same, upper=(rows, cols))
     b = space.decode(x2) if known_b is None else known_b[0]
     cross = pair_terms(a, b) if diag else pair_terms(_expand_pairs(a, -1), _expand_pairs(b, -2))
     self_a = pair_terms(a, a)
-    if known_b is not None:
-        self_b = known_b[1]
-    else:
-        self_b = self_a if same else pair_terms(b, b)
-    return DistanceTerms(cross, self_a, self_b, diag, same)
+    if known_b is None:
+        return DistanceTerms(cross, self_a, self_a if same else pair_terms(b, b), diag, same)
+    return DistanceTerms(cross, self_a, known_b[1], diag, same)
+
+
+def upper_pairs(
+    n: int, start: int = 0, device: torch.device | None = None
+) -> tuple[Tensor, Tensor]:
+    """Indices ``(i, j)`` of the pairs ``i < j < n`` with ``j ≥ start``, ordered by ``j``.
+
+    Ordered by the later point, the pairs of ``n`` points are those of their first ``m``
+    followed by the pairs that involve the new points: a Gram matrix's terms grow by
+    appending when trials are added (:func:`extend_gram_terms`).
+    """
+    later, earlier = torch.tril_indices(n, n, offset=-1, device=device)  # row-major: by later
+    first = start * (start - 1) // 2 if start > 1 else 0
+    return earlier[first:], later[first:]
+
+
+def extend_gram_terms(
+    space: PolicySpace, previous: DistanceTerms, x_previous: Tensor, x: Tensor
+) -> DistanceTerms | None:
+    """The Gram-matrix terms of ``x`` from those of its first rows, or ``None``.
+
+    Args:
+        previous: :func:`distance_terms` of ``x_previous`` with itself (``upper`` set).
+        x_previous: ``batch x m x d``.
+        x: ``batch x n x d``, ``n > m``, whose first ``m`` rows are ``x_previous``.
+
+    Returns:
+        Terms equal to ``distance_terms(space, x, x)`` computed with only the pairs that
+        involve the ``n − m`` new points; ``None`` if ``x`` does not extend ``x_previous``.
+    """
+    m, n = x_previous.shape[-2], x.shape[-2]
+    if (
+        previous.upper is None
+        or previous.diag
+        or not previous.same_points
+        or n <= m
+        or x.shape[:-2] != x_previous.shape[:-2]
+        or x.shape[-1] != x_previous.shape[-1]
+        or not torch.equal(x[..., :m, :], x_previous)
+    ):
+        return None
+    a = space.decode(x)
+    rows, cols = upper_pairs(n, start=m, device=x.device)
+    new_cross = pair_terms(_take_points(a, rows), _take_points(a, cols))
+    new_self = pair_terms(
+        _take_points(a, torch.arange(m, n, device=x.device)),
+        _take_points(a, torch.arange(m, n, device=x.device)),
+    )
+    cross = PairTerms(
+        *(
+            torch.cat([old, new], dim=-3)
+            for old, new in zip(_fields(previous.cross), _fields(new_cross), strict=True)
+        )
+    )
+    self_a = PairTerms(
+        *(
+            torch.cat([old, new], dim=-3)
+            for old, new in zip(_fields(previous.self_a), _fields(new_self), strict=True)
+        )
+    )
+    old_rows, old_cols = previous.upper
+    upper = (torch.cat([old_rows, rows]), torch.cat([old_cols, cols]))
+    return DistanceTerms(cross, self_a, self_a, False, True, upper=upper)
 
 
 def _take_points(gmm: GMMTensors, index: Tensor) -> GMMTensors:
@@ -491,6 +551,12 @@ class ProbabilityProductKernel(Kernel):
             )
         )
 
+    def adopt_gram_terms(self, other: ProbabilityProductKernel) -> None:
+        """Start from ``other``'s cached training Gram terms (same space), so that a model
+        on the same trials plus new ones computes only the new pairs."""
+        if other.space is self.space or _same_space(other.space, self.space):
+            self._cached = other._cached
+
     def _known_side(self, x2: Tensor) -> tuple[GMMTensors, PairTerms] | None:
         """``x2`` decoded with its self terms, if ``x2`` is (a broadcast of) the training set.
 
@@ -515,8 +581,7 @@ class ProbabilityProductKernel(Kernel):
     def _distance_terms(self, x1: Tensor, x2: Tensor, diag: bool) -> _CacheEntry:
         if x1.requires_grad or x2.requires_grad:  # acquisition optimisation: new points each call
             known = None if diag else self._known_side(x2)
-            terms = distance_terms(self.space, x1, x2, diag=diag, known_b=known)
-            return _CacheEntry(x1, x2, terms)
+            return _CacheEntry(x1, x2, distance_terms(self.space, x1, x2, diag=diag, known_b=known))
         same = x1.shape == x2.shape and bool(torch.equal(x1, x2))
         # Two slots: the training Gram (refitting, posteriors) and the last cross matrix
         # (e.g. raw acquisition samples), so that one does not evict the other.
@@ -530,12 +595,15 @@ class ProbabilityProductKernel(Kernel):
             and torch.equal(cached.x2, x2)
         ):
             return cached
-        known = None if same or diag else self._known_side(x2)
-        entry = _CacheEntry(
-            x1.detach().clone(),
-            x2.detach().clone(),
-            distance_terms(self.space, x1, x2, diag=diag, known_b=known),
-        )
+        terms = None
+        if same and not diag and self._cached is not None and not self._cached.terms.diag:
+            # One or more trials more than the last Gram (the next ask, a believer model):
+            # compute only the pairs with the new points.
+            terms = extend_gram_terms(self.space, self._cached.terms, self._cached.x1, x1)
+        if terms is None:
+            known = None if same or diag else self._known_side(x2)
+            terms = distance_terms(self.space, x1, x2, diag=diag, known_b=known)
+        entry = _CacheEntry(x1.detach().clone(), x2.detach().clone(), terms)
         if same:
             self._cached = entry
         else:
@@ -570,6 +638,18 @@ class ProbabilityProductKernel(Kernel):
         if diag:
             lengthscale = lengthscale.squeeze(-1)
         return torch.exp(-0.5 * d2 / lengthscale**2)
+
+
+def _same_space(a: PolicySpace, b: PolicySpace) -> bool:
+    return (
+        (a.n_components, a.n_dims, a.covariance, a.weights, a.correlation_bound)
+        == (b.n_components, b.n_dims, b.covariance, b.weights, b.correlation_bound)
+        and a.weight_logit_bound == b.weight_logit_bound
+        and all(
+            torch.equal(getattr(a, name), getattr(b, name))
+            for name in ("mean_low", "mean_high", "std_low", "std_high")
+        )
+    )
 
 
 def component_lengthscale_reference(space: PolicySpace) -> float:
