@@ -96,7 +96,9 @@ class AsyncClient(BaseClient):
         await self.aclose()
 
     async def _send(self, call: Call[T]) -> T:
-        request = self._http.build_request(call.method, call.path, json=call.body)
+        request = self._http.build_request(
+            call.method, call.path, json=call.body, headers=call.headers
+        )
         attempt = 1
         while True:
             try:
@@ -174,20 +176,49 @@ class AsyncClient(BaseClient):
         values: Mapping[str, float] | None = None,
         *,
         failed: bool = False,
+        idempotency_key: str | None = None,
     ) -> TrialPublic:
         """Report a trial's metrics (``values``, which must hold the objective's metric) or
         its failure (``failed=True``, no values). An identical repeated tell returns the same
-        trial; a different one on a finished trial is a ``ConflictError``."""
-        return await self._send(self._tell(study_id, trial_id, values, failed))
+        trial; a different one on a finished trial is a ``ConflictError``
+        (``"trial_finished"``), any tell on a trial whose lease expired too
+        (``"trial_expired"``).
+
+        Sent with an ``Idempotency-Key`` (``idempotency_key``, default a fresh UUID), the
+        same on every retry: the service stores one result and answers retries with the
+        first response. Pass your own key to make a tell repeated across restarts safe.
+        """
+        call = self._tell(study_id, trial_id, values, failed, idempotency_key)
+        return await self._send(call)
 
     async def attach(
         self,
         study_id: str,
         policy: GMMPolicy | Mapping[str, Any],
         values: Mapping[str, float],
+        *,
+        idempotency_key: str | None = None,
     ) -> TrialPublic:
-        """Add a policy evaluated elsewhere, with its metrics (a warm start)."""
-        return await self._send(self._attach(study_id, policy, values))
+        """Add a policy evaluated elsewhere, with its metrics (a warm start).
+
+        Sent with an ``Idempotency-Key`` (``idempotency_key``, default a fresh UUID), so a
+        retry after a lost response attaches nothing more and returns the first trial.
+        """
+        return await self._send(self._attach(study_id, policy, values, idempotency_key))
+
+    async def heartbeat(self, study_id: str, trial_id: str) -> TrialPublic:
+        """Renew a pending trial's lease while it is evaluated (``POST .../heartbeat``).
+
+        When the service has a lease, a pending trial's ``lease_expires_at`` is set: without
+        a heartbeat by then it is failed (``failure_reason`` ``"lease_expired"``), and this
+        call and its tell raise ``ConflictError`` with code ``"trial_expired"``.
+        :meth:`client.Study.optimize` sends heartbeats by itself.
+        """
+        return await self._send(self._heartbeat(study_id, trial_id))
+
+    async def trial(self, study_id: str, trial_id: str) -> TrialPublic:
+        """One trial of the study (``NotFoundError`` if there is none)."""
+        return await self._send(self._trial(study_id, trial_id))
 
     async def trials(self, study_id: str) -> list[TrialPublic]:
         """Every trial of the study, by number."""

@@ -14,18 +14,23 @@ response, a 503) is sent again only if repeating it changes nothing:
 * reads (``GET``, ``predict``);
 * ``ask`` with a ``worker_id``: the service returns that worker's pending trials instead of
   creating new ones, so a retried ask yields the trials of the first;
-* ``tell``: an identical repeated tell returns the same trial;
+* ``tell`` and ``attach``: each call sends an ``Idempotency-Key`` (a fresh UUID, or the
+  caller's own), the same on every attempt, so the service stores one result and answers a
+  retry with the first response;
+* ``heartbeat``: renewing a lease twice is renewing it;
 * ``delete_study``: a retried delete that finds the study gone has done its job.
 
-``create_study``, ``attach`` and ``ask`` without ``worker_id`` would create a second study
-or trial, so they are retried only when the request was not sent. 4xx answers are never
-retried: the same request would get the same answer.
+``create_study`` and ``ask`` without ``worker_id`` would create a second study or trial, so
+they are retried only when the request was not sent. 4xx answers are never retried: the
+same request would get the same answer.
 """
 
 from __future__ import annotations
 
+import numbers
 import os
 import random
+import uuid
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Generic, Literal, TypeVar
@@ -61,6 +66,7 @@ __all__ = [
     "API_KEY_VARIABLE",
     "DEFAULT_TIMEOUT",
     "DEFAULT_URL",
+    "IDEMPOTENCY_KEY_HEADER",
     "URL_VARIABLE",
     "BaseClient",
     "Call",
@@ -76,6 +82,8 @@ API_KEY_VARIABLE = "GMMBO_API_KEY"
 #: 5 s to connect; 60 s for an answer (an ask that fits a GP can take seconds).
 DEFAULT_TIMEOUT = httpx.Timeout(60.0, connect=5.0)
 USER_AGENT = f"gmmbo-client/0.1.0 httpx/{httpx.__version__}"
+#: Sent with tells and attaches, so that their retries are safe.
+IDEMPOTENCY_KEY_HEADER = "Idempotency-Key"
 
 #: httpx errors after which the request had provably not been sent.
 _UNSENT = (httpx.ConnectError, httpx.ConnectTimeout, httpx.PoolTimeout)
@@ -138,6 +146,9 @@ class Call(Generic[T]):
         idempotent: Whether sending it twice has the effect of sending it once (then it is
             retried after timeouts, dropped responses and 503s, not only connect errors).
         gone_is_done: A 404 on a retry means the first attempt did the job (delete).
+        expect: The success statuses.
+        headers: Headers of this call only (the same on every attempt), e.g. its
+            ``Idempotency-Key``.
     """
 
     method: Method
@@ -147,6 +158,7 @@ class Call(Generic[T]):
     idempotent: bool = True
     gone_is_done: bool = False
     expect: tuple[int, ...] = field(default=(200,))
+    headers: dict[str, str] | None = None
 
 
 M = TypeVar("M", bound=BaseModel)
@@ -182,8 +194,34 @@ def _segment(value: str) -> str:
     return quote(value, safe="")
 
 
+def _metric_values(values: Mapping[str, Any]) -> dict[str, Any]:
+    """Metric values as Python floats: numpy scalars (``np.float32`` included) are numbers
+    here; anything else (a bool, a string) is left for the wire schema to refuse."""
+    return {
+        name: float(value)
+        if isinstance(value, numbers.Real) and not isinstance(value, bool)
+        else value
+        for name, value in values.items()
+    }
+
+
 def _body(model: BaseModel) -> dict[str, Any]:
     return model.model_dump(mode="json", exclude_none=True)
+
+
+def _idempotency_headers(key: str | None) -> dict[str, str]:
+    """The ``Idempotency-Key`` of one call: the caller's, or a fresh UUID."""
+    if key is None:
+        key = str(uuid.uuid4())
+    elif (
+        not isinstance(key, str)
+        or not 1 <= len(key) <= 255
+        or not all("!" <= c <= "~" for c in key)
+    ):
+        raise ValueError(
+            "idempotency_key: 1 to 255 visible ASCII characters (no spaces), e.g. a UUID"
+        )
+    return {IDEMPOTENCY_KEY_HEADER: key}
 
 
 def _policy(policy: GMMPolicy | Mapping[str, Any]) -> GMMPolicy:
@@ -275,27 +313,38 @@ class BaseClient:
         trial_id: str,
         values: Mapping[str, float] | None,
         failed: bool,
+        idempotency_key: str | None = None,
     ) -> Call[TrialPublic]:
         if failed:
             body = TellRequest(trial_id=trial_id, status="failed", values=None)
             if values is not None:
                 raise ValueError("values: a failed trial carries no values")
         else:
-            body = TellRequest(trial_id=trial_id, values=dict(values) if values else None)
+            body = TellRequest(trial_id=trial_id, values=_metric_values(values) if values else None)
         path = f"/v1/studies/{_segment(study_id)}/tell"
-        return Call("POST", path, _parser(TrialPublic), _body(body))
+        headers = _idempotency_headers(idempotency_key)
+        return Call("POST", path, _parser(TrialPublic), _body(body), headers=headers)
 
     def _attach(
         self,
         study_id: str,
         policy: GMMPolicy | Mapping[str, Any],
         values: Mapping[str, float],
+        idempotency_key: str | None = None,
     ) -> Call[TrialPublic]:
-        body = AttachRequest(policy=_policy(policy), values=dict(values))
+        body = AttachRequest(policy=_policy(policy), values=_metric_values(values))
         path = f"/v1/studies/{_segment(study_id)}/trials"
-        return Call(
-            "POST", path, _parser(TrialPublic), _body(body), idempotent=False, expect=(201,)
-        )
+        # Idempotent through its key: a retry after a lost response attaches nothing more.
+        headers = _idempotency_headers(idempotency_key)
+        return Call("POST", path, _parser(TrialPublic), _body(body), expect=(201,), headers=headers)
+
+    def _heartbeat(self, study_id: str, trial_id: str) -> Call[TrialPublic]:
+        path = f"/v1/studies/{_segment(study_id)}/trials/{_segment(trial_id)}/heartbeat"
+        return Call("POST", path, _parser(TrialPublic))
+
+    def _trial(self, study_id: str, trial_id: str) -> Call[TrialPublic]:
+        path = f"/v1/studies/{_segment(study_id)}/trials/{_segment(trial_id)}"
+        return Call("GET", path, _parser(TrialPublic))
 
     def _trials(self, study_id: str) -> Call[list[TrialPublic]]:
         return Call("GET", f"/v1/studies/{_segment(study_id)}/trials", _trials)

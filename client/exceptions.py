@@ -118,7 +118,8 @@ class NotFoundError(APIError):
 
 class ConflictError(APIError):
     """409: the request contradicts the stored state. ``code`` tells the cases apart:
-    ``"trial_finished"`` (a different tell on a finished trial), ``"too_many_pending"``,
+    ``"trial_finished"`` (a different tell on a finished trial), ``"trial_expired"`` (a tell
+    or heartbeat on a trial whose lease ran out: it is failed), ``"too_many_pending"``,
     ``"no_model_yet"`` (fewer than 2 completed trials)."""
 
     status_code = 409
@@ -126,7 +127,9 @@ class ConflictError(APIError):
 
 class InvalidInputError(APIError):
     """422: a value is malformed or does not fit the study; ``field`` names it
-    (e.g. ``"policy.means[1][2]"``, ``"values.cost"``)."""
+    (e.g. ``"policy.means[1][2]"``, ``"values.cost"``). ``field == "Idempotency-Key"``: the
+    key is malformed, or was sent before with a different request
+    (``"idempotency_key_reused"``)."""
 
     status_code = 422
 

@@ -21,7 +21,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
-    FiniteFloat,
+    Strict,
     model_validator,
 )
 
@@ -30,6 +30,8 @@ CovarianceKind = Literal["diagonal", "full"]
 WeightsKind = Literal["learned", "equal"]
 Goal = Literal["minimize", "maximize"]
 TrialStatus = Literal["pending", "completed", "failed"]
+#: Why a trial failed: its worker told so, or no heartbeat came within the service's lease.
+FailureReason = Literal["reported", "lease_expired"]
 
 #: Largest mixture a study may declare; the kernel's cost grows like K² per pair of policies.
 MAX_COMPONENTS = 32
@@ -38,6 +40,11 @@ MAX_DIMS = 12
 #: Tolerance of the checks that a covariance is symmetric and weights sum to one.
 SYMMETRY_TOLERANCE = 1e-8
 SIMPLEX_TOLERANCE = 1e-6
+
+
+#: A finite JSON number: integers are accepted, ``true`` and ``"1.5"`` are not (pydantic's
+#: lax mode would read them as 1.0 and 1.5, hiding a client's bug).
+FiniteFloat = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 
 
 class WireModel(BaseModel):
@@ -84,8 +91,8 @@ class SpaceSpec(WireModel):
     weight_logit_bound]`` with component 0's logit held at 0.
     """
 
-    n_components: int = Field(ge=1, le=MAX_COMPONENTS, examples=[4])
-    n_dims: int = Field(ge=1, le=MAX_DIMS, examples=[3])
+    n_components: int = Field(strict=True, ge=1, le=MAX_COMPONENTS, examples=[4])
+    n_dims: int = Field(strict=True, ge=1, le=MAX_DIMS, examples=[3])
     mean_bounds: list[Bound] | list[list[Bound]] = Field(
         examples=[[[0.0, 1.0], [-0.5, 0.5], [0.2, 0.9]]],
         max_length=MAX_COMPONENTS,
@@ -287,8 +294,10 @@ class StudyCreate(WireModel):
     space: SpaceSpec
     objective: ObjectiveSpec
     kernel: KernelName = "gmm-ard"
-    n_initial: int = Field(default=8, ge=1, le=1000, description="Sobol trials before the GP")
-    seed: int | None = Field(default=None, ge=0, le=2**31 - 1)
+    n_initial: int = Field(
+        default=8, strict=True, ge=1, le=1000, description="Sobol trials before the GP"
+    )
+    seed: int | None = Field(default=None, strict=True, ge=0, le=2**31 - 1)
 
 
 class StudyPublic(WireModel):
@@ -322,7 +331,7 @@ class AskRequest(WireModel):
     """Body of ``POST /v1/studies/{id}/ask``. A retried ask with the same ``worker_id`` returns
     that worker's pending trials instead of creating new ones."""
 
-    count: int = Field(default=1, ge=1, le=64)
+    count: int = Field(default=1, strict=True, ge=1, le=64)
     worker_id: WorkerId | None = None
 
 
@@ -337,6 +346,20 @@ class TrialPublic(WireModel):
     values: dict[str, float] | None = None
     created_at: datetime
     finished_at: datetime | None = None
+    heartbeat_at: datetime | None = Field(
+        default=None,
+        description="The worker's last sign of life: set by the ask, renewed by heartbeats.",
+    )
+    lease_expires_at: datetime | None = Field(
+        default=None,
+        description="Pending trials, when the service has a lease: the trial fails at this "
+        "time unless a heartbeat renews it (`heartbeat_at` + the lease). Else null.",
+    )
+    failure_reason: FailureReason | None = Field(
+        default=None,
+        description="Failed trials: `reported` (told failed) or `lease_expired` (no "
+        "heartbeat within the lease). Else null.",
+    )
 
 
 class AskResponse(WireModel):

@@ -17,6 +17,11 @@ ask -> ``evaluate(policy)`` -> tell until ``n_trials`` trials have been started.
 ``evaluate`` that raises (or returns something that is not a finite number or a dict of
 them holding the objective's metric) is told as a failed trial and the loop goes on. An
 error of the service (after the client's retries) stops every worker and is raised.
+
+When the service has a trial lease, one more thread renews the lease of every trial being
+evaluated (a heartbeat every third of the lease), so a long rollout is not taken for a dead
+worker. A trial that expires all the same (the service unreachable for a whole lease) is
+reported as failed, and the loop goes on.
 """
 
 from __future__ import annotations
@@ -26,13 +31,14 @@ import math
 import os
 import socket
 import threading
+import time
 import uuid
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from numbers import Real
 from typing import Any
 
-from client.exceptions import NotFoundError
+from client.exceptions import ConflictError, GmmboClientError, NotFoundError
 from client.schema import (
     GMMPolicy,
     Goal,
@@ -46,13 +52,27 @@ from client.schema import (
 )
 from client.sync import Client
 
-__all__ = ["Evaluate", "Progress", "Study"]
+__all__ = ["Evaluate", "Progress", "Study", "lease_seconds"]
 
 logger = logging.getLogger("gmmbo.client.study")
 
 #: What ``evaluate`` returns: the objective, or a dict of metrics that holds it.
 EvaluateResult = float | Mapping[str, float]
 Evaluate = Callable[[GMMPolicy], EvaluateResult]
+
+#: Heartbeats per lease: one lost or slow heartbeat still leaves time for the next two.
+HEARTBEATS_PER_LEASE = 3
+
+
+def lease_seconds(trial: TrialPublic) -> float | None:
+    """The service's lease on a pending trial, in seconds; ``None`` if it has none.
+
+    ``lease_expires_at - heartbeat_at``: both come from the service's clock, so the
+    difference is right however far this machine's clock is from it.
+    """
+    if trial.lease_expires_at is None or trial.heartbeat_at is None:
+        return None
+    return (trial.lease_expires_at - trial.heartbeat_at).total_seconds()
 
 
 @dataclass(frozen=True)
@@ -66,7 +86,8 @@ class Progress:
         n_failed: How many of them failed.
         n_trials: The ``n_trials`` asked for.
         best: The study's best completed trial so far (``None`` while there is none).
-        error: Why the trial failed (the exception ``evaluate`` raised), else ``None``.
+        error: Why the trial failed (the exception ``evaluate`` raised, or the
+            ``ConflictError`` ``"trial_expired"`` of a tell too late), else ``None``.
     """
 
     trial: TrialPublic
@@ -161,18 +182,35 @@ class Study:
         value: float | Mapping[str, float] | None = None,
         *,
         failed: bool = False,
+        idempotency_key: str | None = None,
     ) -> TrialPublic:
         """Report a trial's result: the objective as a number, or a dict of metrics that
-        holds it; or ``failed=True``."""
+        holds it; or ``failed=True`` (see :meth:`client.Client.tell`)."""
         trial_id = trial if isinstance(trial, str) else trial.id
         values = None if value is None else self._values(value)
-        return self.client.tell(self.id, trial_id, values, failed=failed)
+        return self.client.tell(
+            self.id, trial_id, values, failed=failed, idempotency_key=idempotency_key
+        )
 
     def attach(
-        self, policy: GMMPolicy | Mapping[str, Any], value: float | Mapping[str, float]
+        self,
+        policy: GMMPolicy | Mapping[str, Any],
+        value: float | Mapping[str, float],
+        *,
+        idempotency_key: str | None = None,
     ) -> TrialPublic:
-        """Add a policy evaluated elsewhere (a warm start)."""
-        return self.client.attach(self.id, policy, self._values(value))
+        """Add a policy evaluated elsewhere (a warm start; see :meth:`client.Client.attach`)."""
+        return self.client.attach(
+            self.id, policy, self._values(value), idempotency_key=idempotency_key
+        )
+
+    def heartbeat(self, trial: TrialPublic | str) -> TrialPublic:
+        """Renew a pending trial's lease (see :meth:`client.Client.heartbeat`)."""
+        return self.client.heartbeat(self.id, trial if isinstance(trial, str) else trial.id)
+
+    def trial(self, trial_id: str) -> TrialPublic:
+        """One trial, as stored now."""
+        return self.client.trial(self.id, trial_id)
 
     def trials(self) -> list[TrialPublic]:
         """Every trial, by number."""
@@ -266,7 +304,7 @@ class Study:
         if n_workers < 1:
             raise ValueError(f"n_workers: at least 1, got {n_workers}")
         prefix = worker_prefix or _unique_prefix()
-        loop = _Loop(self, evaluate, n_trials, progress, self.best())
+        loop = _Loop(self, evaluate, n_trials, progress, self.best(), _Heartbeats(self))
         threads = [
             threading.Thread(
                 target=loop.work,
@@ -284,7 +322,9 @@ class Study:
                     thread.join(timeout=0.2)  # stay responsive to Ctrl-C
         except BaseException:
             loop.stop.set()
+            loop.heartbeats.close(wait=False)  # Ctrl-C: at once, as the workers
             raise
+        loop.heartbeats.close()
         if loop.error is not None:
             raise loop.error
         self.best_trial = self.best()
@@ -301,8 +341,10 @@ class _Loop:
         n_trials: int,
         progress: Callable[[Progress], None] | None,
         best: TrialPublic | None,
+        heartbeats: _Heartbeats,
     ) -> None:
         self.study = study
+        self.heartbeats = heartbeats
         self.evaluate = evaluate
         self.n_trials = n_trials
         self.progress = progress
@@ -338,6 +380,7 @@ class _Loop:
         trial = study.ask(1, worker_id)[0]
         error: BaseException | None = None
         values: dict[str, float] | None = None
+        self.heartbeats.add(trial)
         try:
             values = study._values(self.evaluate(trial.policy))
         except Exception as exc:
@@ -345,7 +388,17 @@ class _Loop:
             logger.warning(
                 "trial %d failed: %s: %s", trial.number, type(exc).__name__, exc, exc_info=exc
             )
-        told = study.tell(trial, values, failed=values is None)
+        finally:
+            self.heartbeats.remove(trial.id)
+        try:
+            told = study.tell(trial, values, failed=values is None)
+        except ConflictError as exc:
+            if exc.code != "trial_expired":
+                raise
+            # The service failed the trial: its result cannot be stored any more.
+            logger.warning("trial %d expired before it was told: %s", trial.number, exc.detail)
+            error = error or exc
+            told = study.trial(trial.id)
         with self.lock:
             self.n_done += 1
             self.n_failed += told.status == "failed"
@@ -363,6 +416,79 @@ class _Loop:
                         error=error,
                     )
                 )
+
+
+class _Heartbeats:
+    """Renews the leases of the trials being evaluated, from one thread per ``optimize``.
+
+    Workers ``add`` a trial when they start evaluating it and ``remove`` it before they
+    tell; a trial without a lease (``lease_seconds`` is ``None``) is not tracked, and the
+    thread starts with the first trial that has one.
+    """
+
+    def __init__(self, study: Study) -> None:
+        self.study = study
+        self._due: dict[str, tuple[float, float]] = {}  # trial id -> (next beat, interval)
+        self._changed = threading.Condition()
+        self._closed = False
+        self._thread: threading.Thread | None = None
+
+    def add(self, trial: TrialPublic) -> None:
+        lease = lease_seconds(trial)
+        if lease is None:
+            return
+        interval = lease / HEARTBEATS_PER_LEASE
+        with self._changed:
+            self._due[trial.id] = (time.monotonic() + interval, interval)
+            if self._thread is None:
+                self._thread = threading.Thread(
+                    target=self._run, name="gmmbo-heartbeats", daemon=True
+                )
+                self._thread.start()
+            self._changed.notify()
+
+    def remove(self, trial_id: str) -> None:
+        with self._changed:
+            self._due.pop(trial_id, None)
+
+    def close(self, *, wait: bool = True) -> None:
+        """Stop sending heartbeats; with ``wait``, until the one in flight is done."""
+        with self._changed:
+            self._closed = True
+            self._changed.notify()
+        if wait and self._thread is not None:
+            self._thread.join()
+
+    def _run(self) -> None:
+        while True:
+            with self._changed:
+                while True:
+                    if self._closed:
+                        return
+                    now = time.monotonic()
+                    ready = [tid for tid, (due, _) in self._due.items() if due <= now]
+                    if ready:
+                        break
+                    soonest = min((due for due, _ in self._due.values()), default=now + 60.0)
+                    self._changed.wait(soonest - now)
+            for trial_id in ready:
+                self._beat(trial_id)
+
+    def _beat(self, trial_id: str) -> None:
+        try:
+            self.study.client.heartbeat(self.study.id, trial_id)
+        except ConflictError as exc:  # expired, or told meanwhile: no more heartbeats
+            with self._changed:
+                tracked = self._due.pop(trial_id, None) is not None
+            if tracked:
+                logger.warning("heartbeat of trial %s refused: %s", trial_id, exc.detail)
+            return
+        except GmmboClientError as exc:  # after the client's retries; the next may pass
+            logger.warning("heartbeat of trial %s failed: %s", trial_id, exc)
+        with self._changed:
+            if trial_id in self._due:
+                interval = self._due[trial_id][1]
+                self._due[trial_id] = (time.monotonic() + interval, interval)
 
 
 def _finite(value: Any, name: str) -> float:

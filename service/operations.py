@@ -13,12 +13,20 @@ persists. This layer joins them:
   ask finds a fitted model. An ask that arrives first waits for that fit rather than
   starting a second one. Fitted models live in a bounded LRU cache; their hyperparameters
   are saved in the database, so after a restart the first fit is warm-started too.
+* **Leases**: with ``trial_lease_seconds``, a pending trial whose worker stops sending
+  heartbeats is failed (``"lease_expired"``) by the storage, inside the study's next write
+  transaction; an ask expires stale trials before it reads the study (so they stop counting
+  as pending), and a maintenance thread sweeps every study a few times per lease.
+* **Idempotency keys**: ``tell_once`` and ``attach_once`` pass the key and a fingerprint of
+  the request to the storage, which stores the first response with the effect. The same
+  thread prunes keys older than ``idempotency_key_retention_seconds``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import logging
 import threading
 import time
@@ -27,8 +35,10 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Literal
 
 import torch
+from pydantic import BaseModel
 
 from client.schema import (
     AttachRequest,
@@ -50,6 +60,7 @@ from service.bo.suggest import (
 )
 from service.errors import (
     ConflictError,
+    GmmboError,
     InvalidInputError,
     NotFoundError,
     StaleStateError,
@@ -57,7 +68,14 @@ from service.errors import (
 )
 from service.fitting import FitRunner
 from service.settings import Settings
-from service.storage import Storage, StudyRecord, StudySnapshot, TrialRecord
+from service.storage import (
+    IdempotencyKey,
+    Storage,
+    StoredResponse,
+    StudyRecord,
+    StudySnapshot,
+    TrialRecord,
+)
 from service.storage.records import thaw_json
 
 logger = logging.getLogger("gmmbo.operations")
@@ -68,6 +86,33 @@ MAX_FIT_LAG = 0.1
 
 #: How often an ask recomputes after losing the race to another ask, before it gives up.
 MAX_ASK_ATTEMPTS = 8
+
+#: The maintenance thread sweeps for expired trials this many times per lease (so a trial
+#: is failed at most a quarter of a lease late when no request touches its study) ...
+SWEEPS_PER_LEASE = 4
+#: ... but at least this often and at most every 30 s; and prunes idempotency keys at most
+#: every 10 minutes.
+SWEEP_INTERVAL_BOUNDS = (0.05, 30.0)
+PRUNE_INTERVAL_SECONDS = 600.0
+
+#: The routes whose requests may carry an ``Idempotency-Key``, and their success status.
+KeyedRoute = Literal["tell", "attach"]
+SUCCESS_STATUS: dict[KeyedRoute, int] = {"tell": 200, "attach": 201}
+
+
+def request_fingerprint(route: KeyedRoute, request: BaseModel) -> str:
+    """SHA-256 hex of a request as parsed: its route and its body as canonical JSON.
+
+    Parsed, so that key order, whitespace and spelled-out defaults do not make a retry look
+    like another request.
+    """
+    canonical = json.dumps(
+        {"route": route, "body": request.model_dump(mode="json")},
+        sort_keys=True,
+        separators=(",", ":"),
+        allow_nan=False,
+    )
+    return hashlib.sha256(canonical.encode()).hexdigest()
 
 
 def _data_key(trials: Sequence[TrialRecord], metric: str) -> str:
@@ -105,11 +150,13 @@ class StudyOperations:
     """The service's use cases over one storage.
 
     Args:
-        storage: where studies and trials live.
+        storage: where studies and trials live (``SQLStorage.from_settings(settings)``: its
+            lease must be ``settings.trial_lease_seconds``).
         settings: limits and cache sizes.
         acquisition: the optimiser's effort (tests turn it down).
         background_fits: refit after tells on a background thread (off for deterministic
             tests of the synchronous path).
+        maintenance: run the thread that expires stale trials and prunes idempotency keys.
     """
 
     def __init__(
@@ -119,6 +166,7 @@ class StudyOperations:
         *,
         acquisition: AcquisitionSettings | None = None,
         background_fits: bool = True,
+        maintenance: bool = True,
     ) -> None:
         self.storage = storage
         self.settings = settings
@@ -135,11 +183,57 @@ class StudyOperations:
         )
         self._fits = FitRunner(settings.gp_fit_mode, settings.torch_threads)
         self.on_fit: Callable[[float], None] | None = None  # metrics hook: seconds per fit
+        self._stopping = threading.Event()
+        self._maintenance = (
+            threading.Thread(target=self._maintain, name="gmmbo-maintenance", daemon=True)
+            if maintenance
+            else None
+        )
+        if self._maintenance is not None:
+            self._maintenance.start()
 
     def close(self) -> None:
+        self._stopping.set()
+        if self._maintenance is not None:
+            self._maintenance.join()
         if self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
         self._fits.close()
+
+    # ------------------------------------------------------------------ maintenance
+
+    def _maintain(self) -> None:
+        """Expire stale trials of every study and prune old idempotency keys, until closed.
+
+        Every replica runs one; they coordinate through the database (an expiry is one
+        UPDATE under the study's lock, so two sweeps never both expire a trial).
+        """
+        lease = self.settings.trial_lease_seconds
+        prune_every = min(
+            self.settings.idempotency_key_retention_seconds / 4, PRUNE_INTERVAL_SECONDS
+        )
+        tick = prune_every
+        if lease is not None:
+            low, high = SWEEP_INTERVAL_BOUNDS
+            tick = min(prune_every, max(low, min(lease / SWEEPS_PER_LEASE, high)))
+        next_prune = time.monotonic()
+        while True:
+            try:
+                if lease is not None:
+                    for trial in self.storage.expire_trials():
+                        logger.info(
+                            "trial lease expired",
+                            extra={"study_id": trial.study_id, "trial": trial.number},
+                        )
+                if time.monotonic() >= next_prune:
+                    self.storage.prune_idempotency_keys()
+                    next_prune = time.monotonic() + prune_every
+            except GmmboError as exc:  # the database is unavailable: try on the next tick
+                logger.warning("maintenance failed: %s", exc)
+            except Exception:
+                logger.exception("maintenance failed")
+            if self._stopping.wait(tick):
+                return
 
     # ------------------------------------------------------------------ caches and locks
 
@@ -283,6 +377,7 @@ class StudyOperations:
                 data.completed_x,
                 data.completed_y.unsqueeze(-1),
                 state,
+                reuse=previous,  # its Gram terms: only the new trials' pairs are computed
             )
             if model is not None:
                 with self._caches_lock:
@@ -389,6 +484,9 @@ class StudyOperations:
             if pending:
                 return AskResult(pending, created=False, source=None)
         with self._study_lock(study_id):
+            if self.settings.trial_lease_seconds is not None:
+                # Expired trials must not count as pending, nor be X_pending.
+                self.storage.expire_trials(study_id)
             for _ in range(MAX_ASK_ATTEMPTS):
                 snapshot = self.storage.snapshot(study_id)
                 if snapshot.study.n_pending + count > self.settings.max_pending_per_study:
@@ -424,23 +522,70 @@ class StudyOperations:
         )
 
     def tell(self, study_id: str, request: TellRequest, owner: str | None = None) -> TrialRecord:
-        metric = self._spec(study_id, owner).objective.metric
-        values = request.values
-        if request.status == "completed":
-            assert values is not None  # TellRequest's validator
-            if metric not in values:
-                raise InvalidInputError(
-                    f"values: must contain the objective's metric {metric!r}",
-                    field=f"values.{metric}",
-                )
-        trial = self.storage.finish_trial(study_id, request.trial_id, request.status, values)
+        self._check_tell(study_id, request, owner)
+        trial = self.storage.finish_trial(
+            study_id, request.trial_id, request.status, request.values
+        )
         if request.status == "completed":
             self._schedule_fit(study_id)
         return trial
 
+    def tell_once(
+        self, study_id: str, request: TellRequest, key: str, owner: str | None = None
+    ) -> StoredResponse:
+        """``tell`` with an ``Idempotency-Key``: the first response to this key, stored with
+        the result in one transaction (a retry gets it back, ``replayed``)."""
+        self._check_tell(study_id, request, owner)
+        response = self.storage.finish_trial_once(
+            study_id,
+            request.trial_id,
+            request.status,
+            request.values,
+            self._idempotency("tell", request, key, owner),
+        )
+        if request.status == "completed" and not response.replayed:
+            self._schedule_fit(study_id)
+        return response
+
+    def _check_tell(self, study_id: str, request: TellRequest, owner: str | None) -> None:
+        metric = self._spec(study_id, owner).objective.metric
+        if request.status == "completed":
+            assert request.values is not None  # TellRequest's validator
+            if metric not in request.values:
+                raise InvalidInputError(
+                    f"values: must contain the objective's metric {metric!r}",
+                    field=f"values.{metric}",
+                )
+
     def attach(
         self, study_id: str, request: AttachRequest, owner: str | None = None
     ) -> TrialRecord:
+        cache, vector = self._check_attach(study_id, request, owner)
+        trial = self.storage.attach_trial(study_id, request.policy.model_dump(), request.values)
+        cache.encoded[trial.id] = vector
+        self._schedule_fit(study_id)
+        return trial
+
+    def attach_once(
+        self, study_id: str, request: AttachRequest, key: str, owner: str | None = None
+    ) -> StoredResponse:
+        """``attach`` with an ``Idempotency-Key`` (see ``tell_once``): a retry after a lost
+        response attaches nothing more."""
+        cache, vector = self._check_attach(study_id, request, owner)
+        response = self.storage.attach_trial_once(
+            study_id,
+            request.policy.model_dump(),
+            request.values,
+            self._idempotency("attach", request, key, owner),
+        )
+        if not response.replayed:
+            cache.encoded[response.trial_id] = vector
+            self._schedule_fit(study_id)
+        return response
+
+    def _check_attach(
+        self, study_id: str, request: AttachRequest, owner: str | None
+    ) -> tuple[_StudyCache, torch.Tensor]:
         study = self.storage.get_study(study_id, owner)
         spec = study.spec_model()
         if spec.objective.metric not in request.values:
@@ -449,11 +594,24 @@ class StudyOperations:
                 field=f"values.{spec.objective.metric}",
             )
         cache = self._cache(study)
-        vector = self._checked_encoding(cache.space, request.policy, "policy")
-        trial = self.storage.attach_trial(study_id, request.policy.model_dump(), request.values)
-        cache.encoded[trial.id] = vector
-        self._schedule_fit(study_id)
-        return trial
+        return cache, self._checked_encoding(cache.space, request.policy, "policy")
+
+    @staticmethod
+    def _idempotency(
+        route: KeyedRoute, request: BaseModel, key: str, owner: str | None
+    ) -> IdempotencyKey:
+        return IdempotencyKey(
+            key=key,
+            owner=owner,
+            route=route,
+            fingerprint=request_fingerprint(route, request),
+            status=SUCCESS_STATUS[route],
+        )
+
+    def heartbeat(self, study_id: str, trial_id: str, owner: str | None = None) -> TrialRecord:
+        """Renew a pending trial's lease (``ConflictError`` ``trial_expired`` if too late)."""
+        self._spec(study_id, owner)  # visibility check
+        return self.storage.heartbeat_trial(study_id, trial_id)
 
     @staticmethod
     def _checked_encoding(space: PolicySpace, policy: GMMPolicy, where: str) -> torch.Tensor:
@@ -468,6 +626,10 @@ class StudyOperations:
     def trials(self, study_id: str, owner: str | None = None) -> tuple[TrialRecord, ...]:
         self.storage.get_study(study_id, owner)
         return self.storage.list_trials(study_id)
+
+    def trial(self, study_id: str, trial_id: str, owner: str | None = None) -> TrialRecord:
+        self._spec(study_id, owner)
+        return self.storage.get_trial(study_id, trial_id)
 
     def best(self, study_id: str, owner: str | None = None) -> TrialRecord:
         study = self.storage.get_study(study_id, owner)

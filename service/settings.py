@@ -16,6 +16,7 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from client.schema import AskRequest
 from service.errors import InvalidInputError
+from service.storage.base import DEFAULT_IDEMPOTENCY_KEY_RETENTION_SECONDS
 from service.storage.engine import DEFAULT_SQLITE_BUSY_TIMEOUT_MS, normalise_database_url
 
 __all__ = ["MIN_API_KEY_LENGTH", "Settings", "get_settings"]
@@ -49,8 +50,12 @@ class Settings(BaseSettings):
         max_body_bytes: Largest request body accepted.
         max_ask_count: Most trials one ask may request (at most the wire schema's limit).
         max_pending_per_study: Most pending trials a study may have at once.
-        trial_lease_seconds: A pending trial without a heartbeat for this long expires;
-            ``None``: pending trials never expire.
+        trial_lease_seconds: A pending trial without a heartbeat for this long expires:
+            it is marked failed (``failure_reason`` ``"lease_expired"``) and a late tell
+            gets 409 ``trial_expired``. ``None``: pending trials never expire.
+        idempotency_key_retention_seconds: How long the response to a request with an
+            ``Idempotency-Key`` is kept for its retries (default 24 h); older keys are
+            pruned and count as new.
         gp_cache_size: How many studies' fitted GPs are kept in memory (0: none).
         torch_threads: Threads torch may use per process.
         gp_fit_mode: Where background GP fits run: ``"process"`` (a worker process, so a
@@ -77,6 +82,9 @@ class Settings(BaseSettings):
     max_ask_count: int = Field(default=64, ge=1)
     max_pending_per_study: int = Field(default=256, ge=1)
     trial_lease_seconds: float | None = Field(default=None, gt=0)
+    idempotency_key_retention_seconds: float = Field(
+        default=DEFAULT_IDEMPOTENCY_KEY_RETENTION_SECONDS, gt=0
+    )
     gp_cache_size: int = Field(default=64, ge=0)
     torch_threads: int = Field(default=1, ge=1)
     gp_fit_mode: Literal["process", "thread"] = "process"

@@ -6,7 +6,7 @@ import hashlib
 import hmac
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Header, Request
 
 from service.api.errors import UnauthorizedError
 from service.operations import StudyOperations
@@ -50,6 +50,24 @@ def get_owner(request: Request) -> str | None:
     return owner_of_key(key)
 
 
+#: The header that makes a tell or an attach safe to retry.
+IDEMPOTENCY_KEY_HEADER = "Idempotency-Key"
+IDEMPOTENCY_KEY_PATTERN = r"^[!-~]+$"  # visible ASCII, no spaces
+
 OperationsDep = Annotated[StudyOperations, Depends(get_operations)]
 SettingsDep = Annotated[Settings, Depends(get_settings_of_app)]
 OwnerDep = Annotated[str | None, Depends(get_owner)]
+IdempotencyKeyDep = Annotated[
+    str | None,
+    Header(
+        alias=IDEMPOTENCY_KEY_HEADER,
+        min_length=1,
+        max_length=255,
+        pattern=IDEMPOTENCY_KEY_PATTERN,
+        description="A key unique to this request, e.g. a UUID (1 to 255 visible ASCII "
+        "characters). A retry with the same key and body stores nothing new and gets the "
+        "first response back (with `Idempotent-Replayed: true`); the same key with another "
+        "body is 422. Keys are kept for 24 hours (`GMMBO_IDEMPOTENCY_KEY_RETENTION_SECONDS`).",
+        examples=["5f0c4a7e-3b8d-4f7e-9a51-0c2d6f1e8b3a"],
+    ),
+]

@@ -8,6 +8,8 @@ the schema.
 from service.storage.base import FinishStatus, Storage
 from service.storage.records import (
     AskedTrials,
+    IdempotencyKey,
+    StoredResponse,
     StudyRecord,
     StudySnapshot,
     TrialRecord,
@@ -18,8 +20,10 @@ from service.storage.sql import SQLStorage
 __all__ = [
     "AskedTrials",
     "FinishStatus",
+    "IdempotencyKey",
     "SQLStorage",
     "Storage",
+    "StoredResponse",
     "StudyRecord",
     "StudySnapshot",
     "TrialRecord",

@@ -9,14 +9,24 @@ from __future__ import annotations
 import abc
 from collections.abc import Mapping, Sequence
 from types import TracebackType
-from typing import Any, Literal, Self
+from typing import Any, Final, Literal, Self
 
 from client.schema import StudyCreate
-from service.storage.records import AskedTrials, StudyRecord, StudySnapshot, TrialRecord
+from service.storage.records import (
+    AskedTrials,
+    IdempotencyKey,
+    StoredResponse,
+    StudyRecord,
+    StudySnapshot,
+    TrialRecord,
+)
 
-__all__ = ["FinishStatus", "Storage"]
+__all__ = ["DEFAULT_IDEMPOTENCY_KEY_RETENTION_SECONDS", "FinishStatus", "Storage"]
 
 FinishStatus = Literal["completed", "failed"]
+
+#: How long the response to an ``Idempotency-Key`` answers its retries: 24 hours.
+DEFAULT_IDEMPOTENCY_KEY_RETENTION_SECONDS: Final = 24 * 3600.0
 
 
 class Storage(abc.ABC):
@@ -35,12 +45,21 @@ class Storage(abc.ABC):
       no gap and no duplicate, however many threads and processes write concurrently. A
       study's ``n_trials`` equals the number of its trials.
     * **Versions.** A study's ``version`` starts at 0 and grows by one with every
-      transaction that changes its trials (inserting asked trials, attaching, finishing).
-      Saving a model state does not change it.
+      transaction that changes its trials (inserting asked trials, attaching, finishing,
+      expiring). Saving a model state and heartbeats do not change it.
     * **Finished trials are immutable.** Once completed or failed, a trial never changes:
       repeating the same finish returns it unchanged, a different one is a conflict.
     * **Retried asks are harmless.** If a worker already has pending trials, asking again
       with the same ``worker_id`` returns those and creates nothing.
+    * **Leases.** With a trial lease, a pending trial whose ``heartbeat_at`` is older than
+      the lease is failed with ``failure_reason`` ``"lease_expired"``, in one UPDATE under
+      the study's write lock, at the start of every write transaction on the study (ask,
+      attach, tell, heartbeat) and by ``expire_trials`` (a sweep). Reads never write; a
+      retried ask (``pending_trials_of``) never returns an expired trial, marked or not.
+      All timestamps come from one clock, the database's (see ``sql._db_now``).
+    * **Idempotency keys.** ``finish_trial_once`` and ``attach_trial_once`` store the
+      response to a keyed request in the transaction of its effect, so that neither is ever
+      stored without the other; a retry with the same key gets that response back.
     * **Ownership.** A study created with an ``owner`` is visible to calls that pass the
       same owner, or no owner at all (``owner=None`` means the service runs without API
       keys and does not filter). To any other owner it does not exist (``NotFoundError``).
@@ -189,7 +208,8 @@ class Storage(abc.ABC):
         """Complete or fail a pending trial; bumps the version.
 
         Finishing a finished trial the same way again (same status and values) returns it
-        unchanged and bumps nothing, so a retried tell is harmless.
+        unchanged and bumps nothing, so a retried tell is harmless. A failed trial records
+        ``failure_reason`` ``"reported"``.
 
         Args:
             study_id: The study.
@@ -199,8 +219,74 @@ class Storage(abc.ABC):
 
         Raises:
             NotFoundError: No such study, or no such trial in it.
-            ConflictError: The trial is already finished differently.
+            ConflictError: The trial is already finished differently (code
+                ``"trial_finished"``), or its lease ran out (``"trial_expired"``, whatever
+                the finish: an expired trial takes no result).
             InvalidInputError: ``status`` and ``values`` do not fit together.
+        """
+
+    @abc.abstractmethod
+    def finish_trial_once(
+        self,
+        study_id: str,
+        trial_id: str,
+        status: FinishStatus,
+        values: Mapping[str, float] | None,
+        idempotency: IdempotencyKey,
+    ) -> StoredResponse:
+        """``finish_trial`` at most once per ``Idempotency-Key``.
+
+        In one transaction under the study's write lock: if ``idempotency.key`` (of this
+        owner and study) was stored within the retention, return its response
+        (``replayed``) and change nothing; otherwise finish the trial and store the key
+        with the response (``idempotency.status`` and the trial's ``TrialPublic``).
+        Only successes are stored: a call that raises stores nothing.
+
+        Raises:
+            InvalidInputError: The key was stored with another ``fingerprint``
+                (``field`` ``"Idempotency-Key"``, code ``"idempotency_key_reused"``), or it
+                is not 1 to 255 visible ASCII characters; and as ``finish_trial``.
+            NotFoundError, ConflictError: As ``finish_trial`` (not for a replay).
+        """
+
+    @abc.abstractmethod
+    def attach_trial_once(
+        self,
+        study_id: str,
+        policy: Mapping[str, Any],
+        values: Mapping[str, float],
+        idempotency: IdempotencyKey,
+    ) -> StoredResponse:
+        """``attach_trial`` at most once per ``Idempotency-Key`` (as ``finish_trial_once``)."""
+
+    @abc.abstractmethod
+    def prune_idempotency_keys(self) -> int:
+        """Delete the keys older than the retention; returns how many."""
+
+    # ----------------------------------------------------------------------------- leases
+
+    @abc.abstractmethod
+    def heartbeat_trial(self, study_id: str, trial_id: str) -> TrialRecord:
+        """Renew a pending trial's lease: ``heartbeat_at`` becomes now (the version stays).
+
+        Raises:
+            NotFoundError: No such study, or no such trial in it.
+            ConflictError: The trial is not pending: code ``"trial_expired"`` if its lease
+                ran out (it is failed now, and stays so), else ``"trial_finished"``.
+        """
+
+    @abc.abstractmethod
+    def expire_trials(self, study_id: str | None = None) -> tuple[TrialRecord, ...]:
+        """Fail the pending trials whose lease ran out, of one study or of all.
+
+        Reads first and writes only the studies that have such trials. Without a lease,
+        does nothing.
+
+        Returns:
+            The trials this call expired, as stored now (by study, then number).
+
+        Raises:
+            NotFoundError: ``study_id`` is given and there is no such study.
         """
 
     # -------------------------------------------------------------------------- lifecycle

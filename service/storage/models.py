@@ -6,11 +6,13 @@
     start) tagged with the version of the data it was fitted to.
 ``trials``
     One row per trial, numbered ``0..n-1`` within its study.
+``idempotency_keys``
+    The first successful response to a tell or attach sent with an ``Idempotency-Key``
+    header, per (study, owner, key), written in the transaction of the effect itself.
 
 The Alembic migrations in ``migrations/versions`` create exactly these tables; a test
 compares the migrated database with this metadata. Change both together: edit the models,
-then add a migration (``0002_...``; an idempotency-key table for the HTTP API is planned
-next).
+then add a migration (``0003_...``).
 """
 
 from __future__ import annotations
@@ -34,9 +36,11 @@ from sqlalchemy import (
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 __all__ = [
+    "FAILURE_REASONS",
     "TRIAL_SOURCES",
     "TRIAL_STATUSES",
     "Base",
+    "IdempotencyKeyRow",
     "StudyRow",
     "TrialRow",
     "UTCDateTime",
@@ -53,11 +57,14 @@ NAMING_CONVENTION: Final = {
 
 TRIAL_STATUSES: Final = ("pending", "completed", "failed")
 TRIAL_SOURCES: Final = ("ask", "attach")
+#: Why a trial failed: its worker told so, or its lease ran out without a heartbeat.
+FAILURE_REASONS: Final = ("reported", "lease_expired")
 
 ID_LENGTH: Final = 32  # uuid4().hex
 NAME_LENGTH: Final = 200
 OWNER_LENGTH: Final = 128
 WORKER_ID_LENGTH: Final = 128
+IDEMPOTENCY_KEY_LENGTH: Final = 255
 
 
 class UTCDateTime(TypeDecorator[datetime]):
@@ -122,6 +129,7 @@ class TrialRow(Base):
     __table_args__ = (
         UniqueConstraint("study_id", "number"),
         Index(None, "study_id", "status", "worker_id"),
+        Index(None, "status", "heartbeat_at"),  # the lease sweep over every study
         CheckConstraint(f"status IN {TRIAL_STATUSES!r}", name="status"),
         CheckConstraint(f"source IN {TRIAL_SOURCES!r}", name="source"),
     )
@@ -140,3 +148,28 @@ class TrialRow(Base):
     finished_at: Mapped[datetime | None]
     #: Last sign of life from the worker evaluating a pending trial (for leases).
     heartbeat_at: Mapped[datetime | None]
+    #: Of a failed trial: ``"reported"`` (told) or ``"lease_expired"``; else ``None``.
+    failure_reason: Mapped[str | None] = mapped_column(String(16))
+
+
+class IdempotencyKeyRow(Base):
+    """The first successful response to a request sent with an ``Idempotency-Key``.
+
+    ``owner`` is ``""`` when the service runs without API keys (a primary-key column cannot
+    be NULL). ``fingerprint`` is the SHA-256 of the canonical request (route and parsed
+    body), so that a retry can be told from a different request reusing the key.
+    """
+
+    __tablename__ = "idempotency_keys"
+    __table_args__ = (Index(None, "created_at"),)  # pruning by age
+
+    study_id: Mapped[str] = mapped_column(
+        String(ID_LENGTH), ForeignKey("studies.id", ondelete="CASCADE"), primary_key=True
+    )
+    owner: Mapped[str] = mapped_column(String(OWNER_LENGTH), primary_key=True)
+    key: Mapped[str] = mapped_column(String(IDEMPOTENCY_KEY_LENGTH), primary_key=True)
+    route: Mapped[str] = mapped_column(String(16))
+    fingerprint: Mapped[str] = mapped_column(String(64))
+    response_status: Mapped[int] = mapped_column(Integer)
+    response_body: Mapped[dict[str, Any]]
+    created_at: Mapped[datetime]

@@ -15,12 +15,14 @@ from datetime import datetime
 from types import MappingProxyType
 from typing import Any, Literal, NamedTuple
 
-from client.schema import StudyCreate, StudyPublic, TrialPublic, TrialStatus
+from client.schema import FailureReason, StudyCreate, StudyPublic, TrialPublic, TrialStatus
 from service.errors import InvalidInputError
 
 __all__ = [
     "AskedTrials",
     "FrozenJSON",
+    "IdempotencyKey",
+    "StoredResponse",
     "StudyRecord",
     "StudySnapshot",
     "TrialRecord",
@@ -132,7 +134,11 @@ class TrialRecord:
         source: ``"ask"`` (suggested by the service) or ``"attach"`` (evaluated elsewhere).
         created_at: When the trial was created (aware, UTC).
         finished_at: When it was completed or failed, else ``None``.
-        heartbeat_at: Last sign of life of its worker while pending, else ``None``.
+        heartbeat_at: Last sign of life of its worker (set by the ask, renewed by
+            heartbeats), else ``None`` (attached trials).
+        failure_reason: Of a failed trial, ``"reported"`` (told) or ``"lease_expired"``.
+        lease_expires_at: Of a pending trial when the service has a lease: when it expires
+            unless renewed (``heartbeat_at`` + the lease); else ``None``.
     """
 
     id: str
@@ -146,6 +152,8 @@ class TrialRecord:
     created_at: datetime
     finished_at: datetime | None
     heartbeat_at: datetime | None
+    failure_reason: FailureReason | None = None
+    lease_expires_at: datetime | None = None
 
     @property
     def is_finished(self) -> bool:
@@ -164,8 +172,47 @@ class TrialRecord:
                 "values": thaw_json(self.values),
                 "created_at": self.created_at,
                 "finished_at": self.finished_at,
+                "heartbeat_at": self.heartbeat_at,
+                "lease_expires_at": self.lease_expires_at,
+                "failure_reason": self.failure_reason,
             }
         )
+
+
+@dataclass(frozen=True, slots=True)
+class IdempotencyKey:
+    """An ``Idempotency-Key`` sent with a write, with what identifies its request.
+
+    Attributes:
+        key: The header's value.
+        owner: The caller's owner id, or ``None`` (no API keys).
+        route: Which write it is (``"tell"``, ``"attach"``).
+        fingerprint: SHA-256 hex of the canonical request: a retry has the same one.
+        status: The HTTP status a success answers with (200 for tell, 201 for attach).
+    """
+
+    key: str
+    owner: str | None
+    route: str
+    fingerprint: str
+    status: int
+
+
+@dataclass(frozen=True, slots=True)
+class StoredResponse:
+    """The response to a keyed write: the first one, stored with the key.
+
+    Attributes:
+        status: HTTP status of the first response.
+        body: Its JSON body (``TrialPublic``), frozen.
+        trial_id: The trial it is about.
+        replayed: Whether this call found the key stored (a retry), rather than writing.
+    """
+
+    status: int
+    body: FrozenJSON
+    trial_id: str
+    replayed: bool
 
 
 class StudySnapshot(NamedTuple):

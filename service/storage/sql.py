@@ -14,6 +14,17 @@ Every public method runs one short transaction through one of two session factor
 
 The same SQLAlchemy statements serve both: ``with_for_update()`` renders ``FOR UPDATE`` on
 PostgreSQL and nothing on SQLite, where the lock is already held.
+
+**Leases** are enforced where the study's writers are already serialised: every write
+transaction on a study first fails its pending trials whose heartbeat is older than the
+lease (one ``UPDATE ... WHERE status = 'pending' AND heartbeat_at < now - lease``), so two
+replicas can never disagree about an expiry, and a tell or heartbeat that finds its trial
+expired commits that expiry before it answers 409. ``now`` is the database's clock
+(``_db_now``), for heartbeats and expiries alike.
+
+**Idempotency keys** are read and written under the same study lock as the effect they
+guard, in its transaction: a retry either finds the key with the first response, or runs
+after the first attempt rolled back and finds neither.
 """
 
 from __future__ import annotations
@@ -23,15 +34,15 @@ import uuid
 from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from typing import TYPE_CHECKING, Any, cast
 
-from sqlalchemy import ColumnElement, Engine, func, select
+from sqlalchemy import ColumnElement, CursorResult, Engine, delete, func, select, update
 from sqlalchemy.engine import URL
 from sqlalchemy.exc import DataError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from client.schema import StudyCreate, TrialStatus
+from client.schema import FailureReason, StudyCreate, TrialStatus
 from service.errors import (
     ConflictError,
     InvalidInputError,
@@ -39,7 +50,11 @@ from service.errors import (
     StaleStateError,
     UnavailableError,
 )
-from service.storage.base import FinishStatus, Storage
+from service.storage.base import (
+    DEFAULT_IDEMPOTENCY_KEY_RETENTION_SECONDS,
+    FinishStatus,
+    Storage,
+)
 from service.storage.engine import (
     DEFAULT_SQLITE_BUSY_TIMEOUT_MS,
     WRITE_TRANSACTION_OPTION,
@@ -47,9 +62,18 @@ from service.storage.engine import (
     is_sqlite,
 )
 from service.storage.migrations import upgrade_database
-from service.storage.models import OWNER_LENGTH, WORKER_ID_LENGTH, StudyRow, TrialRow
+from service.storage.models import (
+    IDEMPOTENCY_KEY_LENGTH,
+    OWNER_LENGTH,
+    WORKER_ID_LENGTH,
+    IdempotencyKeyRow,
+    StudyRow,
+    TrialRow,
+)
 from service.storage.records import (
     AskedTrials,
+    IdempotencyKey,
+    StoredResponse,
     StudyRecord,
     StudySnapshot,
     TrialRecord,
@@ -68,7 +92,17 @@ def _new_id() -> str:
     return uuid.uuid4().hex
 
 
-def _now() -> datetime:
+def _db_now(session: Session) -> datetime:
+    """The database's clock: every timestamp the storage writes or compares comes from it.
+
+    PostgreSQL: the server's ``clock_timestamp()``, so that replicas on machines whose
+    clocks disagree still agree on when a lease runs out. SQLite: the clock of the machine
+    the file is on, which is this process's (every process writing a SQLite file runs on
+    its machine), read in Python because SQLite's own has one-second resolution.
+    """
+    if session.get_bind().dialect.name == "postgresql":
+        now: datetime = session.execute(select(func.clock_timestamp())).scalar_one()
+        return now.astimezone(UTC)
     return datetime.now(UTC)
 
 
@@ -81,6 +115,10 @@ class SQLStorage(Storage):
     Args:
         url: ``sqlite:///path/to/file.db`` or ``postgresql[+psycopg]://user@host/db``.
         sqlite_busy_timeout_ms: How long a SQLite writer waits for the write lock.
+        trial_lease_seconds: A pending trial without a heartbeat for this long expires
+            (``None``: never).
+        idempotency_key_retention_seconds: How long a stored ``Idempotency-Key`` response
+            answers retries.
 
     Example:
         >>> with SQLStorage("sqlite:///./gmmbo.db") as storage:  # doctest: +SKIP
@@ -93,7 +131,19 @@ class SQLStorage(Storage):
         url: str | URL,
         *,
         sqlite_busy_timeout_ms: int = DEFAULT_SQLITE_BUSY_TIMEOUT_MS,
+        trial_lease_seconds: float | None = None,
+        idempotency_key_retention_seconds: float = DEFAULT_IDEMPOTENCY_KEY_RETENTION_SECONDS,
     ) -> None:
+        if trial_lease_seconds is not None and not trial_lease_seconds > 0:
+            raise InvalidInputError(
+                "trial_lease_seconds: must be positive (or None: no lease)",
+                field="trial_lease_seconds",
+            )
+        if not idempotency_key_retention_seconds > 0:
+            raise InvalidInputError(
+                "idempotency_key_retention_seconds: must be positive",
+                field="idempotency_key_retention_seconds",
+            )
         self._engine = create_storage_engine(url, sqlite_busy_timeout_ms=sqlite_busy_timeout_ms)
         write_engine = self._engine.execution_options(**{WRITE_TRANSACTION_OPTION: True})
         if is_sqlite(self._engine):
@@ -104,16 +154,29 @@ class SQLStorage(Storage):
             )
         self._read_sessions = sessionmaker(read_engine, expire_on_commit=False)
         self._write_sessions = sessionmaker(write_engine, expire_on_commit=False)
+        self._lease = (
+            timedelta(seconds=trial_lease_seconds) if trial_lease_seconds is not None else None
+        )
+        self._key_retention = timedelta(seconds=idempotency_key_retention_seconds)
 
     @classmethod
     def from_settings(cls, settings: Settings) -> SQLStorage:
-        """A storage for ``settings.database_url``."""
-        return cls(settings.database_url, sqlite_busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+        """A storage for ``settings.database_url``, with its lease and key retention."""
+        return cls(
+            settings.database_url,
+            sqlite_busy_timeout_ms=settings.sqlite_busy_timeout_ms,
+            trial_lease_seconds=settings.trial_lease_seconds,
+            idempotency_key_retention_seconds=settings.idempotency_key_retention_seconds,
+        )
 
     @property
     def engine(self) -> Engine:
         """The engine (for migrations and diagnostics; the storage keeps owning it)."""
         return self._engine
+
+    @property
+    def trial_lease_seconds(self) -> float | None:
+        return self._lease.total_seconds() if self._lease is not None else None
 
     def __repr__(self) -> str:
         return f"SQLStorage({self._engine.url.render_as_string(hide_password=True)!r})"
@@ -149,23 +212,140 @@ class SQLStorage(Storage):
         with self._unavailable_on_operational_error(), self._write_sessions.begin() as session:
             yield session
 
+    # ------------------------------------------------------------------------------ leases
+
+    def _record(self, row: TrialRow) -> TrialRecord:
+        return _trial_record(row, self._lease)
+
+    def _expire_stale(self, session: Session, study: StudyRow, now: datetime) -> int:
+        """Fail the study's pending trials whose heartbeat is older than the lease.
+
+        One UPDATE under the study's write lock, so replicas agree on which trials expired;
+        bumps the version once if any did. Returns how many expired.
+        """
+        if self._lease is None:
+            return 0
+        result = session.execute(
+            update(TrialRow)
+            .where(
+                TrialRow.study_id == study.id,
+                TrialRow.status == "pending",
+                TrialRow.heartbeat_at < now - self._lease,
+            )
+            .values(status="failed", failure_reason="lease_expired", finished_at=now)
+            .execution_options(synchronize_session=False)  # no trial row is loaded yet
+        )
+        expired = cast(CursorResult[Any], result).rowcount
+        if expired:
+            study.version += 1
+        return expired
+
+    def _fresh_pending(self, now: datetime) -> tuple[ColumnElement[bool], ...]:
+        """Where-clauses that keep pending trials whose lease has not run out."""
+        if self._lease is None:
+            return ()
+        return (TrialRow.heartbeat_at >= now - self._lease,)
+
+    def expire_trials(self, study_id: str | None = None) -> tuple[TrialRecord, ...]:
+        if self._lease is None:
+            if study_id is not None:
+                with self._reading() as session:
+                    _find_study(session, study_id, None)
+            return ()
+        with self._reading() as session:
+            now = _db_now(session)
+            if study_id is not None:
+                _find_study(session, study_id, None)
+            stale = select(TrialRow.study_id).where(
+                TrialRow.status == "pending", TrialRow.heartbeat_at < now - self._lease
+            )
+            if study_id is not None:
+                stale = stale.where(TrialRow.study_id == study_id)
+            study_ids = sorted(set(session.scalars(stale)))
+        # One write transaction per study, only where a stale trial was seen: the common
+        # case (nothing stale) takes no write lock.
+        expired: list[TrialRecord] = []
+        for stale_study_id in study_ids:
+            with self._writing() as session:
+                try:
+                    study = _find_study(session, stale_study_id, None, for_update=True)
+                except NotFoundError:
+                    continue  # deleted meanwhile
+                now = _db_now(session)
+                before = {
+                    row.id
+                    for row in session.scalars(
+                        select(TrialRow).where(
+                            TrialRow.study_id == stale_study_id,
+                            TrialRow.status == "pending",
+                            TrialRow.heartbeat_at < now - self._lease,
+                        )
+                    )
+                }
+                if not before:
+                    continue  # another replica (or a heartbeat) got there first
+                self._expire_stale(session, study, now)
+                session.flush()  # the version, before the trials are read again
+                session.expire_all()
+                rows = session.scalars(
+                    select(TrialRow).where(TrialRow.id.in_(before)).order_by(TrialRow.number)
+                )
+                expired.extend(self._record(row) for row in rows)
+        return tuple(expired)
+
+    def heartbeat_trial(self, study_id: str, trial_id: str) -> TrialRecord:
+        with self._writing() as session:
+            study = _find_study(session, study_id, None, for_update=True)
+            now = _db_now(session)
+            expired_now = self._expire_stale(session, study, now)
+            trial = _find_trial(session, study_id, trial_id)
+            if trial.status == "pending":
+                trial.heartbeat_at = now
+                session.flush()
+                return self._record(trial)
+            error = self._not_pending(trial, "takes no heartbeat")
+            if not expired_now:
+                raise error
+        raise error  # after committing the expiry this call found
+
+    def _not_pending(self, trial: TrialRow, what: str) -> ConflictError:
+        """The conflict of a call that needs a pending trial and found a finished one."""
+        if trial.failure_reason == "lease_expired":
+            lease = (
+                f" within the lease of {self._lease.total_seconds():g} s"
+                if self._lease is not None
+                else ""
+            )
+            return ConflictError(
+                f"trial {trial.id} (number {trial.number}) expired: no heartbeat came{lease}, "
+                f"so it was marked failed at {trial.finished_at:%Y-%m-%dT%H:%M:%S}Z and "
+                f"{what}; ask for a new trial",
+                code="trial_expired",
+            )
+        return ConflictError(
+            f"trial {trial.id} (number {trial.number}) is already {trial.status}"
+            + (f" with values {trial.values}" if trial.values is not None else "")
+            + f" and {what}; a finished trial cannot change",
+            code="trial_finished",
+        )
+
     # ------------------------------------------------------------------------------ studies
 
     def create_study(self, spec: StudyCreate, owner: str | None = None) -> StudyRecord:
         _check_length(owner, OWNER_LENGTH, "owner")
         spec_json = json_copy(spec.model_dump(mode="json", exclude={"name"}), field="spec")
-        row = StudyRow(
-            id=_new_id(),
-            name=spec.name,
-            owner=owner,
-            spec=spec_json,
-            created_at=_now(),
-            version=0,
-            next_trial_number=0,
-            model_state=None,
-            model_state_version=None,
-        )
         with self._writing() as session:
+            row = StudyRow(
+                id=_new_id(),
+                name=spec.name,
+                owner=owner,
+                spec=spec_json,
+                created_at=_db_now(session),
+                version=0,
+                next_trial_number=0,
+                model_state=None,
+                model_state_version=None,
+            )
             session.add(row)
             session.flush()
             return _study_record(row, Counter())
@@ -196,7 +376,8 @@ class SQLStorage(Storage):
     def delete_study(self, study_id: str, owner: str | None = None) -> None:
         with self._writing() as session:
             row = _find_study(session, study_id, owner, for_update=True)
-            # The trials go with it: ON DELETE CASCADE (SQLite: foreign_keys is on).
+            # Trials and idempotency keys go with it: ON DELETE CASCADE (SQLite: foreign_keys
+            # is on).
             session.delete(row)
 
     def save_model_state(self, study_id: str, state: Mapping[str, Any], data_version: int) -> bool:
@@ -220,23 +401,25 @@ class SQLStorage(Storage):
     def list_trials(self, study_id: str) -> tuple[TrialRecord, ...]:
         with self._reading() as session:
             _find_study(session, study_id, None)
-            return _trials_of(session, study_id)
+            return _trials_of(session, study_id, self._lease)
 
     def get_trial(self, study_id: str, trial_id: str) -> TrialRecord:
         with self._reading() as session:
-            return _trial_record(_find_trial(session, study_id, trial_id))
+            return self._record(_find_trial(session, study_id, trial_id))
 
     def snapshot(self, study_id: str) -> StudySnapshot:
         with self._reading() as session:
             row = _find_study(session, study_id, None)
-            trials = _trials_of(session, study_id)
+            trials = _trials_of(session, study_id, self._lease)
             counts = Counter[str](trial.status for trial in trials)
             return StudySnapshot(_study_record(row, counts), trials)
 
     def pending_trials_of(self, study_id: str, worker_id: str) -> tuple[TrialRecord, ...]:
         with self._reading() as session:
             _find_study(session, study_id, None)
-            return _pending_trials_of(session, study_id, worker_id)
+            # A trial whose lease ran out is not returned, marked failed or not yet.
+            fresh = self._fresh_pending(_db_now(session)) if self._lease is not None else ()
+            return _pending_trials_of(session, study_id, worker_id, self._lease, fresh)
 
     def insert_asked_trials(
         self,
@@ -256,8 +439,10 @@ class SQLStorage(Storage):
         ]
         with self._writing() as session:
             study = _find_study(session, study_id, None, for_update=True)
+            now = _db_now(session)
+            self._expire_stale(session, study, now)
             if worker_id is not None:
-                pending = _pending_trials_of(session, study_id, worker_id)
+                pending = _pending_trials_of(session, study_id, worker_id, self._lease)
                 if pending:
                     return AskedTrials(pending, created=False)
             if expected_version is not None and expected_version != study.version:
@@ -274,7 +459,6 @@ class SQLStorage(Storage):
                     expected_version=expected_version,
                     current_version=study.version,
                 )
-            now = _now()
             rows = [
                 TrialRow(
                     id=_new_id(),
@@ -288,6 +472,7 @@ class SQLStorage(Storage):
                     created_at=now,
                     finished_at=None,
                     heartbeat_at=now,
+                    failure_reason=None,
                 )
                 for offset, policy_json in enumerate(policy_jsons)
             ]
@@ -295,7 +480,7 @@ class SQLStorage(Storage):
             study.version += 1
             session.add_all(rows)
             session.flush()
-            return AskedTrials(tuple(_trial_record(row) for row in rows), created=True)
+            return AskedTrials(tuple(self._record(row) for row in rows), created=True)
 
     def attach_trial(
         self, study_id: str, policy: Mapping[str, Any], values: Mapping[str, float]
@@ -303,26 +488,56 @@ class SQLStorage(Storage):
         policy_json = json_copy(dict(policy), field="policy")
         values_json = _checked_values(values)
         with self._writing() as session:
-            study = _find_study(session, study_id, None, for_update=True)
-            now = _now()
-            row = TrialRow(
-                id=_new_id(),
-                study_id=study_id,
-                number=study.next_trial_number,
-                status="completed",
-                worker_id=None,
-                policy=policy_json,
-                values=values_json,
-                source="attach",
-                created_at=now,
-                finished_at=now,
-                heartbeat_at=None,
-            )
-            study.next_trial_number += 1
-            study.version += 1
-            session.add(row)
-            session.flush()
-            return _trial_record(row)
+            return self._attach(session, study_id, policy_json, values_json)
+
+    def attach_trial_once(
+        self,
+        study_id: str,
+        policy: Mapping[str, Any],
+        values: Mapping[str, float],
+        idempotency: IdempotencyKey,
+    ) -> StoredResponse:
+        policy_json = json_copy(dict(policy), field="policy")
+        values_json = _checked_values(values)
+        _check_idempotency_key(idempotency)
+        with self._writing() as session:
+            _find_study(session, study_id, None, for_update=True)
+            now = _db_now(session)
+            replayed = self._replay(session, study_id, idempotency, now)
+            if replayed is not None:
+                return replayed
+            trial = self._attach(session, study_id, policy_json, values_json)
+            return self._remember(session, study_id, idempotency, trial, now)
+
+    def _attach(
+        self,
+        session: Session,
+        study_id: str,
+        policy_json: dict[str, Any],
+        values_json: dict[str, float],
+    ) -> TrialRecord:
+        study = _find_study(session, study_id, None, for_update=True)
+        now = _db_now(session)
+        self._expire_stale(session, study, now)
+        row = TrialRow(
+            id=_new_id(),
+            study_id=study_id,
+            number=study.next_trial_number,
+            status="completed",
+            worker_id=None,
+            policy=policy_json,
+            values=values_json,
+            source="attach",
+            created_at=now,
+            finished_at=now,
+            heartbeat_at=None,
+            failure_reason=None,
+        )
+        study.next_trial_number += 1
+        study.version += 1
+        session.add(row)
+        session.flush()
+        return self._record(row)
 
     def finish_trial(
         self,
@@ -331,38 +546,129 @@ class SQLStorage(Storage):
         status: FinishStatus,
         values: Mapping[str, float] | None,
     ) -> TrialRecord:
-        if status == "completed":
-            if values is None:
-                raise InvalidInputError(
-                    "values: required to complete a trial (or fail it)", field="values"
-                )
-            values_json: dict[str, float] | None = _checked_values(values)
-        elif status == "failed":
-            if values is not None:
-                raise InvalidInputError("values: a failed trial carries no values", field="values")
-            values_json = None
-        else:
-            raise InvalidInputError(
-                f"status: must be 'completed' or 'failed', got {status!r}", field="status"
-            )
+        values_json = _checked_finish(status, values)
         with self._writing() as session:
-            study = _find_study(session, study_id, None, for_update=True)
-            trial = _find_trial(session, study_id, trial_id)
-            if trial.status != "pending":
-                if trial.status == status and trial.values == values_json:
-                    return _trial_record(trial)
-                raise ConflictError(
-                    f"trial {trial_id} (number {trial.number}) is already {trial.status}"
-                    + (f" with values {trial.values}" if trial.values is not None else "")
-                    + "; a finished trial cannot change",
-                    code="trial_finished",
-                )
-            trial.status = status
-            trial.values = values_json
-            trial.finished_at = _now()
-            study.version += 1
+            outcome = self._finish(session, study_id, trial_id, status, values_json)
+            if isinstance(outcome, TrialRecord):
+                return outcome
+            error, expired_now = outcome
+            if not expired_now:
+                raise error
+        raise error  # after committing the expiry this call found
+
+    def finish_trial_once(
+        self,
+        study_id: str,
+        trial_id: str,
+        status: FinishStatus,
+        values: Mapping[str, float] | None,
+        idempotency: IdempotencyKey,
+    ) -> StoredResponse:
+        values_json = _checked_finish(status, values)
+        _check_idempotency_key(idempotency)
+        with self._writing() as session:
+            _find_study(session, study_id, None, for_update=True)
+            now = _db_now(session)
+            replayed = self._replay(session, study_id, idempotency, now)
+            if replayed is not None:
+                return replayed
+            outcome = self._finish(session, study_id, trial_id, status, values_json)
+            if isinstance(outcome, TrialRecord):
+                return self._remember(session, study_id, idempotency, outcome, now)
+            error, expired_now = outcome
+            if not expired_now:
+                raise error
+        raise error
+
+    def _finish(
+        self,
+        session: Session,
+        study_id: str,
+        trial_id: str,
+        status: FinishStatus,
+        values_json: dict[str, float] | None,
+    ) -> TrialRecord | tuple[ConflictError, int]:
+        """Finish the trial in ``session``; or the conflict to raise and how many trials
+        this transaction expired (then the caller commits before raising, so that the
+        expiry it found is stored)."""
+        study = _find_study(session, study_id, None, for_update=True)
+        now = _db_now(session)
+        expired_now = self._expire_stale(session, study, now)
+        trial = _find_trial(session, study_id, trial_id)
+        if trial.status != "pending":
+            same = trial.status == status and trial.values == values_json
+            if same and trial.failure_reason != "lease_expired":
+                return self._record(trial)  # a retried tell
+            return self._not_pending(trial, "takes no other result"), expired_now
+        trial.status = status
+        trial.values = values_json
+        trial.finished_at = now
+        trial.failure_reason = "reported" if status == "failed" else None
+        study.version += 1
+        session.flush()
+        return self._record(trial)
+
+    # ---------------------------------------------------------------------- idempotency
+
+    def _replay(
+        self, session: Session, study_id: str, idempotency: IdempotencyKey, now: datetime
+    ) -> StoredResponse | None:
+        """The stored response to this key, if a request with it succeeded before.
+
+        Raises:
+            InvalidInputError: The key was first sent with a different request.
+        """
+        row = session.get(IdempotencyKeyRow, (study_id, idempotency.owner or "", idempotency.key))
+        if row is None:
+            return None
+        if row.created_at < now - self._key_retention:
+            session.delete(row)  # retention is over: the key counts as new
             session.flush()
-            return _trial_record(trial)
+            return None
+        if row.fingerprint != idempotency.fingerprint:
+            raise InvalidInputError(
+                f"Idempotency-Key: {idempotency.key!r} was first sent with a different "
+                f"request ({row.route} with other content); a retry must repeat its request "
+                "exactly, and a new request needs a new key",
+                field="Idempotency-Key",
+                code="idempotency_key_reused",
+            )
+        body = freeze_json(row.response_body)
+        return StoredResponse(row.response_status, body, str(body["id"]), replayed=True)
+
+    def _remember(
+        self,
+        session: Session,
+        study_id: str,
+        idempotency: IdempotencyKey,
+        trial: TrialRecord,
+        now: datetime,
+    ) -> StoredResponse:
+        """Store the response to a keyed request, in the transaction of its effect."""
+        body = json_copy(trial.to_public().model_dump(mode="json"), field="response")
+        session.add(
+            IdempotencyKeyRow(
+                study_id=study_id,
+                owner=idempotency.owner or "",
+                key=idempotency.key,
+                route=idempotency.route,
+                fingerprint=idempotency.fingerprint,
+                response_status=idempotency.status,
+                response_body=body,
+                created_at=now,
+            )
+        )
+        session.flush()
+        return StoredResponse(idempotency.status, freeze_json(body), trial.id, replayed=False)
+
+    def prune_idempotency_keys(self) -> int:
+        with self._writing() as session:
+            result = session.execute(
+                delete(IdempotencyKeyRow)
+                .where(IdempotencyKeyRow.created_at < _db_now(session) - self._key_retention)
+                .execution_options(synchronize_session=False)
+            )
+            return cast(CursorResult[Any], result).rowcount
 
 
 # ---------------------------------------------------------------------------------- queries
@@ -411,24 +717,31 @@ def _find_trial(session: Session, study_id: str, trial_id: str) -> TrialRow:
     return row
 
 
-def _trials_of(session: Session, study_id: str) -> tuple[TrialRecord, ...]:
+def _trials_of(session: Session, study_id: str, lease: timedelta | None) -> tuple[TrialRecord, ...]:
     rows = session.scalars(
         select(TrialRow).where(TrialRow.study_id == study_id).order_by(TrialRow.number)
     ).all()
-    return tuple(_trial_record(row) for row in rows)
+    return tuple(_trial_record(row, lease) for row in rows)
 
 
-def _pending_trials_of(session: Session, study_id: str, worker_id: str) -> tuple[TrialRecord, ...]:
+def _pending_trials_of(
+    session: Session,
+    study_id: str,
+    worker_id: str,
+    lease: timedelta | None,
+    where: tuple[ColumnElement[bool], ...] = (),
+) -> tuple[TrialRecord, ...]:
     rows = session.scalars(
         select(TrialRow)
         .where(
             TrialRow.study_id == study_id,
             TrialRow.status == "pending",
             TrialRow.worker_id == worker_id,
+            *where,
         )
         .order_by(TrialRow.number)
     ).all()
-    return tuple(_trial_record(row) for row in rows)
+    return tuple(_trial_record(row, lease) for row in rows)
 
 
 def _status_counts(session: Session, study_id: str) -> Counter[str]:
@@ -459,7 +772,12 @@ def _study_record(row: StudyRow, status_counts: Counter[str]) -> StudyRecord:
     )
 
 
-def _trial_record(row: TrialRow) -> TrialRecord:
+def _trial_record(row: TrialRow, lease: timedelta | None) -> TrialRecord:
+    expires = (
+        row.heartbeat_at + lease
+        if lease is not None and row.status == "pending" and row.heartbeat_at is not None
+        else None
+    )
     return TrialRecord(
         id=row.id,
         study_id=row.study_id,
@@ -472,6 +790,8 @@ def _trial_record(row: TrialRow) -> TrialRecord:
         created_at=row.created_at,
         finished_at=row.finished_at,
         heartbeat_at=row.heartbeat_at,
+        failure_reason=cast(FailureReason | None, row.failure_reason),
+        lease_expires_at=expires,
     )
 
 
@@ -482,6 +802,34 @@ def _check_length(value: str | None, limit: int, field: str) -> None:
     # PostgreSQL refuses over-long strings and SQLite keeps them; refuse them on both.
     if value is not None and not 1 <= len(value) <= limit:
         raise InvalidInputError(f"{field}: must be 1 to {limit} characters", field=field)
+
+
+def _checked_finish(status: str, values: Mapping[str, float] | None) -> dict[str, float] | None:
+    """The values to store for a finish, checked against its status."""
+    if status == "completed":
+        if values is None:
+            raise InvalidInputError(
+                "values: required to complete a trial (or fail it)", field="values"
+            )
+        return _checked_values(values)
+    if status == "failed":
+        if values is not None:
+            raise InvalidInputError("values: a failed trial carries no values", field="values")
+        return None
+    raise InvalidInputError(
+        f"status: must be 'completed' or 'failed', got {status!r}", field="status"
+    )
+
+
+def _check_idempotency_key(idempotency: IdempotencyKey) -> None:
+    key = idempotency.key
+    if not 1 <= len(key) <= IDEMPOTENCY_KEY_LENGTH or not all("!" <= c <= "~" for c in key):
+        raise InvalidInputError(
+            f"Idempotency-Key: must be 1 to {IDEMPOTENCY_KEY_LENGTH} visible ASCII characters "
+            "(no spaces), e.g. a UUID",
+            field="Idempotency-Key",
+        )
+    _check_length(idempotency.owner, OWNER_LENGTH, "owner")
 
 
 def _checked_values(values: Mapping[str, float]) -> dict[str, float]:

@@ -16,6 +16,7 @@ import pytest
 from client import (
     Client,
     ConnectError,
+    InvalidInputError,
     NetworkError,
     NotFoundError,
     RequestTimeoutError,
@@ -66,6 +67,8 @@ def test_a_retried_tell_yields_one_result(
     with _client(service, transport) as client:
         told = client.tell(study.id, trial.id, {"cost": 0.25})
     assert transport.count("POST", "/tell") == 2
+    first, retry = transport.requests
+    assert first.headers["Idempotency-Key"] == retry.headers["Idempotency-Key"]
     assert (told.id, told.status, told.values) == (trial.id, "completed", {"cost": 0.25})
     on_server = reader.trials(study.id)
     assert [(t.id, t.status, t.values) for t in on_server] == [
@@ -95,30 +98,59 @@ def test_an_ask_without_worker_id_is_not_retried_after_a_drop(
     assert reader.get_study(study.id).n_trials == 1  # the service did create one
 
 
-@pytest.mark.parametrize("call", ["create_study", "attach"])
-def test_creating_calls_are_not_retried_after_a_drop(
-    service: LocalService, reader: Client, study: StudyPublic, call: str
-) -> None:
-    path = "/v1/studies" if call == "create_study" else "/trials"
-    transport = DropResponse(on("POST", path))
+def test_create_study_is_not_retried_after_a_drop(service: LocalService, reader: Client) -> None:
+    transport = DropResponse(on("POST", "/v1/studies"))
     with _client(service, transport) as client, pytest.raises(NetworkError):
-        if call == "create_study":
-            client.create_study("once", tiny_space())
-        else:
-            client.attach(study.id, tiny_policy(), {"cost": 1.0})
-    assert transport.count("POST", path) == 1
-    if call == "create_study":
-        assert [s.name for s in reader.list_studies()].count("once") == 1
-    else:
-        assert reader.get_study(study.id).n_trials == 1
+        client.create_study("once", tiny_space())
+    assert transport.count("POST", "/v1/studies") == 1
+    assert [s.name for s in reader.list_studies()].count("once") == 1
 
 
-def test_a_timeout_is_raised_as_such_when_not_retried(
+@pytest.mark.parametrize("error", [httpx.ReadError, httpx.ReadTimeout], ids=str)
+def test_a_retried_attach_yields_one_trial(
+    service: LocalService, reader: Client, study: StudyPublic, error: type[httpx.TransportError]
+) -> None:
+    transport = DropResponse(on("POST", "/trials"), error=error)
+    with _client(service, transport) as client:
+        attached = client.attach(study.id, tiny_policy(), {"cost": 1.0})
+    assert transport.faked == 1
+    first, retry = [r for r in transport.requests if r.url.path.endswith("/trials")]
+    assert first.headers["Idempotency-Key"] == retry.headers["Idempotency-Key"]
+    assert [t.id for t in reader.trials(study.id)] == [attached.id]
+    assert reader.get_study(study.id).n_trials == 1
+
+
+def test_every_call_gets_its_own_key_and_a_given_key_dedupes_calls(
+    service: LocalService, reader: Client, study: StudyPublic
+) -> None:
+    transport = Counting()
+    with _client(service, transport) as client:
+        one = client.attach(study.id, tiny_policy(0.1), {"cost": 1.0})
+        two = client.attach(study.id, tiny_policy(0.1), {"cost": 1.0})
+        mine = client.attach(study.id, tiny_policy(0.2), {"cost": 2.0}, idempotency_key="run-7")
+        again = client.attach(study.id, tiny_policy(0.2), {"cost": 2.0}, idempotency_key="run-7")
+        with pytest.raises(ValueError, match="idempotency_key"):
+            client.attach(study.id, tiny_policy(), {"cost": 1.0}, idempotency_key="a b")
+    keys = [r.headers["Idempotency-Key"] for r in transport.requests]
+    assert len(keys) == 4 and keys[0] != keys[1] and keys[2:] == ["run-7", "run-7"]
+    assert one.id != two.id and mine.id == again.id
+    assert reader.get_study(study.id).n_trials == 3
+
+
+def test_a_key_reused_for_another_request_is_invalid_input(
     service: LocalService, study: StudyPublic
 ) -> None:
-    transport = DropResponse(on("POST", "/trials"), error=httpx.ReadTimeout)
+    with _client(service, Counting()) as client:
+        client.attach(study.id, tiny_policy(0.1), {"cost": 1.0}, idempotency_key="reused")
+        with pytest.raises(InvalidInputError) as info:
+            client.attach(study.id, tiny_policy(0.1), {"cost": 9.0}, idempotency_key="reused")
+    assert (info.value.field, info.value.code) == ("Idempotency-Key", "idempotency_key_reused")
+
+
+def test_a_timeout_is_raised_as_such_when_not_retried(service: LocalService) -> None:
+    transport = DropResponse(on("POST", "/v1/studies"), error=httpx.ReadTimeout)
     with _client(service, transport) as client, pytest.raises(RequestTimeoutError):
-        client.attach(study.id, tiny_policy(), {"cost": 1.0})
+        client.create_study("slow", tiny_space())
 
 
 def test_a_retried_delete_that_finds_the_study_gone_succeeds(

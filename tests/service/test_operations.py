@@ -9,7 +9,7 @@ import torch
 
 from client.schema import AttachRequest, GMMPolicy, StudyCreate, TellRequest
 from service.bo.suggest import AcquisitionSettings
-from service.operations import MAX_FIT_LAG, StudyOperations
+from service.operations import MAX_FIT_LAG, StudyOperations, request_fingerprint
 from service.settings import Settings
 from service.storage import SQLStorage
 from service.storage.records import thaw_json
@@ -105,6 +105,37 @@ def test_concurrent_identical_asks_return_one_set_of_trials_with_their_own_polic
         for trial in results[0].trials:
             stored = GMMPolicy.model_validate(thaw_json(trial.policy))
             assert torch.allclose(cache.encoded[trial.id], cache.space.encode(stored), atol=1e-9)
+    finally:
+        operations.close()
+        operations.storage.close()
+
+
+def test_request_fingerprints_ignore_spelling_but_not_content() -> None:
+    plain = TellRequest.model_validate_json('{"trial_id": "t", "values": {"cost": 1.0}}')
+    respelled = TellRequest.model_validate_json(
+        '{"values": {"cost": 1}, "status": "completed", "trial_id": "t"}'
+    )
+    other = TellRequest(trial_id="t", values={"cost": 1.5})
+
+    assert request_fingerprint("tell", plain) == request_fingerprint("tell", respelled)
+    assert request_fingerprint("tell", plain) != request_fingerprint("tell", other)
+    assert request_fingerprint("tell", plain) != request_fingerprint("attach", plain)
+
+
+def test_a_keyed_attach_replayed_by_operations_attaches_once(tmp_path: Path) -> None:
+    operations = make_operations(tmp_path)
+    try:
+        study = operations.create_study(SPEC)
+        space = operations._cache(operations.get_study(study.id)).space
+        (policy,) = space.to_policies(space.sample(1, seed=3))
+        request = AttachRequest(policy=policy, values={"cost": 1.0})
+
+        first = operations.attach_once(study.id, request, "key")
+        again = operations.attach_once(study.id, request, "key")
+
+        assert (first.replayed, again.replayed) == (False, True)
+        assert first.body == again.body and first.status == again.status == 201
+        assert [t.id for t in operations.trials(study.id)] == [first.trial_id]
     finally:
         operations.close()
         operations.storage.close()

@@ -6,6 +6,7 @@ import time
 from typing import Any
 
 from fastapi import APIRouter, Request, status
+from fastapi.responses import JSONResponse
 
 from client.schema import (
     AskRequest,
@@ -19,7 +20,9 @@ from client.schema import (
     TrialList,
     TrialPublic,
 )
-from service.api.deps import OperationsDep, OwnerDep
+from service.api.deps import IdempotencyKeyDep, OperationsDep, OwnerDep
+from service.storage import StoredResponse
+from service.storage.records import thaw_json
 
 router = APIRouter(prefix="/v1/studies/{study_id}", tags=["trials"])
 
@@ -28,6 +31,22 @@ ERRORS: dict[int | str, dict[str, Any]] = {
     409: {"model": ErrorBody, "description": "Conflicts with the stored state"},
     422: {"model": ErrorBody, "description": "Invalid input; `field` names it"},
 }
+
+#: The answers of a write that names a pending trial (tell, heartbeat).
+TRIAL_ERRORS: dict[int | str, dict[str, Any]] = {
+    **ERRORS,
+    409: {
+        "model": ErrorBody,
+        "description": "`trial_expired`: the trial's lease ran out (it is failed); "
+        "`trial_finished`: it is already finished otherwise",
+    },
+}
+
+
+def keyed_response(stored: StoredResponse) -> JSONResponse:
+    """The first response to an ``Idempotency-Key``, as it was sent (status and body)."""
+    headers = {"Idempotent-Replayed": "true"} if stored.replayed else None
+    return JSONResponse(thaw_json(stored.body), status_code=stored.status, headers=headers)
 
 
 @router.post(
@@ -56,7 +75,7 @@ def ask(
 @router.post(
     "/tell",
     response_model=TrialPublic,
-    responses=ERRORS,
+    responses=TRIAL_ERRORS,
     openapi_extra={
         "requestBody": {
             "content": {
@@ -68,12 +87,20 @@ def ask(
     },
 )
 def tell(
-    study_id: str, body: TellRequest, operations: OperationsDep, owner: OwnerDep
-) -> TrialPublic:
+    study_id: str,
+    body: TellRequest,
+    operations: OperationsDep,
+    owner: OwnerDep,
+    idempotency_key: IdempotencyKeyDep = None,
+) -> TrialPublic | JSONResponse:
     """Report a trial's result (`values`, which must hold the objective's metric) or its
     failure (`status: "failed"`). An identical repeated tell returns the same trial; a
-    different tell on a finished trial is 409."""
-    return operations.tell(study_id, body, owner).to_public()
+    different tell on a finished trial is 409 `trial_finished`, any tell on a trial whose
+    lease expired 409 `trial_expired`. With an `Idempotency-Key`, a retry gets the first
+    response back."""
+    if idempotency_key is None:
+        return operations.tell(study_id, body, owner).to_public()
+    return keyed_response(operations.tell_once(study_id, body, idempotency_key, owner))
 
 
 EXAMPLE_POLICY = {
@@ -102,16 +129,44 @@ EXAMPLE_POLICY = {
     },
 )
 def attach_trial(
-    study_id: str, body: AttachRequest, operations: OperationsDep, owner: OwnerDep
-) -> TrialPublic:
-    """Attach a policy evaluated elsewhere (warm start from data you already have)."""
-    return operations.attach(study_id, body, owner).to_public()
+    study_id: str,
+    body: AttachRequest,
+    operations: OperationsDep,
+    owner: OwnerDep,
+    idempotency_key: IdempotencyKeyDep = None,
+) -> TrialPublic | JSONResponse:
+    """Attach a policy evaluated elsewhere (warm start from data you already have). With an
+    `Idempotency-Key`, a retry after a lost response attaches nothing more and gets the
+    first response back."""
+    if idempotency_key is None:
+        return operations.attach(study_id, body, owner).to_public()
+    return keyed_response(operations.attach_once(study_id, body, idempotency_key, owner))
 
 
 @router.get("/trials", response_model=TrialList, responses=ERRORS)
 def list_trials(study_id: str, operations: OperationsDep, owner: OwnerDep) -> TrialList:
     """Every trial of the study, by number."""
     return TrialList(trials=[t.to_public() for t in operations.trials(study_id, owner)])
+
+
+@router.get("/trials/{trial_id}", response_model=TrialPublic, responses=ERRORS)
+def get_trial(
+    study_id: str, trial_id: str, operations: OperationsDep, owner: OwnerDep
+) -> TrialPublic:
+    """One trial of the study."""
+    return operations.trial(study_id, trial_id, owner).to_public()
+
+
+@router.post("/trials/{trial_id}/heartbeat", response_model=TrialPublic, responses=TRIAL_ERRORS)
+def heartbeat(
+    study_id: str, trial_id: str, operations: OperationsDep, owner: OwnerDep
+) -> TrialPublic:
+    """Renew a pending trial's lease while its evaluation runs: `heartbeat_at` becomes now
+    and `lease_expires_at` moves on. When the service has a lease (`lease_expires_at` is
+    set), a trial without a heartbeat for that long is failed (`failure_reason:
+    "lease_expired"`); send one every third of the lease or so. 409 `trial_expired` when
+    too late, `trial_finished` once the trial is told."""
+    return operations.heartbeat(study_id, trial_id, owner).to_public()
 
 
 @router.get("/best", response_model=TrialPublic, responses=ERRORS)

@@ -81,6 +81,8 @@ STUDY_ROUTES: list[tuple[str, str, dict[str, Any] | None]] = [
     ("POST", "/v1/studies/{id}/tell", {"trial_id": UNKNOWN_ID, "status": "failed"}),
     ("POST", "/v1/studies/{id}/trials", {"policy": policy_body(), "values": {"cost": 1.0}}),
     ("POST", "/v1/studies/{id}/predict", {"policies": [policy_body()]}),
+    ("GET", f"/v1/studies/{{id}}/trials/{UNKNOWN_ID}", None),
+    ("POST", f"/v1/studies/{{id}}/trials/{UNKNOWN_ID}/heartbeat", None),
 ]
 
 
@@ -109,6 +111,8 @@ ROUTES = {
     ("post", "/v1/studies/{study_id}/tell"),
     ("post", "/v1/studies/{study_id}/trials"),
     ("get", "/v1/studies/{study_id}/trials"),
+    ("get", "/v1/studies/{study_id}/trials/{trial_id}"),
+    ("post", "/v1/studies/{study_id}/trials/{trial_id}/heartbeat"),
     ("get", "/v1/studies/{study_id}/best"),
     ("get", "/v1/studies/{study_id}/model"),
     ("post", "/v1/studies/{study_id}/predict"),

@@ -27,10 +27,11 @@ from service.errors import (
     NotFoundError,
     StaleStateError,
 )
-from service.storage import SQLStorage, Storage, StudyRecord, TrialRecord
+from service.storage import IdempotencyKey, SQLStorage, Storage, StudyRecord, TrialRecord
 from tests.service.storage.storage_factories import make_policy, make_spec
 
 UNKNOWN_ID = "0" * 32
+ANY_KEY = IdempotencyKey(key="k", owner=None, route="tell", fingerprint="f" * 64, status=200)
 
 
 def count_rows(url: str, table: str) -> int:
@@ -152,6 +153,14 @@ UNKNOWN_STUDY_CALLS: dict[str, Callable[[Storage], object]] = {
     "attach_trial": lambda s: s.attach_trial(UNKNOWN_ID, make_policy(), {"cost": 1.0}),
     "finish_trial": lambda s: s.finish_trial(UNKNOWN_ID, UNKNOWN_ID, "failed", None),
     "save_model_state": lambda s: s.save_model_state(UNKNOWN_ID, {"a": 1}, 0),
+    "heartbeat_trial": lambda s: s.heartbeat_trial(UNKNOWN_ID, UNKNOWN_ID),
+    "expire_trials": lambda s: s.expire_trials(UNKNOWN_ID),
+    "finish_trial_once": lambda s: s.finish_trial_once(
+        UNKNOWN_ID, UNKNOWN_ID, "failed", None, ANY_KEY
+    ),
+    "attach_trial_once": lambda s: s.attach_trial_once(
+        UNKNOWN_ID, make_policy(), {"cost": 1.0}, ANY_KEY
+    ),
 }
 
 

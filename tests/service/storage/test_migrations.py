@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import threading
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -10,7 +11,7 @@ from pathlib import Path
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
-from sqlalchemy import Engine, inspect
+from sqlalchemy import Engine, inspect, text
 
 from service.storage import SQLStorage
 from service.storage.engine import create_storage_engine
@@ -32,8 +33,61 @@ def test_upgrade_creates_the_schema_on_an_empty_database(empty_engine: Engine) -
 
     upgrade_database(empty_engine)
 
-    assert current_revision(empty_engine) == head_revision() == "0001"
-    assert {"studies", "trials", "alembic_version"} <= set(inspect(empty_engine).get_table_names())
+    assert current_revision(empty_engine) == head_revision() == "0002"
+    tables = {"studies", "trials", "idempotency_keys", "alembic_version"}
+    assert tables <= set(inspect(empty_engine).get_table_names())
+
+
+def test_upgrading_0001_data_keeps_it_and_marks_old_failures_reported(
+    empty_database_url: str,
+) -> None:
+    engine = create_storage_engine(empty_database_url)
+    try:
+        upgrade_database(engine, "0001")
+        columns = {c["name"] for c in inspect(engine).get_columns("trials")}
+        assert "failure_reason" not in columns
+    finally:
+        engine.dispose()
+    # The storage of this version writes failure_reason, so the 0001 rows are written in SQL.
+    engine = create_storage_engine(empty_database_url)
+    now = "2025-01-01 00:00:00"
+    try:
+        with engine.begin() as connection:
+            connection.execute(
+                text(
+                    "INSERT INTO studies (id, name, owner, spec, created_at, version, "
+                    "next_trial_number) VALUES (:id, 'old', NULL, :spec, :now, 2, 2)"
+                ),
+                {"id": "a" * 32, "spec": make_spec().model_dump_json(exclude={"name"}), "now": now},
+            )
+            for number, status in enumerate(["failed", "pending"]):
+                connection.execute(
+                    text(
+                        "INSERT INTO trials (id, study_id, number, status, worker_id, policy, "
+                        "source, created_at, heartbeat_at) VALUES "
+                        "(:id, :study, :number, :status, 'w', :policy, 'ask', :now, :now)"
+                    ),
+                    {
+                        "id": str(number) * 32,
+                        "study": "a" * 32,
+                        "number": number,
+                        "status": status,
+                        "policy": json.dumps(make_policy()),
+                        "now": now,
+                    },
+                )
+        upgrade_database(engine)
+    finally:
+        engine.dispose()
+
+    with SQLStorage(empty_database_url) as storage:
+        trials = storage.list_trials("a" * 32)
+        assert [(t.number, t.status, t.failure_reason) for t in trials] == [
+            (0, "failed", "reported"),
+            (1, "pending", None),
+        ]
+        storage.finish_trial("a" * 32, "1" * 32, "completed", {"cost": 1.0})
+        assert storage.get_study("a" * 32).n_completed == 1
 
 
 def test_migrated_schema_matches_the_models(empty_engine: Engine) -> None:

@@ -24,6 +24,7 @@ def test_defaults() -> None:
     assert settings.max_body_bytes == 1024 * 1024
     assert (settings.max_ask_count, settings.max_pending_per_study) == (64, 256)
     assert settings.trial_lease_seconds is None
+    assert settings.idempotency_key_retention_seconds == 24 * 3600
     assert (settings.gp_cache_size, settings.torch_threads) == (64, 1)
     assert settings.api_keys is None
     assert settings.sqlite_busy_timeout_ms == 5000
@@ -81,6 +82,11 @@ def test_settings_are_read_anew_on_every_call(monkeypatch: pytest.MonkeyPatch) -
         ({"api_keys": []}, "api_keys", "at least one key"),
         ({"port": 70000}, "port", "less than or equal to 65535"),
         ({"trial_lease_seconds": 0}, "trial_lease_seconds", "greater than 0"),
+        (
+            {"idempotency_key_retention_seconds": 0},
+            "idempotency_key_retention_seconds",
+            "greater than 0",
+        ),
         ({"torch_threads": 0}, "torch_threads", "greater than or equal to 1"),
         ({"log_level": "loud"}, "log_level", "'debug'"),
         ({"sqlite_busy_timeout_ms": -1}, "sqlite_busy_timeout_ms", "greater than or equal"),
