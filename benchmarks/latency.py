@@ -223,8 +223,8 @@ def descendants(pid: int) -> list[int]:
 class Server(LocalService):
     """``gmmbo serve`` on 127.0.0.1 with a fresh SQLite file, and its CPU use (for pacing)."""
 
-    def __init__(self, directory: Path) -> None:
-        super().__init__(directory, log_level="warning")
+    def __init__(self, directory: Path, env: dict[str, str] | None = None) -> None:
+        super().__init__(directory, env=env, log_level="warning")
 
     @property
     def pid(self) -> int:

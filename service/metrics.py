@@ -33,6 +33,11 @@ class ServiceMetrics:
             registry=self.registry,
         )
         self.studies = Gauge("gmmbo_studies", "Studies in the database", registry=self.registry)
+        self.cached_studies = Gauge(
+            "gmmbo_gp_cached_studies",
+            "Studies whose GP this process keeps in memory (bounded by GMMBO_GP_CACHE_SIZE)",
+            registry=self.registry,
+        )
         self.trials = Gauge(
             "gmmbo_trials", "Trials in the database by status", ["status"], registry=self.registry
         )

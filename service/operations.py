@@ -30,6 +30,7 @@ import json
 import logging
 import threading
 import time
+import weakref
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -146,6 +147,15 @@ class _StudyCache:
     fitting: dict[str, Future[FittedModel]] = field(default_factory=dict)
 
 
+class _StudyLock:
+    """A study's ask lock; an object so that the registry can hold it weakly."""
+
+    __slots__ = ("__weakref__", "lock")
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+
+
 class StudyOperations:
     """The service's use cases over one storage.
 
@@ -173,7 +183,10 @@ class StudyOperations:
         self.acquisition = acquisition or AcquisitionSettings()
         self._caches: OrderedDict[str, _StudyCache] = OrderedDict()
         self._caches_lock = threading.Lock()
-        self._study_locks: dict[str, threading.Lock] = {}
+        # Held only while some thread uses it: a million studies do not leave a million locks.
+        self._study_locks: weakref.WeakValueDictionary[str, _StudyLock] = (
+            weakref.WeakValueDictionary()
+        )
         self._queued_fits: set[str] = set()
         self._specs: OrderedDict[str, tuple[str | None, StudyCreate]] = OrderedDict()
         self._executor = (
@@ -252,9 +265,18 @@ class StudyOperations:
     @contextmanager
     def _study_lock(self, study_id: str) -> Iterator[None]:
         with self._caches_lock:
-            lock = self._study_locks.setdefault(study_id, threading.Lock())
-        with lock:
+            lock = self._study_locks.get(study_id)
+            if lock is None:
+                lock = _StudyLock()
+                self._study_locks[study_id] = lock
+        with lock.lock:
             yield
+
+    @property
+    def cached_studies(self) -> int:
+        """How many studies' GP caches are in memory (at most ``settings.gp_cache_size``)."""
+        with self._caches_lock:
+            return len(self._caches)
 
     def _spec(self, study_id: str, owner: str | None) -> StudyCreate:
         """A study's creation spec, which never changes: read once, then from memory.

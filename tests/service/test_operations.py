@@ -139,3 +139,37 @@ def test_a_keyed_attach_replayed_by_operations_attaches_once(tmp_path: Path) -> 
     finally:
         operations.close()
         operations.storage.close()
+
+
+def test_the_gp_cache_is_bounded_and_evicted_studies_still_ask(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'bounded.db'}"
+    storage = SQLStorage(url)
+    storage.upgrade_schema()
+    settings = Settings(
+        database_url=url, gp_fit_mode="thread", log_level="warning", gp_cache_size=3
+    )
+    operations = StudyOperations(storage, settings, acquisition=FAST, background_fits=False)
+    try:
+        studies = []
+        for index in range(7):
+            study = operations.create_study(SPEC.model_copy(update={"seed": index}))
+            space = operations._cache(study).space
+            for policy in space.to_policies(space.sample(5, seed=index)):
+                operations.attach(
+                    study.id,
+                    AttachRequest(policy=policy, values={"cost": cost(policy.model_dump())}),
+                )
+            result = operations.ask(study.id, 1, "w")
+            assert result.source == "gp"
+            studies.append(study)
+            assert operations.cached_studies == min(index + 1, 3)
+        assert not operations._study_locks  # no ask runs: no lock is kept
+        # The first study's GP was evicted: its next ask refits from the database and works.
+        (pending,) = operations.ask(studies[0].id, 1, "w").trials
+        operations.tell(studies[0].id, TellRequest(trial_id=pending.id, values={"cost": 0.5}))
+        again = operations.ask(studies[0].id, 1, "w2")
+        assert again.created and again.source == "gp"
+        assert operations.cached_studies == 3
+    finally:
+        operations.close()
+        operations.storage.close()

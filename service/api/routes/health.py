@@ -24,6 +24,7 @@ def metrics(request: Request, operations: OperationsDep) -> Response:
     state = request.app.state.metrics
     studies = operations.storage.list_studies()
     state.studies.set(len(studies))
+    state.cached_studies.set(operations.cached_studies)
     pending = sum(s.n_pending for s in studies)
     completed = sum(s.n_completed for s in studies)
     state.trials.labels("pending").set(pending)
