@@ -53,12 +53,19 @@ def json_copy(value: Any, *, field: str) -> Any:
         raise InvalidInputError(f"{field}: not storable as JSON ({exc})", field=field) from exc
 
 
+_JSON_SCALARS = (float, int, str, bool, type(None))
+
+
 def freeze_json(value: Any) -> Any:
     """A read-only view of a JSON value: dicts become mapping proxies, lists become tuples."""
+    if isinstance(value, list | tuple):
+        # Lists of numbers (a policy's rows) in one step: snapshots freeze every trial's
+        # policy, and per-element recursion cost ~50 ms per ask at 200 trials.
+        if all(isinstance(item, _JSON_SCALARS) for item in value):
+            return tuple(value)
+        return tuple(freeze_json(item) for item in value)
     if isinstance(value, Mapping):
         return MappingProxyType({key: freeze_json(item) for key, item in value.items()})
-    if isinstance(value, list | tuple):
-        return tuple(freeze_json(item) for item in value)
     return value
 
 
