@@ -502,7 +502,8 @@ class StudyOperations:
                 field="count",
             )
         if worker_id is not None:
-            pending = self.storage.pending_trials_of(study_id, worker_id)
+            renew = self.settings.trial_lease_seconds is not None
+            pending = self.storage.pending_trials_of(study_id, worker_id, renew=renew)
             if pending:
                 return AskResult(pending, created=False, source=None)
         with self._study_lock(study_id):

@@ -140,8 +140,14 @@ class Storage(abc.ABC):
         """
 
     @abc.abstractmethod
-    def pending_trials_of(self, study_id: str, worker_id: str) -> tuple[TrialRecord, ...]:
+    def pending_trials_of(
+        self, study_id: str, worker_id: str, *, renew: bool = False
+    ) -> tuple[TrialRecord, ...]:
         """The pending trials that ``worker_id`` asked for, ordered by number.
+
+        Args:
+            renew: Also restart their leases (a worker that asks again is alive), in a
+                write transaction; otherwise a read.
 
         Raises:
             NotFoundError: No such study.

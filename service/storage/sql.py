@@ -414,12 +414,39 @@ class SQLStorage(Storage):
             counts = Counter[str](trial.status for trial in trials)
             return StudySnapshot(_study_record(row, counts), trials)
 
-    def pending_trials_of(self, study_id: str, worker_id: str) -> tuple[TrialRecord, ...]:
+    def pending_trials_of(
+        self, study_id: str, worker_id: str, *, renew: bool = False
+    ) -> tuple[TrialRecord, ...]:
+        if renew and self._lease is not None:
+            with self._writing() as session:
+                study = _find_study(session, study_id, None, for_update=True)
+                now = _db_now(session)
+                self._expire_stale(session, study, now)
+                return self._renewed(session, study_id, worker_id, now)
         with self._reading() as session:
             _find_study(session, study_id, None)
             # A trial whose lease ran out is not returned, marked failed or not yet.
             fresh = self._fresh_pending(_db_now(session)) if self._lease is not None else ()
             return _pending_trials_of(session, study_id, worker_id, self._lease, fresh)
+
+    def _renewed(
+        self, session: Session, study_id: str, worker_id: str, now: datetime
+    ) -> tuple[TrialRecord, ...]:
+        """The worker's pending trials with their heartbeats set to ``now`` (under the
+        study's write lock, after expiring stale trials)."""
+        rows = session.scalars(
+            select(TrialRow)
+            .where(
+                TrialRow.study_id == study_id,
+                TrialRow.status == "pending",
+                TrialRow.worker_id == worker_id,
+            )
+            .order_by(TrialRow.number)
+        ).all()
+        for row in rows:
+            row.heartbeat_at = now
+        session.flush()
+        return tuple(self._record(row) for row in rows)
 
     def insert_asked_trials(
         self,
@@ -442,7 +469,11 @@ class SQLStorage(Storage):
             now = _db_now(session)
             self._expire_stale(session, study, now)
             if worker_id is not None:
-                pending = _pending_trials_of(session, study_id, worker_id, self._lease)
+                # A worker that asks again is alive: its pending trials' leases start over.
+                if self._lease is not None:
+                    pending = self._renewed(session, study_id, worker_id, now)
+                else:
+                    pending = _pending_trials_of(session, study_id, worker_id, self._lease)
                 if pending:
                     return AskedTrials(pending, created=False)
             if expected_version is not None and expected_version != study.version:

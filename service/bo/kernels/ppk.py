@@ -583,28 +583,32 @@ class ProbabilityProductKernel(Kernel):
             known = None if diag else self._known_side(x2)
             return _CacheEntry(x1, x2, distance_terms(self.space, x1, x2, diag=diag, known_b=known))
         same = x1.shape == x2.shape and bool(torch.equal(x1, x2))
-        # Two slots: the training Gram (refitting, posteriors) and the last cross matrix
-        # (e.g. raw acquisition samples), so that one does not evict the other.
-        cached = self._cached if same else self._cached_cross
-        if (
-            cached is not None
-            and cached.terms.diag == diag
-            and cached.x1.shape == x1.shape
-            and cached.x2.shape == x2.shape
-            and torch.equal(cached.x1, x1)
-            and torch.equal(cached.x2, x2)
-        ):
-            return cached
+        # Two slots: the training Gram (refitting, posteriors, the next ask's model) and the
+        # last other matrix (raw acquisition samples, test points), so that one does not
+        # evict the other. Each slot is read once: predictions may run on other threads.
+        gram, other = self._cached, self._cached_cross
+        for cached in (gram, other):
+            if (
+                cached is not None
+                and cached.terms.diag == diag
+                and cached.x1.shape == x1.shape
+                and cached.x2.shape == x2.shape
+                and torch.equal(cached.x1, x1)
+                and torch.equal(cached.x2, x2)
+            ):
+                return cached
         terms = None
-        if same and not diag and self._cached is not None and not self._cached.terms.diag:
+        if same and not diag and gram is not None and not gram.terms.diag:
             # One or more trials more than the last Gram (the next ask, a believer model):
             # compute only the pairs with the new points.
-            terms = extend_gram_terms(self.space, self._cached.terms, self._cached.x1, x1)
+            terms = extend_gram_terms(self.space, gram.terms, gram.x1, x1)
         if terms is None:
             known = None if same or diag else self._known_side(x2)
             terms = distance_terms(self.space, x1, x2, diag=diag, known_b=known)
         entry = _CacheEntry(x1.detach().clone(), x2.detach().clone(), terms)
-        if same:
+        # The training set only grows: a smaller same-points matrix (a posterior's test
+        # block) goes to the other slot.
+        if same and not diag and (gram is None or x1.shape[-2] >= gram.x1.shape[-2]):
             self._cached = entry
         else:
             self._cached_cross = entry

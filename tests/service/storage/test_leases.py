@@ -284,3 +284,28 @@ def test_a_lease_must_be_positive(database_url: str) -> None:
     with pytest.raises(InvalidInputError) as caught:
         SQLStorage(database_url, trial_lease_seconds=0.0)
     assert caught.value.field == "trial_lease_seconds"
+
+
+def test_a_worker_asking_again_renews_its_pending_trials(
+    leased: SQLStorage, database_url: str
+) -> None:
+    # A worker that crashed and asks again resumes its trial: the ask is a sign of life,
+    # so the lease starts over instead of running out under the resumed evaluation.
+    study = leased.create_study(make_spec())
+    trial = ask_one(leased, study.id)
+    age(database_url, trial, seconds=0.75 * LEASE_SECONDS)  # most of the lease used up
+    aged = leased.get_trial(study.id, trial.id).heartbeat_at
+    assert aged is not None
+
+    (read,) = leased.pending_trials_of(study.id, "w")  # a plain read renews nothing
+    assert read.heartbeat_at == aged
+    (renewed,) = leased.pending_trials_of(study.id, "w", renew=True)
+    assert renewed.id == trial.id and renewed.heartbeat_at is not None
+    assert renewed.heartbeat_at > aged + timedelta(seconds=0.5 * LEASE_SECONDS)
+
+    age(database_url, trial, seconds=0.75 * LEASE_SECONDS)
+    (again,), created = leased.insert_asked_trials(study.id, [make_policy()], "w", None)
+    assert not created and again.id == trial.id
+    assert again.heartbeat_at is not None
+    assert again.heartbeat_at > aged + timedelta(seconds=0.5 * LEASE_SECONDS)
+    assert leased.get_trial(study.id, trial.id).heartbeat_at == again.heartbeat_at
