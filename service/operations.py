@@ -147,6 +147,10 @@ class _StudyCache:
     fitting: dict[str, Future[FittedModel]] = field(default_factory=dict)
 
 
+#: How long a shutdown waits for the lease sweep to finish its transaction.
+MAINTENANCE_JOIN_SECONDS = 10.0
+
+
 class _StudyLock:
     """A study's ask lock; an object so that the registry can hold it weakly."""
 
@@ -208,7 +212,11 @@ class StudyOperations:
     def close(self) -> None:
         self._stopping.set()
         if self._maintenance is not None:
-            self._maintenance.join()
+            # A sweep stuck on an unreachable database must not hold up a shutdown; the
+            # thread is a daemon, and the next start's sweep redoes its work.
+            self._maintenance.join(timeout=MAINTENANCE_JOIN_SECONDS)
+            if self._maintenance.is_alive():
+                logger.warning("the lease sweep did not stop in time; leaving it behind")
         if self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
         self._fits.close()
