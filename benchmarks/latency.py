@@ -346,11 +346,17 @@ def attach(client: httpx.Client, study_id: str, policy: GMMPolicy, value: float)
     return elapsed
 
 
-def ask_and_tell(client: httpx.Client, study_id: str) -> tuple[float, float]:
-    """One ask, the objective of its policy, and its tell: (ask seconds, tell seconds)."""
+def ask_and_tell(
+    client: httpx.Client, study_id: str, server: Server | None = None
+) -> tuple[float, float, float | None]:
+    """One ask, the objective of its policy, and its tell: (ask seconds, tell seconds, CPU
+    seconds the server's processes spent during the ask, if ``server`` is given)."""
+    cpu_before = server.cpu_seconds() if server is not None else None
     start = time.perf_counter()
     response = client.post(f"/v1/studies/{study_id}/ask", json={"count": 1})
     ask_seconds = time.perf_counter() - start
+    cpu_after = server.cpu_seconds() if server is not None else None
+    ask_cpu = cpu_after - cpu_before if cpu_before is not None and cpu_after is not None else None
     trial = _checked(response, 200)["trials"][0]
     value = objective(GMMPolicy.model_validate(trial["policy"]))
     body = {"trial_id": trial["id"], "values": {METRIC: value}}
@@ -358,7 +364,7 @@ def ask_and_tell(client: httpx.Client, study_id: str) -> tuple[float, float]:
     response = client.post(f"/v1/studies/{study_id}/tell", json=body)
     tell_seconds = time.perf_counter() - start
     _checked(response, 200)
-    return ask_seconds, tell_seconds
+    return ask_seconds, tell_seconds, ask_cpu
 
 
 def measure_gmmbo(
@@ -400,11 +406,13 @@ def measure_gmmbo(
                     "fits_during_ask": [],
                     "source": [],
                     "idle_wait_s": [],
+                    "ask_cpu_s": [],
                 }
                 for _ in range(asks):
                     record["idle_wait_s"].append(server.wait_idle() if pace == "settled" else 0.0)
                     before = server_counters(client)
-                    ask_seconds, tell_seconds = ask_and_tell(client, study_id)
+                    ask_seconds, tell_seconds, ask_cpu = ask_and_tell(client, study_id, server)
+                    record["ask_cpu_s"].append(ask_cpu)
                     after = server_counters(client)
                     completed += 1
                     source = "gp" if after["gp_asks"] > before["gp_asks"] else "sobol"
@@ -423,7 +431,12 @@ def measure_gmmbo(
                         file=sys.stderr,
                         flush=True,
                     )
-                row[pace] = {"ask": summarise(record["ask_s"]), **record}
+                cpu = [c for c in record["ask_cpu_s"] if c is not None]
+                row[pace] = {
+                    "ask": summarise(record["ask_s"]),
+                    "ask_cpu": summarise(cpu) if cpu else None,
+                    **record,
+                }
             row["tell"] = summarise(tells)
             results.append(row)
         totals = server_counters(client)
@@ -456,13 +469,15 @@ def measure_optuna(
         study.add_trial(trial)
 
     def timed_ask(study: optuna.Study) -> tuple[float, float]:
+        cpu_start = time.process_time()
         start = time.perf_counter()
         trial = study.ask()
         u = [trial.suggest_float(name, 0.0, 1.0) for name in names]
         elapsed = time.perf_counter() - start
+        cpu = time.process_time() - cpu_start
         policy = space.to_policies(torch.tensor([u], dtype=DTYPE))[0]
         study.tell(trial, objective(policy))
-        return elapsed, float(trial.number)
+        return elapsed, cpu
 
     warm = optuna.create_study(sampler=optuna.samplers.GPSampler(seed=OPTUNA_SEED))
     for i in range(N_INITIAL + 4):
@@ -479,10 +494,12 @@ def measure_optuna(
             load(study, min(completed, len(history.values) - 1))
             completed += 1
         asks: list[float] = []
+        cpus: list[float] = []
         completed_before: list[int] = []
         for _ in range(asks_per_level):
-            elapsed, _number = timed_ask(study)
+            elapsed, cpu = timed_ask(study)
             asks.append(elapsed)
+            cpus.append(cpu)
             completed_before.append(completed)
             completed += 1
             print(
@@ -494,7 +511,9 @@ def measure_optuna(
             {
                 "level": level,
                 "ask": summarise(asks),
+                "ask_cpu": summarise(cpus),
                 "ask_s": asks,
+                "ask_cpu_s": cpus,
                 "completed_before_ask": completed_before,
             }
         )
@@ -514,6 +533,13 @@ def table_rows(report: dict[str, Any]) -> list[dict[str, Any]]:
         for pace in paces:
             row[pace] = g[pace]["ask"]
             row[f"ratio_{pace}"] = g[pace]["ask"]["p50"] / o["ask"]["p50"]
+        # CPU time per ask does not depend on what else the machine runs: the fair figure
+        # on a loaded machine. gmmbo's is its server's (settled pace: nothing else runs there).
+        settled = g.get("settled", {}).get("ask_cpu")
+        if settled is not None and o.get("ask_cpu") is not None:
+            row["cpu_settled"] = settled
+            row["optuna_cpu"] = o["ask_cpu"]
+            row["ratio_cpu"] = settled["p50"] / o["ask_cpu"]["p50"]
         rows.append(row)
     return rows
 
@@ -524,6 +550,9 @@ def markdown_table(report: dict[str, Any]) -> str:
     header += [f"gmmbo ask p50 / p95, {pace} (s)" for pace in paces]
     header += ["gmmbo tell p50 / p95 / p99 (ms)", "Optuna GPSampler ask p50 / p95 (s)"]
     header += [f"ratio p50, {pace}" for pace in paces]
+    with_cpu = all("ratio_cpu" in row for row in report["table"])
+    if with_cpu:
+        header += ["CPU s per ask p50: gmmbo settled / GPSampler", "ratio CPU"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in report["table"]:
         cells = [str(row["trials"])]
@@ -532,6 +561,9 @@ def markdown_table(report: dict[str, Any]) -> str:
         cells.append(f"{tell['p50'] * 1e3:.1f} / {tell['p95'] * 1e3:.1f} / {tell['p99'] * 1e3:.1f}")
         cells.append(f"{row['optuna_ask']['p50']:.2f} / {row['optuna_ask']['p95']:.2f}")
         cells += [f"{row[f'ratio_{pace}']:.1f}×" for pace in paces]
+        if with_cpu:
+            cells.append(f"{row['cpu_settled']['p50']:.2f} / {row['optuna_cpu']['p50']:.2f}")
+            cells.append(f"{row['ratio_cpu']:.2f}×")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
