@@ -93,11 +93,12 @@ class SpaceSpec(WireModel):
 
     n_components: int = Field(strict=True, ge=1, le=MAX_COMPONENTS, examples=[4])
     n_dims: int = Field(strict=True, ge=1, le=MAX_DIMS, examples=[3])
-    mean_bounds: list[Bound] | list[list[Bound]] = Field(
+    mean_bounds: list[Bound] | list[Annotated[list[Bound], Field(min_length=1)]] = Field(
         examples=[[[0.0, 1.0], [-0.5, 0.5], [0.2, 0.9]]],
+        min_length=1,
         max_length=MAX_COMPONENTS,
     )
-    std_bounds: Bound | list[Bound] = Field(examples=[[0.05, 0.3]])
+    std_bounds: Bound | Annotated[list[Bound], Field(min_length=1)] = Field(examples=[[0.05, 0.3]])
     covariance: CovarianceKind = "diagonal"
     weights: WeightsKind = "equal"
     correlation_bound: float = Field(default=0.9, gt=0.0, lt=1.0)
@@ -128,7 +129,7 @@ class SpaceSpec(WireModel):
         """The mean box of every component, ``K x D x 2``; ``None`` if the layout is wrong."""
         K, D = self.n_components, self.n_dims
         mb = self.mean_bounds
-        if mb and isinstance(mb[0][0], list):
+        if mb and mb[0] and isinstance(mb[0][0], list):
             nested: list[list[list[float]]] = mb  # type: ignore[assignment]
             if len(nested) != K or any(len(box) != D for box in nested):
                 return None
@@ -172,6 +173,9 @@ def _cholesky_failure(matrix: list[list[float]]) -> int | None:
 def _check_weights(weights: list[float]) -> list[float]:
     if any(w < 0 for w in weights):
         raise ValueError("weights: every weight must be non-negative (weights lie on the simplex)")
+    if any(w > 1.0 + SIMPLEX_TOLERANCE for w in weights):
+        # Also keeps fsum from overflowing on weights such as 1e308.
+        raise ValueError("weights: every weight must be at most 1 (weights lie on the simplex)")
     total = math.fsum(weights)
     if abs(total - 1.0) > SIMPLEX_TOLERANCE:
         raise ValueError(f"weights: must sum to 1 (the simplex), they sum to {total:.9g}")

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import copy
+import email.message
 import logging
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -10,10 +12,10 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 import torch
-from fastapi import FastAPI, Request, Response
+from fastapi import Depends, FastAPI, Request, Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.api.errors import error_response, install_error_handlers
+from service.api.errors import UnsupportedMediaTypeError, error_response, install_error_handlers
 from service.api.routes import health, studies, trials
 from service.bo.suggest import AcquisitionSettings
 from service.metrics import ServiceMetrics
@@ -79,6 +81,86 @@ class BodySizeLimit:
         await response(scope, receive, send)
 
 
+def _is_json_media_type(content_type: str) -> bool:
+    """``application/json`` or ``application/*+json``, with any parameters (charset...)."""
+    message = email.message.Message()
+    message["content-type"] = content_type
+    subtype = message.get_content_subtype()
+    return message.get_content_maintype() == "application" and (
+        subtype == "json" or subtype.endswith("+json")
+    )
+
+
+def require_json_body(request: Request) -> None:
+    """415 for a request body that does not say it is JSON (every body of the API is).
+
+    Without this, FastAPI leaves such a body unparsed and answers 422 "Input should be a
+    valid dictionary", which blames the body's content for what is its label. A request
+    without a body (no ``Content-Length`` or 0, not chunked) is left to the route.
+    """
+    if request.method not in ("POST", "PUT", "PATCH"):
+        return
+    length = request.headers.get("content-length", "").strip()
+    chunked = "chunked" in request.headers.get("transfer-encoding", "").lower()
+    if not chunked and length in ("", "0"):
+        return
+    content_type = request.headers.get("content-type")
+    if content_type is None or not _is_json_media_type(content_type):
+        raise UnsupportedMediaTypeError(
+            "the request body must be JSON (Content-Type: application/json), got "
+            + (repr(content_type) if content_type is not None else "no Content-Type")
+        )
+
+
+#: Statuses that any route can answer, declared once for the OpenAPI document, so that the
+#: document describes every response the service sends (``service.api.errors``).
+_SHARED_RESPONSES: dict[str, str] = {
+    "401": "API keys are configured and the request carries none, or an unknown one",
+    "503": "The database is unreachable or locked, or no GP fit converged: retry (`Retry-After`)",
+}
+_BODY_RESPONSES: dict[str, str] = {
+    "413": "The request body is over the service's limit (`GMMBO_MAX_BODY_BYTES`)",
+    "415": "The request body is not JSON (`Content-Type: application/json`)",
+    "422": "Invalid input; `field` names it",
+}
+
+
+def _with_shared_responses(document: dict[str, Any], *, api_keys: bool) -> dict[str, Any]:
+    """The OpenAPI ``document`` with the error responses that every route shares.
+
+    Every error body is an ``ErrorBody`` (``service.api.errors``), FastAPI's default 422
+    body (``HTTPValidationError``) included, so that is replaced too. With ``api_keys``
+    the ``/v1`` routes declare their Bearer and ``X-API-Key`` schemes.
+    """
+    document = copy.deepcopy(document)
+    error_body = {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}
+    for path, operations in document.get("paths", {}).items():
+        for operation in operations.values():
+            responses = operation.setdefault("responses", {})
+            shared = dict(_SHARED_RESPONSES)
+            if not path.startswith("/v1/"):
+                shared.pop("401")
+            if "requestBody" in operation:
+                shared |= _BODY_RESPONSES
+            elif "422" in responses:  # FastAPI's default for path parameters: never sent
+                del responses["422"]
+            for status, description in shared.items():
+                response = responses.setdefault(status, {"description": description})
+                response["content"] = copy.deepcopy(error_body)
+            if api_keys and path.startswith("/v1/"):
+                operation["security"] = [{"bearer": []}, {"api_key": []}]
+    components = document.setdefault("components", {})
+    schemas = components.get("schemas", {})
+    for unused in ("HTTPValidationError", "ValidationError"):
+        schemas.pop(unused, None)
+    if api_keys:
+        components["securitySchemes"] = {
+            "bearer": {"type": "http", "scheme": "bearer"},
+            "api_key": {"type": "apiKey", "in": "header", "name": "X-API-Key"},
+        }
+    return document
+
+
 def _set_torch_threads(threads: int) -> None:
     # GP tensors here are small: more intra-op threads than cores only adds synchronisation
     # (measured 3 ms vs 43 ms per marginal-likelihood step with 1 vs 2 threads on 2 cores).
@@ -135,8 +217,18 @@ def create_app(
     app.state.settings = settings
     app.state.metrics = ServiceMetrics()
     install_error_handlers(app)
-    for router in (studies.router, trials.router, health.router):
-        app.include_router(router)
+    for router in (studies.router, trials.router):
+        app.include_router(router, dependencies=[Depends(require_json_body)])
+    app.include_router(health.router)
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            app.openapi_schema = _with_shared_responses(
+                FastAPI.openapi(app), api_keys=settings.api_keys is not None
+            )
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
     @app.middleware("http")
     async def record_latency(

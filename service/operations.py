@@ -727,13 +727,15 @@ class StudyOperations:
     def predict(
         self, study_id: str, policies: Sequence[GMMPolicy], owner: str | None = None
     ) -> PredictResponse:
-        model, cache = self._current_model(study_id, owner)
+        # Refuse bad policies before fitting: a refused request must not store a fit.
+        space = self._cache(self.storage.get_study(study_id, owner)).space
         x = torch.stack(
             [
-                self._checked_encoding(cache.space, policy, f"policies[{i}]")
+                self._checked_encoding(space, policy, f"policies[{i}]")
                 for i, policy in enumerate(policies)
             ]
         )
+        model, _ = self._current_model(study_id, owner)
         mean, std = model.predict(x)
         return PredictResponse(mean=mean.tolist(), std=std.tolist())
 

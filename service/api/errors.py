@@ -10,17 +10,23 @@ error                              status  when
 ``InvalidInputError``              422     a value is malformed; ``field`` names it
 request validation (pydantic)      422     the body does not parse; ``field`` is its path
 ``PayloadTooLargeError``           413     body over ``max_body_bytes``
+``UnsupportedMediaTypeError``      415     a body whose ``Content-Type`` is not JSON
+a body JSON cannot decode          422     ``invalid_json`` (FastAPI would say 400)
 ``UnauthorizedError``              401     missing or unknown API key
 ``UnavailableError``               503     database unreachable or locked; retry
 ``ModelFittingError``              503     no GP fit converged; retry after more data
 anything else                      500     a bug: logged with its traceback
 =================================  ======  ============================================
+
+``service.app`` declares the statuses every route shares (401, 413, 415, 503) in the OpenAPI
+document, and this module's ``ErrorBody`` for each of them.
 """
 
 from __future__ import annotations
 
 import logging
 import re
+from collections.abc import Mapping
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -47,12 +53,19 @@ class UnauthorizedError(GmmboError):
     default_code = "unauthorized"
 
 
+class UnsupportedMediaTypeError(GmmboError):
+    """A request body that is not declared as JSON (``Content-Type``)."""
+
+    default_code = "unsupported_media_type"
+
+
 STATUS_OF: dict[type[Exception], int] = {
     NotFoundError: 404,
     ConflictError: 409,
     InvalidInputError: 422,
     InvalidPolicyError: 422,
     PayloadTooLargeError: 413,
+    UnsupportedMediaTypeError: 415,
     UnauthorizedError: 401,
     UnavailableError: 503,
     ModelFittingError: 503,
@@ -66,12 +79,20 @@ def status_of(error: Exception) -> int:
     return 500
 
 
-def error_response(status: int, code: str, detail: str, field: str | None = None) -> JSONResponse:
+def error_response(
+    status: int,
+    code: str,
+    detail: str,
+    field: str | None = None,
+    headers: Mapping[str, str] | None = None,
+) -> JSONResponse:
     body = ErrorBody(error=code, detail=detail, field=field).model_dump()
-    headers = {"WWW-Authenticate": 'Bearer realm="gmmbo"'} if status == 401 else None
+    headers = dict(headers or {})
+    if status == 401:
+        headers.setdefault("WWW-Authenticate", 'Bearer realm="gmmbo"')
     if status == 503:
-        headers = {"Retry-After": "1"}
-    return JSONResponse(body, status_code=status, headers=headers)
+        headers.setdefault("Retry-After", "1")
+    return JSONResponse(body, status_code=status, headers=headers or None)
 
 
 def _location(loc: tuple[int | str, ...]) -> str:
@@ -111,6 +132,29 @@ def _field_and_detail(field: str | None, message: str) -> tuple[str | None, str]
 
 _NAMED_FIELD = re.compile(r"[A-Za-z_]\w*(\[[^\]]*\])*")
 
+_HTTP_METHODS = frozenset({"get", "put", "post", "delete", "options", "head", "patch", "trace"})
+
+
+def _allowed_methods(request: Request) -> str | None:
+    """The ``Allow`` header of a 405: every method the OpenAPI document lists for the path.
+
+    Starlette's own names only the methods of the first route whose path matches, so
+    ``POST /v1/studies`` (create) hid ``GET /v1/studies`` (list). ``None`` for a path the
+    document does not list (``/docs``, say).
+    """
+    document = request.app.openapi()
+    for template, operations in document.get("paths", {}).items():
+        pattern = "/".join(
+            "[^/]+" if segment.startswith("{") else re.escape(segment)
+            for segment in template.split("/")
+        )
+        if re.fullmatch(pattern, request.url.path):
+            methods = {method.upper() for method in operations if method in _HTTP_METHODS}
+            if "GET" in methods:
+                methods.add("HEAD")  # Starlette answers HEAD wherever it answers GET
+            return ", ".join(sorted(methods))
+    return None
+
 
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(GmmboError)
@@ -132,6 +176,8 @@ def install_error_handlers(app: FastAPI) -> None:
             )
             return error_response(422, "invalid_json", f"the body is not valid JSON{position}")
         field = _location(tuple(first.get("loc", ()))) or None
+        if field is None and first.get("type") == "missing":  # no body at all
+            return error_response(422, "invalid_input", "the request needs a JSON body")
         message = str(first.get("msg", "invalid request")).removeprefix("Value error, ")
         field, detail = _field_and_detail(field, message)
         if len(errors) > 1:
@@ -139,11 +185,20 @@ def install_error_handlers(app: FastAPI) -> None:
         return error_response(422, "invalid_input", detail, field)
 
     @app.exception_handler(StarletteHTTPException)
-    async def http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 400 and exc.__cause__ is not None:
+            # FastAPI's 400 for a JSON body its decoder choked on (not UTF-8, nested deeper
+            # than Python's recursion limit): a body that is not JSON, like any other.
+            why = {UnicodeDecodeError: "it is not UTF-8 text", RecursionError: "nested too deeply"}
+            reason = why.get(type(exc.__cause__), "it cannot be decoded")
+            return error_response(422, "invalid_json", f"the body is not valid JSON ({reason})")
         code = {404: "not_found", 405: "method_not_allowed", 415: "unsupported_media_type"}.get(
             exc.status_code, "http_error"
         )
-        return error_response(exc.status_code, code, str(exc.detail))
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            headers["Allow"] = _allowed_methods(request) or headers.get("Allow", "")
+        return error_response(exc.status_code, code, str(exc.detail), headers=headers)
 
     @app.exception_handler(Exception)
     async def unexpected_error(request: Request, exc: Exception) -> JSONResponse:

@@ -1,0 +1,1218 @@
+"""Stress: concurrent workers and kill -9 crashes against real ``gmmbo serve`` processes.
+
+    python -m benchmarks.stress --out DIR            # 8 processes x 25 cycles, 20 kills each
+    python -m benchmarks.stress --out DIR --quick    # 3 x 4 cycles, 1 kill each (the tests)
+    python -m benchmarks.stress --no-postgres        # SQLite only
+
+Writes ``DIR/stress.json``, ``DIR/stress.md`` (the summary that is also printed), the
+workers' ledgers and the servers' logs.
+
+**Concurrency** (issue 7, part 1). N worker processes (the SDK's ``Client``, one
+``worker_id`` per cycle, so that a retried ask is harmless and an abandoned trial is not
+handed back to the next cycle) run ask -> evaluate -> tell cycles on ONE study, starting
+together at a barrier. 10 % of the asks are never told and 10 % of the tells are sent
+twice. Three configurations: a SQLite file; a fresh PostgreSQL database; a fresh PostgreSQL
+database served by two ``gmmbo serve`` replicas (worker i talks to replica i mod 2). The
+study uses the default settings (kernel ``gmm-ard``, ``n_initial`` 8), so all but the first
+8 asks are GP asks. Checked against the ledgers: every acknowledged ask is exactly one
+stored trial (same id, number and policy), trial numbers are 0..n-1, every acknowledged
+tell is stored with the value sent and its repeat returned the same trial, no two trials
+that were pending at the same time got the same policy, and the study's counters match its
+rows.
+
+**Crash safety** (part 2). On the same database and server, each round creates a study,
+lets T threads hammer it over HTTP (asks of 1-3 trials, tells completed or failed, some
+sent twice, attaches), kills the server's process group with SIGKILL at a random moment,
+checks the database as the crash left it, restarts the server on it and checks that
+numbering continues. Every write whose 2xx response arrived is in a ledger. After each
+kill: SQLite's ``PRAGMA integrity_check`` and ``foreign_key_check``; for every study,
+trial numbers 0..n-1, ``next_trial_number`` = rows, ``version`` = ask transactions +
+attaches + finished asked trials, completed trials carry the metric, pending ones nothing;
+every acknowledged write (of every round so far) is stored as acknowledged; an ask that was
+in flight is all there or not at all; nothing is stored twice. The crash studies keep
+asks in the Sobol design (``n_initial`` 1000), so that requests are short and many are in
+flight when the kill lands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as dt
+import itertools
+import json
+import math
+import multiprocessing
+import os
+import platform
+import random
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter, defaultdict
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from sqlalchemy import MetaData, create_engine, select, text
+from sqlalchemy.engine import URL
+from sqlalchemy.pool import NullPool
+
+from client import Client, RetryPolicy
+from client.exceptions import GmmboClientError
+from client.local_service import free_port
+from service.storage.engine import normalise_database_url
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_OUT = ROOT / "benchmarks" / "out" / "stress"
+POSTGRES_URL_VARIABLE = "GMMBO_TEST_POSTGRES_URL"
+DEFAULT_POSTGRES_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
+
+METRIC = "cost"
+#: K = 4 components over (t, x, y); each component's time is fixed (d = 8 coordinates).
+SPACE: dict[str, Any] = {
+    "n_components": 4,
+    "n_dims": 3,
+    "mean_bounds": [[[t, t], [-0.5, 0.5], [0.3, 1.0]] for t in (0.0, 0.33, 0.67, 1.0)],
+    "std_bounds": [[0.1, 0.1], [0.03, 0.2], [0.03, 0.2]],
+    "covariance": "diagonal",
+    "weights": "equal",
+}
+TARGET = (0.2, 0.6)
+#: Two policies closer than this (largest absolute difference of their numbers) are the same.
+SAME_POLICY = 1e-9
+STARTUP_TIMEOUT_SECONDS = 240.0
+REQUEST_TIMEOUT_SECONDS = 300.0
+
+
+@dataclass(frozen=True)
+class StressConfig:
+    """How hard each part pushes."""
+
+    processes: int
+    cycles: int
+    abandon_fraction: float
+    repeat_tell_fraction: float
+    crash_rounds: int
+    crash_threads: int
+    #: The kill lands uniformly in this window (seconds after the hammering starts).
+    kill_window: tuple[float, float]
+    #: The concurrency study's initial design (``None``: the service's default, 8).
+    n_initial: int | None = None
+    #: Where the servers fit GPs: ``"process"`` (the default, a worker process per server)
+    #: or ``"thread"`` (no worker to start: quicker to a first GP ask).
+    gp_fit_mode: str = "process"
+
+
+FULL = StressConfig(8, 25, 0.1, 0.1, crash_rounds=20, crash_threads=4, kill_window=(0.3, 3.0))
+#: Two GP asks per configuration (the first fits the GP), the rest from the initial design.
+QUICK = StressConfig(
+    3,
+    4,
+    0.1,
+    0.1,
+    crash_rounds=1,
+    crash_threads=3,
+    kill_window=(0.3, 1.0),
+    n_initial=10,
+    gp_fit_mode="thread",
+)
+
+
+# --------------------------------------------------------------------------------------------
+# Policies and values
+# --------------------------------------------------------------------------------------------
+
+
+def objective(policy: Mapping[str, Any]) -> float:
+    """A cheap synthetic cost: the last component's (x, y) far from ``TARGET``."""
+    x, y = policy["means"][-1][1:]
+    return math.hypot(x - TARGET[0], y - TARGET[1])
+
+
+def random_policy(rng: random.Random) -> dict[str, Any]:
+    """A uniformly random policy of ``SPACE`` (log-uniform standard deviations)."""
+    means, covariances = [], []
+    for box in SPACE["mean_bounds"]:
+        means.append([rng.uniform(low, high) for low, high in box])
+        stds = [math.exp(rng.uniform(math.log(lo), math.log(hi))) for lo, hi in SPACE["std_bounds"]]
+        covariances.append(
+            [[s * s if i == j else 0.0 for j in range(3)] for i, s in enumerate(stds)]
+        )
+    return {"weights": [0.25] * 4, "means": means, "covariances": covariances}
+
+
+def _numbers(value: Any) -> list[float]:
+    if isinstance(value, Mapping):
+        return [x for key in sorted(value) for x in _numbers(value[key])]
+    if isinstance(value, list | tuple):
+        return [x for item in value for x in _numbers(item)]
+    return [float(value)]
+
+
+def policy_distance(a: Mapping[str, Any], b: Mapping[str, Any]) -> float:
+    """Largest absolute difference between two policies' numbers (inf if shapes differ)."""
+    xs, ys = _numbers(a), _numbers(b)
+    if len(xs) != len(ys):
+        return math.inf
+    return max((abs(x - y) for x, y in zip(xs, ys, strict=True)), default=0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# Databases and servers
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Database:
+    """A database the stress run created (and drops): a SQLite file or a PostgreSQL database."""
+
+    kind: str  # "sqlite" or "postgresql"
+    url: str
+    _maintenance: URL | None = None
+    _name: str | None = None
+
+    @classmethod
+    def sqlite(cls, path: Path) -> Database:
+        path.unlink(missing_ok=True)
+        return cls("sqlite", f"sqlite:///{path}")
+
+    @classmethod
+    def postgres(cls, server: URL, label: str) -> Database:
+        """``CREATE DATABASE gmmbo_stress_<pid>_<label>`` on ``server``."""
+        maintenance = server.set(database="postgres")
+        name = f"gmmbo_stress_{os.getpid()}_{label}"
+        engine = create_engine(maintenance, isolation_level="AUTOCOMMIT", poolclass=NullPool)
+        try:
+            with engine.connect() as connection:
+                connection.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+                connection.execute(text(f'CREATE DATABASE "{name}"'))
+        finally:
+            engine.dispose()
+        url = server.set(database=name).render_as_string(hide_password=False)
+        return cls("postgresql", url, maintenance, name)
+
+    def drop(self) -> None:
+        if self.kind == "sqlite":
+            path = Path(self.url.removeprefix("sqlite:///"))
+            for suffix in ("", "-wal", "-shm"):
+                Path(f"{path}{suffix}").unlink(missing_ok=True)
+            return
+        assert self._maintenance is not None
+        engine = create_engine(self._maintenance, isolation_level="AUTOCOMMIT", poolclass=NullPool)
+        try:
+            with engine.connect() as connection:
+                connection.execute(text(f'DROP DATABASE IF EXISTS "{self._name}" WITH (FORCE)'))
+        finally:
+            engine.dispose()
+
+
+def postgres_server(raw_url: str) -> tuple[URL | None, str | None]:
+    """The PostgreSQL server at ``raw_url`` if it answers, else ``(None, why not)``."""
+    url = normalise_database_url(raw_url)
+    engine = create_engine(url.set(database="postgres"), poolclass=NullPool)
+    try:
+        with engine.connect() as connection:
+            connection.execute(text("SELECT 1"))
+    except Exception as exc:  # any failure to connect means: no PostgreSQL for this run
+        return None, f"{type(exc).__name__}: {str(exc).splitlines()[0]}"
+    finally:
+        engine.dispose()
+    return url, None
+
+
+class ServeProcess:
+    """One ``gmmbo serve`` in its own process group (so that SIGKILL takes its GP-fit worker
+    along, as a crashed container would), on a fixed port across restarts."""
+
+    def __init__(self, database_url: str, log_path: Path, gp_fit_mode: str = "process") -> None:
+        self.database_url = database_url
+        self.gp_fit_mode = gp_fit_mode
+        self.log_path = log_path
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.process: subprocess.Popen[bytes] | None = None
+        self.starts = 0
+
+    def spawn(self) -> None:
+        # Only the flags' settings: no GMMBO_* variable of the caller leaks in.
+        env = {k: v for k, v in os.environ.items() if not k.startswith("GMMBO_")}
+        env["GMMBO_TORCH_THREADS"] = "1"
+        env["GMMBO_GP_FIT_MODE"] = self.gp_fit_mode
+        command = [sys.executable, "-m", "client.cli", "serve", "--host", "127.0.0.1"]
+        command += ["--port", str(self.port), "--database-url", self.database_url]
+        command += ["--log-level", "warning"]
+        with self.log_path.open("ab") as log:
+            log.write(f"\n--- start {self.starts + 1} at {time.time():.3f}\n".encode())
+            log.flush()
+            self.process = subprocess.Popen(
+                command,
+                cwd=ROOT,
+                env=env,
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+        self.starts += 1
+
+    def wait_healthy(self) -> None:
+        assert self.process is not None
+        deadline = time.monotonic() + STARTUP_TIMEOUT_SECONDS
+        with httpx.Client(base_url=self.url, timeout=5.0) as http:
+            while time.monotonic() < deadline:
+                if self.process.poll() is not None:
+                    raise RuntimeError(f"gmmbo serve exited early:\n{self.log_tail()}")
+                with contextlib.suppress(httpx.TransportError):
+                    if http.get("/healthz").status_code == 200:
+                        return
+                time.sleep(0.1)
+        raise RuntimeError(f"gmmbo serve was not healthy in time:\n{self.log_tail()}")
+
+    def start(self) -> None:
+        self.spawn()
+        self.wait_healthy()
+
+    def kill9(self) -> int:
+        """SIGKILL to the server's process group; returns the server's exit status."""
+        assert self.process is not None
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.process.pid, signal.SIGKILL)
+        return self.process.wait(timeout=30)
+
+    def stop(self) -> None:
+        """SIGTERM (graceful), then SIGKILL to what is left of the process group."""
+        process = self.process
+        if process is None:
+            return
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                process.wait(timeout=30)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)  # the group: a fit worker left behind
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            process.wait(timeout=30)
+
+    def log_tail(self, chars: int = 3000) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")[-chars:]
+        except OSError:
+            return ""
+
+
+# --------------------------------------------------------------------------------------------
+# The database as it is: a dump, integrity and consistency
+# --------------------------------------------------------------------------------------------
+
+
+def dump_database(url: str) -> dict[str, list[dict[str, Any]]]:
+    """Every row of every table (SQLAlchemy reflection, so no model is assumed)."""
+    engine = create_engine(normalise_database_url(url), poolclass=NullPool)
+    try:
+        metadata = MetaData()
+        metadata.reflect(engine)
+        with engine.connect() as connection:
+            return {
+                name: [dict(row._mapping) for row in connection.execute(select(table))]
+                for name, table in metadata.tables.items()
+            }
+    finally:
+        engine.dispose()
+
+
+def integrity_problems(url: str, kind: str) -> list[str]:
+    """SQLite's own checks; on both backends, trials whose study does not exist."""
+    problems: list[str] = []
+    if kind == "sqlite":
+        database = sqlite3.connect(url.removeprefix("sqlite:///"))
+        try:
+            (result,) = database.execute("PRAGMA integrity_check").fetchone()
+            if result != "ok":
+                problems.append(f"PRAGMA integrity_check: {result}")
+            violations = database.execute("PRAGMA foreign_key_check").fetchall()
+            if violations:
+                problems.append(f"PRAGMA foreign_key_check: {violations[:5]}")
+        finally:
+            database.close()
+    engine = create_engine(normalise_database_url(url), poolclass=NullPool)
+    try:
+        with engine.connect() as connection:
+            orphans = connection.execute(
+                text(
+                    "SELECT count(*) FROM trials t LEFT JOIN studies s ON s.id = t.study_id "
+                    "WHERE s.id IS NULL"
+                )
+            ).scalar_one()
+    finally:
+        engine.dispose()
+    if orphans:
+        problems.append(f"{orphans} trials belong to no study")
+    return problems
+
+
+def _json(value: Any) -> Any:
+    """A JSON column as Python (SQLite may hand back text)."""
+    return json.loads(value) if isinstance(value, str) else value
+
+
+def consistency_problems(tables: Mapping[str, list[dict[str, Any]]]) -> list[str]:
+    """What must hold of every study and its trials, as rows."""
+    problems: list[str] = []
+    by_study: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for trial in tables.get("trials", []):
+        by_study[trial["study_id"]].append(trial)
+    for study in tables.get("studies", []):
+        sid = study["id"][:8]
+        trials = sorted(by_study.get(study["id"], []), key=lambda t: t["number"])
+        numbers = [t["number"] for t in trials]
+        if numbers != list(range(len(trials))):
+            problems.append(f"study {sid}: trial numbers are not 0..{len(trials) - 1}")
+        if study["next_trial_number"] != len(trials):
+            problems.append(
+                f"study {sid}: next_trial_number {study['next_trial_number']} "
+                f"but {len(trials)} trials"
+            )
+        # One version per ask transaction (a batch shares worker_id and created_at), per
+        # attach and per finish of an asked trial.
+        batches = {(t["worker_id"], str(t["created_at"])) for t in trials if t["source"] == "ask"}
+        attached = sum(t["source"] == "attach" for t in trials)
+        finished = sum(t["source"] == "ask" and t["status"] != "pending" for t in trials)
+        if study["version"] != len(batches) + attached + finished:
+            problems.append(
+                f"study {sid}: version {study['version']} but {len(batches)} asks + "
+                f"{attached} attaches + {finished} finished trials"
+            )
+        if study["model_state_version"] is not None and (
+            study["model_state_version"] > study["version"]
+        ):
+            problems.append(f"study {sid}: model_state_version beyond version")
+        metric = _json(study["spec"])["objective"]["metric"]
+        for trial in trials:
+            problems += _trial_problems(sid, metric, trial)
+    return problems
+
+
+def _trial_problems(sid: str, metric: str, trial: Mapping[str, Any]) -> list[str]:
+    where = f"study {sid} trial {trial['number']}"
+    values = _json(trial["values"])
+    status = trial["status"]
+    if status == "completed":
+        if not isinstance(values, dict) or metric not in values:
+            return [f"{where}: completed without the metric {metric!r}"]
+        if not all(isinstance(v, int | float) and math.isfinite(v) for v in values.values()):
+            return [f"{where}: completed with a non-finite value"]
+        if trial["finished_at"] is None:
+            return [f"{where}: completed without finished_at"]
+    elif status == "pending":
+        if values is not None or trial["finished_at"] is not None:
+            return [f"{where}: pending with values or finished_at"]
+    elif status == "failed":
+        if values is not None or trial["finished_at"] is None:
+            return [f"{where}: failed with values, or without finished_at"]
+    else:
+        return [f"{where}: unknown status {status!r}"]
+    if trial["source"] == "attach" and (status != "completed" or trial["worker_id"] is not None):
+        return [f"{where}: an attached trial that is not completed, or has a worker"]
+    return []
+
+
+# --------------------------------------------------------------------------------------------
+# Part 1: concurrency
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class WorkerTask:
+    """What one worker process does (picklable: it crosses into a spawned process)."""
+
+    index: int
+    url: str
+    study_id: str
+    cycles: int
+    abandoned: frozenset[int]  # cycles whose trial is never told
+    repeated: frozenset[int]  # cycles whose tell is sent twice
+    ledger_path: str
+    seed: int
+
+
+def concurrency_worker(task: WorkerTask, barrier: Any) -> None:
+    """One worker process: ask -> evaluate -> tell, writing every acknowledged call down."""
+    rng = random.Random(task.seed)
+    retries = RetryPolicy(max_attempts=8, backoff=0.25, max_backoff=4.0)
+    ledger: dict[str, Any] = {"index": task.index, "asks": [], "tells": [], "errors": []}
+    with Client(task.url, timeout=REQUEST_TIMEOUT_SECONDS, retries=retries) as client:
+        barrier.wait(timeout=300)  # every worker starts at once
+        for cycle in range(task.cycles):
+            worker_id = f"p{task.index}-c{cycle}"
+            start = time.perf_counter()
+            try:
+                (trial,) = client.ask(task.study_id, worker_id=worker_id)
+            except GmmboClientError as exc:
+                ledger["errors"].append({"cycle": cycle, "call": "ask", "error": repr(exc)})
+                continue
+            policy = trial.policy.model_dump(mode="json")
+            ledger["asks"].append(
+                {
+                    "cycle": cycle,
+                    "worker_id": worker_id,
+                    "trial_id": trial.id,
+                    "number": trial.number,
+                    "policy": policy,
+                    "abandoned": cycle in task.abandoned,
+                    "seconds": time.perf_counter() - start,
+                    "at": time.time(),
+                }
+            )
+            if cycle in task.abandoned:
+                continue
+            time.sleep(rng.uniform(0.0, 0.05))  # the rollout
+            values = {METRIC: objective(policy), "cycle": float(cycle)}
+            entry: dict[str, Any] = {"trial_id": trial.id, "values": values, "responses": []}
+            for _ in range(2 if cycle in task.repeated else 1):
+                try:
+                    told = client.tell(task.study_id, trial.id, values)
+                except GmmboClientError as exc:
+                    ledger["errors"].append({"cycle": cycle, "call": "tell", "error": repr(exc)})
+                    break
+                entry["responses"].append(
+                    {"id": told.id, "status": told.status, "values": told.values}
+                )
+            if entry["responses"]:
+                ledger["tells"].append(entry)
+    Path(task.ledger_path).write_text(json.dumps(ledger))
+
+
+def plan_cycles(
+    config: StressConfig, rng: random.Random
+) -> tuple[set[tuple[int, int]], set[tuple[int, int]]]:
+    """Which (process, cycle) pairs abandon their trial and which tell twice: exact shares."""
+    pairs = list(itertools.product(range(config.processes), range(config.cycles)))
+    n_abandon = max(1, round(config.abandon_fraction * len(pairs)))
+    abandoned = set(rng.sample(pairs, n_abandon))
+    told = [p for p in pairs if p not in abandoned]
+    repeated = set(rng.sample(told, max(1, round(config.repeat_tell_fraction * len(told)))))
+    return abandoned, repeated
+
+
+def run_concurrency(
+    name: str,
+    urls: Sequence[str],
+    config: StressConfig,
+    out: Path,
+    seed: int,
+    progress: Progress,
+) -> dict[str, Any]:
+    """N worker processes on one study over ``urls`` (worker i uses ``urls[i % len]``)."""
+    rng = random.Random(seed)
+    with Client(urls[0], timeout=REQUEST_TIMEOUT_SECONDS) as client:
+        options: dict[str, Any] = {"n_initial": config.n_initial} if config.n_initial else {}
+        study = client.create_study(f"stress-{name}", SPACE, metric=METRIC, seed=seed, **options)
+    abandoned, repeated = plan_cycles(config, rng)
+    ledger_dir = out / "ledgers"
+    ledger_dir.mkdir(parents=True, exist_ok=True)
+    context = multiprocessing.get_context("spawn")
+    barrier = context.Barrier(config.processes)
+    tasks = [
+        WorkerTask(
+            index=i,
+            url=urls[i % len(urls)],
+            study_id=study.id,
+            cycles=config.cycles,
+            abandoned=frozenset(c for p, c in abandoned if p == i),
+            repeated=frozenset(c for p, c in repeated if p == i),
+            ledger_path=str(ledger_dir / f"{name}-p{i}.json"),
+            seed=seed * 1000 + i,
+        )
+        for i in range(config.processes)
+    ]
+    for task in tasks:
+        Path(task.ledger_path).unlink(missing_ok=True)
+    processes = [
+        context.Process(target=concurrency_worker, args=(task, barrier), daemon=True)
+        for task in tasks
+    ]
+    total = config.processes * config.cycles
+    bar = progress.add_task(f"concurrency {name}: asks", total=total)
+    started = time.perf_counter()
+    for process in processes:
+        process.start()
+    with Client(urls[0], timeout=REQUEST_TIMEOUT_SECONDS) as client:
+        while any(p.is_alive() for p in processes):
+            with contextlib.suppress(GmmboClientError):
+                progress.update(bar, completed=client.get_study(study.id).n_trials)
+            time.sleep(0.5)
+        for process in processes:
+            process.join()
+        seconds = time.perf_counter() - started
+        progress.update(bar, completed=client.get_study(study.id).n_trials)
+        trials = [t.model_dump(mode="json") for t in client.trials(study.id)]
+        stored_study = client.get_study(study.id).model_dump(mode="json")
+    failed = [i for i, p in enumerate(processes) if p.exitcode != 0]
+    ledgers = [json.loads(Path(t.ledger_path).read_text()) for t in tasks if t.index not in failed]
+    result = check_concurrency(ledgers, trials, stored_study)
+    result |= {
+        "config": name,
+        "replicas": len(urls),
+        "processes": config.processes,
+        "cycles": config.cycles,
+        "study_id": study.id,
+        "seconds": round(seconds, 2),
+        "worker_processes_failed": failed,
+        "asks_planned": total,
+        "abandoned_planned": len(abandoned),
+        "repeated_tells_planned": len(repeated),
+    }
+    result["passed"] = result["passed"] and not failed
+    return result
+
+
+def check_concurrency(
+    ledgers: Sequence[Mapping[str, Any]],
+    trials: Sequence[Mapping[str, Any]],
+    study: Mapping[str, Any],
+) -> dict[str, Any]:
+    """The part-1 checks of the module docstring; each with its count of violations."""
+    stored = {t["id"]: t for t in trials}
+    asks = [a for ledger in ledgers for a in ledger["asks"]]
+    tells = [t for ledger in ledgers for t in ledger["tells"]]
+    errors = [e for ledger in ledgers for e in ledger["errors"]]
+    asked_ids = Counter(a["trial_id"] for a in asks)
+    lost_asks = [a["trial_id"] for a in asks if a["trial_id"] not in stored]
+    shared_trials = [tid for tid, n in asked_ids.items() if n > 1]
+    mismatched = [
+        a["trial_id"]
+        for a in asks
+        if a["trial_id"] in stored
+        and (
+            stored[a["trial_id"]]["number"] != a["number"]
+            or policy_distance(stored[a["trial_id"]]["policy"], a["policy"]) > 0.0
+        )
+    ]
+    unacknowledged = [tid for tid in stored if tid not in asked_ids]
+    failed_asks = sum(e["call"] == "ask" for e in errors)
+    numbers = sorted(t["number"] for t in trials)
+    lost_tells = [
+        t["trial_id"]
+        for t in tells
+        if stored.get(t["trial_id"], {}).get("status") != "completed"
+        or stored[t["trial_id"]]["values"] != t["values"]
+    ]
+    repeats = [t for t in tells if len(t["responses"]) == 2]
+    inconsistent_repeats = [
+        t["trial_id"] for t in repeats if t["responses"][0] != t["responses"][1]
+    ]
+    abandoned = [a["trial_id"] for a in asks if a["abandoned"]]
+    still_pending = sum(stored.get(tid, {}).get("status") == "pending" for tid in abandoned)
+    same_policy_pairs = _same_policies_while_pending(trials)
+    counts = Counter(t["status"] for t in trials)
+    counters_ok = study["n_trials"] == len(trials) and study["n_completed"] == counts["completed"]
+    checks = {
+        "every acknowledged ask is one stored trial": not lost_asks and not shared_trials,
+        "stored number and policy are the ones acknowledged": not mismatched,
+        "no trial without an acknowledged ask (beyond failed asks)": (
+            len(unacknowledged) <= failed_asks
+        ),
+        "numbers are 0..n-1": numbers == list(range(len(trials))),
+        "every acknowledged tell is stored with its values": not lost_tells,
+        "a repeated tell returns the same trial": not inconsistent_repeats,
+        "no two trials pending at once share a policy": not same_policy_pairs,
+        "study counters match the rows": counters_ok,
+    }
+    ask_seconds = sorted(a["seconds"] for a in asks)
+    return {
+        "passed": all(checks.values()),
+        "checks": checks,
+        "requests": len(asks) + len(errors) + sum(len(t["responses"]) for t in tells),
+        "ask_seconds": {
+            "p50": _quantile(ask_seconds, 0.5),
+            "p95": _quantile(ask_seconds, 0.95),
+            "max": ask_seconds[-1] if ask_seconds else None,
+        },
+        "asks_acknowledged": len(asks),
+        "trials_stored": len(trials),
+        "tells_acknowledged": len(tells),
+        "tells_sent_twice": len(repeats),
+        "abandoned": len(abandoned),
+        "abandoned_still_pending": still_pending,
+        "errors": errors,
+        "lost": len(lost_asks) + len(lost_tells),
+        "duplicated": len(shared_trials)
+        + max(0, len(unacknowledged) - failed_asks)
+        + (len(numbers) - len(set(numbers)))
+        + len(same_policy_pairs),
+        "mismatched": len(mismatched) + len(inconsistent_repeats),
+        "same_policy_pairs_while_pending": same_policy_pairs,
+        "status_counts": dict(counts),
+    }
+
+
+def _quantile(values: Sequence[float], q: float) -> float | None:
+    """The ``q`` quantile of sorted ``values`` (nearest rank), ``None`` if empty."""
+    if not values:
+        return None
+    return values[min(len(values) - 1, max(0, math.ceil(q * len(values)) - 1))]
+
+
+def _same_policies_while_pending(trials: Sequence[Mapping[str, Any]]) -> list[list[int]]:
+    """Pairs of trial numbers that were pending at the same time with the same policy."""
+
+    def interval(t: Mapping[str, Any]) -> tuple[dt.datetime, dt.datetime]:
+        created = dt.datetime.fromisoformat(t["created_at"])
+        finished = t["finished_at"]
+        end = (
+            dt.datetime.fromisoformat(finished)
+            if finished
+            else dt.datetime.max.replace(tzinfo=dt.UTC)
+        )
+        return created, end
+
+    pairs = []
+    spans = [(t, *interval(t)) for t in trials]
+    for (a, a0, a1), (b, b0, b1) in itertools.combinations(spans, 2):
+        overlap = a0 < b1 and b0 < a1
+        if overlap and policy_distance(a["policy"], b["policy"]) < SAME_POLICY:
+            pairs.append([a["number"], b["number"]])
+    return pairs
+
+
+# --------------------------------------------------------------------------------------------
+# Part 2: crash safety
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Write:
+    """One write request of the hammer, and what came back."""
+
+    kind: str  # "create", "ask", "tell", "attach"
+    round: int
+    study_id: str
+    acked: bool = False
+    outcome: str = "in flight"  # "acked", "refused <status>", or the transport error
+    worker_id: str | None = None
+    count: int = 0
+    trial_id: str | None = None
+    status: str | None = None
+    values: dict[str, float] | None = None
+    policy: dict[str, Any] | None = None
+    response: Any = None
+
+
+@dataclass
+class CrashLedger:
+    writes: list[Write] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    requests: int = 0
+
+    def add(self, write: Write) -> Write:
+        with self.lock:
+            self.writes.append(write)
+            self.requests += 1
+        return write
+
+
+def _send(http: httpx.Client, write: Write, path: str, body: Any, ok: int) -> bool:
+    """POST ``body``; an acknowledged write is one whose 2xx response arrived whole."""
+    try:
+        response = http.post(path, json=body)
+    except httpx.TransportError as exc:
+        write.outcome = type(exc).__name__
+        return False
+    if response.status_code != ok:
+        write.outcome = f"refused {response.status_code}: {response.text[:200]}"
+        return False
+    write.response = response.json()
+    write.acked, write.outcome = True, "acked"
+    return True
+
+
+class Hammer(threading.Thread):
+    """One client thread writing to a study as fast as it can until the server dies."""
+
+    def __init__(
+        self, url: str, study_id: str, ledger: CrashLedger, round_: int, index: int, seed: int
+    ) -> None:
+        super().__init__(daemon=True)
+        self.http = httpx.Client(base_url=url, timeout=30.0)
+        self.study_id, self.ledger, self.round, self.index = study_id, ledger, round_, index
+        self.rng = random.Random(seed)
+        self.stop = threading.Event()
+        self.busy = threading.Event()  # set while a request is out
+        self.pending: list[str] = []
+
+    def run(self) -> None:
+        try:
+            for seq in itertools.count():
+                if self.stop.is_set() or not self.step(seq):
+                    return
+        finally:
+            self.http.close()
+
+    def step(self, seq: int) -> bool:
+        """One write; ``False`` once the server stopped answering."""
+        tag = f"k{self.round}-t{self.index}-{seq}"
+        # A value no other write sends: round, thread and step in separate decimal places.
+        unique = self.round * 1e8 + self.index * 1e6 + seq + 0.5
+        choice = self.rng.random()
+        self.busy.set()
+        try:
+            if choice < 0.4 or not self.pending:
+                return self._ask(tag)
+            if choice < 0.8:
+                return self._tell(unique)
+            return self._attach(unique)
+        finally:
+            self.busy.clear()
+
+    def _answered(self, write: Write, path: str, body: Mapping[str, Any], ok: int) -> bool:
+        """Send ``write``; ``False`` on a transport error (a refusal is recorded, not fatal)."""
+        return _send(self.http, write, f"/v1/studies/{self.study_id}{path}", body, ok) or (
+            write.outcome.startswith("refused")
+        )
+
+    def _ask(self, tag: str) -> bool:
+        count = self.rng.choice((1, 1, 2, 3))
+        write = self.ledger.add(Write("ask", self.round, self.study_id, worker_id=tag, count=count))
+        answered = self._answered(write, "/ask", {"count": count, "worker_id": tag}, 200)
+        if write.acked:
+            self.pending += [trial["id"] for trial in write.response["trials"]]
+        return answered
+
+    def _tell(self, unique: float) -> bool:
+        trial_id = self.pending.pop(self.rng.randrange(len(self.pending)))
+        status = "failed" if self.rng.random() < 0.15 else "completed"
+        values = None if status == "failed" else {METRIC: unique}
+        body: dict[str, Any] = {"trial_id": trial_id, "status": status}
+        if values is not None:
+            body["values"] = values
+        for _ in range(2 if self.rng.random() < 0.1 else 1):  # some are sent twice
+            write = Write(
+                "tell", self.round, self.study_id, trial_id=trial_id, status=status, values=values
+            )
+            if not self._answered(self.ledger.add(write), "/tell", body, 200):
+                return False
+        return True
+
+    def _attach(self, unique: float) -> bool:
+        policy, values = random_policy(self.rng), {METRIC: unique}
+        write = Write("attach", self.round, self.study_id, policy=policy, values=values)
+        body = {"policy": policy, "values": values}
+        return self._answered(self.ledger.add(write), "/trials", body, 201)
+
+
+def unacknowledged_outcomes(
+    tables: Mapping[str, list[dict[str, Any]]], writes: Sequence[Write]
+) -> Counter[str]:
+    """Of the writes whose answer never came: how many the database holds, whole, and how
+    many it does not (a kill that lands between commit and response leaves the first)."""
+    trials = {t["id"]: t for t in tables.get("trials", [])}
+    workers = Counter(t["worker_id"] for t in trials.values())
+    values = Counter(
+        json.dumps(_json(t["values"]), sort_keys=True) for t in trials.values() if t["values"]
+    )
+    outcomes: Counter[str] = Counter()
+    for write in writes:
+        if write.acked or write.kind == "create":
+            continue
+        if write.kind == "ask":
+            stored = workers[write.worker_id] == write.count
+        elif write.kind == "attach":
+            stored = values[json.dumps(write.values, sort_keys=True)] == 1
+        else:
+            row = trials.get(write.trial_id or "", {})
+            stored = (row.get("status"), _json(row.get("values"))) == (write.status, write.values)
+        outcomes["stored" if stored else "not stored"] += 1
+    return outcomes
+
+
+def check_crash_ledger(
+    tables: Mapping[str, list[dict[str, Any]]], writes: Sequence[Write]
+) -> dict[str, list[str]]:
+    """Acknowledged writes stored as acknowledged; unacknowledged ones all or nothing."""
+    trials = {t["id"]: t for t in tables.get("trials", [])}
+    studies = {s["id"] for s in tables.get("studies", [])}
+    by_worker: dict[str | None, list[dict[str, Any]]] = defaultdict(list)
+    by_value: dict[float, list[dict[str, Any]]] = defaultdict(list)
+    for trial in trials.values():
+        by_worker[trial["worker_id"]].append(trial)
+        values = _json(trial["values"])
+        if values:
+            by_value[values[METRIC]].append(trial)
+    told: dict[str | None, list[Write]] = defaultdict(list)
+    for write in writes:
+        if write.kind == "tell":
+            told[write.trial_id].append(write)
+    lost: list[str] = []
+    duplicated: list[str] = []
+    half: list[str] = []
+    for write in writes:
+        if write.kind == "create":
+            if write.acked and write.study_id not in studies:
+                lost.append(f"study {write.study_id}")
+        elif write.kind == "ask":
+            rows = by_worker.get(write.worker_id, [])
+            if len(rows) > write.count:
+                duplicated.append(f"ask {write.worker_id}: {len(rows)} trials for {write.count}")
+            elif rows and len(rows) != write.count:
+                half.append(f"ask {write.worker_id}: {len(rows)} of {write.count} trials")
+            if write.acked:
+                for trial in write.response["trials"]:
+                    row = trials.get(trial["id"])
+                    if row is None:
+                        lost.append(f"asked trial {trial['id']}")
+                    elif row["number"] != trial["number"] or policy_distance(
+                        _json(row["policy"]), trial["policy"]
+                    ):
+                        lost.append(f"asked trial {trial['id']}: number or policy changed")
+        elif write.kind == "tell" and write.trial_id in trials:
+            row = trials[write.trial_id]
+            stored = (row["status"], _json(row["values"]))
+            if write.acked and stored != (write.status, write.values):
+                lost.append(f"tell {write.trial_id}: stored {stored}")
+            elif stored[0] != "pending" and not any(
+                stored == (w.status, w.values) for w in told[write.trial_id]
+            ):
+                half.append(f"tell {write.trial_id}: stored {stored}, never sent")
+        elif write.kind == "tell" and write.acked:
+            lost.append(f"tell {write.trial_id}: the trial is gone")
+        elif write.kind == "attach":
+            assert write.values is not None and write.policy is not None
+            rows = by_value.get(write.values[METRIC], [])
+            if len(rows) > 1:
+                duplicated.append(f"attach {write.values}: {len(rows)} trials")
+            if write.acked and not rows:
+                lost.append(f"attach {write.values}")
+            for row in rows:
+                if row["source"] != "attach" or policy_distance(_json(row["policy"]), write.policy):
+                    half.append(f"attach {write.values}: stored differently")
+    return {"lost": lost, "duplicated": duplicated, "half_written": half}
+
+
+def run_crash(
+    name: str,
+    database: Database,
+    server: ServeProcess,
+    config: StressConfig,
+    seed: int,
+    progress: Progress,
+) -> dict[str, Any]:
+    """``config.crash_rounds`` rounds of hammer -> kill -9 -> check -> restart -> check."""
+    rng = random.Random(seed)
+    ledger = CrashLedger()
+    rounds: list[dict[str, Any]] = []
+    bar = progress.add_task(f"crash {name}: kill rounds", total=config.crash_rounds)
+    for round_ in range(config.crash_rounds):
+        with httpx.Client(base_url=server.url, timeout=60.0) as http:
+            create = ledger.add(Write("create", round_, ""))
+            body = {
+                "name": f"crash-{round_}",
+                "space": SPACE,
+                "objective": {"metric": METRIC},
+                "n_initial": 1000,  # Sobol asks: short requests, many in flight
+                "seed": round_,
+            }
+            if not _send(http, create, "/v1/studies", body, 201):
+                raise RuntimeError(f"creating the round's study failed: {create.outcome}")
+            create.study_id = create.response["id"]
+        hammers = [
+            Hammer(server.url, create.study_id, ledger, round_, i, rng.randrange(2**31))
+            for i in range(config.crash_threads)
+        ]
+        for hammer in hammers:
+            hammer.start()
+        time.sleep(rng.uniform(*config.kill_window))
+        in_flight = sum(h.busy.is_set() for h in hammers)
+        status = server.kill9()
+        for hammer in hammers:
+            hammer.stop.set()
+        for hammer in hammers:
+            hammer.join(timeout=60)
+        round_writes = [w for w in ledger.writes if w.round == round_]
+        # The database exactly as the crash left it (the server is dead).
+        tables = dump_database(database.url)
+        integrity = integrity_problems(database.url, database.kind)
+        consistency = consistency_problems(tables)
+        ledger_problems = check_crash_ledger(tables, ledger.writes)
+        unanswered = unacknowledged_outcomes(tables, round_writes)
+        n_before = sum(t["study_id"] == create.study_id for t in tables["trials"])
+        server.start()
+        with httpx.Client(base_url=server.url, timeout=60.0) as http:
+            ask = ledger.add(
+                Write("ask", round_, create.study_id, worker_id=f"k{round_}-after", count=1)
+            )
+            path = f"/v1/studies/{create.study_id}/ask"
+            _send(http, ask, path, {"count": 1, "worker_id": ask.worker_id}, 200)
+        continued = ask.acked and ask.response["trials"][0]["number"] == n_before
+        rounds.append(
+            {
+                "round": round_,
+                "kill_exit_status": status,
+                "requests": len(round_writes),
+                "acknowledged": sum(w.acked for w in round_writes),
+                "in_flight_at_kill": in_flight,
+                "unanswered_stored": unanswered["stored"],
+                "unanswered_not_stored": unanswered["not stored"],
+                "trials_in_study_at_kill": n_before,
+                "integrity": integrity,
+                "consistency": consistency,
+                **ledger_problems,
+                "numbering_continued": continued,
+            }
+        )
+        progress.advance(bar)
+    final = dump_database(database.url)
+    problems = {
+        key: sum(len(r[key]) for r in rounds)
+        for key in ("integrity", "consistency", "lost", "duplicated", "half_written")
+    }
+    writes = ledger.writes
+    return {
+        "backend": name,
+        "rounds": len(rounds),
+        "kills": sum(r["kill_exit_status"] == -signal.SIGKILL for r in rounds),
+        "requests": ledger.requests,
+        "writes_acknowledged": sum(w.acked for w in writes),
+        "acknowledged_by_kind": dict(Counter(w.kind for w in writes if w.acked)),
+        "unacknowledged": sum(not w.acked for w in writes),
+        "refused": [w.outcome for w in writes if w.outcome.startswith("refused")],
+        "in_flight_at_kills": sum(r["in_flight_at_kill"] for r in rounds),
+        "unanswered_stored": sum(r["unanswered_stored"] for r in rounds),
+        "unanswered_not_stored": sum(r["unanswered_not_stored"] for r in rounds),
+        "numbering_continued": sum(r["numbering_continued"] for r in rounds),
+        "trials_at_end": len(final.get("trials", [])),
+        "studies_at_end": len(final.get("studies", [])),
+        **{f"{key}_count": value for key, value in problems.items()},
+        "lost": problems["lost"],
+        "duplicated": problems["duplicated"],
+        "passed": not any(problems.values())
+        and all(r["numbering_continued"] for r in rounds)
+        and all(r["kill_exit_status"] == -signal.SIGKILL for r in rounds)
+        and not any(w.outcome.startswith("refused") for w in writes),
+        "rounds_detail": rounds,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# The run and its report
+# --------------------------------------------------------------------------------------------
+
+
+def machine() -> dict[str, Any]:
+    cpu = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError), open("/proc/cpuinfo", encoding="utf-8") as info:
+        for line in info:
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    return {
+        "cpu_model": cpu,
+        "cores": os.cpu_count(),
+        "load_average_at_start": [round(v, 2) for v in os.getloadavg()],
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "gmmbo_revision": _git_revision(),
+    }
+
+
+def _git_revision() -> str | None:
+    with contextlib.suppress(OSError, subprocess.SubprocessError):
+        result = subprocess.run(
+            ["git", "describe", "--always", "--dirty"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        return result.stdout.strip() or None
+    return None
+
+
+@contextlib.contextmanager
+def cleaned_up() -> Iterator[tuple[list[Database], list[ServeProcess]]]:
+    """Lists to put the run's databases and servers in: on exit, whatever happened, every
+    server is stopped and every database dropped."""
+    databases: list[Database] = []
+    servers: list[ServeProcess] = []
+    try:
+        yield databases, servers
+    finally:
+        for server in servers:
+            server.stop()
+        for database in databases:
+            with contextlib.suppress(Exception):
+                database.drop()
+
+
+def run(
+    config: StressConfig, out: Path, postgres: URL | None, seed: int, console: Console
+) -> dict[str, Any]:
+    started = dt.datetime.now(dt.UTC)
+    out.mkdir(parents=True, exist_ok=True)
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    report: dict[str, Any] = {
+        "started_at": started.isoformat(timespec="seconds"),
+        "machine": machine(),
+        "config": asdict(config),
+        "seed": seed,
+        "postgres": postgres.render_as_string(hide_password=True) if postgres else None,
+        "concurrency": [],
+        "crash": [],
+    }
+    progress = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+    )
+    with progress, cleaned_up() as (databases, servers):
+        plans: list[tuple[str, Database, int]] = [
+            ("sqlite", Database.sqlite(out / "stress-sqlite.db"), 1)
+        ]
+        if postgres is not None:
+            plans.append(("postgresql", Database.postgres(postgres, "single"), 1))
+            plans.append(("postgresql-2-replicas", Database.postgres(postgres, "replicas"), 2))
+        groups = []
+        for name, database, replicas in plans:
+            databases.append(database)
+            group = [
+                ServeProcess(database.url, logs / f"{name}-replica{i}.log", config.gp_fit_mode)
+                for i in range(replicas)
+            ]
+            servers.extend(group)
+            groups.append(group)
+        for server in servers:  # all start at once: start-up is mostly importing torch
+            server.spawn()
+        for (name, database, replicas), group in zip(plans, groups, strict=True):
+            for server in group:
+                server.wait_healthy()
+            urls = [server.url for server in group]
+            result = run_concurrency(name, urls, config, out, seed, progress)
+            result["integrity"] = integrity_problems(database.url, database.kind)
+            result["consistency"] = consistency_problems(dump_database(database.url))
+            result["passed"] = result["passed"] and not result["integrity"]
+            result["passed"] = result["passed"] and not result["consistency"]
+            report["concurrency"].append(result)
+            if replicas == 1:  # crash rounds on the same database and server
+                report["crash"].append(
+                    run_crash(database.kind, database, group[0], config, seed, progress)
+                )
+            for server in group:
+                server.stop()
+    report["duration_s"] = round((dt.datetime.now(dt.UTC) - started).total_seconds(), 1)
+    report["machine"]["load_average_at_end"] = [round(v, 2) for v in os.getloadavg()]
+    report["totals"] = {
+        "lost": sum(r["lost"] for r in report["concurrency"] + report["crash"]),
+        "duplicated": sum(r["duplicated"] for r in report["concurrency"] + report["crash"]),
+        "kills": sum(r["kills"] for r in report["crash"]),
+        "crash_rounds": sum(r["rounds"] for r in report["crash"]),
+        "crash_requests": sum(r["requests"] for r in report["crash"]),
+        "passed": all(r["passed"] for r in report["concurrency"] + report["crash"]),
+    }
+    (out / "stress.json").write_text(json.dumps(report, indent=2, default=str))
+    (out / "stress.md").write_text(markdown(report))
+    return report
+
+
+def markdown(report: Mapping[str, Any]) -> str:
+    lines = [
+        "| configuration | processes x cycles | asks acked | trials | tells acked "
+        "(sent twice) | abandoned | lost | duplicated | checks | seconds |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---|---:|",
+    ]
+    for r in report["concurrency"]:
+        failed = [name for name, ok in r["checks"].items() if not ok]
+        failed += ["integrity"] * bool(r["integrity"]) + ["consistency"] * bool(r["consistency"])
+        lines.append(
+            f"| {r['config']} | {r['processes']} x {r['cycles']} | {r['asks_acknowledged']} | "
+            f"{r['trials_stored']} | {r['tells_acknowledged']} ({r['tells_sent_twice']}) | "
+            f"{r['abandoned']} | {r['lost']} | {r['duplicated']} | "
+            f"{'all passed' if not failed else 'FAILED: ' + '; '.join(failed)} | "
+            f"{r['seconds']:.0f} |"
+        )
+    lines += [
+        "",
+        "| backend | rounds | kills | requests | writes acked | unanswered at kills "
+        "(stored whole / not stored) | "
+        "lost | duplicated | half-written | integrity / consistency problems | "
+        "numbering continued |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in report["crash"]:
+        lines.append(
+            f"| {r['backend']} | {r['rounds']} | {r['kills']} | {r['requests']} | "
+            f"{r['writes_acknowledged']} | {r['unacknowledged']} "
+            f"({r['unanswered_stored']} / {r['unanswered_not_stored']}) | {r['lost']} | "
+            f"{r['duplicated']} | {r['half_written_count']} | "
+            f"{r['integrity_count']} / {r['consistency_count']} | "
+            f"{r['numbering_continued']} of {r['rounds']} |"
+        )
+    totals = report["totals"]
+    lines += [
+        "",
+        f"Totals: lost {totals['lost']}, duplicated {totals['duplicated']}, "
+        f"{totals['kills']} kills in {totals['crash_rounds']} rounds, "
+        f"{totals['crash_requests']} crash-test requests; "
+        f"{'every check passed' if totals['passed'] else 'SOME CHECKS FAILED'}.",
+        f"PostgreSQL: {report['postgres'] or 'not run'}. Duration {report['duration_s']:.0f} s.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--quick", action="store_true", help="a small version (for the tests)")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="directory for the results")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--postgres-url",
+        default=os.environ.get(POSTGRES_URL_VARIABLE) or DEFAULT_POSTGRES_URL,
+        help=f"PostgreSQL server (default ${POSTGRES_URL_VARIABLE}, else "
+        f"{DEFAULT_POSTGRES_URL}); fresh databases are created on it and dropped",
+    )
+    parser.add_argument("--no-postgres", action="store_true", help="SQLite only")
+    parser.add_argument(
+        "--require-postgres", action="store_true", help="fail if PostgreSQL does not answer"
+    )
+    parser.add_argument("--processes", type=int, help="worker processes (concurrency)")
+    parser.add_argument("--cycles", type=int, help="ask -> tell cycles per worker")
+    parser.add_argument("--rounds", type=int, help="kill -9 rounds per backend")
+    args = parser.parse_args(argv)
+    config = QUICK if args.quick else FULL
+    overrides = {"processes": args.processes, "cycles": args.cycles, "crash_rounds": args.rounds}
+    config = StressConfig(
+        **(asdict(config) | {k: v for k, v in overrides.items() if v is not None})
+    )
+    console = Console(stderr=True)
+    postgres = None
+    if not args.no_postgres:
+        postgres, why = postgres_server(args.postgres_url)
+        if postgres is None:
+            if args.require_postgres:
+                print(f"stress: PostgreSQL does not answer: {why}", file=sys.stderr)
+                return 2
+            console.print(f"PostgreSQL does not answer ({why}): SQLite only")
+    report = run(config, args.out, postgres, args.seed, console)
+    info = report["machine"]
+    print(
+        f"{info['cpu_model']}, {info['cores']} cores, load average at start "
+        f"{info['load_average_at_start']}, at end {info['load_average_at_end']}\n"
+    )
+    print(markdown(report))
+    print(f"wrote {args.out / 'stress.json'} and {args.out / 'stress.md'}")
+    return 0 if report["totals"]["passed"] else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
