@@ -32,6 +32,9 @@ SPEC: dict[str, Any] = {
 }
 N_THREADS = 4
 ACKNOWLEDGED_BEFORE_SIGTERM = 6  # so that GP asks (not only Sobol ones) are in flight
+# Tells acknowledged so far, over all threads of the running test.
+_TOLD_LOCK = threading.Lock()
+_TOLD_COUNT = [0]
 
 
 @dataclass
@@ -71,8 +74,10 @@ def _hammer(url: str, study: str, thread: int, ledger: Ledger, enough: threading
             if told.status_code != 200:
                 return
             ledger.told[trial["id"]] = value
-            if len(ledger.asked) >= ACKNOWLEDGED_BEFORE_SIGTERM // N_THREADS + 1:
-                enough.set()
+            with _TOLD_LOCK:
+                _TOLD_COUNT[0] += 1
+                if _TOLD_COUNT[0] >= ACKNOWLEDGED_BEFORE_SIGTERM:
+                    enough.set()
 
 
 def test_sigterm_during_asks_loses_nothing(database_url: str, tmp_path: Path) -> None:
@@ -83,6 +88,8 @@ def test_sigterm_during_asks_loses_nothing(database_url: str, tmp_path: Path) ->
         study = httpx.post(f"{service.url}/v1/studies", json=SPEC, timeout=30).json()["id"]
         ledgers = [Ledger() for _ in range(N_THREADS)]
         enough = threading.Event()
+        with _TOLD_LOCK:
+            _TOLD_COUNT[0] = 0
         threads = [
             threading.Thread(target=_hammer, args=(service.url, study, i, ledgers[i], enough))
             for i in range(N_THREADS)
