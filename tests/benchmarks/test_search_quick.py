@@ -155,3 +155,25 @@ def test_a_failed_run_is_recorded_and_the_others_go_on(tmp_path: Path) -> None:
     table = (tmp_path / "search.md").read_text()
     assert "Failed runs:" in table and "f2 gmm seed 0: LocalServiceError" in table
     assert "| f2 (min) | gmmbo gmm | 0 (+1 failed) |" in table
+
+
+def test_model_check_scores_every_kernel_on_both_tasks(tmp_path: Path) -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "benchmarks.search", "--model-check", "--quick", "--out", tmp_path],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=ROOT,
+    )
+    assert result.returncode == 0, result.stderr[-4000:]
+    report = json.loads((tmp_path / "search_model_check.json").read_text())
+    rows = report["rows"]
+    assert sorted((r["task"], r["kernel"]) for r in rows) == sorted(
+        (t, k) for t in GOALS for k in ("gmm-ard", "gmm", "euclidean")
+    )
+    for row in rows:
+        assert row["n_train"] == 10
+        assert -1.0 <= row["spearman"] <= 1.0 and row["r2"] <= 1.0
+    moves = report["distance_moves"]
+    assert len(moves) == 5 and all(v["p90"] >= v["median"] >= 0.0 for v in moves.values())
+    assert "| f2 | euclidean | 10 |" in result.stdout
