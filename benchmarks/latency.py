@@ -36,7 +36,6 @@ import os
 import platform
 import re
 import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -49,6 +48,7 @@ import httpx
 import numpy as np
 import torch
 
+from benchmarks.machine_info import cpu_model, git_revision, load_average
 from client.local_service import LocalService
 from client.schema import GMMPolicy, SpaceSpec
 from service.bo.space import DTYPE, PolicySpace
@@ -140,35 +140,6 @@ def summarise(values: Sequence[float]) -> dict[str, float | int]:
         "mean": float(array.mean()),
         "max": float(array.max()),
     }
-
-
-def cpu_model() -> str:
-    with contextlib.suppress(OSError), open("/proc/cpuinfo", encoding="utf-8") as info:
-        for line in info:
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
-
-
-def load_average() -> list[float]:
-    try:
-        return [round(v, 2) for v in os.getloadavg()]
-    except OSError:  # pragma: no cover - not on Linux
-        return []
-
-
-def git_revision() -> str | None:
-    try:
-        result = subprocess.run(
-            ["git", "describe", "--always", "--dirty"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return result.stdout.strip() or None
 
 
 def machine() -> dict[str, Any]:

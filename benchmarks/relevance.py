@@ -42,6 +42,7 @@ import torch
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from torch import Tensor
 
+from benchmarks.machine_info import cpu_model
 from client.optimize import OBJECTIVES, TaskName
 from client.schema import GMMPolicy
 from service.bo.kernels.ppk import component_lengthscale_reference
@@ -157,21 +158,13 @@ def summarise(block: dict[str, Any], K: int) -> dict[str, dict[str, list[int]]]:
     return out
 
 
-def _cpu_model() -> str:
-    with contextlib.suppress(OSError), open("/proc/cpuinfo", encoding="utf-8") as info:
-        for line in info:
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
-
-
 def machine() -> dict[str, Any]:
     versions = {}
     for package in ("torch", "gpytorch", "botorch", "numpy", "pymunk"):
         with contextlib.suppress(metadata.PackageNotFoundError):
             versions[package] = metadata.version(package)
     return {
-        "cpu_model": _cpu_model(),
+        "cpu_model": cpu_model(),
         "cores": os.cpu_count(),
         "load_average_at_start": [round(v, 2) for v in os.getloadavg()],
         "platform": platform.platform(),

@@ -62,7 +62,6 @@ import math
 import os
 import platform
 import signal
-import subprocess
 import sys
 import time
 import traceback
@@ -85,6 +84,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
+from benchmarks.machine_info import cpu_model, git_revision, load_average
 from client.local_service import LocalService
 from client.schema import GMMPolicy, Goal, KernelName
 from client.study import Study
@@ -163,35 +163,11 @@ class SearchSettings:
         )
 
 
-def git_revision() -> str | None:
-    try:
-        result = subprocess.run(
-            ["git", "describe", "--always", "--dirty"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return result.stdout.strip() or None
-
-
-def cpu_model() -> str:
-    with contextlib.suppress(OSError), open("/proc/cpuinfo", encoding="utf-8") as info:
-        for line in info:
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
-
-
 def machine() -> dict[str, Any]:
     import cma
     import optuna
 
-    load: list[float] = []
-    with contextlib.suppress(OSError):
-        load = [round(v, 2) for v in os.getloadavg()]
+    load = load_average()
     return {
         "cpu_model": cpu_model(),
         "cores": os.cpu_count(),

@@ -65,6 +65,7 @@ from sqlalchemy import MetaData, create_engine, select, text
 from sqlalchemy.engine import URL
 from sqlalchemy.pool import NullPool
 
+from benchmarks.machine_info import cpu_model, git_revision, load_average
 from client import Client, RetryPolicy
 from client.exceptions import GmmboClientError
 from client.local_service import free_port
@@ -1006,33 +1007,14 @@ def run_crash(
 
 
 def machine() -> dict[str, Any]:
-    cpu = platform.processor() or platform.machine()
-    with contextlib.suppress(OSError), open("/proc/cpuinfo", encoding="utf-8") as info:
-        for line in info:
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
     return {
-        "cpu_model": cpu,
+        "cpu_model": cpu_model(),
         "cores": os.cpu_count(),
-        "load_average_at_start": [round(v, 2) for v in os.getloadavg()],
+        "load_average_at_start": load_average(),
         "platform": platform.platform(),
         "python": platform.python_version(),
-        "gmmbo_revision": _git_revision(),
+        "gmmbo_revision": git_revision(),
     }
-
-
-def _git_revision() -> str | None:
-    with contextlib.suppress(OSError, subprocess.SubprocessError):
-        result = subprocess.run(
-            ["git", "describe", "--always", "--dirty"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-        return result.stdout.strip() or None
-    return None
 
 
 @contextlib.contextmanager
@@ -1109,7 +1091,7 @@ def run(
             for server in group:
                 server.stop()
     report["duration_s"] = round((dt.datetime.now(dt.UTC) - started).total_seconds(), 1)
-    report["machine"]["load_average_at_end"] = [round(v, 2) for v in os.getloadavg()]
+    report["machine"]["load_average_at_end"] = load_average()
     report["totals"] = {
         "lost": sum(r["lost"] for r in report["concurrency"] + report["crash"]),
         "duplicated": sum(r["duplicated"] for r in report["concurrency"] + report["crash"]),
