@@ -727,8 +727,9 @@ class StudyOperations:
     def predict(
         self, study_id: str, policies: Sequence[GMMPolicy], owner: str | None = None
     ) -> PredictResponse:
-        # Refuse bad policies before fitting: a refused request must not store a fit.
-        space = self._cache(self.storage.get_study(study_id, owner)).space
+        # Refuse bad policies before fitting: a refused request must not store a fit. The
+        # spec comes from memory (visibility checked), so this costs no extra read.
+        space = PolicySpace.from_spec(self._spec(study_id, owner).space)
         x = torch.stack(
             [
                 self._checked_encoding(space, policy, f"policies[{i}]")
