@@ -10,6 +10,10 @@ Public API::
     result = task.rollout(policy, stochastic=True, seed=3)
 
 Pictures: ``simulator.picture.draw_rollout`` (imports matplotlib on first use only).
+
+Named tasks, each a study-ready objective: ``simulator.suite.suite_task("T1")`` (a
+``SuiteTask`` with ``space()``, ``evaluate(policy, seed=...)``, ``metric``, ``goal``; the
+names are ``simulator.suite.SUITE``).
 """
 
 from simulator.arm import ArmConfig, PlanarArm

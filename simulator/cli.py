@@ -1,4 +1,7 @@
-"""``gmmbo rollout``: roll a GMM policy out on the default task and print f1, f2 as JSON.
+"""``gmmbo rollout``: roll a GMM policy out on a task and print f1, f2 (and its metrics) as JSON.
+
+Without ``--task`` the default task, exactly as before; ``--task NAME`` selects a task of
+:mod:`simulator.suite` (``--list-tasks`` lists them).
 
 Registered by ``client/cli.py``. numpy and pymunk are imported with this module (so a
 missing ``sim`` extra is reported as such); matplotlib only when a picture is asked for.
@@ -16,8 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from simulator.errors import InvalidPolicyError, SimulatorError
+from simulator.errors import InvalidConfigError, InvalidPolicyError, SimulatorError
 from simulator.policy import parse_policy
+from simulator.suite import SUITE, SuiteTask, suite_task
 from simulator.task import ReachingTask, default_task
 
 DESCRIPTION = """\
@@ -29,7 +33,12 @@ torque saturation, ...).
 POLICY is a JSON file {"weights": [K], "means": [K][3], "covariances": [K][3][3]} over
 (t, x, y) with t in seconds (the horizon is 2 s) and x, y in metres (--joint-space: over
 (t, q1, q2) in radians), or an object with such a "policy" field (e.g. a trial); "-" reads
-stdin."""
+stdin.
+
+--task NAME rolls out on a task of the suite instead (T0-f1, T0-f2, T1, ..., T5; see
+--list-tasks) and adds "task", "metric", "goal" and "metrics" (every metric of the task's
+evaluation, with --seed as the evaluation seed, default 0) to the JSON, and the task's
+metric itself (e.g. "cost") if it is not f1 or f2."""
 
 EPILOG = """\
 examples:
@@ -37,9 +46,12 @@ examples:
   gmmbo rollout --example --seed 1 > policy.json  # a random policy of that space
   gmmbo rollout policy.json                       # deterministic rollout: f1, f2, ...
   gmmbo rollout policy.json --stochastic --seed 7 --picture rollout.png --gif rollout.gif
+  gmmbo rollout --list-tasks                      # the task suite
+  gmmbo rollout --task T1 --policy-space > t1.json
+  gmmbo rollout --task T1 policy.json             # ... plus "metrics": {"cost": ...}
 
-exit status: 0 on success, 2 for an unreadable or invalid policy (one line on stderr),
-1 if the simulation failed."""
+exit status: 0 on success, 2 for an unreadable or invalid policy or an unknown task (one
+line on stderr), 1 if the simulation failed."""
 
 PROG = "gmmbo rollout"
 
@@ -84,6 +96,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="print the default task's policy space (a SpaceSpec) and exit",
     )
     parser.add_argument(
+        "--task",
+        metavar="NAME",
+        default=None,
+        help="a task of the suite (see --list-tasks); default: the default task, as T0-f2",
+    )
+    parser.add_argument("--list-tasks", action="store_true", help="list the suite's tasks and exit")
+    parser.add_argument(
         "--joint-space",
         action="store_true",
         help="policies are GMMs over (t, q1, q2) (joint angles, radians) instead of (t, x, y); "
@@ -127,7 +146,24 @@ def _print_json(body: object) -> None:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
-def _run(args: argparse.Namespace, task: ReachingTask) -> int:
+def _list_tasks() -> int:
+    for name in SUITE:
+        task = suite_task(name)
+        _print_line(
+            f"{name:6} {task.goal:8} {task.metric:4} K={task.n_components:<2} "
+            f"{task.space().covariance:8} {task.space().weights:7} {task.description}"
+        )
+    return 0
+
+
+def _print_line(text: str) -> None:
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+def _run(args: argparse.Namespace, task: ReachingTask, suite: SuiteTask | None) -> int:
     if args.policy_space:
         _print_json(task.space().model_dump(mode="json"))
         return 0
@@ -157,11 +193,22 @@ def _run(args: argparse.Namespace, task: ReachingTask) -> int:
                 task.rollout(policy, seed=base + 1 + i, stochastic=True)
                 for i in range(args.samples)
             ]
-            draw_rollout(result, policy, config, args.picture, others=others, space=task.space())
+            if suite is None:
+                draw_rollout(
+                    result, policy, config, args.picture, others=others, space=task.space()
+                )
+            else:
+                from simulator.suite import draw_task
+
+                draw_task(suite, result, policy, args.picture, others=others)
         if args.gif:
             animate_rollout(result, policy, config, args.gif, space=task.space())
     body = result.to_json_dict(arrays=args.trajectory)
     body["policy_space"] = task.policy_space
+    if suite is not None:
+        metrics = suite.evaluate(policy, seed=0 if args.seed is None else args.seed)
+        body.update(task=suite.name, metric=suite.metric, goal=suite.goal, metrics=metrics)
+        body.setdefault(suite.metric, metrics[suite.metric])
     _print_json(body)
     return 0
 
@@ -169,11 +216,23 @@ def _run(args: argparse.Namespace, task: ReachingTask) -> int:
 def run(args: argparse.Namespace) -> int:
     """Run ``gmmbo rollout``; returns the exit status."""
     try:
-        task = default_task()
+        if args.list_tasks:
+            return _list_tasks()
+        suite: SuiteTask | None = None
+        if args.task is None:
+            task = default_task()
+        else:
+            try:
+                suite = suite_task(args.task)
+            except InvalidConfigError as exc:
+                raise _UsageError(f"--task: {exc}") from None
+            if args.joint_space:
+                raise _UsageError("--joint-space is for the default task only, not with --task")
+            task = suite.reaching_task
         if args.joint_space:
             rollout = dataclasses.replace(task.config.rollout, policy_space="joint")
             task = ReachingTask(dataclasses.replace(task.config, rollout=rollout))
-        return _run(args, task)
+        return _run(args, task, suite)
     except _UsageError as exc:
         print(f"{PROG}: {exc}", file=sys.stderr)
         return 2

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from client.schema import CovarianceKind, GMMPolicy, SpaceSpec, WeightsKind
+from client.schema import CovarianceKind, GMMPolicy, GMRGrid, GMRSpec, SpaceSpec, WeightsKind
 from simulator.arm import ArmConfig
 from simulator.control import ControllerConfig
 from simulator.errors import InvalidConfigError
@@ -92,6 +92,12 @@ class TaskConfig:
             joint-space task, in q1 and q2 (radians).
         covariance: ``"diagonal"`` or ``"full"`` (see docs/simulator.md for the choice).
         weights: ``"equal"`` or ``"learned"``.
+        time_bounds: for each component, the ``(low, high)`` bounds of its mean in time
+            (seconds, ``K`` pairs), for a space in which the components' times are searched
+            too; ``None`` (the default): each component's time is fixed at
+            :meth:`component_times`.
+        gmr_grid_points: how many evenly spaced times from 0 to the horizon the space's
+            ``gmr`` declaration names as the query points of the regression.
     """
 
     rollout: RolloutConfig = field(default_factory=_default_rollout)
@@ -100,6 +106,8 @@ class TaskConfig:
     position_std_bounds: Pair = (0.01, 0.08)
     covariance: CovarianceKind = "diagonal"
     weights: WeightsKind = "equal"
+    time_bounds: tuple[Pair, ...] | None = None
+    gmr_grid_points: int = 41
 
     def __post_init__(self) -> None:
         if not self.boxes:
@@ -108,6 +116,19 @@ class TaskConfig:
             for low, high in box:
                 if not low <= high:
                     raise InvalidConfigError(f"task: box {k} has low > high")
+        if self.time_bounds is not None:
+            if len(self.time_bounds) != len(self.boxes):
+                raise InvalidConfigError(
+                    f"task: {len(self.boxes)} components need {len(self.boxes)} time bounds, "
+                    f"got {len(self.time_bounds)}"
+                )
+            for k, (low, high) in enumerate(self.time_bounds):
+                if not 0.0 <= low <= high <= self.rollout.horizon:
+                    raise InvalidConfigError(
+                        f"task: time bounds {k} need 0 <= low <= high <= the horizon"
+                    )
+        if not 2 <= self.gmr_grid_points <= 512:
+            raise InvalidConfigError("task: gmr_grid_points must be in 2..512")
         for low, high in (self.time_std_bounds, self.position_std_bounds):
             if not 0 < low <= high:
                 raise InvalidConfigError("task: std bounds need 0 < low <= high")
@@ -120,6 +141,19 @@ class TaskConfig:
         """Each component's time: the centres of ``K`` equal slices of the horizon."""
         K, T = self.n_components, self.rollout.horizon
         return [(k + 0.5) * T / K for k in range(K)]
+
+    def component_time_bounds(self) -> list[Pair]:
+        """Each component's ``(low, high)`` time bounds (``low == high``: a fixed time)."""
+        if self.time_bounds is not None:
+            return [(float(low), float(high)) for low, high in self.time_bounds]
+        return [(t, t) for t in self.component_times()]
+
+    def gmr(self) -> GMRSpec:
+        """How the policies are executed: regression on time (dimension 0) at
+        ``gmr_grid_points`` evenly spaced times over the horizon; the outputs are the other
+        two dimensions ((x, y), or (q1, q2) for a joint-space task)."""
+        grid = GMRGrid(low=0.0, high=self.rollout.horizon, n=self.gmr_grid_points)
+        return GMRSpec(inputs=[0], grid=grid)
 
 
 def _joint_box(box: Box, config: RolloutConfig, grid: int = 9) -> Box:
@@ -161,8 +195,8 @@ class ReachingTask:
         if self.policy_space == "joint":
             boxes = tuple(_joint_box(box, config.rollout) for box in boxes)
         mean_bounds = [
-            [[t, t], list(box[0]), list(box[1])]
-            for t, box in zip(config.component_times(), boxes, strict=True)
+            [list(times), list(box[0]), list(box[1])]
+            for times, box in zip(config.component_time_bounds(), boxes, strict=True)
         ]
         return SpaceSpec(
             n_components=config.n_components,
@@ -171,6 +205,7 @@ class ReachingTask:
             std_bounds=[list(config.time_std_bounds), *[list(config.position_std_bounds)] * 2],
             covariance=config.covariance,
             weights=config.weights,
+            gmr=config.gmr(),
         )
 
     def space(self) -> SpaceSpec:

@@ -169,3 +169,76 @@ def test_console_command_runs_in_a_fresh_process(tmp_path: Path):
         text=True,
     )
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1
+
+
+def test_list_tasks_names_every_suite_task(capsys: pytest.CaptureFixture[str]):
+    from simulator.suite import SUITE
+
+    status, out, _ = run_cli(capsys, "--list-tasks")
+    assert status == 0
+    assert [line.split()[0] for line in out.splitlines()] == list(SUITE)
+
+
+def test_task_adds_its_metrics(capsys: pytest.CaptureFixture[str], tmp_path: Path):
+    from simulator.suite import suite_task
+
+    status, out, _ = run_cli(capsys, "--task", "T2", "--policy-space")
+    assert status == 0
+    space = SpaceSpec.model_validate_json(out)
+    assert space.n_components == 6 and space.gmr is not None
+    status, out, _ = run_cli(capsys, "--task", "T2", "--example", "--seed", "1")
+    assert status == 0
+    path = tmp_path / "t2.json"
+    path.write_text(out)
+    GMMPolicy.model_validate_json(out).check_fits(space)
+    status, out, err = run_cli(capsys, "--task", "T2", str(path))
+    assert status == 0 and err == ""
+    body = json.loads(out)
+    expected = suite_task("T2").evaluate(GMMPolicy.model_validate_json(path.read_text()))
+    assert (body["task"], body["metric"], body["goal"]) == ("T2", "cost", "minimize")
+    assert body["metrics"] == expected and body["cost"] == expected["cost"]
+    assert body["f2"] == expected["f2"] and "diagnostics" in body
+
+
+def test_stochastic_task_uses_the_seed_as_evaluation_seed(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+):
+    path = write_example(capsys, tmp_path / "policy.json")
+    costs = [json.loads(run_cli(capsys, "--task", "T4", str(path), "--seed", s)[1]) for s in "002"]
+    assert costs[0]["metrics"] == costs[1]["metrics"]
+    assert costs[0]["cost"] != costs[2]["cost"]
+
+
+def test_default_output_is_unchanged_without_task(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+):
+    path = write_example(capsys, tmp_path / "policy.json")
+    body = json.loads(run_cli(capsys, str(path))[1])
+    assert "task" not in body and "metrics" not in body
+    with_task = json.loads(run_cli(capsys, "--task", "T0-f2", str(path))[1])
+    assert {k: with_task[k] for k in body} == body
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["--task", "T9", "--policy-space"], "the tasks are T0-f1, T0-f2, T1"),
+        (["--task", "T1", "--joint-space", "--policy-space"], "--joint-space"),
+    ],
+)
+def test_bad_task_options_exit_2_with_one_line(
+    capsys: pytest.CaptureFixture[str], argv: list[str], needle: str
+):
+    status, out, err = run_cli(capsys, *argv)
+    assert status == 2 and out == ""
+    assert needle in err and err.startswith("gmmbo rollout: ") and err.count("\n") == 1
+
+
+def test_task_picture_writes_a_png(capsys: pytest.CaptureFixture[str], tmp_path: Path):
+    status, out, _ = run_cli(capsys, "--task", "T1", "--example")
+    path = tmp_path / "p.json"
+    path.write_text(out)
+    picture = tmp_path / "t1.png"
+    status, _, err = run_cli(capsys, "--task", "T1", str(path), "--picture", str(picture))
+    assert status == 0, err
+    assert picture.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
