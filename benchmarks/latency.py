@@ -1,28 +1,39 @@
-"""Ask and tell latency of ``gmmbo serve`` over HTTP, side by side with Optuna's GPSampler.
+"""Ask and tell latency of ``gmmbo serve`` over HTTP for several kernels, side by side with
+Optuna's GPSampler.
 
     python -m benchmarks.latency                 # 50, 100 and 200 completed trials, 10 asks
-    python -m benchmarks.latency --quick         # 10 and 20 trials, 2 asks (for the tests)
+    python -m benchmarks.latency --quick         # 12 completed trials, 2 asks, no warm-up (tests)
+    python -m benchmarks.latency --kernels auto,gmm-ard,euclidean
     python -m benchmarks.latency --out DIR       # DIR/latency.json, DIR/latency.png
 
 gmmbo runs as a real ``gmmbo serve`` subprocess on loopback with a fresh SQLite file; the
 benchmark talks to it with one keep-alive HTTP connection and times each request's round trip.
 The space: K = 4 components in D = 3 dimensions, full covariances, learned weights (d = 39
-unit-cube coordinates). The study is filled to each level of completed trials by attaching
-random policies (``POST /v1/studies/{id}/trials``) with the values of a cheap synthetic
-objective; then each ask is followed by its tell, at two paces:
+unit-cube coordinates), executed by GMR on dimension 0 over a 41-point grid (so that ``auto``
+also considers the ``trajectory`` kernel). Every kernel of ``--kernels`` (default ``auto`` and
+``gmm-ard``) gets a study of its own on the same server, filled with the same history: at each
+level of completed trials the kernels are measured in turn, each after the server went idle,
+so that they run under the same conditions of a shared machine. A study is filled to each
+level by attaching random policies (``POST /v1/studies/{id}/trials``) with the values of a
+cheap synthetic objective; then each ask is followed by its tell, at two paces:
 
 * **settled**: before each ask the benchmark waits until the server process is idle (its
   CPU time stops growing), i.e. the background refit that the previous tell started has
-  finished. This is a robot loop whose rollout takes longer than a refit.
+  finished. This is a robot loop whose rollout takes longer than a refit. After each settled
+  ask (outside the timed part, before the tell) ``GET /model`` records which kernel the ask's
+  model had: for ``auto``, the kernel it had chosen.
 * **back-to-back**: the next ask follows the previous tell at once and competes with that
   refit (same process, same cores). This is the worst case: evaluations that take no time.
+  No ``GET /model`` here: it waits for the refit in flight, which would settle the pace.
 
-Optuna's ``GPSampler`` (in-process, seed fixed) asks on the same space flattened into a box
-(the d unit-cube coordinates as float parameters in [0, 1]) with the same history: the same
-random policies and values, then its own suggestions, with as many completed trials as
-gmmbo's study at every ask. Its ask is timed as ``study.ask()`` plus the ``suggest_float``
-calls, which is where ``sample_relative`` (the GP fit and the acquisition search) runs.
-Both sides get one untimed warm-up ask on a separate study first (imports, first calls).
+Optuna's ``GPSampler`` (in-process, seed fixed) asks once per run on the same space flattened
+into a box (the d unit-cube coordinates as float parameters in [0, 1]) with the same history:
+the same random policies and values, then its own suggestions, with as many completed trials
+as each gmmbo study at every ask. Its ask is timed as ``study.ask()`` plus the
+``suggest_float`` calls, which is where ``sample_relative`` (the GP fit and the acquisition
+search) runs. The JSON records whether ``greenlet`` was importable (GPSampler runs its L-BFGS-B
+restarts batched with it, one after another without it). Both sides get one untimed warm-up
+ask first (gmmbo: one per kernel, each on a study of its own).
 """
 
 from __future__ import annotations
@@ -30,19 +41,23 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime as dt
+import hashlib
+import importlib
 import json
 import math
 import os
 import platform
 import re
 import signal
+import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import httpx
 import numpy as np
@@ -50,7 +65,7 @@ import torch
 
 from benchmarks.machine_info import cpu_model, git_revision, load_average
 from client.local_service import LocalService
-from client.schema import GMMPolicy, SpaceSpec
+from client.schema import GMMPolicy, GMRGrid, GMRSpec, KernelName, SpaceSpec
 from service.bo.space import DTYPE, PolicySpace
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,15 +73,23 @@ DEFAULT_OUT = ROOT / "benchmarks" / "out" / "latency"
 
 FULL_LEVELS = (50, 100, 200)
 FULL_ASKS = 10
-QUICK_LEVELS = (10, 20)
+QUICK_LEVELS = (12,)
 QUICK_ASKS = 2
 PACES = ("settled", "back-to-back")
+#: Every kernel a study can ask for, and the ones a run compares by default (issue 11: an
+#: ``auto`` ask must cost no more than a ``gmm-ard`` one, measured in the same run).
+KERNELS: tuple[str, ...] = get_args(KernelName)
+DEFAULT_KERNELS = ("auto", "gmm-ard")
 
 METRIC = "cost"
 N_INITIAL = 8
 HISTORY_SEED = 0
 OPTUNA_SEED = 0
 TARGET = (0.3, -0.2, 0.5)
+MEAN_BOUNDS = (-1.0, 1.0)
+#: GMR on dimension 0 (the input) over its mean range: what the trajectory kernel compares.
+GMR_INPUT = 0
+GMR_POINTS = 41
 
 #: The server counts as idle when its CPU time grows by less than this over one window.
 IDLE_CPU_SECONDS = 0.02
@@ -80,14 +103,17 @@ IDLE_TIMEOUT_SECONDS = 300.0
 
 
 def benchmark_spec() -> SpaceSpec:
-    """K = 4, D = 3, full covariances, learned weights."""
+    """K = 4, D = 3, full covariances, learned weights; GMR on dimension 0 over its mean
+    range (41 points), so that ``auto`` considers the ``trajectory`` kernel too."""
+    low, high = MEAN_BOUNDS
     return SpaceSpec(
         n_components=4,
         n_dims=3,
-        mean_bounds=[[-1.0, 1.0]] * 3,
+        mean_bounds=[[low, high]] * 3,
         std_bounds=[0.05, 0.5],
         covariance="full",
         weights="learned",
+        gmr=GMRSpec(inputs=[GMR_INPUT], grid=GMRGrid(low=low, high=high, n=GMR_POINTS)),
     )
 
 
@@ -142,6 +168,45 @@ def summarise(values: Sequence[float]) -> dict[str, float | int]:
     }
 
 
+def greenlet_status() -> dict[str, Any]:
+    """Whether ``greenlet`` is importable, and whether Optuna's GP code found it.
+
+    ``optuna._gp.batched_lbfgsb`` imports it to run GPSampler's L-BFGS-B restarts as one batch
+    (one posterior evaluation for all restarts per step); without it they run one after
+    another (and Optuna logs a warning)."""
+    status: dict[str, Any] = {"importable": False, "version": None, "used_by_optuna": None}
+    try:
+        greenlet = importlib.import_module("greenlet")
+    except ImportError:
+        pass
+    else:
+        status["importable"] = True
+        status["version"] = getattr(greenlet, "__version__", None)
+    try:
+        batched = importlib.import_module("optuna._gp.batched_lbfgsb")
+    except ImportError:  # pragma: no cover - another Optuna layout
+        return status
+    imports = getattr(batched, "_greenlet_imports", None)
+    if imports is not None:
+        status["used_by_optuna"] = bool(imports.is_successful())
+    return status
+
+
+def working_tree_digest() -> str | None:
+    """SHA-256 of ``git diff HEAD`` (uncommitted changes the run measured), ``None`` if clean."""
+    try:
+        diff = subprocess.run(
+            ["git", "diff", "HEAD", "--", "service", "client"],
+            cwd=ROOT,
+            capture_output=True,
+            timeout=30,
+            check=True,
+        ).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return hashlib.sha256(diff).hexdigest()[:16] if diff else None
+
+
 def machine() -> dict[str, Any]:
     import optuna
 
@@ -154,7 +219,9 @@ def machine() -> dict[str, Any]:
         "python": platform.python_version(),
         "torch": torch.__version__,
         "optuna": optuna.__version__,
+        "greenlet": greenlet_status(),
         "gmmbo_revision": git_revision(),
+        "service_client_diff_sha256": working_tree_digest(),
     }
 
 
@@ -296,14 +363,17 @@ def _checked(response: httpx.Response, expected: int) -> dict[str, Any]:
     return body
 
 
-def create_study(client: httpx.Client, name: str) -> str:
-    body = {
+def create_study(client: httpx.Client, name: str, kernel: str | None = None) -> str:
+    """A study of ``benchmark_spec``; ``kernel`` ``None``: the service's default."""
+    body: dict[str, Any] = {
         "name": name,
         "space": benchmark_spec().model_dump(),
         "objective": {"metric": METRIC, "goal": "minimize"},
         "n_initial": N_INITIAL,
         "seed": 0,
     }
+    if kernel is not None:
+        body["kernel"] = kernel
     study_id: str = _checked(client.post("/v1/studies", json=body), 201)["id"]
     return study_id
 
@@ -317,11 +387,34 @@ def attach(client: httpx.Client, study_id: str, policy: GMMPolicy, value: float)
     return elapsed
 
 
+def model_info(client: httpx.Client, study_id: str) -> dict[str, Any]:
+    """What ``GET /model`` says about the study's model: the kernel in use and, for
+    ``auto``, the candidates it compared."""
+    body = _checked(client.get(f"/v1/studies/{study_id}/model"), 200)
+    return {
+        "kernel": body["kernel"],
+        "requested_kernel": body.get("requested_kernel"),
+        "n_observations": body["n_observations"],
+        "selection": body.get("selection"),
+        "candidates": body.get("candidates", []),
+    }
+
+
+@dataclass(frozen=True)
+class AskOutcome:
+    ask_s: float
+    tell_s: float
+    ask_cpu_s: float | None  # CPU the server's processes spent during the ask
+    model: dict[str, Any] | None  # GET /model between the ask and its tell (untimed)
+
+
 def ask_and_tell(
-    client: httpx.Client, study_id: str, server: Server | None = None
-) -> tuple[float, float, float | None]:
-    """One ask, the objective of its policy, and its tell: (ask seconds, tell seconds, CPU
-    seconds the server's processes spent during the ask, if ``server`` is given)."""
+    client: httpx.Client, study_id: str, server: Server | None = None, *, model: bool = False
+) -> AskOutcome:
+    """One ask, the objective of its policy, and its tell. With ``server``, the CPU seconds
+    its processes spent during the ask; with ``model``, ``GET /model`` after the ask's
+    response and before the tell (outside both timings): the model the ask used, since the
+    completed data did not change in between."""
     cpu_before = server.cpu_seconds() if server is not None else None
     start = time.perf_counter()
     response = client.post(f"/v1/studies/{study_id}/ask", json={"count": 1})
@@ -329,89 +422,143 @@ def ask_and_tell(
     cpu_after = server.cpu_seconds() if server is not None else None
     ask_cpu = cpu_after - cpu_before if cpu_before is not None and cpu_after is not None else None
     trial = _checked(response, 200)["trials"][0]
+    info = model_info(client, study_id) if model else None
     value = objective(GMMPolicy.model_validate(trial["policy"]))
     body = {"trial_id": trial["id"], "values": {METRIC: value}}
     start = time.perf_counter()
     response = client.post(f"/v1/studies/{study_id}/tell", json=body)
     tell_seconds = time.perf_counter() - start
     _checked(response, 200)
-    return ask_seconds, tell_seconds, ask_cpu
+    return AskOutcome(ask_seconds, tell_seconds, ask_cpu, info)
+
+
+@dataclass
+class KernelStudy:
+    """One kernel's study on the server, and how many trials it has completed."""
+
+    kernel: str
+    study_id: str
+    completed: int = 0
+
+
+def measure_level(
+    server: Server,
+    client: httpx.Client,
+    study: KernelStudy,
+    level: int,
+    asks: int,
+    paces: Sequence[str],
+    history: History,
+) -> dict[str, Any]:
+    """Fill ``study`` to ``level`` completed trials, then ``asks`` asks and tells per pace."""
+    attach_seconds = []
+    while study.completed < level:
+        index = min(study.completed, len(history.policies) - 1)
+        attach_seconds.append(
+            attach(client, study.study_id, history.policies[index], history.values[index])
+        )
+        study.completed += 1
+    waited = server.wait_idle()
+    row: dict[str, Any] = {
+        "level": level,
+        "attach": summarise(attach_seconds) if attach_seconds else None,
+        "idle_wait_after_fill_s": waited,
+    }
+    tells: list[float] = []
+    for pace in paces:
+        record: dict[str, list[Any]] = {
+            "completed_before_ask": [],
+            "ask_s": [],
+            "tell_s": [],
+            "server_ask_s": [],
+            "fits_during_ask": [],
+            "source": [],
+            "idle_wait_s": [],
+            "ask_cpu_s": [],
+            "model_kernel": [],
+            "model_n_observations": [],
+        }
+        for _ in range(asks):
+            record["idle_wait_s"].append(server.wait_idle() if pace == "settled" else 0.0)
+            before = server_counters(client)
+            outcome = ask_and_tell(client, study.study_id, server, model=pace == "settled")
+            after = server_counters(client)
+            study.completed += 1
+            source = "gp" if after["gp_asks"] > before["gp_asks"] else "sobol"
+            record["completed_before_ask"].append(study.completed - 1)
+            record["ask_s"].append(outcome.ask_s)
+            record["tell_s"].append(outcome.tell_s)
+            record["ask_cpu_s"].append(outcome.ask_cpu_s)
+            record["server_ask_s"].append(
+                after[f"{source}_ask_seconds"] - before[f"{source}_ask_seconds"]
+            )
+            record["fits_during_ask"].append(int(after["fits"] - before["fits"]))
+            record["source"].append(source)
+            info = outcome.model
+            record["model_kernel"].append(info["kernel"] if info else None)
+            record["model_n_observations"].append(info["n_observations"] if info else None)
+            if info is not None:
+                row["model_at_last_settled_ask"] = info
+            tells.append(outcome.tell_s)
+            cpu = "" if outcome.ask_cpu_s is None else f"  cpu {outcome.ask_cpu_s:6.3f} s"
+            ran_on = f"  on {info['kernel']}" if info else ""
+            print(
+                f"  gmmbo  {study.kernel:<10} {study.completed - 1:4d} completed  {pace:<12}  "
+                f"ask {outcome.ask_s:7.3f} s{cpu}  tell {outcome.tell_s * 1000:6.1f} ms{ran_on}",
+                file=sys.stderr,
+                flush=True,
+            )
+        cpu_values = [c for c in record["ask_cpu_s"] if c is not None]
+        row[pace] = {
+            "ask": summarise(record["ask_s"]),
+            "ask_cpu": summarise(cpu_values) if cpu_values else None,
+            **record,
+        }
+    row["tell"] = summarise(tells)
+    return row
 
 
 def measure_gmmbo(
-    levels: Sequence[int], asks: int, paces: Sequence[str], history: History
+    kernels: Sequence[str],
+    levels: Sequence[int],
+    asks: int,
+    paces: Sequence[str],
+    history: History,
+    *,
+    warm_up: bool = True,
 ) -> dict[str, Any]:
-    """Ask/tell latency of a real ``gmmbo serve`` at each level of completed trials."""
-    results: list[dict[str, Any]] = []
-    with running_server() as (server, client):
-        # Warm-up (imports, first calls of the GP code), on a study of its own.
-        warm = create_study(client, "latency-warm-up")
-        for i in range(N_INITIAL + 2):
-            attach(client, warm, history.policies[i], history.values[i])
-        ask_and_tell(client, warm)
-        server.wait_idle()
+    """Ask/tell latency of a real ``gmmbo serve``, one study per kernel, at each level.
 
-        study_id = create_study(client, "latency-benchmark")
-        completed = 0
+    One server for all kernels: at every level each kernel is measured in turn, after the
+    server went idle (no other study's refit runs during its asks), so that a change in the
+    machine's load over the run does not fall on one kernel only. ``warm_up``: one untimed
+    ask per kernel first, on studies of their own (imports, first calls of its GP code)."""
+    results: dict[str, list[dict[str, Any]]] = {kernel: [] for kernel in kernels}
+    with running_server() as (server, client):
+        for kernel in kernels if warm_up else ():
+            warm = create_study(client, f"latency-warm-up-{kernel}", kernel)
+            for i in range(N_INITIAL + 2):
+                attach(client, warm, history.policies[i], history.values[i])
+            ask_and_tell(client, warm)
+            server.wait_idle()
+        studies = [
+            KernelStudy(kernel, create_study(client, f"latency-{kernel}", kernel))
+            for kernel in kernels
+        ]
         for level in levels:
-            attach_seconds = []
-            while completed < level:
-                index = min(completed, len(history.policies) - 1)
-                attach_seconds.append(
-                    attach(client, study_id, history.policies[index], history.values[index])
-                )
-                completed += 1
-            waited = server.wait_idle()
-            row: dict[str, Any] = {
-                "level": level,
-                "attach": summarise(attach_seconds) if attach_seconds else None,
-                "idle_wait_after_fill_s": waited,
-            }
-            tells: list[float] = []
-            for pace in paces:
-                record: dict[str, list[Any]] = {
-                    "completed_before_ask": [],
-                    "ask_s": [],
-                    "tell_s": [],
-                    "server_ask_s": [],
-                    "fits_during_ask": [],
-                    "source": [],
-                    "idle_wait_s": [],
-                    "ask_cpu_s": [],
-                }
-                for _ in range(asks):
-                    record["idle_wait_s"].append(server.wait_idle() if pace == "settled" else 0.0)
-                    before = server_counters(client)
-                    ask_seconds, tell_seconds, ask_cpu = ask_and_tell(client, study_id, server)
-                    record["ask_cpu_s"].append(ask_cpu)
-                    after = server_counters(client)
-                    completed += 1
-                    source = "gp" if after["gp_asks"] > before["gp_asks"] else "sobol"
-                    record["completed_before_ask"].append(completed - 1)
-                    record["ask_s"].append(ask_seconds)
-                    record["tell_s"].append(tell_seconds)
-                    record["server_ask_s"].append(
-                        after[f"{source}_ask_seconds"] - before[f"{source}_ask_seconds"]
-                    )
-                    record["fits_during_ask"].append(int(after["fits"] - before["fits"]))
-                    record["source"].append(source)
-                    tells.append(tell_seconds)
-                    print(
-                        f"  gmmbo  {completed - 1:4d} completed  {pace:<12}  "
-                        f"ask {ask_seconds:7.3f} s  tell {tell_seconds * 1000:6.1f} ms",
-                        file=sys.stderr,
-                        flush=True,
-                    )
-                cpu = [c for c in record["ask_cpu_s"] if c is not None]
-                row[pace] = {
-                    "ask": summarise(record["ask_s"]),
-                    "ask_cpu": summarise(cpu) if cpu else None,
-                    **record,
-                }
-            row["tell"] = summarise(tells)
-            results.append(row)
+            for study in studies:
+                server.wait_idle()  # the previous kernel's refits are done
+                row = measure_level(server, client, study, level, asks, paces, history)
+                results[study.kernel].append(row)
         totals = server_counters(client)
-    return {"levels": results, "server_totals": totals}
+        study_ids = {study.kernel: study.study_id for study in studies}
+    return {
+        "kernels": {
+            kernel: {"study_id": study_ids[kernel], "levels": rows}
+            for kernel, rows in results.items()
+        },
+        "server_totals": totals,
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -496,92 +643,177 @@ def measure_optuna(
 # --------------------------------------------------------------------------------------------
 
 
+def _ran_on(kernels: Sequence[str | None]) -> dict[str, int]:
+    """How many asks ran on each kernel, most first (``None``: not recorded)."""
+    counts = Counter(k for k in kernels if k is not None)
+    return dict(counts.most_common())
+
+
 def table_rows(report: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per level and kernel, with GPSampler's figures at that level."""
     rows = []
     paces = report["config"]["paces"]
-    for g, o in zip(report["gmmbo"]["levels"], report["optuna"]["levels"], strict=True):
-        row: dict[str, Any] = {"trials": g["level"], "optuna_ask": o["ask"], "tell": g["tell"]}
-        for pace in paces:
-            row[pace] = g[pace]["ask"]
-            row[f"ratio_{pace}"] = g[pace]["ask"]["p50"] / o["ask"]["p50"]
-        # CPU time per ask does not depend on what else the machine runs: the fair figure
-        # on a loaded machine. gmmbo's is its server's (settled pace: nothing else runs there).
-        settled = g.get("settled", {}).get("ask_cpu")
-        if settled is not None and o.get("ask_cpu") is not None:
-            row["cpu_settled"] = settled
-            row["optuna_cpu"] = o["ask_cpu"]
-            row["ratio_cpu"] = settled["p50"] / o["ask_cpu"]["p50"]
-        rows.append(row)
+    kernels = report["config"]["kernels"]
+    per_kernel = report["gmmbo"]["kernels"]
+    for i, o in enumerate(report["optuna"]["levels"]):
+        cpu_p50: dict[str, float] = {}
+        level_rows = []
+        for kernel in kernels:
+            g = per_kernel[kernel]["levels"][i]
+            assert g["level"] == o["level"], "gmmbo and Optuna levels differ"
+            row: dict[str, Any] = {
+                "trials": g["level"],
+                "kernel": kernel,
+                "optuna_ask": o["ask"],
+                "tell": g["tell"],
+            }
+            for pace in paces:
+                row[pace] = g[pace]["ask"]
+                row[f"ratio_{pace}"] = g[pace]["ask"]["p50"] / o["ask"]["p50"]
+            # CPU time per ask depends far less than wall time on what else the machine
+            # runs: the fair figure on a loaded machine. gmmbo's is its server's at the
+            # settled pace (nothing else runs there then).
+            settled = g.get("settled", {})
+            if settled.get("ask_cpu") is not None and o.get("ask_cpu") is not None:
+                row["cpu_settled"] = settled["ask_cpu"]
+                row["optuna_cpu"] = o["ask_cpu"]
+                row["ratio_cpu"] = settled["ask_cpu"]["p50"] / o["ask_cpu"]["p50"]
+                cpu_p50[kernel] = settled["ask_cpu"]["p50"]
+            row["settled_ran_on"] = _ran_on(settled.get("model_kernel", []))
+            level_rows.append(row)
+        if "auto" in cpu_p50 and "gmm-ard" in cpu_p50:
+            for row in level_rows:
+                if row["kernel"] == "auto":
+                    row["auto_over_gmm_ard_cpu"] = cpu_p50["auto"] / cpu_p50["gmm-ard"]
+        rows += level_rows
     return rows
+
+
+def _pair(summary: dict[str, Any] | None, scale: float = 1.0, fmt: str = ".2f") -> str:
+    if summary is None:
+        return "–"
+    return f"{summary['p50'] * scale:{fmt}} / {summary['p95'] * scale:{fmt}}"
 
 
 def markdown_table(report: dict[str, Any]) -> str:
     paces = report["config"]["paces"]
-    header = ["trials"]
-    header += [f"gmmbo ask p50 / p95, {pace} (s)" for pace in paces]
-    header += ["gmmbo tell p50 / p95 / p99 (ms)", "Optuna GPSampler ask p50 / p95 (s)"]
-    header += [f"ratio p50, {pace}" for pace in paces]
-    with_cpu = all("ratio_cpu" in row for row in report["table"])
+    rows = report["table"]
+    with_cpu = any("ratio_cpu" in row for row in rows)
+    with_auto = any("auto_over_gmm_ard_cpu" in row for row in rows)
+    header = ["trials", "kernel"]
+    header += [f"ask p50 / p95, {pace} (s)" for pace in paces]
+    header += ["tell p50 / p95 / p99 (ms)"]
     if with_cpu:
-        header += ["CPU s per ask p50: gmmbo settled / GPSampler", "ratio CPU"]
+        header += ["CPU s per ask p50 / p95, settled"]
+    header += ["GPSampler ask p50 / p95 (s)"]
+    if with_cpu:
+        header += ["GPSampler CPU s per ask p50", "CPU ratio to GPSampler"]
+    if with_auto:
+        header += ["auto CPU / gmm-ard CPU"]
+    header += ["settled asks ran on"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for row in report["table"]:
-        cells = [str(row["trials"])]
-        cells += [f"{row[pace]['p50']:.2f} / {row[pace]['p95']:.2f}" for pace in paces]
+    for row in rows:
+        cells = [str(row["trials"]), row["kernel"]]
+        cells += [_pair(row[pace]) for pace in paces]
         tell = row["tell"]
         cells.append(f"{tell['p50'] * 1e3:.1f} / {tell['p95'] * 1e3:.1f} / {tell['p99'] * 1e3:.1f}")
-        cells.append(f"{row['optuna_ask']['p50']:.2f} / {row['optuna_ask']['p95']:.2f}")
-        cells += [f"{row[f'ratio_{pace}']:.1f}×" for pace in paces]
         if with_cpu:
-            cells.append(f"{row['cpu_settled']['p50']:.2f} / {row['optuna_cpu']['p50']:.2f}")
-            cells.append(f"{row['ratio_cpu']:.2f}×")
+            cells.append(_pair(row.get("cpu_settled")))
+        cells.append(_pair(row["optuna_ask"]))
+        if with_cpu:
+            optuna_cpu = row.get("optuna_cpu")
+            cells.append(f"{optuna_cpu['p50']:.2f}" if optuna_cpu else "–")
+            cells.append(f"{row['ratio_cpu']:.2f}×" if "ratio_cpu" in row else "–")
+        if with_auto:
+            ratio = row.get("auto_over_gmm_ard_cpu")
+            cells.append(f"{ratio:.2f}×" if ratio is not None else "")
+        ran_on = row["settled_ran_on"]
+        cells.append(", ".join(f"{k} ×{n}" for k, n in ran_on.items()) or "–")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
 def plot(report: dict[str, Any], path: Path) -> None:
+    """Settled ask latency (p50, p95 dotted) and CPU seconds per ask (p50) against completed
+    trials: one line per kernel, and GPSampler's."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.axes import Axes
     from matplotlib.ticker import FormatStrFormatter
 
-    trials = [row["trials"] for row in report["table"]]
-    figure, axes = plt.subplots(figsize=(6.4, 4.2), dpi=120)
-    series = [
-        (f"gmmbo over HTTP, {pace}", pace, marker)
-        for pace, marker in zip(report["config"]["paces"], ("o", "s"), strict=False)
-    ]
-    series.append(("Optuna GPSampler, in-process", "optuna_ask", "^"))
-    for label, key, marker in series:
-        p50 = [row[key]["p50"] for row in report["table"]]
-        p95 = [row[key]["p95"] for row in report["table"]]
-        line = axes.plot(trials, p50, marker=marker, label=f"{label} (p50)")[0]
-        axes.plot(trials, p95, linestyle=":", color=line.get_color(), label=f"{label} (p95)")
-    axes.set_xlabel("completed trials")
-    axes.set_ylabel("ask latency (s)")
-    axes.set_yscale("log")
-    axes.yaxis.set_major_formatter(FormatStrFormatter("%g"))
-    axes.yaxis.set_minor_formatter(FormatStrFormatter("%g"))
-    axes.set_xticks(trials)
-    space = report["config"]
-    axes.set_title(
-        f"Ask latency, K = {space['K']}, D = {space['D']}, full covariances (d = {space['d']})",
+    rows = report["table"]
+    kernels = report["config"]["kernels"]
+    levels = report["config"]["levels"]
+    pace = "settled" if "settled" in report["config"]["paces"] else report["config"]["paces"][0]
+    with_cpu = any("cpu_settled" in row for row in rows)
+    figure, panels = plt.subplots(1, 2 if with_cpu else 1, figsize=(11.0, 4.2), dpi=120)
+    axes_list: list[Axes] = list(np.atleast_1d(panels))
+    markers = ("o", "s", "D", "v", "P", "X")
+
+    def series(axes: Axes, label: str, p50: list[float], p95: list[float] | None, m: str) -> None:
+        line = axes.plot(levels, p50, marker=m, label=f"{label} (p50)")[0]
+        if p95 is not None:
+            axes.plot(levels, p95, linestyle=":", color=line.get_color(), label=f"{label} (p95)")
+
+    latency = axes_list[0]
+    for kernel, marker in zip(kernels, markers, strict=False):
+        mine = [row for row in rows if row["kernel"] == kernel]
+        series(
+            latency,
+            f"gmmbo {kernel}, HTTP, {pace}",
+            [row[pace]["p50"] for row in mine],
+            [row[pace]["p95"] for row in mine],
+            marker,
+        )
+    first = [row for row in rows if row["kernel"] == kernels[0]]
+    optuna_p50 = [row["optuna_ask"]["p50"] for row in first]
+    optuna_p95 = [row["optuna_ask"]["p95"] for row in first]
+    series(latency, "Optuna GPSampler, in-process", optuna_p50, optuna_p95, "^")
+    latency.set_ylabel("ask latency (s)")
+    if with_cpu:
+        cpu = axes_list[1]
+        for kernel, marker in zip(kernels, markers, strict=False):
+            mine = [row for row in rows if row["kernel"] == kernel]
+            p50 = [row["cpu_settled"]["p50"] if "cpu_settled" in row else math.nan for row in mine]
+            series(cpu, f"gmmbo {kernel}, server", p50, None, marker)
+        series(cpu, "Optuna GPSampler", [row["optuna_cpu"]["p50"] for row in first], None, "^")
+        cpu.set_ylabel("CPU seconds per ask (settled)")
+    config = report["config"]
+    figure.suptitle(
+        f"Ask cost, K = {config['K']}, D = {config['D']}, full covariances (d = {config['d']}), "
+        f"GMR grid of {config['gmr_points']} points",
         fontsize=10,
     )
-    axes.grid(True, which="both", alpha=0.3)
-    axes.legend(fontsize=7)
+    for axes in axes_list:
+        axes.set_xlabel("completed trials")
+        axes.set_yscale("log")
+        axes.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+        axes.yaxis.set_minor_formatter(FormatStrFormatter("%g"))
+        axes.set_xticks(levels)
+        axes.grid(True, which="both", alpha=0.3)
+        axes.legend(fontsize=7)
     figure.tight_layout()
     figure.savefig(path)
     plt.close(figure)
 
 
-def run(levels: Sequence[int], asks: int, paces: Sequence[str], out: Path) -> dict[str, Any]:
+def run(
+    levels: Sequence[int],
+    asks: int,
+    paces: Sequence[str],
+    out: Path,
+    kernels: Sequence[str] = DEFAULT_KERNELS,
+    *,
+    warm_up: bool = True,
+) -> dict[str, Any]:
     torch.set_num_threads(1)  # as the server runs (GPSampler sets this itself too)
     spec = benchmark_spec()
     space = PolicySpace.from_spec(spec)
     history = make_history(space, max(max(levels), N_INITIAL + 4), seed=HISTORY_SEED)
     started = dt.datetime.now(dt.UTC)
+    assert spec.gmr is not None
     report: dict[str, Any] = {
         "started_at": started.isoformat(timespec="seconds"),
         "machine": machine(),
@@ -589,23 +821,29 @@ def run(levels: Sequence[int], asks: int, paces: Sequence[str], out: Path) -> di
             "levels": list(levels),
             "asks_per_level_and_pace": asks,
             "paces": list(paces),
+            "kernels": list(kernels),
+            "server": "one gmmbo serve for all kernels, a study per kernel, "
+            "kernels measured in turn at each level after the server went idle",
             "K": spec.n_components,
             "D": spec.n_dims,
             "d": space.dim,
             "covariance": spec.covariance,
             "weights": spec.weights,
-            "kernel": "gmm-ard",
+            "gmr": spec.gmr.model_dump(),
+            "gmr_points": spec.gmr.n_points,
             "n_initial": N_INITIAL,
+            "gmmbo_warm_up": warm_up,
             "storage": "sqlite (fresh file)",
             "torch_threads": 1,
         },
     }
     print(
-        f"gmmbo serve vs Optuna GPSampler: d = {space.dim}, levels {list(levels)}, "
-        f"{asks} asks per level and pace ({', '.join(paces)})",
+        f"gmmbo serve ({', '.join(kernels)}) vs Optuna GPSampler: d = {space.dim}, levels "
+        f"{list(levels)}, {asks} asks per level and pace ({', '.join(paces)}); greenlet "
+        f"importable: {report['machine']['greenlet']['importable']}",
         file=sys.stderr,
     )
-    report["gmmbo"] = measure_gmmbo(levels, asks, paces, history)
+    report["gmmbo"] = measure_gmmbo(kernels, levels, asks, paces, history, warm_up=warm_up)
     report["optuna"] = measure_optuna(levels, asks * len(paces), history, space)
     report["table"] = table_rows(report)
     report["machine"]["load_average_at_end"] = load_average()
@@ -616,6 +854,19 @@ def run(levels: Sequence[int], asks: int, paces: Sequence[str], out: Path) -> di
     return report
 
 
+def parse_kernels(text: str) -> tuple[str, ...]:
+    """``auto,gmm-ard`` -> ``("auto", "gmm-ard")``: known kernel names, each once."""
+    names = tuple(name.strip() for name in text.split(","))
+    unknown = [name for name in names if name not in KERNELS]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(
+            f"unknown kernel(s) {', '.join(map(repr, unknown))}; choose from {', '.join(KERNELS)}"
+        )
+    if len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"each kernel once, got {text!r}")
+    return names
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -623,7 +874,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--quick",
         action="store_true",
-        help=f"levels {list(QUICK_LEVELS)}, {QUICK_ASKS} asks each (for the tests)",
+        help=f"level {list(QUICK_LEVELS)}, {QUICK_ASKS} asks per pace, no gmmbo warm-up "
+        "(for the tests: first calls land in the figures)",
     )
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="directory for the results")
     parser.add_argument(
@@ -636,6 +888,14 @@ def main(argv: list[str] | None = None) -> int:
         default="both",
         help="settled (wait for the server to be idle before each ask), back-to-back, or both",
     )
+    parser.add_argument(
+        "--kernels",
+        type=parse_kernels,
+        default=DEFAULT_KERNELS,
+        metavar="K1,K2,...",
+        help=f"comma-separated study kernels, each measured on a study of its own "
+        f"(default {','.join(DEFAULT_KERNELS)}; any of {', '.join(KERNELS)})",
+    )
     args = parser.parse_args(argv)
     levels = args.levels or (QUICK_LEVELS if args.quick else FULL_LEVELS)
     asks = args.asks or (QUICK_ASKS if args.quick else FULL_ASKS)
@@ -644,11 +904,12 @@ def main(argv: list[str] | None = None) -> int:
     if asks < 1:
         parser.error("--asks must be at least 1")
     paces = PACES if args.pace == "both" else (args.pace,)
-    report = run(levels, asks, paces, args.out)
+    report = run(levels, asks, paces, args.out, kernels=args.kernels, warm_up=not args.quick)
     machine_info = report["machine"]
     print(
         f"\n{machine_info['cpu_model']}, {machine_info['cores']} cores, load average at start "
-        f"{machine_info['load_average_at_start']}, at end {machine_info['load_average_at_end']}"
+        f"{machine_info['load_average_at_start']}, at end {machine_info['load_average_at_end']}; "
+        f"greenlet importable: {machine_info['greenlet']['importable']}"
     )
     print(markdown_table(report))
     print(f"\nwrote {args.out / 'latency.json'} and {args.out / 'latency.png'}")
