@@ -1,63 +1,91 @@
-"""Policy search on the simulator's default task: best cost against rollouts, per method.
+"""Policy search on the task suite: best objective against rollouts, per method.
 
-    python -m benchmarks.search --out DIR             # budget 60, seeds 0-9, every method
-    python -m benchmarks.search --out DIR --quick     # budget 6, seed 0 (the tests)
-    python -m benchmarks.search --out DIR --methods gmm-ard,random --tasks f2 --seeds 0-2
+    python -m benchmarks.search --out DIR             # budget 60, seeds 0-9, every task/method
+    python -m benchmarks.search --out DIR --quick     # budget 5, seed 0 (the tests)
+    python -m benchmarks.search --out DIR --tasks T1,T3 --methods auto,ax --seeds 0-4
 
-The issue's third experiment, the paper's "future research": does the GMM kernel make
-Bayesian optimisation of a GMM policy more sample-efficient? Two tasks on
-``simulator.default_task()`` (K = 4 components over (t, x, y), diagonal covariances, equal
-weights, d = 20 free parameters), deterministic rollouts:
-
-* ``f1`` = min_t det(JᵀJ), **maximised** (how far the arm stays from a singular pose; its
-  upper bound is (l1 l2)² = 0.0625);
-* ``f2`` = ‖x_T − x̂‖ in metres, **minimised** (the hand's distance from the target at the end).
+The proof harness of issue 11 (section 5): does the service's default kernel (``auto``) find
+better policies in a given number of rollouts than the other Bayesian optimisers, on every
+task of ``simulator.suite`` (``T0-f1``, ``T0-f2``, ``T1`` … ``T5``; ``f1`` and ``f2`` are
+accepted as the old names of ``T0-f1`` and ``T0-f2``)? Each task is a policy space (a
+``SpaceSpec`` with its GMR execution declared) and an objective (``task.metric`` in the
+direction ``task.goal``), evaluated deterministically (``task.evaluate(policy, seed=0)``:
+the stochastic task T4 uses the same noise seeds for every policy and every method).
 
 Methods, each with its own documented defaults (no tuning for this benchmark):
 
-* ``gmm-ard``, ``gmm``, ``euclidean``: the gmmbo service (a real ``gmmbo serve`` on
-  loopback with a temporary SQLite file, ``client.local_service.LocalService``) through the
-  HTTP API and the SDK (``Study.create`` + ``Study.optimize``, one worker); the service's
-  defaults: ``n_initial`` = 8 Sobol trials, the default acquisition settings, background fits.
-* ``optuna-tpe``, ``optuna-gp``: Optuna's ``TPESampler`` and ``GPSampler`` with their defaults
-  (10 random startup trials), ask/tell in-process.
+* ``auto``, ``trajectory``, ``ppk-smooth``, ``euclidean``, ``gmm-ard``, ``gmm``: the gmmbo
+  service (a real ``gmmbo serve`` on loopback with a temporary SQLite file,
+  ``client.local_service.LocalService``) through the HTTP API and the SDK (``Study.create``
+  + ``Study.optimize``, one worker), with the study's ``kernel`` set; the service's
+  defaults otherwise: ``n_initial`` = 8 Sobol trials, its acquisition settings, background
+  fits. ``auto`` (the service's default) chooses among the others at its refits. A kernel
+  this service cannot fit yet (not in ``service.bo.model.KERNEL_NAMES``), or ``trajectory``
+  on a space without ``gmr``, is recorded as *skipped*, and retried by the next invocation.
+* ``optuna-gp``, ``optuna-tpe``: Optuna's ``GPSampler`` and ``TPESampler`` with their defaults
+  (10 random startup trials), ask/tell in-process. GPSampler optimises its acquisition with
+  batched L-BFGS-B when ``greenlet`` is importable (Optuna's recommendation; it is in the
+  ``bench`` extra), else sequentially; each run records which (``extra.greenlet``).
+* ``ax``: Ax (``ax-platform``) with its default generation strategy through its client API
+  (``ax.api.client.Client``: ``configure_experiment``, ``configure_optimization``,
+  ``get_next_trials``, ``complete_trial``): the centre of the box and 4 Sobol points, then
+  BoTorch's default model (``MBM``: a ``SingleTaskGP`` and qLogNEI); ``random_seed`` = s.
+* ``saasbo``: BoTorch's ``SaasFullyBayesianSingleTaskGP`` (sparse axis-aligned subspace
+  prior), fitted by NUTS with ``fit_fully_bayesian_model_nuts`` at every step, and
+  ``qLogNoisyExpectedImprovement`` optimised with the service's acquisition budget
+  (4 restarts, 256 raw samples), in-process; 8 scrambled Sobol points first. NUTS settings
+  for 2 cores: 128 warm-up steps, 64 samples, thinning 8 (8 posterior samples; BoTorch's
+  defaults are 512 / 256 / 16), tree depth 6; JAX on one thread (``XLA_FLAGS``). It is by far
+  the most expensive method: every run records its NUTS and acquisition seconds per step,
+  and the table's wall-time column shows the cost per run.
 * ``cma-es``: ``cma.CMAEvolutionStrategy`` from the centre of the box, σ0 = 0.3 (of the unit
   box width), bounds [0, 1]^d (its default ``BoundTransform``), its default population size
-  4 + ⌊3 ln d⌋ = 12 for d = 20 (five generations in 60 rollouts).
+  4 + ⌊3 ln d⌋.
 * ``random``: uniform random points of the box.
 
-Every method searches the same box: the service's own unit-cube encoding of the policy space
-(``service.bo.space.PolicySpace``); the library baselines get its d coordinates as floats in
-[0, 1] and every point is decoded to a ``GMMPolicy`` with ``PolicySpace.to_policies``, the
-same map the service uses. The budget is counted in rollouts; a rollout that fails (the
-physics diverged) counts and improves nothing.
+Every method searches the same box: the service's own unit-cube encoding of the task's policy
+space (``service.bo.space.PolicySpace``); the in-process methods get its d coordinates as
+floats in [0, 1] and every point is decoded to a ``GMMPolicy`` with
+``PolicySpace.to_policies``, the map the service uses. The budget is counted in rollouts
+(evaluations); one that fails (``SimulationError``: the physics diverged) counts and improves
+nothing.
 
-Seeds: seed ``s`` is the service study's ``seed`` (it drives the scrambled Sobol design, the
-fit restarts and the acquisition's raw samples; without a seed the service would derive one
-from the study id, so it is always given here); Optuna's sampler ``seed``; ``cma``'s seed
-``s + 1`` (``cma`` reads 0 as "seed from the clock"); ``random``'s torch generator. The
-three service kernels therefore share their first 8 (Sobol) policies for each seed.
+Seeds: seed ``s`` is the service study's ``seed`` (the scrambled Sobol design, fit restarts,
+the acquisition's raw samples), Optuna's sampler ``seed``, Ax's ``random_seed``, SAASBO's
+Sobol seed (and, per step, NUTS's ``seed`` and torch's, from ``s``), ``cma``'s seed
+``s + 1`` (``cma`` reads 0 as "seed from the clock") and ``random``'s generator. The service
+kernels therefore share their first 8 policies per task and seed.
 
 The service is not bit-for-bit reproducible: after a tell it refits in the background, and an
 ask that comes before the refit is done reuses the previous hyperparameters once a study has
-10 or more observations (``service.operations.MAX_FIT_LAG``); with 4 ms rollouts that depends
-on the machine's load. This is the service as it runs.
+10 or more observations; with fast rollouts that depends on the machine's load. This is the
+service as it runs.
 
-Written to DIR: ``search.json`` (settings, machine and every run: its best-so-far curve,
-per-rollout f1 and f2, its unit-cube points, wall and rollout time, or why it failed),
-rewritten after every run; ``search.md`` (the table); ``search.png`` (median and
-interquartile band of the best so far against rollouts, one panel per task);
-``search_final.png`` (every seed's final best). Runs already in DIR/search.json with the same
-settings are kept and skipped (resume; a failed run is retried), and runs of other
-methods, tasks or seeds are merged into the same file: the table and plots always show every
-finished run in the file. ``--fresh`` starts the file again.
+Written to DIR: ``search.json`` (settings, machine, invocations and every run: its
+best-so-far curve, per-rollout metrics, unit-cube points, wall and rollout time, method
+details, or why it failed or was skipped), rewritten after every run; ``search.md`` (one
+table per task: median and IQR of the final best per method; and the issue's "Done when"
+check per task); ``search.png`` (median and interquartile band of the best so far against
+rollouts, one panel per task); ``search_final.png`` (every seed's final best).
+
+Resume: runs are keyed by (task, method, seed) within one set of settings (budget and the
+methods' settings): a run already in DIR/search.json is kept and skipped; a failed or skipped
+one is retried. Runs of other tasks, methods or seeds are merged into the same file, under a
+lock: invocations with disjoint parts may run at the same time into the same DIR. The table
+and plots always show every finished run in the file. ``--fresh`` starts the file again.
+A file of the first version of this benchmark (tasks ``f1``/``f2`` of one default task,
+before the suite) is refused: its runs are of an older service; use another ``--out``.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import fcntl
+import importlib.metadata
+import importlib.util
 import json
+import logging
 import math
 import os
 import platform
@@ -65,12 +93,14 @@ import signal
 import sys
 import time
 import traceback
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
+from functools import cache
 from pathlib import Path
 from types import FrameType
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
@@ -86,35 +116,59 @@ from rich.progress import (
 
 from benchmarks.machine_info import cpu_model, git_revision, load_average
 from client.local_service import LocalService
-from client.schema import GMMPolicy, Goal, KernelName
+from client.schema import GMMPolicy, Goal, KernelName, SpaceSpec
 from client.study import Study
 from client.sync import Client
 from service.bo.space import DTYPE, PolicySpace
-from simulator import ReachingTask, default_task
+from simulator.suite import SUITE, SuiteTask, suite_task
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "benchmarks" / "out" / "search"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
-TaskName = Literal["f1", "f2"]
-TASKS: tuple[TaskName, ...] = ("f1", "f2")
-GOALS: dict[TaskName, Goal] = {"f1": "maximize", "f2": "minimize"}
-SERVICE_KERNELS: tuple[KernelName, ...] = ("gmm-ard", "gmm", "euclidean")
-METHODS: tuple[str, ...] = (*SERVICE_KERNELS, "optuna-gp", "optuna-tpe", "cma-es", "random")
+TASKS: tuple[str, ...] = SUITE
+#: The names of the first version of this benchmark (one default task, two objectives).
+TASK_ALIASES = {"f1": "T0-f1", "f2": "T0-f2"}
+SERVICE_KERNELS: tuple[KernelName, ...] = (
+    "auto",
+    "trajectory",
+    "ppk-smooth",
+    "euclidean",
+    "gmm-ard",
+    "gmm",
+)
+#: The single kernels ``auto`` is compared with in the "Done when" check.
+SINGLE_KERNELS: tuple[KernelName, ...] = tuple(k for k in SERVICE_KERNELS if k != "auto")
+PEERS: tuple[str, ...] = ("optuna-gp", "ax", "saasbo", "optuna-tpe", "cma-es", "random")
+METHODS: tuple[str, ...] = (*SERVICE_KERNELS, *PEERS)
+#: The peers of the "Done when" check: auto at least as good as the best of these ...
+DONE_PEERS: tuple[str, ...] = ("optuna-gp", "ax", "optuna-tpe", "cma-es")
+#: ... and strictly better than these.
+DONE_STRICT: tuple[str, ...] = ("optuna-gp", "ax")
 LABELS = {
+    "auto": "gmmbo auto",
+    "trajectory": "gmmbo trajectory",
+    "ppk-smooth": "gmmbo ppk-smooth",
+    "euclidean": "gmmbo euclidean",
     "gmm-ard": "gmmbo gmm-ard",
     "gmm": "gmmbo gmm",
-    "euclidean": "gmmbo euclidean",
     "optuna-gp": "Optuna GPSampler",
+    "ax": "Ax (default GS)",
+    "saasbo": "SAASBO (BoTorch)",
     "optuna-tpe": "Optuna TPE",
     "cma-es": "CMA-ES (cma)",
     "random": "random search",
 }
 COLOURS = {
+    "auto": "#000000",
+    "trajectory": "#27ae60",
+    "ppk-smooth": "#d4ac0d",
+    "euclidean": "#8e44ad",
     "gmm-ard": "#c0392b",
     "gmm": "#e67e22",
-    "euclidean": "#8e44ad",
     "optuna-gp": "#2471a3",
+    "ax": "#5dade2",
+    "saasbo": "#a04000",
     "optuna-tpe": "#17a589",
     "cma-es": "#7d6608",
     "random": "#555555",
@@ -122,12 +176,14 @@ COLOURS = {
 
 FULL_BUDGET = 60
 FULL_SEEDS = tuple(range(10))
-QUICK_BUDGET = 6
+QUICK_BUDGET = 5
 QUICK_SEEDS = (0,)
 #: Quick mode only: small designs so that every model-based method gets to its model.
 QUICK_N_INITIAL = 3
 QUICK_CMA_POPSIZE = 3
 CMA_SIGMA0 = 0.3
+#: JAX (SAASBO's NUTS, imported by Ax too) on one thread, like torch here.
+XLA_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
 # --------------------------------------------------------------------------------------------
@@ -141,15 +197,26 @@ class SearchSettings:
 
     Attributes:
         budget: rollouts per run.
+        evaluation_seed: the ``seed`` of every ``task.evaluate`` (only T4 uses it).
         service_n_initial: Sobol trials of a service study (default 8).
         optuna_n_startup_trials: random trials before TPE / the GP (Optuna's default 10).
+        ax_initialization_budget: Ax's initial trials (its default: 5, the centre and 4 Sobol).
+        saasbo_n_initial: Sobol points before SAASBO's first fit.
+        saasbo_warmup_steps, saasbo_num_samples, saasbo_thinning, saasbo_max_tree_depth: NUTS.
         cma_popsize: CMA-ES population (cma's default 4 + ⌊3 ln d⌋).
         cma_sigma0: CMA-ES initial step, in units of the unit box.
     """
 
     budget: int = FULL_BUDGET
+    evaluation_seed: int = 0
     service_n_initial: int | None = None
     optuna_n_startup_trials: int | None = None
+    ax_initialization_budget: int | None = None
+    saasbo_n_initial: int = 8
+    saasbo_warmup_steps: int = 128
+    saasbo_num_samples: int = 64
+    saasbo_thinning: int = 8
+    saasbo_max_tree_depth: int = 6
     cma_popsize: int | None = None
     cma_sigma0: float = CMA_SIGMA0
 
@@ -159,27 +226,79 @@ class SearchSettings:
             budget=QUICK_BUDGET,
             service_n_initial=QUICK_N_INITIAL,
             optuna_n_startup_trials=QUICK_N_INITIAL,
+            ax_initialization_budget=QUICK_N_INITIAL,
+            # One NUTS fit per run, as short as NUTS allows: the code path, not the method.
+            saasbo_n_initial=QUICK_BUDGET - 1,
+            saasbo_warmup_steps=8,
+            saasbo_num_samples=8,
+            saasbo_thinning=2,
+            saasbo_max_tree_depth=4,
             cma_popsize=QUICK_CMA_POPSIZE,
         )
 
 
-def machine() -> dict[str, Any]:
-    import cma
-    import optuna
+def package_version(name: str) -> str | None:
+    try:
+        return importlib.metadata.version(name)
+    except importlib.metadata.PackageNotFoundError:
+        return None
 
-    load = load_average()
+
+def greenlet_importable() -> bool:
+    """Whether ``greenlet`` imports (Optuna's GPSampler then batches its L-BFGS-B)."""
+    try:
+        import greenlet  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def machine() -> dict[str, Any]:
     return {
         "cpu_model": cpu_model(),
         "cores": os.cpu_count(),
-        "load_average_at_start": load,
+        "load_average_at_start": load_average(),
         "platform": platform.platform(),
         "python": platform.python_version(),
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
-        "optuna": optuna.__version__,
-        "cma": cma.__version__,
+        "xla_flags": os.environ.get("XLA_FLAGS"),
+        **{
+            name.replace("-", "_"): package_version(name)
+            for name in (
+                "botorch",
+                "gpytorch",
+                "optuna",
+                "cma",
+                "ax-platform",
+                "jax",
+                "numpyro",
+                "greenlet",
+            )
+        },
+        "greenlet_importable": greenlet_importable(),
         "gmmbo_revision": git_revision(),
     }
+
+
+# --------------------------------------------------------------------------------------------
+# Tasks
+# --------------------------------------------------------------------------------------------
+
+
+@cache
+def get_task(name: str) -> SuiteTask:
+    """The suite task ``name`` (built once per process)."""
+    return suite_task(name)
+
+
+@cache
+def get_space(name: str) -> PolicySpace:
+    return PolicySpace.from_spec(get_task(name).space())
+
+
+def canonical_task(name: str) -> str:
+    return TASK_ALIASES.get(name, name)
 
 
 # --------------------------------------------------------------------------------------------
@@ -191,11 +310,11 @@ def machine() -> dict[str, Any]:
 class RunLog:
     """What one run did, rollout by rollout (in the order of evaluation)."""
 
-    task: TaskName
+    task: str
+    metric: str
     goal: Goal
     values: list[float | None] = field(default_factory=list)  # the objective; None: failed
-    f1: list[float | None] = field(default_factory=list)
-    f2: list[float | None] = field(default_factory=list)
+    metrics: list[dict[str, float] | None] = field(default_factory=list)  # all of them
     u: list[list[float] | None] = field(default_factory=list)  # unit-cube points (d each)
     rollout_seconds: float = 0.0
     errors: list[str] = field(default_factory=list)
@@ -210,50 +329,56 @@ class RunLog:
         return out
 
 
-def better(a: float, b: float, goal: Goal) -> bool:
+def better(a: float, b: float, goal: str) -> bool:
     """Whether ``a`` is strictly better than ``b``."""
     return a < b if goal == "minimize" else a > b
 
 
 class Rollouts:
-    """Deterministic rollouts of the default task that log into a :class:`RunLog`.
+    """Evaluations of a suite task that log into a :class:`RunLog`.
 
-    ``__call__`` returns the objective, or ``None`` when the rollout failed (the physics
-    diverged, or the policy was refused); ``on_rollout`` is called after each rollout.
+    ``__call__`` returns the objective, or ``None`` when the evaluation failed (the physics
+    diverged, or the policy was refused); ``on_rollout`` is called after each evaluation.
     """
 
     def __init__(
         self,
-        task: ReachingTask,
+        task: SuiteTask,
         space: PolicySpace,
         log: RunLog,
+        evaluation_seed: int = 0,
         on_rollout: Callable[[], None] | None = None,
     ) -> None:
         self.task = task
         self.space = space
         self.log = log
+        self.evaluation_seed = evaluation_seed
         self.on_rollout = on_rollout
 
     def __call__(self, policy: GMMPolicy, u: Sequence[float] | None = None) -> float | None:
         start = time.perf_counter()
         try:
-            result = self.task.rollout(policy)
-            f1, f2 = float(result.f1), float(result.f2)
+            metrics = {
+                k: float(v)
+                for k, v in self.task.evaluate(policy, seed=self.evaluation_seed).items()
+            }
+            value = metrics[self.log.metric]
+            if not math.isfinite(value):
+                raise ValueError(f"{self.log.metric} = {value}")
         except Exception as exc:  # a failed rollout is a rollout: it counts, gives nothing
             self.log.rollout_seconds += time.perf_counter() - start
-            self._append(None, None, u, policy)
+            self._append(None, u, policy)
             self.log.errors.append(f"rollout {len(self.log.values)}: {type(exc).__name__}: {exc}")
             return None
         self.log.rollout_seconds += time.perf_counter() - start
-        self._append(f1, f2, u, policy)
-        return self.log.values[-1]
+        self._append(metrics, u, policy)
+        return value
 
     def _append(
-        self, f1: float | None, f2: float | None, u: Sequence[float] | None, policy: GMMPolicy
+        self, metrics: dict[str, float] | None, u: Sequence[float] | None, policy: GMMPolicy
     ) -> None:
-        self.log.f1.append(f1)
-        self.log.f2.append(f2)
-        self.log.values.append(f1 if self.log.task == "f1" else f2)
+        self.log.metrics.append(metrics)
+        self.log.values.append(None if metrics is None else metrics[self.log.metric])
         if u is None:
             try:
                 u = self.space.encode(policy).reshape(-1).tolist()
@@ -262,6 +387,11 @@ class Rollouts:
         self.log.u.append(None if u is None else [round(float(v), 6) for v in u])
         if self.on_rollout is not None:
             self.on_rollout()
+
+    @property
+    def sign(self) -> float:
+        """+1 when the goal is to maximise: ``sign * value`` is to be maximised."""
+        return 1.0 if self.log.goal == "maximize" else -1.0
 
 
 def unit_policy(space: PolicySpace, u: Sequence[float]) -> GMMPolicy:
@@ -272,6 +402,10 @@ def unit_policy(space: PolicySpace, u: Sequence[float]) -> GMMPolicy:
 # --------------------------------------------------------------------------------------------
 # The methods
 # --------------------------------------------------------------------------------------------
+
+
+class SkipRun(Exception):
+    """This method cannot run here (yet): the run is recorded as skipped, not failed."""
 
 
 class ServiceRunner:
@@ -302,6 +436,25 @@ class ServiceRunner:
             self.service = None
 
 
+def service_skip_reason(kernel: str, spec: SpaceSpec) -> str | None:
+    """Why the service cannot run ``kernel`` on ``spec`` here, or ``None`` if it can."""
+    if kernel == "trajectory" and spec.gmr is None:
+        return "the task's space declares no gmr (the trajectory kernel needs it)"
+    from service.bo import model
+
+    names = tuple(getattr(model, "KERNEL_NAMES", ()))
+    if kernel == "auto":
+        supported = "auto" in names or importlib.util.find_spec("service.bo.selection") is not None
+    else:
+        supported = kernel in names
+    if not supported:
+        return (
+            f"this service cannot fit {kernel!r} yet "
+            f"(service.bo.model.KERNEL_NAMES = {', '.join(names) or 'none'})"
+        )
+    return None
+
+
 def run_service(
     kernel: KernelName,
     seed: int,
@@ -311,33 +464,34 @@ def run_service(
     extra: dict[str, Any],
 ) -> None:
     client = runner.ensure()
-    task = rollouts.log.task
+    log = rollouts.log
     kwargs: dict[str, Any] = {}
     if settings.service_n_initial is not None:
         kwargs["n_initial"] = settings.service_n_initial
     study = Study.create(
         client,
-        f"search-{task}-{kernel}-seed{seed}",
+        f"search-{log.task}-{kernel}-seed{seed}",
         rollouts.task.space(),
-        metric=task,
-        goal=GOALS[task],
+        metric=log.metric,
+        goal=log.goal,
         kernel=kernel,
         seed=seed,
         **kwargs,
     )
     extra["study_id"] = study.id
     extra["n_initial"] = study.info.n_initial
+    extra["kernel"] = study.info.kernel
 
     def evaluate(policy: GMMPolicy) -> dict[str, float]:
         if rollouts(policy) is None:
-            raise RuntimeError(rollouts.log.errors[-1])  # told as a failed trial
-        f1, f2 = rollouts.log.f1[-1], rollouts.log.f2[-1]
-        assert f1 is not None and f2 is not None
-        return {"f1": f1, "f2": f2}
+            raise RuntimeError(log.errors[-1])  # told as a failed trial
+        metrics = log.metrics[-1]
+        assert metrics is not None
+        return metrics
 
     study.optimize(evaluate, settings.budget, n_workers=1)
     told = [study.objective_of(t) for t in study.trials()]
-    if told != rollouts.log.values:  # the service's record must be what we evaluated
+    if told != log.values:  # the service's record must be what we evaluated
         raise RuntimeError(f"the study's trials {told} differ from the rollouts")
 
 
@@ -353,11 +507,12 @@ def run_optuna(
     sampler: optuna.samplers.BaseSampler
     if method == "optuna-gp":
         sampler = optuna.samplers.GPSampler(**kwargs)
+        extra["greenlet"] = greenlet_importable()
     else:
         sampler = optuna.samplers.TPESampler(**kwargs)
     extra["sampler"] = type(sampler).__name__
     extra["n_startup_trials"] = kwargs.get("n_startup_trials", 10)
-    study = optuna.create_study(direction=GOALS[rollouts.log.task], sampler=sampler)
+    study = optuna.create_study(direction=rollouts.log.goal, sampler=sampler)
     d = rollouts.space.dim
     for _ in range(settings.budget):
         trial = study.ask()
@@ -367,6 +522,142 @@ def run_optuna(
             study.tell(trial, state=optuna.trial.TrialState.FAIL)
         else:
             study.tell(trial, value)
+
+
+def run_ax(seed: int, rollouts: Rollouts, settings: SearchSettings, extra: dict[str, Any]) -> None:
+    """Ax's default generation strategy through its client API, on the unit cube."""
+    try:
+        from ax.api.client import Client as AxClient
+        from ax.api.configs import RangeParameterConfig
+        from ax.utils.common.logger import set_stderr_log_level
+    except ImportError as exc:
+        raise SkipRun(f"Ax is not installed ({exc}); pip install -e '.[bench]'") from exc
+    set_stderr_log_level(logging.WARNING)
+    d = rollouts.space.dim
+    names = [f"u{i:02d}" for i in range(d)]
+    client = AxClient(random_seed=seed)
+    client.configure_experiment(
+        parameters=[
+            RangeParameterConfig(name=name, parameter_type="float", bounds=(0.0, 1.0))
+            for name in names
+        ],
+        name=f"search-{rollouts.log.task}-seed{seed}",
+    )
+    # Ax's objective is a metric name, negated to minimise; "objective" is always a valid one.
+    client.configure_optimization(
+        objective="objective" if rollouts.log.goal == "maximize" else "-objective"
+    )
+    if settings.ax_initialization_budget is not None:
+        client.configure_generation_strategy(
+            initialization_budget=settings.ax_initialization_budget
+        )
+    extra["ax"] = package_version("ax-platform")
+    extra["initialization_budget"] = settings.ax_initialization_budget
+    nodes: list[str] = []
+    while len(rollouts.log.values) < settings.budget:
+        trials = client.get_next_trials(max_trials=1)
+        if not trials:
+            raise RuntimeError("Ax generated no trial")
+        for index, parameters in trials.items():
+            u = [float(parameters[name]) for name in names]  # type: ignore[arg-type]
+            nodes.append(_generation_node(client, index))
+            value = rollouts(unit_policy(rollouts.space, u), u)
+            if value is None:
+                client.mark_trial_failed(index)
+            else:
+                client.complete_trial(index, raw_data={"objective": value})
+    extra["generation_nodes"] = nodes
+    with contextlib.suppress(Exception):
+        extra["generation_strategy"] = str(client._generation_strategy.name)
+
+
+def _generation_node(client: Any, index: int) -> str:
+    """Which node of Ax's generation strategy made trial ``index`` (private API: best effort)."""
+    try:
+        return str(client._experiment.trials[index].generator_runs[0]._generation_node_name)
+    except Exception:
+        return "?"
+
+
+def run_saasbo(
+    seed: int, rollouts: Rollouts, settings: SearchSettings, extra: dict[str, Any]
+) -> None:
+    """SAASBO: a fully Bayesian GP with the SAAS prior (NUTS) and qLogNEI, in-process."""
+    try:
+        from botorch.acquisition.logei import qLogNoisyExpectedImprovement
+        from botorch.fit import fit_fully_bayesian_model_nuts
+        from botorch.models.fully_bayesian import SaasFullyBayesianSingleTaskGP
+        from botorch.models.transforms.outcome import Standardize
+        from botorch.optim import optimize_acqf
+    except ImportError as exc:  # pragma: no cover - botorch is a service dependency
+        raise SkipRun(f"BoTorch's fully Bayesian models are not importable: {exc}") from exc
+    if importlib.util.find_spec("numpyro") is None or importlib.util.find_spec("jax") is None:
+        raise SkipRun("SAASBO needs jax and numpyro: pip install -e '.[bench]'")
+    space = rollouts.space
+    d = space.dim
+    extra.update(
+        n_initial=settings.saasbo_n_initial,
+        warmup_steps=settings.saasbo_warmup_steps,
+        num_samples=settings.saasbo_num_samples,
+        thinning=settings.saasbo_thinning,
+        max_tree_depth=settings.saasbo_max_tree_depth,
+        num_restarts=4,
+        raw_samples=256,
+    )
+    sobol = torch.quasirandom.SobolEngine(d, scramble=True, seed=seed)
+    for u in sobol.draw(min(settings.saasbo_n_initial, settings.budget), dtype=DTYPE).tolist():
+        rollouts(unit_policy(space, u), u)
+    bounds = torch.stack([torch.zeros(d, dtype=DTYPE), torch.ones(d, dtype=DTYPE)])
+    fit_seconds: list[float] = []
+    acquisition_seconds: list[float] = []
+    step = 0
+    gp: Any = None
+    while len(rollouts.log.values) < settings.budget:
+        step += 1
+        done = [
+            (u, v)
+            for u, v in zip(rollouts.log.u, rollouts.log.values, strict=True)
+            if u is not None and v is not None
+        ]
+        if len(done) < 2:  # nothing to model yet: one more space-filling point
+            u = sobol.draw(1, dtype=DTYPE)[0].tolist()
+            rollouts(unit_policy(space, u), u)
+            continue
+        train_x = torch.tensor([u for u, _ in done], dtype=DTYPE)
+        train_y = torch.tensor([[rollouts.sign * v] for _, v in done], dtype=DTYPE)
+        start = time.perf_counter()
+        with warnings.catch_warnings():
+            # JAX runs in float32 (BoTorch's default); it says so on every conversion.
+            warnings.filterwarnings("ignore", message=".*dtype float64.*", category=UserWarning)
+            gp = SaasFullyBayesianSingleTaskGP(train_x, train_y, outcome_transform=Standardize(m=1))
+            fit_fully_bayesian_model_nuts(
+                gp,
+                max_tree_depth=settings.saasbo_max_tree_depth,
+                warmup_steps=settings.saasbo_warmup_steps,
+                num_samples=settings.saasbo_num_samples,
+                thinning=settings.saasbo_thinning,
+                disable_progbar=True,
+                seed=seed * 1000 + step,
+            )
+        middle = time.perf_counter()
+        torch.manual_seed(seed * 1000 + step)
+        acquisition = qLogNoisyExpectedImprovement(gp, X_baseline=train_x, prune_baseline=True)
+        candidate, _ = optimize_acqf(
+            acquisition, bounds=bounds, q=1, num_restarts=4, raw_samples=256
+        )
+        acquisition_seconds.append(round(time.perf_counter() - middle, 3))
+        fit_seconds.append(round(middle - start, 3))
+        u = candidate.reshape(-1).clamp(0.0, 1.0).tolist()
+        rollouts(unit_policy(space, u), u)
+    extra["fit_seconds"] = fit_seconds
+    extra["acquisition_seconds"] = acquisition_seconds
+    extra["fit_seconds_total"] = round(sum(fit_seconds), 2)
+    extra["acquisition_seconds_total"] = round(sum(acquisition_seconds), 2)
+    if gp is not None:  # which coordinates the last model found relevant
+        with contextlib.suppress(Exception):
+            extra["median_lengthscales"] = [
+                round(float(v), 4) for v in gp.median_lengthscale.detach().reshape(-1)
+            ]
 
 
 def run_cma(seed: int, rollouts: Rollouts, settings: SearchSettings, extra: dict[str, Any]) -> None:
@@ -384,7 +675,7 @@ def run_cma(seed: int, rollouts: Rollouts, settings: SearchSettings, extra: dict
         options["popsize"] = settings.cma_popsize
     es = cma.CMAEvolutionStrategy(np.full(d, 0.5), settings.cma_sigma0, options)
     extra.update(popsize=int(es.popsize), sigma0=settings.cma_sigma0, x0="box centre")
-    sign = -1.0 if GOALS[rollouts.log.task] == "maximize" else 1.0  # cma minimises
+    sign = -rollouts.sign  # cma minimises
     worst: float | None = None
     while len(rollouts.log.values) < settings.budget:
         candidates = es.ask()
@@ -418,21 +709,53 @@ def run_key(run: dict[str, Any]) -> tuple[str, str, int]:
     return (run["task"], run["method"], int(run["seed"]))
 
 
-def load_results(path: Path, settings: SearchSettings, fresh: bool) -> dict[str, Any]:
-    """The results file's runs if it exists with the same settings, else a new one.
+def new_results(settings: SearchSettings) -> dict[str, Any]:
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "settings": asdict(settings),
+        "runs": [],
+        "invocations": [],
+    }
+
+
+def read_results(path: Path, settings: SearchSettings) -> dict[str, Any]:
+    """The file's content, checked against ``settings``.
 
     Raises:
-        SystemExit: the file exists with other settings (and ``fresh`` is not set).
+        SystemExit: the file is of another version or holds other settings.
     """
+    results: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
+    if results.get("schema_version") != SCHEMA_VERSION:
+        raise SystemExit(
+            f"{path} is a results file of version {results.get('schema_version')} (tasks "
+            "f1/f2 of the default task, before the suite, and an older service), not "
+            f"{SCHEMA_VERSION}: use another --out or --fresh"
+        )
+    if results.get("settings") != asdict(settings):
+        raise SystemExit(
+            f"{path} holds runs with settings {results.get('settings')}, not "
+            f"{asdict(settings)}: use another --out or --fresh"
+        )
+    results.setdefault("invocations", [])
+    return results
+
+
+def load_results(path: Path, settings: SearchSettings, fresh: bool) -> dict[str, Any]:
+    """The results file's runs if it exists with the same settings, else a new one."""
     if path.exists() and not fresh:
-        results: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
-        if results.get("settings") != asdict(settings):
-            raise SystemExit(
-                f"{path} holds runs with settings {results.get('settings')}, not "
-                f"{asdict(settings)}: use another --out or --fresh"
-            )
-        return results
-    return {"schema_version": SCHEMA_VERSION, "settings": asdict(settings), "runs": []}
+        return read_results(path, settings)
+    return new_results(settings)
+
+
+@contextlib.contextmanager
+def locked(path: Path) -> Iterator[None]:
+    """An exclusive lock beside ``path`` (parallel invocations merge, one at a time)."""
+    with open(path.with_name(path.name + ".lock"), "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def strict_json(value: Any) -> Any:
@@ -446,13 +769,47 @@ def strict_json(value: Any) -> Any:
     return value
 
 
-def save_results(path: Path, results: dict[str, Any]) -> None:
-    """Write atomically (a crash mid-write leaves the previous file)."""
-    results["runs"].sort(key=lambda r: (r["task"], METHODS.index(r["method"]), r["seed"]))
-    tmp = path.with_suffix(".json.tmp")
-    text = json.dumps(strict_json(results), indent=1, allow_nan=False)
-    tmp.write_text(text + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+def _order(run: dict[str, Any]) -> tuple[int, int, int]:
+    task = TASKS.index(run["task"]) if run["task"] in TASKS else len(TASKS)
+    method = METHODS.index(run["method"]) if run["method"] in METHODS else len(METHODS)
+    return (task, method, int(run["seed"]))
+
+
+def save_results(
+    path: Path, results: dict[str, Any], mine: set[tuple[str, str, int]] | None = None
+) -> None:
+    """Merge ``results`` into the file under a lock and write it atomically.
+
+    Runs of the file that this invocation did not produce (``mine``: their keys) are kept,
+    so that invocations of disjoint parts can share DIR; ``results`` is updated in place to
+    the merged content.
+    """
+    mine = mine or set()
+    with locked(path):
+        if path.exists():
+            with contextlib.suppress(json.JSONDecodeError, OSError):
+                on_disk = json.loads(path.read_text(encoding="utf-8"))
+                if (
+                    on_disk.get("schema_version") == SCHEMA_VERSION
+                    and on_disk.get("settings") == results["settings"]
+                ):
+                    runs = {run_key(r): r for r in on_disk.get("runs", [])}
+                    for run in results["runs"]:
+                        key = run_key(run)
+                        if key in mine or key not in runs:
+                            runs[key] = run
+                    results["runs"] = list(runs.values())
+                    ours = {inv.get("id") for inv in results["invocations"]}
+                    results["invocations"] = [
+                        *(i for i in on_disk.get("invocations", []) if i.get("id") not in ours),
+                        *results["invocations"],
+                    ]
+                    results["invocations"].sort(key=lambda i: str(i.get("started")))
+        results["runs"].sort(key=_order)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        text = json.dumps(strict_json(results), indent=1, allow_nan=False)
+        tmp.write_text(text + "\n", encoding="utf-8")
+        os.replace(tmp, path)
 
 
 # --------------------------------------------------------------------------------------------
@@ -475,28 +832,36 @@ def sigterm_as_interrupt() -> Iterator[None]:
 
 
 def one_run(
-    task_name: TaskName,
+    task_name: str,
     method: str,
     seed: int,
     settings: SearchSettings,
-    task: ReachingTask,
-    space: PolicySpace,
     runner: ServiceRunner,
     on_rollout: Callable[[], None],
 ) -> dict[str, Any]:
     """Run one (task, method, seed) and return its record; a failure is recorded, not raised."""
-    log = RunLog(task=task_name, goal=GOALS[task_name])
-    rollouts = Rollouts(task, space, log, on_rollout)
+    task = get_task(task_name)
+    space = get_space(task_name)
+    log = RunLog(task=task_name, metric=task.metric, goal=task.goal)
+    rollouts = Rollouts(task, space, log, settings.evaluation_seed, on_rollout)
     extra: dict[str, Any] = {}
     error: str | None = None
+    skipped: str | None = None
     start = time.perf_counter()
     try:
         if method in SERVICE_KERNELS:
+            reason = service_skip_reason(method, task.space())
+            if reason is not None:
+                raise SkipRun(reason)
             runner.ensure()  # a (re)start of the service is not the run's time
             start = time.perf_counter()
             run_service(method, seed, rollouts, settings, runner, extra)  # type: ignore[arg-type]
         elif method.startswith("optuna-"):
             run_optuna(method, seed, rollouts, settings, extra)
+        elif method == "ax":
+            run_ax(seed, rollouts, settings, extra)
+        elif method == "saasbo":
+            run_saasbo(seed, rollouts, settings, extra)
         elif method == "cma-es":
             run_cma(seed, rollouts, settings, extra)
         elif method == "random":
@@ -507,29 +872,32 @@ def one_run(
             raise RuntimeError(f"{len(log.values)} rollouts instead of {settings.budget}")
     except KeyboardInterrupt:
         raise
+    except SkipRun as exc:
+        skipped = str(exc)
     except Exception as exc:
         error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=6)}"
         if method in SERVICE_KERNELS:
             error += f"\nservice log:\n{runner.log_tail()}"
     wall = time.perf_counter() - start
     if method in SERVICE_KERNELS and error is None and "study_id" in extra:
-        # After the clock: what the final GP says (which component matters).
+        # After the clock: what the final GP says (its kernel, which component matters).
         with contextlib.suppress(Exception):
             assert runner.client is not None
             model = runner.client.model(extra["study_id"])
             extra["model"] = model.model_dump(mode="json")
+    status = "skipped" if skipped is not None else "ok" if error is None else "failed"
     return {
         "task": task_name,
+        "metric": task.metric,
         "goal": log.goal,
         "method": method,
         "seed": seed,
-        "status": "ok" if error is None else "failed",
-        "error": error,
+        "status": status,
+        "error": skipped if skipped is not None else error,
         "budget": settings.budget,
         "best_so_far": log.best_so_far(),
         "values": log.values,
-        "f1": log.f1,
-        "f2": log.f2,
+        "metrics": log.metrics,
         "failed_rollouts": sum(v is None for v in log.values),
         "rollout_errors": log.errors[:10],
         "wall_time_s": round(wall, 4),
@@ -543,30 +911,37 @@ def one_run(
 def run_all(
     out: Path,
     settings: SearchSettings,
-    tasks: Sequence[TaskName],
+    tasks: Sequence[str],
     methods: Sequence[str],
     seeds: Sequence[int],
     fresh: bool,
     console: Console,
 ) -> dict[str, Any]:
     path = out / "search.json"
-    results = load_results(path, settings, fresh)
+    with locked(path):
+        results = load_results(path, settings, fresh)
     done = {run_key(r) for r in results["runs"] if r["status"] == "ok"}
     # Seed-major: a partial benchmark has every method on its first seeds.
     todo = [(t, m, s) for s in seeds for t in tasks for m in methods if (t, m, s) not in done]
     skipped = len(tasks) * len(methods) * len(seeds) - len(todo)
     if skipped:
         console.print(f"{skipped} runs already in {path}: kept", soft_wrap=True)
-    results.setdefault("invocations", []).append(
+    started = datetime.now(UTC).isoformat(timespec="seconds")
+    results["invocations"].append(
         {
-            "started": datetime.now(UTC).isoformat(timespec="seconds"),
+            "id": f"{started}-{os.getpid()}",
+            "started": started,
             "argv": sys.argv[1:],
             "machine": machine(),
         }
     )
-    save_results(path, results)
-    task = default_task()
-    space = PolicySpace.from_spec(task.space())
+    invocation = results["invocations"][-1]
+    mine: set[tuple[str, str, int]] = set()
+    if fresh:  # the old file's runs go: everything in it now is this invocation's
+        mine = {run_key(r) for r in results["runs"]}
+        with locked(path):
+            path.unlink(missing_ok=True)
+    save_results(path, results, mine)
     runner = ServiceRunner()
     seconds: dict[str, list[float]] = {}
     start = time.perf_counter()
@@ -583,36 +958,42 @@ def run_all(
             for i, (task_name, method, seed) in enumerate(todo):
                 bar.update(bar_id, description=f"{task_name} {method} seed {seed}")
                 run = one_run(
-                    task_name,
-                    method,
-                    seed,
-                    settings,
-                    task,
-                    space,
-                    runner,
-                    lambda: bar.advance(bar_id),
+                    task_name, method, seed, settings, runner, lambda: bar.advance(bar_id)
                 )
                 bar.update(bar_id, completed=(i + 1) * settings.budget)
+                mine.add(run_key(run))
                 results["runs"] = [r for r in results["runs"] if run_key(r) != run_key(run)]
                 results["runs"].append(run)
-                save_results(path, results)
-                seconds.setdefault(method, []).append(run["wall_time_s"])
+                invocation["seconds"] = round(time.perf_counter() - start, 1)
+                save_results(path, results, mine)
+                if run["status"] != "skipped":
+                    seconds.setdefault(method, []).append(run["wall_time_s"])
                 final = run["best_so_far"][-1] if run["best_so_far"] else None
+                metric = run["metric"]
                 status = (
-                    f"best {task_name} {final:.4g}" if final is not None else "no completed rollout"
+                    f"best {metric} {final:.4g}" if final is not None else "no completed rollout"
                 )
-                if run["status"] != "ok":
+                if run["status"] == "failed":
                     status = f"[red]FAILED[/red] {run['error'].splitlines()[0]}"
+                elif run["status"] == "skipped":
+                    status = f"[yellow]skipped[/yellow]: {run['error']}"
+                cost = ""
+                if method == "saasbo" and run["status"] == "ok":
+                    cost = (
+                        f" (NUTS {run['extra']['fit_seconds_total']:.0f} s, acquisition "
+                        f"{run['extra']['acquisition_seconds_total']:.0f} s)"
+                    )
                 remaining = eta(todo[i + 1 :], seconds)
                 bar.console.print(
                     f"[{i + 1}/{len(todo)}] {task_name} {method:<10} seed {seed}: {status}, "
-                    f"{run['wall_time_s']:.1f} s (rollouts {run['rollout_time_s']:.2f} s); "
+                    f"{run['wall_time_s']:.1f} s{cost} (rollouts {run['rollout_time_s']:.2f} s); "
                     f"elapsed {time.perf_counter() - start:.0f} s, "
                     f"estimated remaining {remaining:.0f} s",
                     soft_wrap=True,
                 )
     finally:
         runner.close()
+        invocation["seconds"] = round(time.perf_counter() - start, 1)
     return results
 
 
@@ -625,7 +1006,7 @@ def eta(todo: Sequence[tuple[str, str, int]], seconds: dict[str, list[float]]) -
 
 
 # --------------------------------------------------------------------------------------------
-# Table and plots
+# Summary, "Done when", tables and plots
 # --------------------------------------------------------------------------------------------
 
 
@@ -641,18 +1022,18 @@ def curves_of(results: dict[str, Any], task: str, method: str) -> np.ndarray:
     return np.asarray(rows, dtype=float)
 
 
-def reached(curve: np.ndarray, target: float, goal: Goal) -> np.ndarray:
+def reached(curve: np.ndarray, target: float, goal: str) -> np.ndarray:
     """Booleans: where ``curve`` is at least as good as ``target`` (NaN never is)."""
     return curve <= target if goal == "minimize" else curve >= target
 
 
-def first_reach(curve: np.ndarray, target: float, goal: Goal) -> int | None:
+def first_reach(curve: np.ndarray, target: float, goal: str) -> int | None:
     """The first rollout count (1-based) at which ``curve`` reaches ``target``, else None."""
     hits = np.flatnonzero(reached(curve, target, goal))
     return int(hits[0]) + 1 if hits.size else None
 
 
-def rollouts_to_reach(curves: np.ndarray, target: float, goal: Goal) -> dict[str, Any]:
+def rollouts_to_reach(curves: np.ndarray, target: float, goal: str) -> dict[str, Any]:
     """How fast ``seeds x budget`` curves reach ``target``.
 
     ``median_curve``: the first rollout count at which the median over seeds of the best so
@@ -663,7 +1044,8 @@ def rollouts_to_reach(curves: np.ndarray, target: float, goal: Goal) -> dict[str
     """
     if not curves.size or not math.isfinite(target):
         return {"median_curve": None, "per_seed": [], "n_reached": 0, "n_seeds": 0}
-    with np.errstate(all="ignore"):
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: no value yet
         median = np.nanmedian(curves, axis=0)
     per_seed = [first_reach(curve, target, goal) for curve in curves]
     return {
@@ -674,20 +1056,33 @@ def rollouts_to_reach(curves: np.ndarray, target: float, goal: Goal) -> dict[str
     }
 
 
+def task_info(results: dict[str, Any], task: str) -> dict[str, str]:
+    """The task's metric, goal and description, from its runs (else from the suite)."""
+    run = next((r for r in results["runs"] if r["task"] == task), None)
+    info = {"metric": "", "goal": "minimize", "description": ""}
+    with contextlib.suppress(Exception):
+        suite = get_task(task)
+        info = {"metric": suite.metric, "goal": suite.goal, "description": suite.description}
+    if run is not None:
+        info["metric"], info["goal"] = run["metric"], run["goal"]
+    return info
+
+
 def summary(results: dict[str, Any]) -> dict[str, Any]:
     """Per task and method: final median and quartiles, rollouts to reach random search's
-    final median, wall and rollout time (medians over seeds), runs finished and failed."""
+    final median, wall and rollout time (medians over seeds), runs finished, failed and
+    skipped; per task the "Done when" check."""
     budget = results["settings"]["budget"]
     out: dict[str, Any] = {}
-    for task in TASKS:
-        goal = GOALS[task]
+    tasks = [t for t in TASKS if any(r["task"] == t for r in results["runs"])]
+    for task in tasks:
+        info = task_info(results, task)
+        goal = info["goal"]
         present = [
             m
             for m in METHODS
             if any(r["task"] == task and r["method"] == m for r in results["runs"])
         ]
-        if not present:
-            continue
         random_curves = curves_of(results, task, "random")
         target = float(np.median(random_curves[:, -1])) if random_curves.size else math.nan
         rows = {}
@@ -696,17 +1091,22 @@ def summary(results: dict[str, Any]) -> dict[str, Any]:
             ok = [r for r in runs if r["status"] == "ok"]
             curves = curves_of(results, task, method)
             final = curves[:, -1] if curves.size else np.array([])
+            final = final[np.isfinite(final)]
             q1, med, q3 = (
                 np.percentile(final, [25, 50, 75]).tolist() if final.size else [math.nan] * 3
             )
-            rows[method] = {
+            row: dict[str, Any] = {
                 "n_runs": len(ok),
-                "n_failed_runs": len(runs) - len(ok),
+                "n_failed_runs": sum(r["status"] == "failed" for r in runs),
+                "n_skipped_runs": sum(r["status"] == "skipped" for r in runs),
                 "failed_runs": [
                     {"seed": r["seed"], "error": (r["error"] or "").splitlines()[0]}
                     for r in runs
-                    if r["status"] != "ok"
+                    if r["status"] == "failed"
                 ],
+                "skipped_because": sorted(
+                    {r["error"] or "" for r in runs if r["status"] == "skipped"}
+                ),
                 "failed_rollouts": int(sum(r["failed_rollouts"] for r in ok)),
                 "final_median": med,
                 "final_q1": q1,
@@ -719,303 +1119,345 @@ def summary(results: dict[str, Any]) -> dict[str, Any]:
                 if ok
                 else math.nan,
             }
-        out[task] = {"goal": goal, "random_final_median": target, "budget": budget, "rows": rows}
+            if method == "saasbo" and ok:
+                row["nuts_s_median"] = float(
+                    np.median([r["extra"].get("fit_seconds_total", math.nan) for r in ok])
+                )
+                row["acquisition_s_median"] = float(
+                    np.median([r["extra"].get("acquisition_seconds_total", math.nan) for r in ok])
+                )
+            if method == "optuna-gp" and ok:
+                row["greenlet"] = sorted({bool(r["extra"].get("greenlet")) for r in ok})
+            rows[method] = row
+        block = {
+            **info,
+            "random_final_median": target,
+            "budget": budget,
+            "rows": rows,
+        }
+        block["done_when"] = done_when(block)
+        out[task] = block
+    return out
+
+
+def _finite(row: dict[str, Any] | None) -> bool:
+    return row is not None and row["n_runs"] > 0 and math.isfinite(row["final_median"])
+
+
+def at_least_as_good(a: float, b: float, goal: str) -> bool:
+    return a <= b if goal == "minimize" else a >= b
+
+
+def within_iqr(value: float, row: dict[str, Any]) -> bool:
+    return bool(row["final_q1"] <= value <= row["final_q3"])
+
+
+def beyond_iqr(value: float, row: dict[str, Any], goal: str) -> bool:
+    """``value`` is better than the whole interquartile range of ``row``."""
+    return value < row["final_q1"] if goal == "minimize" else value > row["final_q3"]
+
+
+def best_of(rows: dict[str, Any], names: Sequence[str], goal: str) -> str | None:
+    """The method of ``names`` with the best final median (None if none ran)."""
+    present = [m for m in names if _finite(rows.get(m))]
+    if not present:
+        return None
+    sign = 1.0 if goal == "minimize" else -1.0
+    return min(present, key=lambda m: sign * rows[m]["final_median"])
+
+
+def done_when(block: dict[str, Any]) -> dict[str, Any]:
+    """Issue 11's "Done when", computed from a task's final bests (medians and IQRs over seeds).
+
+    * ``as_good_as_best_peer``: auto's median is at least as good as the best median of
+      optuna-gp, ax, optuna-tpe and cma-es (those that ran), or inside that peer's IQR;
+    * ``better_than_<peer>`` for optuna-gp and ax: auto's median is better than the peer's
+      whole IQR (strictly better, outside it); ``better_than_gp_peers``: both (``None`` if
+      one of them did not run);
+    * ``within_best_kernel``: auto's median is inside the IQR of the best single kernel
+      (trajectory, ppk-smooth, euclidean, gmm-ard, gmm: the best median), or better than it.
+
+    ``None`` where a method needed for the check has no finished run.
+    """
+    rows, goal = block["rows"], block["goal"]
+    out: dict[str, Any] = {
+        "auto_median": math.nan,
+        "best_peer": None,
+        "as_good_as_best_peer": None,
+        "better_than_gp_peers": None,
+        "best_kernel": None,
+        "within_best_kernel": None,
+    }
+    for name in DONE_STRICT:
+        out[f"better_than_{name}"] = None
+    auto = rows.get("auto")
+    if not _finite(auto):
+        return out
+    assert auto is not None
+    value = auto["final_median"]
+    out["auto_median"] = value
+    peer = best_of(rows, DONE_PEERS, goal)
+    if peer is not None:
+        out["best_peer"] = peer
+        out["as_good_as_best_peer"] = at_least_as_good(
+            value, rows[peer]["final_median"], goal
+        ) or within_iqr(value, rows[peer])
+    strict = []
+    for name in DONE_STRICT:
+        if _finite(rows.get(name)):
+            out[f"better_than_{name}"] = beyond_iqr(value, rows[name], goal)
+        strict.append(out[f"better_than_{name}"])
+    if all(s is not None for s in strict):
+        out["better_than_gp_peers"] = all(strict)
+    kernel = best_of(rows, SINGLE_KERNELS, goal)
+    if kernel is not None:
+        out["best_kernel"] = kernel
+        row = rows[kernel]
+        out["within_best_kernel"] = within_iqr(value, row) or at_least_as_good(
+            value, row["final_median"], goal
+        )
     return out
 
 
 def _number(value: float, digits: int = 4) -> str:
-    return "—" if not math.isfinite(value) else f"{value:.{digits}g}"
+    return "—" if value is None or not math.isfinite(value) else f"{value:.{digits}g}"
 
 
-def table(stats: dict[str, Any]) -> str:
-    """The markdown table: one block of rows per task."""
+def _yes_no(value: bool | None) -> str:
+    return "n/a" if value is None else "**yes**" if value else "no"
+
+
+def task_table(task: str, block: dict[str, Any]) -> str:
+    """One task's markdown table: a row per method."""
+    direction = "maximised" if block["goal"] == "maximize" else "minimised"
     lines = [
-        "| task | method | runs | final best, median (IQR) | rollouts to random's final median "
+        f"### {task}: {block['metric']}, {direction}",
+        "",
+        block.get("description", ""),
+        "",
+        "| method | runs | final best, median | IQR | rollouts to random's final median "
         "| wall time per run (s) | of which rollouts (s) |",
-        "|---|---|---:|---|---:|---:|---:|",
+        "|---|---:|---:|---|---:|---:|---:|",
     ]
-    for task, block in stats.items():
-        unit = " m" if task == "f2" else ""
-        direction = "max" if block["goal"] == "maximize" else "min"
-        for method, row in block["rows"].items():
-            reach = row["to_random_median"]
-            if not reach["n_seeds"]:
-                reach_text = "—"
-            elif reach["median_curve"] is None:
-                reach_text = f">{block['budget']}"
-            else:
-                reach_text = f"{reach['median_curve']}"
-            if reach["n_seeds"]:
-                reach_text += f" ({reach['n_reached']}/{reach['n_seeds']})"
-            runs = f"{row['n_runs']}"
-            if row["n_failed_runs"]:
-                runs += f" (+{row['n_failed_runs']} failed)"
-            lines.append(
-                f"| {task} ({direction}) | {LABELS[method]} | {runs} | "
-                f"{_number(row['final_median'])}{unit} ({_number(row['final_q1'])}–"
-                f"{_number(row['final_q3'])}) | {reach_text} | "
-                f"{_number(row['wall_time_s_median'], 3)} | "
-                f"{_number(row['rollout_time_s_median'], 2)} |"
-            )
+    for method, row in block["rows"].items():
+        reach = row["to_random_median"]
+        if not reach["n_seeds"]:
+            reach_text = "—"
+        elif reach["median_curve"] is None:
+            reach_text = f">{block['budget']}"
+        else:
+            reach_text = f"{reach['median_curve']}"
+        if reach["n_seeds"]:
+            reach_text += f" ({reach['n_reached']}/{reach['n_seeds']})"
+        runs = f"{row['n_runs']}"
+        if row["n_failed_runs"]:
+            runs += f" (+{row['n_failed_runs']} failed)"
+        if row["n_skipped_runs"]:
+            runs += f" (+{row['n_skipped_runs']} skipped)"
+        wall = _number(row["wall_time_s_median"], 3)
+        if "nuts_s_median" in row:
+            wall += f" (NUTS {_number(row['nuts_s_median'], 3)})"
+        label = LABELS[method]
+        if method == "optuna-gp" and "greenlet" in row:
+            label += " (greenlet)" if row["greenlet"] == [True] else " (no greenlet)"
+        lines.append(
+            f"| {label} | {runs} | {_number(row['final_median'])} | "
+            f"{_number(row['final_q1'])}–{_number(row['final_q3'])} | {reach_text} | "
+            f"{wall} | {_number(row['rollout_time_s_median'], 2)} |"
+        )
     return "\n".join(lines)
 
 
-def f1_bound(task: ReachingTask) -> float:
+def done_table(stats: dict[str, Any]) -> str:
+    """The "Done when" check, a row per task."""
+    lines = [
+        "| task | auto, median | best peer (median) | auto ≥ best peer or in its IQR "
+        "| auto beyond optuna-gp's IQR | auto beyond ax's IQR "
+        "| best single kernel (median) | auto in its IQR (or better) |",
+        "|---|---:|---|:---:|:---:|:---:|---|:---:|",
+    ]
+    for task, block in stats.items():
+        done, rows = block["done_when"], block["rows"]
+        peer, kernel = done["best_peer"], done["best_kernel"]
+        peer_text = f"{peer} ({_number(rows[peer]['final_median'])})" if peer else "—"
+        kernel_text = f"{kernel} ({_number(rows[kernel]['final_median'])})" if kernel else "—"
+        lines.append(
+            f"| {task} | {_number(done['auto_median'])} | {peer_text} | "
+            f"{_yes_no(done['as_good_as_best_peer'])} | "
+            f"{_yes_no(done['better_than_optuna-gp'])} | {_yes_no(done['better_than_ax'])} | "
+            f"{kernel_text} | {_yes_no(done['within_best_kernel'])} |"
+        )
+    return "\n".join(lines)
+
+
+def f1_bound() -> float:
     """(l1 l2)², the largest det(JᵀJ) of the arm: f1 can never exceed it."""
-    l1, l2 = task.config.rollout.arm.lengths
+    l1, l2 = get_task("T0-f1").reaching_task.config.rollout.arm.lengths
     return (l1 * l2) ** 2
 
 
-def plot_curves(results: dict[str, Any], path: Path, bound: float) -> None:
-    """Median and interquartile band of the best so far, per method; one panel per task.
-    f1 is shown as the gap to its bound (l1 l2)² − best f1, so that both panels go down and
-    both can be on a log scale."""
+def plotted(task: str, metric: str, goal: str, curves: np.ndarray) -> tuple[np.ndarray, str]:
+    """What a panel shows of ``curves``: f1 (maximised, bounded) as the gap to its bound, so
+    that it goes down on a log scale; other objectives as they are."""
+    if metric == "f1" and goal == "maximize":
+        bound = f1_bound()
+        return bound - curves, f"(l1 l2)² − best f1   [(l1 l2)² = {bound:.4g}]"
+    return curves, f"best {metric} so far"
+
+
+def _grid(n: int) -> tuple[int, int]:
+    columns = min(4, max(n, 1))
+    return math.ceil(max(n, 1) / columns), columns
+
+
+def plot_curves(results: dict[str, Any], path: Path) -> None:
+    """Median and interquartile band of the best so far, per method; one panel per task."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     tasks = [t for t in TASKS if any(r["task"] == t for r in results["runs"])]
-    fig = Figure(figsize=(5.2 * max(len(tasks), 1), 4.2), dpi=130, layout="constrained")
+    nrows, ncols = _grid(len(tasks))
+    fig = Figure(figsize=(4.6 * ncols, 3.8 * nrows + 0.6), dpi=120, layout="constrained")
     FigureCanvasAgg(fig)
-    axes = fig.subplots(1, max(len(tasks), 1), squeeze=False)[0]
+    axes = fig.subplots(nrows, ncols, squeeze=False).reshape(-1)
+    for ax in axes[len(tasks) :]:
+        ax.set_axis_off()
+    handles: dict[str, Any] = {}
     for ax, task in zip(axes, tasks, strict=False):
+        info = task_info(results, task)
         n_seeds = 0
+        positive = True
         for method in METHODS:
             curves = curves_of(results, task, method)
             if not curves.size:
                 continue
-            if task == "f1":
-                curves = bound - curves
+            curves, ylabel = plotted(task, info["metric"], info["goal"], curves)
             n_seeds = max(n_seeds, curves.shape[0])
             x = np.arange(1, curves.shape[1] + 1)
-            q1, med, q3 = np.nanpercentile(curves, [25, 50, 75], axis=0)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN: no value yet
+                q1, med, q3 = np.nanpercentile(curves, [25, 50, 75], axis=0)
+            positive = positive and bool(np.all(curves[np.isfinite(curves)] > 0))
             service = method in SERVICE_KERNELS
-            ax.plot(
+            (line,) = ax.plot(
                 x,
                 med,
                 color=COLOURS[method],
-                lw=2.0 if service else 1.4,
+                lw=2.2 if method == "auto" else 1.6 if service else 1.3,
                 ls="-" if service or method == "random" else "--",
                 label=LABELS[method],
             )
-            ax.fill_between(x, q1, q3, color=COLOURS[method], alpha=0.12, lw=0)
-        ax.set_yscale("log")
+            handles[method] = line
+            ax.fill_between(x, q1, q3, color=COLOURS[method], alpha=0.10, lw=0)
+            ax.set_ylabel(ylabel, fontsize=8)
+        if positive:
+            ax.set_yscale("log")
         ax.set_xlabel("rollouts")
-        if task == "f1":
-            ax.set_ylabel(f"(l1 l2)² − best f1   [(l1 l2)² = {bound:.4g}]")
-            ax.set_title(f"f1 = min_t det(JᵀJ), maximised ({n_seeds} seeds)", fontsize=10)
-        else:
-            ax.set_ylabel("best f2 so far (m)")
-            ax.set_title(f"f2 = ‖x_T − x̂‖, minimised ({n_seeds} seeds)", fontsize=10)
+        direction = "max" if info["goal"] == "maximize" else "min"
+        ax.set_title(f"{task}: {info['metric']} ({direction}), {n_seeds} seeds", fontsize=9)
         ax.grid(True, which="both", alpha=0.25)
         ax.set_xlim(1, results["settings"]["budget"])
-    if tasks:
-        axes[0].legend(fontsize=7.5, loc="upper right")
+    if handles:
+        fig.legend(
+            [handles[m] for m in METHODS if m in handles],
+            [LABELS[m] for m in METHODS if m in handles],
+            loc="outside lower center",
+            ncol=max(2, min(len(handles), int(4.6 * ncols / 1.5))),
+            fontsize=8,
+        )
     fig.suptitle("best so far: median and interquartile band over seeds", fontsize=10)
     fig.savefig(path)
 
 
-def plot_finals(results: dict[str, Any], path: Path, bound: float) -> None:
-    """Every seed's final best, per method (dots) with the median (bar)."""
+def plot_finals(results: dict[str, Any], path: Path) -> None:
+    """Every seed's final best, per method (dots) with the median (bar); a panel per task."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     tasks = [t for t in TASKS if any(r["task"] == t for r in results["runs"])]
-    fig = Figure(figsize=(5.2 * max(len(tasks), 1), 3.8), dpi=130, layout="constrained")
+    nrows, ncols = _grid(len(tasks))
+    fig = Figure(figsize=(4.6 * ncols, 3.6 * nrows), dpi=120, layout="constrained")
     FigureCanvasAgg(fig)
-    axes = fig.subplots(1, max(len(tasks), 1), squeeze=False)[0]
+    axes = fig.subplots(nrows, ncols, squeeze=False).reshape(-1)
+    for ax in axes[len(tasks) :]:
+        ax.set_axis_off()
+    budget = results["settings"]["budget"]
     for ax, task in zip(axes, tasks, strict=False):
-        names = []
+        info = task_info(results, task)
+        positive = True
+        ylabel = ""
         for i, method in enumerate(METHODS):
             curves = curves_of(results, task, method)
-            names.append(LABELS[method].replace(" ", "\n", 1))
             if not curves.size:
                 continue
+            curves, ylabel = plotted(task, info["metric"], info["goal"], curves)
             final = curves[:, -1]
-            if task == "f1":
-                final = bound - final
+            final = final[np.isfinite(final)]
+            if not final.size:
+                continue
+            positive = positive and bool(np.all(final > 0))
             jitter = np.linspace(-0.15, 0.15, final.size) if final.size > 1 else np.zeros(1)
-            ax.scatter(i + jitter, final, s=14, color=COLOURS[method], alpha=0.8)
-            ax.hlines(np.nanmedian(final), i - 0.3, i + 0.3, color="black", lw=1.5)
-        ax.set_xticks(range(len(METHODS)), names, fontsize=7)
-        ax.set_yscale("log")
+            ax.scatter(i + jitter, final, s=12, color=COLOURS[method], alpha=0.8)
+            ax.hlines(np.median(final), i - 0.3, i + 0.3, color="black", lw=1.4)
+        ax.set_xticks(range(len(METHODS)), [LABELS[m] for m in METHODS], fontsize=6, rotation=60)
+        if positive:
+            ax.set_yscale("log")
         ax.grid(True, axis="y", which="both", alpha=0.25)
-        budget = results["settings"]["budget"]
-        if task == "f1":
-            ax.set_ylabel(f"(l1 l2)² − best f1 after {budget}")
-        else:
-            ax.set_ylabel(f"best f2 after {budget} rollouts (m)")
-        ax.set_title(f"{task}: every seed's final best (bar: median)", fontsize=10)
+        ax.set_ylabel(ylabel.replace("so far", f"after {budget}"), fontsize=8)
+        ax.set_title(f"{task}: every seed's final best (bar: median)", fontsize=9)
     fig.savefig(path)
 
 
 def report(results: dict[str, Any], out: Path, console: Console) -> str:
     """Write search.md, search.png and search_final.png from every finished run."""
     stats = summary(results)
-    text = table(stats)
+    parts = [
+        "## Done when (issue 11), per task",
+        "",
+        done_table(stats),
+        "",
+        "Computed from the final best after "
+        f"{results['settings']['budget']} rollouts, median and IQR over the seeds of each "
+        "method. *auto ≥ best peer*: auto's median is at least as good as the best median of "
+        f"{', '.join(DONE_PEERS)} (in the task's goal direction), or inside that peer's IQR. "
+        "*Beyond optuna-gp's / ax's IQR*: auto's median is better than the peer's whole "
+        "interquartile range (strictly better). *Best single kernel*: the best median among "
+        f"the service's {', '.join(SINGLE_KERNELS)}. n/a: a method the check needs has no "
+        "finished run.",
+        "",
+    ]
+    for task, block in stats.items():
+        parts += [task_table(task, block), ""]
+    parts.append(
+        "'rollouts to random's final median': the first rollout at which the method's median "
+        "best so far (over seeds) is at least as good as random search's median final best, "
+        f"'>{results['settings']['budget']}' if it never is; in brackets, how many seeds' runs "
+        "get there within the budget. Wall time: median per run, the service's including HTTP "
+        "and its background fits; SAASBO's NUTS seconds in brackets."
+    )
     failures = [
         f"- {task} {method} seed {f['seed']}: {f['error']}"
         for task, block in stats.items()
         for method, row in block["rows"].items()
         for f in row["failed_runs"]
     ]
-    notes = [
-        "",
-        "f1 is maximised (min_t det(JᵀJ)), f2 minimised (metres). 'rollouts to random's final "
-        "median': the first rollout at which the method's median best so far (over seeds) is "
-        "at least as good as random search's median final best "
-        f"(f1 {_number(stats.get('f1', {}).get('random_final_median', math.nan))}, "
-        f"f2 {_number(stats.get('f2', {}).get('random_final_median', math.nan))} m), "
-        f"'>{results['settings']['budget']}' if it never is; in brackets, how many seeds' runs "
-        "get there within the budget. Wall time: median per run, the service's including HTTP "
-        "and its background fits.",
+    skips = [
+        f"- {task} {method}: {reason}"
+        for task, block in stats.items()
+        for method, row in block["rows"].items()
+        for reason in row["skipped_because"]
     ]
     if failures:
-        notes += ["", "Failed runs:", *failures]
-    body = text + "\n" + "\n".join(notes) + "\n"
+        parts += ["", "Failed runs:", *failures]
+    if skips:
+        parts += ["", "Skipped runs (retried by the next invocation):", *skips]
+    body = "\n".join(parts) + "\n"
     (out / "search.md").write_text(body, encoding="utf-8")
     results["summary"] = stats
-    bound = f1_bound(default_task())
-    plot_curves(results, out / "search.png", bound)
-    plot_finals(results, out / "search_final.png", bound)
+    plot_curves(results, out / "search.png")
+    plot_finals(results, out / "search_final.png")
     print(body, flush=True)
     return body
-
-
-# --------------------------------------------------------------------------------------------
-# Model check: how well each kernel's GP predicts the task (a diagnostic, not a search)
-# --------------------------------------------------------------------------------------------
-
-MODEL_CHECK_TRAIN = (20, 40, 60)
-MODEL_CHECK_TEST = 500
-MODEL_CHECK_SEEDS = tuple(range(5))
-
-
-def distance_moves(space: PolicySpace, n: int, seed: int) -> dict[str, dict[str, float]]:
-    """How far the (normalised, squared) PPK distance of eq. 2 moves when only some
-    coordinates of a random policy are redrawn: median and 90th percentile over ``n``
-    policies. The x/y standard deviations do not change a deterministic rollout at all."""
-    from service.bo.kernels.ppk import squared_ppk_distance
-
-    names = space.coordinate_names()
-    xy_stds = [i for i, name in enumerate(names) if name.startswith("stds") and name[-3:] != "[0]"]
-    groups = {
-        "component 4 mean x, y (all f2 depends on)": ["means[3][1]", "means[3][2]"],
-        "component 2 mean x (most of f1)": ["means[1][1]"],
-        "component 4 x, y stds (no effect on a rollout)": ["stds[3][1]", "stds[3][2]"],
-        "all 8 x, y stds (no effect on a rollout)": [names[i] for i in xy_stds],
-        "all 8 means": [name for name in names if name.startswith("means")],
-    }
-    x = space.sample(n, seed=seed)
-    generator = torch.Generator().manual_seed(seed + 1)
-    moves = {}
-    with torch.no_grad():
-        for label, group in groups.items():
-            columns = [names.index(name) for name in group]
-            y = x.clone()
-            y[:, columns] = torch.rand(n, len(columns), generator=generator, dtype=DTYPE)
-            d2 = torch.stack(
-                [squared_ppk_distance(space, x[i : i + 1], y[i : i + 1])[0, 0] for i in range(n)]
-            )
-            moves[label] = {"median": float(d2.median()), "p90": float(d2.quantile(0.9))}
-    return moves
-
-
-def model_check(
-    out: Path, train_sizes: Sequence[int], n_test: int, seeds: Sequence[int], console: Console
-) -> dict[str, Any]:
-    """Fit each service kernel's GP (``service.bo.model.fit_model``, the service's own fit) on
-    ``n`` uniform random policies and score its posterior mean on ``n_test`` others.
-
-    Scores per (task, kernel, n), median over ``seeds``: the Spearman rank correlation of
-    prediction and truth on all test policies, and on the best decile of them (does the
-    model order the good policies?), and the held-out R². Writes DIR/search_model_check.json.
-    """
-    from scipy.stats import spearmanr
-
-    from service.bo.model import fit_model, posterior_mean
-
-    task = default_task()
-    space = PolicySpace.from_spec(task.space())
-    rows: list[dict[str, Any]] = []
-    for seed in seeds:
-        x = space.sample(max(train_sizes) + n_test, seed=10_000 + seed)
-        results = [task.rollout(p) for p in space.to_policies(x)]
-        y = {
-            "f1": torch.tensor([r.f1 for r in results], dtype=DTYPE),
-            "f2": torch.tensor([r.f2 for r in results], dtype=DTYPE),
-        }
-        test = slice(max(train_sizes), None)
-        for task_name in TASKS:
-            truth = y[task_name][test]
-            best = (
-                truth <= truth.quantile(0.1) if task_name == "f2" else truth >= truth.quantile(0.9)
-            )
-            for n in train_sizes:
-                for kernel in SERVICE_KERNELS:
-                    fitted = fit_model(
-                        space, kernel, x[:n], y[task_name][:n].unsqueeze(-1), seed=seed
-                    )
-                    with torch.no_grad():
-                        mean = posterior_mean(fitted.model, x[test])
-                    residual = float(((mean - truth) ** 2).sum())
-                    total = float(((truth - truth.mean()) ** 2).sum())
-                    rows.append(
-                        {
-                            "task": task_name,
-                            "kernel": kernel,
-                            "n_train": n,
-                            "seed": seed,
-                            "spearman": float(spearmanr(mean, truth).statistic),
-                            "spearman_best_decile": float(
-                                spearmanr(mean[best], truth[best]).statistic
-                            ),
-                            "r2": 1.0 - residual / total,
-                        }
-                    )
-        console.print(f"model check: seed {seed} done", soft_wrap=True)
-    lines = [
-        "| task | kernel | n | Spearman (all) | Spearman (best decile) | held-out R² |",
-        "|---|---|---:|---:|---:|---:|",
-    ]
-    for task_name in TASKS:
-        for n in train_sizes:
-            for kernel in SERVICE_KERNELS:
-                got = [
-                    r
-                    for r in rows
-                    if r["task"] == task_name and r["kernel"] == kernel and r["n_train"] == n
-                ]
-                med = {
-                    k: float(np.median([r[k] for r in got]))
-                    for k in ("spearman", "spearman_best_decile", "r2")
-                }
-                lines.append(
-                    f"| {task_name} | {kernel} | {n} | {med['spearman']:.2f} | "
-                    f"{med['spearman_best_decile']:.2f} | {med['r2']:.2f} |"
-                )
-    moves = distance_moves(space, n_test, seed=0)
-    lines += [
-        "",
-        "| coordinates redrawn | PPK d² median | p90 |",
-        "|---|---:|---:|",
-        *(f"| {label} | {v['median']:.3f} | {v['p90']:.3f} |" for label, v in moves.items()),
-    ]
-    text = "\n".join(lines)
-    report = {
-        "distance_moves": moves,
-        "what": "GP posterior mean on random test policies after a fit on random policies",
-        "train_sizes": list(train_sizes),
-        "n_test": n_test,
-        "seeds": list(seeds),
-        "machine": machine(),
-        "rows": rows,
-        "table": text,
-    }
-    (out / "search_model_check.json").write_text(
-        json.dumps(strict_json(report), indent=1) + "\n", encoding="utf-8"
-    )
-    print(text, flush=True)
-    return report
 
 
 # --------------------------------------------------------------------------------------------
@@ -1023,12 +1465,15 @@ def model_check(
 # --------------------------------------------------------------------------------------------
 
 
-def parse_list(text: str, allowed: Sequence[str], what: str) -> list[str]:
-    items = [item.strip() for item in text.split(",") if item.strip()]
+def parse_list(
+    text: str, allowed: Sequence[str], what: str, aliases: dict[str, str] | None = None
+) -> list[str]:
+    aliases = aliases or {}
+    items = [aliases.get(i.strip(), i.strip()) for i in text.split(",") if i.strip()]
     unknown = [item for item in items if item not in allowed]
     if unknown or not items:
         raise argparse.ArgumentTypeError(f"{what}: {unknown or text!r}; choose from {allowed}")
-    return items
+    return list(dict.fromkeys(items))
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -1055,7 +1500,9 @@ def main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="directory for the files")
-    parser.add_argument("--quick", action="store_true", help="budget 6, seed 0 (the tests)")
+    parser.add_argument(
+        "--quick", action="store_true", help="budget 5, seed 0, tiny designs (the tests)"
+    )
     parser.add_argument(
         "--methods",
         type=lambda s: parse_list(s, METHODS, "--methods"),
@@ -1064,9 +1511,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--tasks",
-        type=lambda s: parse_list(s, TASKS, "--tasks"),
+        type=lambda s: parse_list(s, TASKS, "--tasks", TASK_ALIASES),
         default=None,
-        help="comma-separated, default f1,f2",
+        help=f"comma-separated, default all: {','.join(TASKS)} (f1, f2: T0-f1, T0-f2)",
     )
     parser.add_argument("--seeds", type=parse_seeds, default=None, help="e.g. 0-9 or 0,3,5")
     parser.add_argument("--budget", type=int, default=None, help="rollouts per run")
@@ -1079,11 +1526,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--model-check",
         action="store_true",
-        help="instead of searching: how well each kernel's GP predicts f1 and f2 from random "
-        "policies (DIR/search_model_check.json)",
+        help="moved: python -m benchmarks.modelcheck (held-out R² of every kernel)",
     )
     args = parser.parse_args(argv)
+    if args.model_check:
+        parser.error("--model-check moved to its own benchmark: python -m benchmarks.modelcheck")
     torch.set_num_threads(1)
+    os.environ.setdefault("XLA_FLAGS", XLA_ONE_THREAD)  # before jax is imported (Ax, SAASBO)
     settings = SearchSettings.quick() if args.quick else SearchSettings()
     if args.budget is not None:
         if args.budget < 1:
@@ -1095,16 +1544,10 @@ def main(argv: list[str] | None = None) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     console = Console(stderr=False)
-    if args.model_check:
-        if args.quick:
-            model_check(out, (10,), 50, (0,), console)
-        else:
-            model_check(out, MODEL_CHECK_TRAIN, MODEL_CHECK_TEST, MODEL_CHECK_SEEDS, console)
-        return 0
-    start = time.perf_counter()
+    path = out / "search.json"
     interrupted = False
     if args.report_only:
-        results = load_results(out / "search.json", settings, fresh=False)
+        results = load_results(path, settings, fresh=False)
     else:
         try:
             with sigterm_as_interrupt():
@@ -1112,14 +1555,14 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt:
             interrupted = True
             console.print("[yellow]interrupted: the finished runs are in search.json[/yellow]")
-            results = load_results(out / "search.json", settings, fresh=False)
-    if not args.report_only:
-        results["invocations"][-1]["seconds"] = round(time.perf_counter() - start, 1)
+            with locked(path):
+                results = load_results(path, settings, fresh=False)
     if results["runs"]:
         report(results, out, console)
-    save_results(out / "search.json", results)
+    with contextlib.suppress(Exception):  # the summary is derived: never fail the run on it
+        save_results(path, results)
     console.print(f"wrote {out}/search.json, search.md, search.png, search_final.png")
-    failed = sum(r["status"] != "ok" for r in results["runs"])
+    failed = sum(r["status"] == "failed" for r in results["runs"])
     if failed:
         console.print(f"[red]{failed} run(s) failed: see search.md[/red]")
     return 130 if interrupted else 0

@@ -1,23 +1,32 @@
-"""``python -m benchmarks.search --quick`` runs end to end: a real ``gmmbo serve``, Optuna,
-cma and random search on both tasks of the simulator, with resuming, merging and a failed
-run that is recorded instead of stopping the benchmark."""
+"""``python -m benchmarks.search --quick`` runs end to end: a real ``gmmbo serve`` with every
+service kernel, Optuna, Ax, SAASBO, cma and random search on the suite's tasks, with
+resuming, merging, the "Done when" check and a failed run that is recorded instead of
+stopping the benchmark."""
 
 from __future__ import annotations
 
 import itertools
 import json
+import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
+import torch
+
+from benchmarks import search
+from client.schema import SpaceSpec
 
 ROOT = Path(__file__).resolve().parents[2]
-METHODS = ("gmm-ard", "gmm", "euclidean", "optuna-gp", "optuna-tpe", "cma-es", "random")
-GOALS = {"f1": "maximize", "f2": "minimize"}
-BUDGET = 6
+METHODS = search.METHODS
+SERVICE = search.SERVICE_KERNELS
+HEAVY_TASK = "T0-f1"  # maximised: the running best must go up
+CHEAP = ("random", "cma-es")
+BUDGET = 5
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
@@ -41,100 +50,157 @@ def load(out: Path) -> dict[str, Any]:
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """Every method on one task (the expensive part)."""
     out = tmp_path_factory.mktemp("search")
-    result = run_search(out)
+    result = run_search(out, "--tasks", HEAVY_TASK)
     assert result.returncode == 0, result.stderr[-4000:] + result.stdout[-4000:]
     return out, result.stdout
 
 
-def test_every_method_ran_on_both_tasks(quick_run: tuple[Path, str]) -> None:
+@pytest.fixture(scope="module")
+def merged_run(quick_run: tuple[Path, str], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The quick run's file, then two cheap methods on every task for seeds 0-1 merged in
+    (``f1`` given by its old name)."""
+    out = tmp_path_factory.mktemp("merged")
+    shutil.copy(quick_run[0] / "search.json", out / "search.json")
+    tasks = ",".join("f1" if t == "T0-f1" else t for t in search.TASKS)
+    result = run_search(out, "--methods", ",".join(CHEAP), "--seeds", "0-1", "--tasks", tasks)
+    assert result.returncode == 0, result.stderr[-4000:] + result.stdout[-4000:]
+    assert f"{len(CHEAP)} runs already in" in result.stdout
+    return out
+
+
+def test_every_method_ran(quick_run: tuple[Path, str]) -> None:
     results = load(quick_run[0])
     keys = sorted((r["task"], r["method"], r["seed"]) for r in results["runs"])
-    assert keys == sorted((t, m, 0) for t in GOALS for m in METHODS)
+    assert keys == sorted((HEAVY_TASK, m, 0) for m in METHODS)
     for run in results["runs"]:
         assert run["status"] == "ok", run["error"]
-        assert run["goal"] == GOALS[run["task"]]
+        assert (run["goal"], run["metric"]) == ("maximize", "f1")
         assert run["budget"] == BUDGET
 
 
-def test_curves_are_the_running_best_of_the_rollouts(quick_run: tuple[Path, str]) -> None:
-    for run in load(quick_run[0])["runs"]:
+def test_curves_are_the_running_best_in_the_goal_direction(merged_run: Path) -> None:
+    runs = load(merged_run)["runs"]
+    assert {r["goal"] for r in runs} == {"maximize", "minimize"}
+    for run in runs:
         curve, values = run["best_so_far"], run["values"]
-        assert len(curve) == len(values) == len(run["f1"]) == len(run["f2"]) == BUDGET
+        assert len(curve) == len(values) == len(run["metrics"]) == BUDGET
         assert run["failed_rollouts"] == 0 and None not in curve
-        # The objective is the task's cost, as rolled out.
-        assert values == run[run["task"]]
-        # As a cost (f1 is maximised), the curve never goes up, and it is the running best.
-        sign = -1.0 if run["goal"] == "maximize" else 1.0
-        costs = [sign * v for v in curve]
-        assert all(b <= a for a, b in itertools.pairwise(costs))
-        assert costs == [min(sign * v for v in values[: i + 1]) for i in range(BUDGET)]
-        assert all(v >= 0.0 for v in run["f1"] + run["f2"])
-        # Every method searched the same 20-dimensional unit cube.
+        # The objective is the task's metric, as evaluated (with the others alongside).
+        assert values == [m[run["metric"]] for m in run["metrics"]]
+        # In the goal direction the curve never gets worse, and it is the running best.
+        pick = max if run["goal"] == "maximize" else min
+        assert curve == [pick(values[: i + 1]) for i in range(BUDGET)]
+        sign = 1.0 if run["goal"] == "maximize" else -1.0
+        assert all(sign * b >= sign * a for a, b in itertools.pairwise(curve))
+        # Every method searched the task's unit cube.
+        d = search.get_space(run["task"]).dim
         assert len(run["u"]) == BUDGET
-        assert all(len(u) == 20 and all(0.0 <= x <= 1.0 for x in u) for u in run["u"])
+        assert all(len(u) == d and all(0.0 <= x <= 1.0 for x in u) for u in run["u"])
         assert run["wall_time_s"] >= run["rollout_time_s"] > 0.0
 
 
 def test_service_runs_went_through_the_service(quick_run: tuple[Path, str]) -> None:
-    runs = [r for r in load(quick_run[0])["runs"] if r["method"] in ("gmm-ard", "gmm", "euclidean")]
-    assert len(runs) == 6
-    assert len({r["extra"]["study_id"] for r in runs}) == 6
+    runs = [r for r in load(quick_run[0])["runs"] if r["method"] in SERVICE]
+    assert len(runs) == len(SERVICE)
+    assert len({r["extra"]["study_id"] for r in runs}) == len(SERVICE)
     for run in runs:
         assert run["extra"]["n_initial"] == 3  # the quick mode's small design
+        assert run["extra"]["kernel"] == run["method"]
         model = run["extra"]["model"]
-        assert model["kernel"] == run["method"]
         assert model["n_observations"] == BUDGET
-    # Same seed, same Sobol design: the three kernels start from the same policies.
-    for task in GOALS:
-        starts = [r["u"][:3] for r in runs if r["task"] == task]
-        assert starts[0] == starts[1] == starts[2]
+        if run["method"] == "auto":
+            assert model["requested_kernel"] == "auto"
+            assert model["kernel"] in search.SINGLE_KERNELS
+        else:
+            assert model["kernel"] == run["method"]
+    # Same seed, same Sobol design: the kernels start from the same policies.
+    starts = [r["u"][:3] for r in runs]
+    assert all(s == starts[0] for s in starts)
 
 
-def test_table_and_pictures_are_written(quick_run: tuple[Path, str]) -> None:
+def test_peers_record_how_they_ran(quick_run: tuple[Path, str]) -> None:
+    results = load(quick_run[0])
+    runs = {r["method"]: r for r in results["runs"]}
+    machine = results["invocations"][0]["machine"]
+    assert machine["cores"] >= 1 and machine["optuna"] and machine["cma"]
+    # GPSampler's greenlet (batched L-BFGS-B) is recorded per run and per machine.
+    assert runs["optuna-gp"]["extra"]["greenlet"] is machine["greenlet_importable"]
+    # Ax: its centre and Sobol points first (initialization budget 3), then its model.
+    ax = runs["ax"]["extra"]
+    assert ax["initialization_budget"] == 3 and machine["ax_platform"] == ax["ax"]
+    nodes = ax["generation_nodes"]
+    assert len(nodes) == BUDGET and "MBM" not in nodes[:3] and set(nodes[3:]) == {"MBM"}
+    # SAASBO: the first points are the seed's scrambled Sobol design, then one NUTS fit.
+    saas = runs["saasbo"]
+    n_initial = saas["extra"]["n_initial"]
+    d = len(saas["u"][0])
+    sobol = torch.quasirandom.SobolEngine(d, scramble=True, seed=0).draw(n_initial).tolist()
+    for got, want in zip(saas["u"][:n_initial], sobol, strict=True):
+        assert got == pytest.approx(want, abs=1e-5)
+    assert len(saas["extra"]["fit_seconds"]) == BUDGET - n_initial
+    assert saas["extra"]["fit_seconds_total"] > 0.0
+    assert len(saas["extra"]["median_lengthscales"]) == d
+
+
+def test_tables_and_pictures_are_written(quick_run: tuple[Path, str]) -> None:
     out, stdout = quick_run
     table = (out / "search.md").read_text()
-    assert "| task | method | runs | final best, median (IQR) |" in table
-    for label in ("gmmbo gmm-ard", "Optuna GPSampler", "Optuna TPE", "CMA-ES", "random search"):
-        assert table.count(f"| {label}") == 2, label  # one row per task
-        assert label in stdout
+    assert "## Done when (issue 11), per task" in table
+    assert f"### {HEAVY_TASK}: f1, maximised" in table
+    lines = table.splitlines()
+    for method in METHODS:
+        label = search.LABELS[method]
+        rows = [row for row in lines if row.startswith((f"| {label} |", f"| {label} ("))]
+        assert len(rows) == 1, method
+    assert "(NUTS " in table  # SAASBO's cost per run
+    done_row = next(line for line in table.splitlines() if line.startswith(f"| {HEAVY_TASK} |"))
+    assert done_row.count("yes") + done_row.count("no") == 4  # all four checks computed
+    assert "Done when" in stdout
     summary = load(out)["summary"]
-    assert set(summary) == set(GOALS)
-    for task, block in summary.items():
-        # Random search reaches its own final median within the budget, by definition.
-        reach = block["rows"]["random"]["to_random_median"]
-        assert reach["n_seeds"] == reach["n_reached"] == 1
-        assert reach["median_curve"] == reach["per_seed"][0] <= BUDGET
-        random_run = next(
-            r for r in load(out)["runs"] if r["task"] == task and r["method"] == "random"
-        )
-        assert block["random_final_median"] == random_run["best_so_far"][-1]
-    machine = load(out)["invocations"][0]["machine"]
-    assert machine["cores"] >= 1 and machine["optuna"] and machine["cma"]
+    assert set(summary) == {HEAVY_TASK}
+    done = summary[HEAVY_TASK]["done_when"]
+    assert done["best_peer"] in search.DONE_PEERS
+    assert done["best_kernel"] in search.SINGLE_KERNELS
+    random_run = next(r for r in load(out)["runs"] if r["method"] == "random")
+    assert summary[HEAVY_TASK]["random_final_median"] == random_run["best_so_far"][-1]
     for name in ("search.png", "search_final.png"):
         png = (out / name).read_bytes()
         assert png[:8] == PNG and len(png) > 10_000
 
 
-def test_a_second_run_resumes_and_merges(quick_run: tuple[Path, str], tmp_path: Path) -> None:
-    out = tmp_path / "copy"
-    out.mkdir()
-    (out / "search.json").write_text((quick_run[0] / "search.json").read_text())
-    before = {(r["task"], r["method"], r["seed"]): r for r in load(out)["runs"]}
-    result = run_search(out, "--methods", "random,cma-es", "--seeds", "0-1")
-    assert result.returncode == 0, result.stderr[-4000:]
-    after = {(r["task"], r["method"], r["seed"]): r for r in load(out)["runs"]}
-    # Seed 0 was kept as it was (not rerun); seed 1 was added for the two methods.
-    assert set(after) == set(before) | {(t, m, 1) for t in GOALS for m in ("random", "cma-es")}
-    for key, run in before.items():
+def test_a_second_run_resumes_and_merges(quick_run: tuple[Path, str], merged_run: Path) -> None:
+    before = {search.run_key(r): r for r in load(quick_run[0])["runs"]}
+    results = load(merged_run)
+    after = {search.run_key(r): r for r in results["runs"]}
+    new = {(t, m, s) for t in search.TASKS for m in CHEAP for s in (0, 1)}
+    assert set(after) == set(before) | new
+    for key, run in before.items():  # kept as they were, not rerun
         assert after[key]["finished_at"] == run["finished_at"]
         assert after[key]["u"] == run["u"]
-    assert "4 runs already in" in result.stdout
-    assert len(load(out)["invocations"]) == 2
+    assert len(results["invocations"]) == 2
+    # One table per task, with its goal.
+    table = (merged_run / "search.md").read_text()
+    for task in search.TASKS:
+        assert table.count(f"### {task}: ") == 1, task
+    assert set(results["summary"]) == set(search.TASKS)
+    # Two seeds: the IQR spans the two finals (linear interpolation of numpy).
+    row = results["summary"]["T1"]["rows"]["random"]
+    finals = sorted(after[("T1", "random", s)]["best_so_far"][-1] for s in (0, 1))
+    assert row["final_q1"] == pytest.approx(finals[0] + 0.25 * (finals[1] - finals[0]))
+    assert row["final_median"] == pytest.approx(sum(finals) / 2)
+
+
+def test_other_settings_and_old_files_are_refused(merged_run: Path, tmp_path: Path) -> None:
     # Another budget is another benchmark: refused rather than mixed.
-    mixed = run_search(out, "--budget", "5", "--methods", "random")
-    assert mixed.returncode != 0
-    assert "--fresh" in mixed.stderr
+    mixed = run_search(merged_run, "--budget", "4", "--methods", "random", "--tasks", "T1")
+    assert mixed.returncode != 0 and "--fresh" in mixed.stderr
+    # A file of the first version (tasks f1/f2, before the suite) is refused too.
+    old = {"schema_version": 1, "settings": {"budget": 6}, "runs": []}
+    (tmp_path / "search.json").write_text(json.dumps(old))
+    refused = run_search(tmp_path, "--methods", "random", "--tasks", "T1")
+    assert refused.returncode != 0 and "version 1" in refused.stderr
 
 
 def test_a_failed_run_is_recorded_and_the_others_go_on(tmp_path: Path) -> None:
@@ -149,31 +215,108 @@ def test_a_failed_run_is_recorded_and_the_others_go_on(tmp_path: Path) -> None:
     )
     assert result.returncode == 0, result.stderr[-4000:]
     runs = {r["method"]: r for r in load(tmp_path)["runs"]}
+    assert {r["task"] for r in runs.values()} == {"T0-f2"}
     assert runs["gmm"]["status"] == "failed"
     assert "did not start" in runs["gmm"]["error"]
     assert runs["random"]["status"] == "ok" and len(runs["random"]["best_so_far"]) == BUDGET
     table = (tmp_path / "search.md").read_text()
-    assert "Failed runs:" in table and "f2 gmm seed 0: LocalServiceError" in table
-    assert "| f2 (min) | gmmbo gmm | 0 (+1 failed) |" in table
+    assert "Failed runs:" in table and "T0-f2 gmm seed 0: LocalServiceError" in table
+    assert "| gmmbo gmm | 0 (+1 failed) |" in table
+    # auto did not run: the "Done when" checks say n/a rather than guess.
+    assert load(tmp_path)["summary"]["T0-f2"]["done_when"]["as_good_as_best_peer"] is None
 
 
-def test_model_check_scores_every_kernel_on_both_tasks(tmp_path: Path) -> None:
-    result = subprocess.run(
-        [sys.executable, "-m", "benchmarks.search", "--model-check", "--quick", "--out", tmp_path],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        cwd=ROOT,
+# --------------------------------------------------------------------------------------------
+# The pieces, without a run
+# --------------------------------------------------------------------------------------------
+
+
+def block(goal: str, **finals: tuple[float, float, float]) -> dict[str, Any]:
+    """A task's summary with (q1, median, q3) of the final best per method."""
+    rows = {
+        m: {"n_runs": 5, "final_q1": q1, "final_median": med, "final_q3": q3}
+        for m, (q1, med, q3) in finals.items()
+    }
+    return {"goal": goal, "rows": rows}
+
+
+def test_done_when_minimising() -> None:
+    done = search.done_when(
+        block(
+            "minimize",
+            auto=(0.8, 1.0, 1.2),
+            **{"optuna-gp": (1.5, 2.0, 2.5)},
+            ax=(0.9, 1.1, 1.3),  # auto's median is not beyond ax's IQR
+            **{"optuna-tpe": (3.0, 4.0, 5.0), "cma-es": (0.5, 0.9, 1.05)},
+            euclidean=(0.4, 0.6, 0.95),  # the best kernel; auto is outside its IQR
+            **{"gmm-ard": (1.0, 2.0, 3.0)},
+        )
     )
-    assert result.returncode == 0, result.stderr[-4000:]
-    report = json.loads((tmp_path / "search_model_check.json").read_text())
-    rows = report["rows"]
-    assert sorted((r["task"], r["kernel"]) for r in rows) == sorted(
-        (t, k) for t in GOALS for k in ("gmm-ard", "gmm", "euclidean")
+    assert done["best_peer"] == "cma-es"
+    assert done["as_good_as_best_peer"] is True  # 1.0 is inside cma-es's IQR (0.5-1.05)
+    assert done["better_than_optuna-gp"] is True and done["better_than_ax"] is False
+    assert done["better_than_gp_peers"] is False
+    assert done["best_kernel"] == "euclidean" and done["within_best_kernel"] is False
+
+
+def test_done_when_maximising() -> None:
+    done = search.done_when(
+        block(
+            "maximize",
+            auto=(0.05, 0.06, 0.07),
+            **{"optuna-gp": (0.01, 0.02, 0.03)},
+            ax=(0.02, 0.03, 0.04),
+            **{"optuna-tpe": (0.04, 0.055, 0.058)},  # best peer, worse than auto
+            trajectory=(0.05, 0.055, 0.065),  # best kernel, worse than auto
+        )
     )
-    for row in rows:
-        assert row["n_train"] == 10
-        assert -1.0 <= row["spearman"] <= 1.0 and row["r2"] <= 1.0
-    moves = report["distance_moves"]
-    assert len(moves) == 5 and all(v["p90"] >= v["median"] >= 0.0 for v in moves.values())
-    assert "| f2 | euclidean | 10 |" in result.stdout
+    assert done["best_peer"] == "optuna-tpe" and done["as_good_as_best_peer"] is True
+    assert done["better_than_gp_peers"] is True
+    assert done["best_kernel"] == "trajectory" and done["within_best_kernel"] is True
+    # Without ax the strict check cannot be made.
+    partial = search.done_when(block("maximize", auto=(1, 2, 3), **{"optuna-gp": (0, 0, 0)}))
+    assert partial["better_than_optuna-gp"] is True and partial["better_than_ax"] is None
+    assert partial["better_than_gp_peers"] is None and partial["best_kernel"] is None
+
+
+def test_trajectory_is_skipped_without_gmr() -> None:
+    spec = search.get_task("T1").space()
+    assert spec.gmr is not None and search.service_skip_reason("trajectory", spec) is None
+    bare = SpaceSpec.model_validate({**spec.model_dump(), "gmr": None})
+    assert "gmr" in (search.service_skip_reason("trajectory", bare) or "")
+    assert search.service_skip_reason("euclidean", bare) is None
+
+
+def run_record(task: str, method: str, seed: int, stamp: str) -> dict[str, Any]:
+    return {"task": task, "method": method, "seed": seed, "finished_at": stamp}
+
+
+def test_parallel_invocations_merge_into_one_file(tmp_path: Path) -> None:
+    path = tmp_path / "search.json"
+    settings = search.SearchSettings.quick()
+    first = search.new_results(settings)
+    first["runs"] = [run_record("T1", "random", 0, "a")]
+    first["invocations"] = [{"id": "1", "started": "1"}]
+    search.save_results(path, first, {("T1", "random", 0)})
+    # A second invocation that started before the first saved knows nothing of its run.
+    second = search.new_results(settings)
+    second["runs"] = [run_record("T2", "ax", 0, "b"), run_record("T1", "random", 0, "old")]
+    second["invocations"] = [{"id": "2", "started": "2"}]
+    search.save_results(path, second, {("T2", "ax", 0)})
+    merged = json.loads(path.read_text())
+    runs = {search.run_key(r): r["finished_at"] for r in merged["runs"]}
+    # Each invocation's own run wins; the other's is kept.
+    assert runs == {("T1", "random", 0): "a", ("T2", "ax", 0): "b"}
+    assert [i["id"] for i in merged["invocations"]] == ["1", "2"]
+    assert second["runs"] == merged["runs"]  # the caller sees the merged content
+
+
+def test_task_names_and_aliases() -> None:
+    assert search.parse_list("f1,T3,f2", search.TASKS, "--tasks", search.TASK_ALIASES) == [
+        "T0-f1",
+        "T3",
+        "T0-f2",
+    ]
+    with pytest.raises(Exception, match="T9"):
+        search.parse_list("T9", search.TASKS, "--tasks", search.TASK_ALIASES)
+    assert math.isclose(search.f1_bound(), 0.0625)
