@@ -123,7 +123,7 @@ class AsyncClient(BaseClient):
         *,
         metric: str = "cost",
         goal: Goal = "minimize",
-        kernel: KernelName = "gmm-ard",
+        kernel: KernelName = "auto",
         n_initial: int = 8,
         seed: int | None = None,
     ) -> StudyPublic:
@@ -134,7 +134,9 @@ class AsyncClient(BaseClient):
             space: The policy space (a ``SpaceSpec`` or its JSON).
             metric: The reported metric the study optimises.
             goal: ``"minimize"`` or ``"maximize"`` it.
-            kernel: ``"gmm-ard"`` (eq. 4), ``"gmm"`` (eq. 2) or ``"euclidean"``.
+            kernel: ``"auto"`` (default: the best-predicting of the others, chosen at
+                every refit), ``"trajectory"`` (needs ``space.gmr``), ``"euclidean"``,
+                ``"ppk-smooth"``, ``"gmm-ard"`` (eq. 4) or ``"gmm"`` (eq. 2).
             n_initial: Sobol trials before the GP takes over.
             seed: Seed of the Sobol sequence and the GP fits (``None``: from the id).
 

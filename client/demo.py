@@ -1,7 +1,7 @@
 """``gmmbo demo``: a short f2 search on a local service, and where its pictures are.
 
 What ``make demo`` runs. It is ``gmmbo optimize --task f2`` with a small budget, the
-``gmm-ard`` kernel and a fixed seed (see ``client/optimize.py``).
+``auto`` kernel (the default) and a fixed seed (see ``client/optimize.py``).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ DEFAULT_OUT = Path("gmmbo-demo")
 DESCRIPTION = """\
 A short demonstration: start a local gmmbo service (on a temporary SQLite database), search
 the simulator's default task for the GMM policy whose final hand position is closest to the
-target (f2 = ||x_T - x_hat||, minimised) in 30 rollouts with the gmm-ard kernel, then
+target (f2 = ||x_T - x_hat||, minimised) in 30 rollouts with the default (auto) kernel, then
 print where the pictures are: the best cost so far, the best policy's rollout, and which
 mixture component the GP found f2 to depend on (it should be the last one, whose box holds
 the target). Takes about a minute.
@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
         task="f2",
         budget=args.budget,
         workers=args.workers,
-        kernel="gmm-ard",
+        kernel="auto",
         seed=args.seed,
         out=args.out,
     )

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from types import FrameType, ModuleType
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from rich.console import Console
 from rich.progress import (
@@ -47,7 +47,7 @@ TaskName = Literal["f1", "f2"]
 OBJECTIVES: dict[TaskName, Goal] = {"f1": "maximize", "f2": "minimize"}
 UNITS: dict[TaskName, str] = {"f1": "", "f2": " m"}
 DEFAULT_OUT = Path("gmmbo-optimize")
-KERNELS: tuple[KernelName, ...] = ("gmm-ard", "gmm", "euclidean")
+KERNELS: tuple[KernelName, ...] = get_args(KernelName)
 OUTPUTS = (
     "trials.json",
     "trials.csv",
@@ -96,7 +96,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     add_search_arguments(parser, budget=30, out=DEFAULT_OUT)
     parser.add_argument(
-        "--kernel", choices=KERNELS, default="gmm-ard", help="the GP's kernel (default gmm-ard)"
+        "--kernel",
+        choices=KERNELS,
+        default="auto",
+        help="the GP's kernel (default auto: the best-predicting kernel, chosen at each refit)",
     )
     parser.add_argument(
         "--n-initial",
@@ -151,7 +154,7 @@ class SearchOptions:
     task: TaskName = "f2"
     budget: int = 30
     workers: int = 1
-    kernel: KernelName = "gmm-ard"
+    kernel: KernelName = "auto"
     n_initial: int | None = None
     seed: int | None = 0
     server: str | None = None

@@ -25,7 +25,10 @@ from pydantic import (
     model_validator,
 )
 
-KernelName = Literal["gmm-ard", "gmm", "euclidean"]
+#: ``auto`` (the default) chooses among the others at every refit; see docs/kernels.md.
+KernelName = Literal["auto", "trajectory", "euclidean", "ppk-smooth", "gmm-ard", "gmm"]
+#: The kernels a fitted model can have (``auto`` always resolves to one of these).
+FittedKernelName = Literal["trajectory", "euclidean", "ppk-smooth", "gmm-ard", "gmm"]
 CovarianceKind = Literal["diagonal", "full"]
 WeightsKind = Literal["learned", "equal"]
 Goal = Literal["minimize", "maximize"]
@@ -37,6 +40,8 @@ FailureReason = Literal["reported", "lease_expired"]
 MAX_COMPONENTS = 32
 #: Largest dimension of one component.
 MAX_DIMS = 12
+#: Most points a GMR grid may have (the trajectory kernel's features grow with it).
+MAX_GMR_POINTS = 512
 #: Tolerance of the checks that a covariance is symmetric and weights sum to one.
 SYMMETRY_TOLERANCE = 1e-8
 SIMPLEX_TOLERANCE = 1e-6
@@ -79,6 +84,102 @@ def _check_bound(pair: list[float], where: str, *, positive: bool = False) -> No
 # --------------------------------------------------------------------------------------------
 
 
+class GMRGrid(WireModel):
+    """``n`` evenly spaced values of the (single) GMR input from ``low`` to ``high``."""
+
+    low: FiniteFloat = Field(examples=[0.0])
+    high: FiniteFloat = Field(examples=[2.0])
+    n: int = Field(default=41, strict=True, ge=2, le=MAX_GMR_POINTS, examples=[41])
+
+    @model_validator(mode="after")
+    def _check_order(self) -> GMRGrid:
+        if not self.low < self.high:
+            raise ValueError(f"high: must be greater than low ({self.low}), got {self.high}")
+        return self
+
+
+class GMRSpec(WireModel):
+    """How the policies are executed: Gaussian mixture regression on ``inputs``.
+
+    The robot conditions the GMM on the ``inputs`` dimensions (time, say) and follows the
+    conditional mean of the other dimensions (the outputs). The ``trajectory`` kernel compares
+    policies by that conditional mean at the query points: ``grid`` (one input) or ``points``
+    (any number of inputs, one row per point), 2 to 512 points, in execution order.
+    ``reference: "sampled"`` says that rollouts sample their reference from the conditional
+    distribution instead of following its mean. ``windows`` splits the points into that many
+    consecutive windows, each with its own lengthscale per output dimension (ARD over time).
+    """
+
+    inputs: list[Annotated[int, Strict()]] = Field(
+        min_length=1, max_length=MAX_DIMS, examples=[[0]]
+    )
+    grid: GMRGrid | None = None
+    points: (
+        Annotated[
+            list[Annotated[list[FiniteFloat], Field(min_length=1, max_length=MAX_DIMS)]],
+            Field(min_length=2, max_length=MAX_GMR_POINTS),
+        ]
+        | None
+    ) = None
+    reference: Literal["mean", "sampled"] = Field(
+        default="mean",
+        description="How the robot follows the conditional: its mean (deterministic "
+        "rollouts), or a reference sampled from it (stochastic rollouts; the trajectory "
+        "kernel then also compares the conditional standard deviations)",
+    )
+    windows: int | None = Field(
+        default=None,
+        strict=True,
+        ge=1,
+        le=64,
+        description="Windows of consecutive points with their own lengthscales "
+        "(default: 4, or one per point if there are fewer)",
+    )
+
+    @model_validator(mode="after")
+    def _check_points(self) -> GMRSpec:
+        if len(set(self.inputs)) != len(self.inputs):
+            raise ValueError(f"inputs: each dimension may appear once, got {self.inputs}")
+        if (self.grid is None) == (self.points is None):
+            raise ValueError("grid: give exactly one of grid (one input) and points")
+        if self.grid is not None and len(self.inputs) != 1:
+            raise ValueError(
+                f"grid: a grid is for one input; use points for {len(self.inputs)} inputs"
+            )
+        if self.points is not None:
+            for j, row in enumerate(self.points):
+                if len(row) != len(self.inputs):
+                    raise ValueError(
+                        f"points[{j}]: expected {len(self.inputs)} values (one per input), "
+                        f"got {len(row)}"
+                    )
+        if self.windows is not None and self.windows > self.n_points:
+            raise ValueError(
+                f"windows: at most one window per point ({self.n_points}), got {self.windows}"
+            )
+        return self
+
+    @property
+    def n_windows(self) -> int:
+        """The number of lengthscale windows (``windows``, by default ``min(4, n_points)``)."""
+        return self.windows if self.windows is not None else min(4, self.n_points)
+
+    @property
+    def n_points(self) -> int:
+        if self.grid is not None:
+            return self.grid.n
+        return len(self.points or [])
+
+    def query_points(self) -> list[list[float]]:
+        """The points at which the policy is conditioned, ``n_points x len(inputs)``."""
+        if self.points is not None:
+            return [list(row) for row in self.points]
+        assert self.grid is not None  # checked by the model validator
+        g = self.grid
+        step = (g.high - g.low) / (g.n - 1)
+        return [[g.low + j * step] for j in range(g.n)]
+
+
 class SpaceSpec(WireModel):
     """The search space of GMM policies with K components in D dimensions.
 
@@ -103,6 +204,12 @@ class SpaceSpec(WireModel):
     weights: WeightsKind = "equal"
     correlation_bound: float = Field(default=0.9, gt=0.0, lt=1.0)
     weight_logit_bound: float = Field(default=3.0, gt=0.0, le=20.0)
+    gmr: GMRSpec | None = Field(
+        default=None,
+        description="How policies are executed (GMR inputs and query points); the "
+        "`trajectory` kernel needs it, and `auto` then considers that kernel.",
+        examples=[{"inputs": [0], "grid": {"low": 0.0, "high": 2.0, "n": 41}}],
+    )
 
     @model_validator(mode="after")
     def _check_layout(self) -> SpaceSpec:
@@ -123,7 +230,21 @@ class SpaceSpec(WireModel):
                 f"std_bounds: expected one [low, high] pair or {D} pairs, "
                 f"got {len(self.std_bounds)} entries"
             )
+        if self.gmr is not None:
+            for j, d in enumerate(self.gmr.inputs):
+                if not 0 <= d < D:
+                    raise ValueError(f"gmr.inputs[{j}]: {d} is not a dimension in 0..{D - 1}")
+            if len(self.gmr.inputs) >= D:
+                raise ValueError(
+                    f"gmr.inputs: at least one of the {D} dimensions must be an output"
+                )
         return self
+
+    def gmr_outputs(self) -> list[int]:
+        """The output dimensions of GMR (every dimension not an input); ``[]`` without gmr."""
+        if self.gmr is None:
+            return []
+        return [d for d in range(self.n_dims) if d not in self.gmr.inputs]
 
     def mean_bounds_per_component(self) -> list[list[list[float]]] | None:
         """The mean box of every component, ``K x D x 2``; ``None`` if the layout is wrong."""
@@ -297,11 +418,20 @@ class StudyCreate(WireModel):
     name: PlainStr = Field(min_length=1, max_length=200, examples=["reach-f2"])
     space: SpaceSpec
     objective: ObjectiveSpec
-    kernel: KernelName = "gmm-ard"
+    kernel: KernelName = "auto"
     n_initial: int = Field(
         default=8, strict=True, ge=1, le=1000, description="Sobol trials before the GP"
     )
     seed: int | None = Field(default=None, strict=True, ge=0, le=2**31 - 1)
+
+    @model_validator(mode="after")
+    def _check_kernel(self) -> StudyCreate:
+        if self.kernel == "trajectory" and self.space.gmr is None:
+            raise ValueError(
+                "kernel: 'trajectory' compares GMR trajectories; declare space.gmr "
+                '(e.g. {"inputs": [0], "grid": {"low": 0, "high": 2, "n": 41}})'
+            )
+        return self
 
 
 class StudyPublic(WireModel):
@@ -403,10 +533,36 @@ class TrialList(WireModel):
 # --------------------------------------------------------------------------------------------
 
 
+class KernelCandidate(WireModel):
+    """One kernel that ``auto`` fitted, and how well it explains the data."""
+
+    kernel: FittedKernelName
+    n_observations: int = Field(description="Observations the candidate was fitted on")
+    loo_log_density: float | None = Field(
+        default=None,
+        description="Mean leave-one-out predictive log density per observation (closed "
+        "form), on the standardised objective; higher is better",
+    )
+    log_evidence: float | None = Field(
+        default=None,
+        description="Log marginal likelihood plus log priors per observation, at the fit",
+    )
+
+
 class ModelSummary(WireModel):
     """The study's fitted GP, as ``GET /v1/studies/{id}/model`` reports it."""
 
-    kernel: KernelName
+    kernel: FittedKernelName = Field(description="The kernel of the model in use")
+    requested_kernel: KernelName = Field(
+        default="auto", description="The study's kernel setting (`auto` chooses `kernel`)"
+    )
+    candidates: list[KernelCandidate] = Field(
+        default_factory=list,
+        description="`auto` only: every kernel it compared at its last choice",
+    )
+    selection: Literal["loo", "evidence"] | None = Field(
+        default=None, description="`auto` only: the score it chooses by"
+    )
     n_observations: int
     component_relevance: list[float] = Field(
         description="Share of the posterior mean's variance owed to each mixture component "

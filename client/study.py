@@ -120,7 +120,7 @@ class Study:
         *,
         metric: str = "cost",
         goal: Goal = "minimize",
-        kernel: KernelName = "gmm-ard",
+        kernel: KernelName = "auto",
         n_initial: int = 8,
         seed: int | None = None,
     ) -> Study:

@@ -18,8 +18,8 @@ from typing import Any, Literal
 
 import torch
 
-from client.schema import SpaceSpec
-from service.bo.model import HyperparameterState, KernelName, fit_model
+from client.schema import KernelName, SpaceSpec
+from service.bo.selection import ModelState, fit_gp, model_state
 from service.bo.space import DTYPE, PolicySpace
 
 logger = logging.getLogger("gmmbo.fitting")
@@ -34,24 +34,38 @@ def fit_hyperparameters(
     kernel: KernelName,
     train_x: list[list[float]],
     train_y: list[float],
-    warm_start: HyperparameterState | None,
+    warm_start: dict[str, Any] | None,
     n_restarts: int,
     seed: int,
-) -> HyperparameterState:
-    """Fit a GP and return its hyperparameters (runs in the worker; plain data in and out).
+    compare: bool = True,
+) -> dict[str, Any]:
+    """Fit the study's GP and return its ``ModelState`` as JSON (runs in the worker; plain
+    data in and out).
 
     Args:
         space: the study's ``SpaceSpec`` as JSON.
+        kernel: the study's kernel setting (``auto`` compares the candidates).
         train_x: ``n x d`` unit-cube vectors.
         train_y: ``n`` objective values.
+        warm_start: the last ``ModelState`` as JSON.
+        compare: whether an ``auto`` fit may compare the candidate kernels (see
+            ``service.bo.selection.fit_gp``).
     """
     policy_space = PolicySpace.from_spec(SpaceSpec.model_validate(space))
     x = torch.tensor(train_x, dtype=DTYPE).reshape(-1, policy_space.dim)
     y = torch.tensor(train_y, dtype=DTYPE).unsqueeze(-1)
-    fitted = fit_model(
-        policy_space, kernel, x, y, warm_start=warm_start, n_restarts=n_restarts, seed=seed
+    warm = ModelState.from_json(warm_start, kernel) if warm_start is not None else None
+    fitted = fit_gp(
+        policy_space,
+        kernel,
+        x,
+        y,
+        warm_start=warm,
+        n_restarts=n_restarts,
+        seed=seed,
+        compare=compare,
     )
-    return fitted.state
+    return model_state(fitted).to_json()
 
 
 class FitRunner:
@@ -87,27 +101,33 @@ class FitRunner:
         train_x: torch.Tensor,
         train_y: torch.Tensor,
         *,
-        warm_start: HyperparameterState | None,
+        warm_start: ModelState | None,
         n_restarts: int,
         seed: int,
-    ) -> HyperparameterState:
-        """Fit and return the hyperparameters; blocks the calling thread (not the GIL)."""
+        compare: bool = True,
+    ) -> ModelState:
+        """Fit and return the model state; blocks the calling thread (not the GIL)."""
         args = (
             space.model_dump(),
             kernel,
             train_x.tolist(),
             train_y.reshape(-1).tolist(),
-            warm_start,
+            warm_start.to_json() if warm_start is not None else None,
             n_restarts,
             seed,
+            compare,
         )
+        state = ModelState.from_json(self._run(args), kernel)
+        if state is None:  # pragma: no cover - the worker wrote this very state
+            raise RuntimeError("the fit worker returned an unreadable model state")
+        return state
+
+    def _run(self, args: tuple[Any, ...]) -> dict[str, Any]:
         if self.mode == "thread":
             return fit_hyperparameters(*args)
         for attempt in range(2):
             try:
-                future: Future[HyperparameterState] = self._executor().submit(
-                    fit_hyperparameters, *args
-                )
+                future: Future[dict[str, Any]] = self._executor().submit(fit_hyperparameters, *args)
                 return future.result()
             except BrokenProcessPool:
                 logger.warning("fit worker died; starting a new one", extra={"attempt": attempt})

@@ -28,6 +28,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import math
 import threading
 import time
 import weakref
@@ -44,14 +45,16 @@ from pydantic import BaseModel
 from client.schema import (
     AttachRequest,
     GMMPolicy,
+    KernelCandidate,
     ModelSummary,
     PredictResponse,
     StudyCreate,
     TellRequest,
 )
 from service.bo.errors import BOError, InvalidPolicyError, ModelFittingError
-from service.bo.model import FittedModel, HyperparameterState, model_with_hyperparameters
+from service.bo.model import FittedModel
 from service.bo.relevance import component_relevance
+from service.bo.selection import ModelState, comparison_due, model_from_state, model_state
 from service.bo.space import DTYPE, PolicySpace
 from service.bo.suggest import (
     AcquisitionSettings,
@@ -397,13 +400,20 @@ class StudyOperations:
         # change them a lot (measured: with fits lagging 4-5 observations at n < 30, BO on
         # an instant objective was no better than random search).
         lag_ok = fitted_n is not None and n - fitted_n <= int(MAX_FIT_LAG * n)
-        if future is not None and (previous is None or not lag_ok):
+        # ``auto`` compares its candidates in background fits only: an ask that needs a
+        # fit now refits the kernel in use (on the fit pool's other worker) rather than
+        # wait for a comparison of every candidate.
+        compares = data.kernel == "auto"
+        if (
+            future is not None
+            and (previous is None or not lag_ok)
+            and not (compares and previous is not None)
+        ):
             return future.result()  # a fit on exactly these data is running: wait for it
-        state = previous.state if previous is not None else _saved_state(study)
+        state = model_state(previous) if previous is not None else _saved_state(study)
         if state is not None and self._executor is not None and lag_ok:
-            model = model_with_hyperparameters(
+            model = model_from_state(
                 data.space,
-                data.kernel,
                 data.completed_x,
                 data.completed_y.unsqueeze(-1),
                 state,
@@ -415,12 +425,21 @@ class StudyOperations:
                         cache.model_key, cache.model, cache.summary = key, model, None
                 self._schedule_fit(study.id)
                 return model
-        return self._fit(study, data, key, cache)
+        model = self._fit(study, data, key, cache, compare=not compares or previous is None)
+        if compares:
+            self._schedule_fit(study.id)  # the comparison this fit may have skipped
+        return model
 
     def _fit(
-        self, study: StudyRecord, data: StudyData, key: str, cache: _StudyCache
+        self,
+        study: StudyRecord,
+        data: StudyData,
+        key: str,
+        cache: _StudyCache,
+        *,
+        compare: bool = True,
     ) -> FittedModel:
-        warm = cache.model.state if cache.model is not None else _saved_state(study)
+        warm = model_state(cache.model) if cache.model is not None else _saved_state(study)
         start = time.perf_counter()
         state = self._fits.fit(
             study.spec_model().space,
@@ -430,9 +449,10 @@ class StudyOperations:
             warm_start=warm,
             n_restarts=self.acquisition.fit_restarts,
             seed=data.seed,
+            compare=compare,
         )
-        rebuilt = model_with_hyperparameters(
-            data.space, data.kernel, data.completed_x, data.completed_y.unsqueeze(-1), state
+        rebuilt = model_from_state(
+            data.space, data.completed_x, data.completed_y.unsqueeze(-1), state
         )
         if rebuilt is None:  # pragma: no cover - the worker fitted this very model
             raise ModelFittingError("the fitted hyperparameters do not fit the model")
@@ -442,16 +462,21 @@ class StudyOperations:
             self.on_fit(elapsed)
         logger.info(
             "fitted GP",
-            extra={"study_id": study.id, "n": model.n_observations, "seconds": round(elapsed, 3)},
+            extra={
+                "study_id": study.id,
+                "n": model.n_observations,
+                "kernel": model.kernel,
+                "seconds": round(elapsed, 3),
+            },
         )
         with self._caches_lock:
             cache.fitted_n = max(cache.fitted_n or 0, model.n_observations)
             # A fit finishing late must not replace a model built on newer data (a study's
             # completed trials only ever grow, so more observations means newer data).
             current = cache.model
-            if current is None or model.n_observations >= current.n_observations:
+            if current is None or _freshness(model) >= _freshness(current):
                 cache.model_key, cache.model, cache.summary = key, model, None
-        self.storage.save_model_state(study.id, model.state, study.version)
+        self.storage.save_model_state(study.id, state.to_json(), study.version)
         return model
 
     def _schedule_fit(self, study_id: str) -> None:
@@ -481,7 +506,13 @@ class StudyOperations:
             return  # the next ask still comes from the initial design
         key = _data_key(snapshot.trials, snapshot.study.spec_model().objective.metric)
         with self._caches_lock:
-            current = cache.model_key == key and cache.model is not None and cache.model.fitted
+            model = cache.model
+            current = (
+                cache.model_key == key
+                and model is not None
+                and model.fitted
+                and not comparison_due(model.selection, model.n_observations)
+            )
             if current or key in cache.fitting:
                 return
             future: Future[FittedModel] = Future()
@@ -710,8 +741,20 @@ class StudyOperations:
                 return cache.summary
         relevance = component_relevance(model.predict_mean, cache.space)
         hyper = model.hyperparameters()
+        selection = model.selection
         summary = ModelSummary(
             kernel=model.kernel,
+            requested_kernel=self._spec(study_id, owner).kernel,
+            candidates=[
+                KernelCandidate(
+                    kernel=c.kernel,
+                    n_observations=c.n_observations,
+                    loo_log_density=_finite_or_none(c.loo_log_density),
+                    log_evidence=_finite_or_none(c.log_evidence),
+                )
+                for c in (selection.candidates if selection is not None else ())
+            ],
+            selection=selection.criterion if selection is not None else None,
             n_observations=model.n_observations,
             component_relevance=relevance.tolist(),
             component_lengthscales=hyper["component_lengthscales"],
@@ -741,11 +784,23 @@ class StudyOperations:
         return PredictResponse(mean=mean.tolist(), std=std.tolist())
 
 
-def _saved_state(study: StudyRecord) -> HyperparameterState | None:
-    """Hyperparameters saved in the database by an earlier fit (survives restarts)."""
+def _saved_state(study: StudyRecord) -> ModelState | None:
+    """The model state an earlier fit saved in the database (survives restarts): the
+    hyperparameters and, for ``auto``, the chosen kernel and every candidate's fit."""
     if study.model_state is None:
         return None
-    return {k: list(v) for k, v in thaw_json(study.model_state).items()}
+    return ModelState.from_json(thaw_json(study.model_state), study.spec_model().kernel)
+
+
+def _freshness(model: FittedModel) -> tuple[int, int]:
+    """Which of two fits is newer: more observations, then the later kernel comparison
+    (an ask's quick refit of the kernel in use must not undo a comparison on the same data)."""
+    chosen_at = model.selection.chosen_at if model.selection is not None else 0
+    return model.n_observations, chosen_at
+
+
+def _finite_or_none(value: float) -> float | None:
+    return value if math.isfinite(value) else None
 
 
 def _seed_from_id(study_id: str) -> int:

@@ -130,7 +130,7 @@ def _field_and_detail(field: str | None, message: str) -> tuple[str | None, str]
     return field, f"{field}: {message}"
 
 
-_NAMED_FIELD = re.compile(r"[A-Za-z_]\w*(\[[^\]]*\])*")
+_NAMED_FIELD = re.compile(r"[A-Za-z_]\w*(\[[^\]]*\])*(\.[A-Za-z_]\w*(\[[^\]]*\])*)*")
 
 _HTTP_METHODS = frozenset({"get", "put", "post", "delete", "options", "head", "patch", "trace"})
 

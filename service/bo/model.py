@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import torch
 from botorch.exceptions.warnings import OptimizationWarning
@@ -23,22 +23,42 @@ from gpytorch.kernels import Kernel, ScaleKernel
 from gpytorch.mlls import ExactMarginalLogLikelihood
 from torch import Tensor
 
+from client.schema import FittedKernelName, KernelName
 from service.bo.errors import ModelFittingError
 from service.bo.kernels.euclidean import euclidean_kernel
 from service.bo.kernels.ppk import ProbabilityProductKernel
+from service.bo.kernels.ppk_smooth import SmoothedProbabilityProductKernel
+from service.bo.kernels.trajectory import TrajectoryKernel
 from service.bo.space import DTYPE, PolicySpace
 
-KernelName = Literal["gmm-ard", "gmm", "euclidean"]
-KERNEL_NAMES: tuple[KernelName, ...] = ("gmm-ard", "gmm", "euclidean")
+if TYPE_CHECKING:
+    from service.bo.selection import KernelSelection
+
+#: Every kernel a model can be fitted with (``auto`` chooses among them: service.bo.selection).
+KERNEL_NAMES: tuple[FittedKernelName, ...] = (
+    "trajectory",
+    "euclidean",
+    "ppk-smooth",
+    "gmm-ard",
+    "gmm",
+)
+__all__ = ["KERNEL_NAMES", "FittedKernelName", "KernelName"]
+
+#: Random starts whose marginal likelihood is evaluated before the best are optimised.
+SCREENED_STARTS = 32
 
 #: Hyperparameters as plain lists, keyed by parameter name: what the database keeps.
 HyperparameterState = dict[str, list[float]]
 
 
-def make_kernel(space: PolicySpace, kernel: KernelName) -> ScaleKernel:
+def make_kernel(space: PolicySpace, kernel: FittedKernelName) -> ScaleKernel:
     """The study's covariance module: a ``ScaleKernel`` around the named base kernel."""
     base: Kernel
-    if kernel == "gmm-ard":
+    if kernel == "trajectory":
+        base = TrajectoryKernel(space)
+    elif kernel == "ppk-smooth":
+        base = SmoothedProbabilityProductKernel(space)
+    elif kernel == "gmm-ard":
         base = ProbabilityProductKernel(space, ard=True)
     elif kernel == "gmm":
         base = ProbabilityProductKernel(space, ard=False)
@@ -50,7 +70,7 @@ def make_kernel(space: PolicySpace, kernel: KernelName) -> ScaleKernel:
 
 
 def build_model(
-    space: PolicySpace, kernel: KernelName, train_x: Tensor, train_y: Tensor
+    space: PolicySpace, kernel: FittedKernelName, train_x: Tensor, train_y: Tensor
 ) -> SingleTaskGP:
     """An unfitted ``SingleTaskGP``.
 
@@ -116,14 +136,16 @@ class FittedModel:
         log_marginal_likelihood: per-point MLL plus log priors at the optimum.
         state: the raw hyperparameters, for warm starts.
         fitted: whether the hyperparameters were fitted to this model's data.
+        selection: ``auto`` studies: the candidates compared when ``kernel`` was chosen.
     """
 
     space: PolicySpace
-    kernel: KernelName
+    kernel: FittedKernelName
     model: SingleTaskGP
     log_marginal_likelihood: float
     state: HyperparameterState = field(default_factory=dict)
     fitted: bool = True  # False: hyperparameters carried over from an earlier fit
+    selection: KernelSelection | None = None
 
     @property
     def n_observations(self) -> int:
@@ -159,6 +181,8 @@ class FittedModel:
         }
         if isinstance(base, ProbabilityProductKernel) and base.ard:
             out["component_lengthscales"] = base.component_lengthscale.detach().reshape(-1).tolist()
+        if isinstance(base, SmoothedProbabilityProductKernel):
+            out["bandwidths"] = base.bandwidth.detach().reshape(-1).tolist()
         return out
 
 
@@ -202,7 +226,7 @@ def _mll_value(mll: ExactMarginalLogLikelihood) -> float:
 
 def model_with_hyperparameters(
     space: PolicySpace,
-    kernel: KernelName,
+    kernel: FittedKernelName,
     train_x: Tensor,
     train_y: Tensor,
     state: HyperparameterState,
@@ -238,7 +262,7 @@ def _ppk_of(model: SingleTaskGP) -> ProbabilityProductKernel | None:
 
 def fit_model(
     space: PolicySpace,
-    kernel: KernelName,
+    kernel: FittedKernelName,
     train_x: Tensor,
     train_y: Tensor,
     *,
@@ -251,11 +275,12 @@ def fit_model(
 
     Args:
         space: the policy space.
-        kernel: ``gmm-ard``, ``gmm`` or ``euclidean``.
+        kernel: one of ``KERNEL_NAMES`` (``auto`` is ``service.bo.selection.fit_gp``).
         train_x: ``n x d`` unit-cube vectors, ``n >= 1``.
         train_y: ``n x 1`` objective values.
         warm_start: the last fit's hyperparameters; the first start when it fits the model.
-        n_restarts: starting points besides the warm start: the defaults, then prior draws.
+        n_restarts: starting points besides the warm start: the best by marginal likelihood
+            of the defaults and ``SCREENED_STARTS`` draws from the priors.
         seed: seeds the prior draws.
         max_iterations: L-BFGS-B iterations per start.
 
@@ -270,12 +295,24 @@ def fit_model(
     starts: list[HyperparameterState] = []
     if warm_start is not None and load_hyperparameters(model, warm_start):
         starts.append(warm_start)
-    starts.append(defaults)
+    # Screen many cheap starts (one marginal likelihood each) and optimise from the best:
+    # ARD likelihoods have several modes, and the prior's median is often in a poor basin
+    # (measured on the trajectory kernel at n = 20: 2 of 4 fits from the defaults collapsed
+    # to R² ≈ 0, none after screening).
     generator = torch.Generator().manual_seed(seed)
-    for _ in range(max(0, n_restarts - 1)):
+    screened: list[tuple[float, HyperparameterState]] = []
+    for i in range(SCREENED_STARTS + 1):
         load_hyperparameters(model, defaults)
-        _sample_from_priors(model, generator)
-        starts.append(hyperparameter_state(model))
+        if i > 0:
+            _sample_from_priors(model, generator)
+        state = hyperparameter_state(model)
+        try:
+            value = _mll_value(mll)
+        except Exception:  # a draw whose Gram matrix is not positive definite: skip it
+            value = -math.inf
+        screened.append((value, state))
+    screened.sort(key=lambda pair: pair[0] if math.isfinite(pair[0]) else -math.inf, reverse=True)
+    starts += [state for _, state in screened[: max(1, n_restarts)]]
 
     best_value, best_state = -math.inf, None
     for start in starts:

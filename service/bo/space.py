@@ -35,7 +35,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from client.schema import GMMPolicy, SpaceSpec
+from client.schema import GMMPolicy, GMRSpec, SpaceSpec
 from service.bo.errors import InvalidPolicyError, InvalidSpaceError
 
 DTYPE = torch.float64
@@ -88,6 +88,8 @@ class PolicySpace:
     weights: Literal["learned", "equal"] = "equal"
     correlation_bound: float = 0.9
     weight_logit_bound: float = 3.0
+    #: How policies are executed (GMR inputs and query points), if the study declared it.
+    gmr: GMRSpec | None = None
 
     # ---------------------------------------------------------------- construction
 
@@ -110,6 +112,7 @@ class PolicySpace:
             weights=spec.weights,
             correlation_bound=spec.correlation_bound,
             weight_logit_bound=spec.weight_logit_bound,
+            gmr=spec.gmr,
         )
 
     def __post_init__(self) -> None:

@@ -3,7 +3,8 @@
 * The first ``n_initial`` trials are points of a scrambled Sobol sequence over the space,
   numbered by trial: trial ``i`` gets point ``i``, so a study's design is reproducible from
   its seed whatever the order of asks.
-* Then a GP is fitted (``service.bo.model.fit_model``) and an acquisition function is
+* Then a GP is fitted (``service.bo.selection.fit_gp``: the study's kernel, or
+  for ``auto`` the best of the candidates) and an acquisition function is
   optimised over the unit cube: LogEI for a single trial with nothing pending, qLogNEI
   otherwise, with every pending trial as ``X_pending`` so that parallel workers never get
   the same or a near-same policy. Batches are built greedily (sequential optimisation).
@@ -27,15 +28,10 @@ from botorch.optim import optimize_acqf
 from botorch.sampling import SobolQMCNormalSampler
 from torch import Tensor
 
+from client.schema import KernelName
 from service.bo.acquisition import CachedPosteriorLogEI
-from service.bo.model import (
-    FittedModel,
-    HyperparameterState,
-    KernelName,
-    fit_model,
-    model_with_hyperparameters,
-    posterior_mean,
-)
+from service.bo.model import FittedModel, posterior_mean
+from service.bo.selection import ModelState, fit_gp, model_from_state, model_state
 from service.bo.space import DTYPE, PolicySpace
 
 Goal = Literal["minimize", "maximize"]
@@ -111,12 +107,12 @@ def sobol_points(data: StudyData, count: int, *, skip: int | None = None) -> Ten
 def fit_study_model(
     data: StudyData,
     *,
-    warm_start: HyperparameterState | None = None,
+    warm_start: ModelState | None = None,
     settings: AcquisitionSettings | None = None,
 ) -> FittedModel:
     """Fit the study's GP on its completed trials."""
     settings = settings or AcquisitionSettings()
-    return fit_model(
+    return fit_gp(
         data.space,
         data.kernel,
         data.completed_x,
@@ -141,12 +137,11 @@ def _acquisition(
         # is sent elsewhere, at the cost of one LogEI instead of an MC qLogNEI (measured at
         # n = 50, K = 4, D = 3: 0.5 s instead of 2.5-3 s per ask).
         believed = posterior_mean(model.model, data.pending_x)
-        believer = model_with_hyperparameters(
+        believer = model_from_state(
             data.space,
-            data.kernel,
             torch.cat([data.completed_x, data.pending_x]),
             torch.cat([data.completed_y, believed]).unsqueeze(-1),
-            model.state,
+            model_state(model),
             reuse=model,
         )
         if believer is not None:
@@ -183,7 +178,7 @@ def suggest(
     count: int = 1,
     *,
     model: FittedModel | None = None,
-    warm_start: HyperparameterState | None = None,
+    warm_start: ModelState | None = None,
     settings: AcquisitionSettings | None = None,
 ) -> Suggestion:
     """The next ``count`` policies of a study.

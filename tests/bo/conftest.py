@@ -22,8 +22,13 @@ def make_space(
     weights: str = "learned",
     std_bounds: list[float] | None = None,
     time_indexed: bool = False,
+    gmr: bool = True,
 ) -> PolicySpace:
-    """A test space; with ``time_indexed`` dimension 0 is fixed at each component's time."""
+    """A test space; with ``time_indexed`` dimension 0 is fixed at each component's time.
+
+    With ``gmr`` (the default) the space declares GMR on dimension 0 over its range, so
+    every kernel (``trajectory`` included) can be fitted on it.
+    """
     if time_indexed:
         times = [k / max(1, n_components - 1) for k in range(n_components)]
         mean_bounds: list = [[[t, t]] + [[-1.0, 1.0]] * (n_dims - 1) for t in times]
@@ -36,6 +41,11 @@ def make_space(
         std_bounds=std_bounds or [0.1, 1.0],
         covariance=covariance,  # type: ignore[arg-type]
         weights=weights,  # type: ignore[arg-type]
+        gmr=(
+            {"inputs": [0], "grid": {"low": 0.0 if time_indexed else -1.0, "high": 1.0, "n": 21}}
+            if gmr and n_dims > 1
+            else None
+        ),
     )
     return PolicySpace.from_spec(spec)
 

@@ -62,9 +62,24 @@ def test_gmm_ard_identifies_the_component_the_objective_depends_on(
 
 @pytest.mark.parametrize("kernel", KERNEL_NAMES)
 def test_every_kernel_reports_relevance_summing_to_one(kernel: str) -> None:
-    space = make_space(n_components=3, n_dims=2, covariance="diagonal", weights="equal")
-    x = space.sample(25, seed=1)
-    y = _objective_of_one_component(space, x, 2)
+    if kernel == "trajectory":
+        # The trajectory kernel sees a component through the part of the motion it owns:
+        # time-indexed components, an objective of the last one's position.
+        space = make_space(
+            n_components=3,
+            n_dims=3,
+            covariance="diagonal",
+            weights="equal",
+            time_indexed=True,
+            std_bounds=[0.05, 0.2],
+        )
+        x = space.sample(25, seed=1)
+        means = space.decode(x).means[:, 2]
+        y = (torch.sin(3.0 * means[:, 1]) + means[:, 2] ** 2).unsqueeze(-1)
+    else:
+        space = make_space(n_components=3, n_dims=2, covariance="diagonal", weights="equal")
+        x = space.sample(25, seed=1)
+        y = _objective_of_one_component(space, x, 2)
     fitted = fit_model(space, kernel, x, y, n_restarts=1)  # type: ignore[arg-type]
     relevance = component_relevance(fitted.predict_mean, space, n_samples=128)
     assert relevance.shape == (3,)

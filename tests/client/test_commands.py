@@ -89,11 +89,11 @@ def test_optimize_f2_end_to_end(service: LocalService, tmp_path: Path) -> None:
     assert len({t.worker_id for t in trials}) <= 2
     with Client(service.url, api_key=API_KEY) as client:
         (study,) = [s for s in client.list_studies() if s.name == "cli-f2"]
-        assert (study.kernel, study.n_initial, study.seed) == ("gmm-ard", 3, 1)
+        assert (study.kernel, study.n_initial, study.seed) == ("auto", 3, 1)
         assert study.n_completed == 6
-        assert (
-            ModelSummary.model_validate_json((out / "model.json").read_text()).kernel == "gmm-ard"
-        )
+        model = ModelSummary.model_validate_json((out / "model.json").read_text())
+        # auto with 6 observations: euclidean until there are enough to choose.
+        assert (model.requested_kernel, model.kernel) == ("auto", "euclidean")
 
 
 def test_optimize_f1_is_maximised(service: LocalService, tmp_path: Path) -> None:

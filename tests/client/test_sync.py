@@ -71,11 +71,12 @@ def test_attach_best_model_and_predict(client: Client, study: StudyPublic) -> No
     assert best.policy == tiny_policy(0.3, 0.7)  # cost 0: the minimum
 
     summary = client.model(study.id)
-    assert summary.kernel == "gmm-ard"
+    # The default kernel is auto: with 4 observations (fewer than 10) it uses euclidean.
+    assert (summary.requested_kernel, summary.kernel) == ("auto", "euclidean")
+    assert [c.kernel for c in summary.candidates] == ["euclidean"]
     assert summary.n_observations == len(points)
     assert len(summary.component_relevance) == 2
-    assert summary.component_lengthscales is not None
-    assert len(summary.component_lengthscales) == 2
+    assert summary.component_lengthscales is None  # gmm-ard only
 
     prediction = client.predict(study.id, [tiny_policy(0.3, 0.7), tiny_policy(0.9, 0.1)])
     assert len(prediction.mean) == len(prediction.std) == 2

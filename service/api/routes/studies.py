@@ -27,9 +27,10 @@ CREATE_EXAMPLE = {
         "std_bounds": [[0.1, 0.1], [0.03, 0.2], [0.03, 0.2]],
         "covariance": "diagonal",
         "weights": "equal",
+        "gmr": {"inputs": [0], "grid": {"low": 0.0, "high": 1.0, "n": 41}},
     },
     "objective": {"metric": "f2", "goal": "minimize"},
-    "kernel": "gmm-ard",
+    "kernel": "auto",
     "n_initial": 8,
     "seed": 0,
 }

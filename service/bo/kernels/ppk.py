@@ -62,7 +62,7 @@ class PairTerms:
     ab: Tensor
 
 
-def _solve_pair_covariances(
+def solve_pair_covariances(
     cov_a: Tensor, cov_b: Tensor, mu_a: Tensor, mu_b: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Cholesky of ``S = cov_a + cov_b`` and triangular solves, unrolled over the (small) D.
@@ -134,7 +134,7 @@ def pair_terms(a: GMMTensors, b: GMMTensors) -> PairTerms:
     else:
         cov_a = a.covariances.unsqueeze(-3)  # ... x K x 1 x D x D
         cov_b = b.covariances.unsqueeze(-4)  # ... x 1 x K' x D x D
-        log_det, aa, bb, ab = _solve_pair_covariances(cov_a, cov_b, mu_a, mu_b)
+        log_det, aa, bb, ab = solve_pair_covariances(cov_a, cov_b, mu_a, mu_b)
     log_w = a.log_weights.unsqueeze(-1) + b.log_weights.unsqueeze(-2)
     return PairTerms(log_w - 0.5 * (D * LOG_2PI + log_det), aa, bb, ab)
 
@@ -185,7 +185,7 @@ def reference_log_norm(space: PolicySpace) -> float:
     return float(-0.5 * space.n_dims * math.log(4.0 * math.pi) - log_sigma_ref.sum())
 
 
-def _expand_pairs(gmm: GMMTensors, axis: int) -> GMMTensors:
+def expand_pairs(gmm: GMMTensors, axis: int) -> GMMTensors:
     """Insert a broadcast axis next to the point axis: ``... x n`` -> ``... x n x 1`` (axis=-1)
     or ``... x 1 x n`` (axis=-2)."""
 
@@ -253,18 +253,18 @@ def distance_terms(
         # dominates at acquisition sizes, so one pass instead of two halves the cost.
         b, self_b = known_b
         n_b = b.means.shape[-3]
-        both = pair_terms(_expand_pairs(a, -1), _expand_pairs(_concat_points(b, a), -2))
+        both = pair_terms(expand_pairs(a, -1), expand_pairs(_concat_points(b, a), -2))
         cross = _slice_points(both, slice(0, n_b))
         block = _slice_points(both, slice(n_b, None))  # ... x n_a x n_a x K x K
         self_a = PairTerms(*(_point_diagonal(t) for t in _fields(block)))
         return DistanceTerms(cross, self_a, self_b, diag, same)
     if same and not diag and x1.shape[-2] > 1:
         rows, cols = upper_pairs(x1.shape[-2], device=x1.device)
-        cross = pair_terms(_take_points(a, rows), _take_points(a, cols))
+        cross = pair_terms(take_points(a, rows), take_points(a, cols))
         self_a = pair_terms(a, a)
         return DistanceTerms(cross, self_a, self_a, diag, same, upper=(rows, cols))
     b = space.decode(x2) if known_b is None else known_b[0]
-    cross = pair_terms(a, b) if diag else pair_terms(_expand_pairs(a, -1), _expand_pairs(b, -2))
+    cross = pair_terms(a, b) if diag else pair_terms(expand_pairs(a, -1), expand_pairs(b, -2))
     self_a = pair_terms(a, a)
     if known_b is None:
         return DistanceTerms(cross, self_a, self_a if same else pair_terms(b, b), diag, same)
@@ -312,10 +312,10 @@ def extend_gram_terms(
         return None
     a = space.decode(x)
     rows, cols = upper_pairs(n, start=m, device=x.device)
-    new_cross = pair_terms(_take_points(a, rows), _take_points(a, cols))
+    new_cross = pair_terms(take_points(a, rows), take_points(a, cols))
     new_self = pair_terms(
-        _take_points(a, torch.arange(m, n, device=x.device)),
-        _take_points(a, torch.arange(m, n, device=x.device)),
+        take_points(a, torch.arange(m, n, device=x.device)),
+        take_points(a, torch.arange(m, n, device=x.device)),
     )
     cross = PairTerms(
         *(
@@ -334,7 +334,7 @@ def extend_gram_terms(
     return DistanceTerms(cross, self_a, self_a, False, True, upper=upper)
 
 
-def _take_points(gmm: GMMTensors, index: Tensor) -> GMMTensors:
+def take_points(gmm: GMMTensors, index: Tensor) -> GMMTensors:
     """The GMMs at ``index`` along the point axis: ``... x n`` -> ``... x len(index)``."""
     return GMMTensors(
         log_weights=gmm.log_weights[..., index, :],

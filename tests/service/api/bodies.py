@@ -32,6 +32,8 @@ def study_body(name: str = "reach", **overrides: Any) -> dict[str, Any]:
             "std_bounds": STD_BOUNDS,
             "covariance": "diagonal",
             "weights": "equal",
+            # Dimension 0 as the GMR input (the components' boxes tile it like times).
+            "gmr": {"inputs": [0], "grid": {"low": -2.0, "high": 2.0, "n": 21}},
         },
         "objective": {"metric": "cost", "goal": "minimize"},
         "kernel": "gmm-ard",

@@ -298,6 +298,9 @@ def test_invalid_covariances_and_weights_are_422(prepared: Prepared) -> None:
     refuse_all(prepared, cases)
 
 
+GRID = {"low": 0.0, "high": 2.0, "n": 21}
+
+
 def study_with(**changes: Any) -> str:
     body = study_body()
     for key, value in changes.items():
@@ -352,6 +355,72 @@ def test_invalid_studies_are_422(prepared: Prepared) -> None:
             CREATE,
             study_with(space_covariance="banded"),
             field="space.covariance",
+        ),
+        BadRequest(
+            "trajectory kernel without gmr",
+            CREATE,
+            study_with(kernel="trajectory", space_gmr=None),
+            field="kernel",
+        ),
+        BadRequest(
+            "gmr input outside the dimensions",
+            CREATE,
+            study_with(space_gmr={"inputs": [2], "grid": GRID}),
+            field="space.gmr.inputs[0]",
+        ),
+        BadRequest(
+            "gmr without an output dimension",
+            CREATE,
+            study_with(space_gmr={"inputs": [0, 1], "points": [[0.0, 0.0], [1.0, 1.0]]}),
+            field="space.gmr.inputs",
+        ),
+        BadRequest(
+            "gmr input twice",
+            CREATE,
+            study_with(space_gmr={"inputs": [0, 0], "points": [[0.0, 0.0], [1.0, 1.0]]}),
+            field="space.gmr.inputs",
+        ),
+        BadRequest(
+            "gmr grid of one point",
+            CREATE,
+            study_with(space_gmr={"inputs": [0], "grid": {**GRID, "n": 1}}),
+            field="space.gmr.grid.n",
+        ),
+        BadRequest(
+            "gmr grid of 513 points",
+            CREATE,
+            study_with(space_gmr={"inputs": [0], "grid": {**GRID, "n": 513}}),
+            field="space.gmr.grid.n",
+        ),
+        BadRequest(
+            "gmr grid high below low",
+            CREATE,
+            study_with(space_gmr={"inputs": [0], "grid": {"low": 1.0, "high": 0.0}}),
+            field="space.gmr.grid.high",
+        ),
+        BadRequest(
+            "gmr with grid and points",
+            CREATE,
+            study_with(space_gmr={"inputs": [0], "grid": GRID, "points": [[0.0], [1.0]]}),
+            field="space.gmr.grid",
+        ),
+        BadRequest(
+            "gmr points of the wrong width",
+            CREATE,
+            study_with(space_gmr={"inputs": [0], "points": [[0.0, 1.0], [1.0, 2.0]]}),
+            field="space.gmr.points[0]",
+        ),
+        BadRequest(
+            "gmr with more windows than points",
+            CREATE,
+            study_with(space_gmr={"inputs": [0], "grid": {**GRID, "n": 3}, "windows": 4}),
+            field="space.gmr.windows",
+        ),
+        BadRequest(
+            "gmr input not an integer",
+            CREATE,
+            study_with(space_gmr={"inputs": [0.5], "grid": GRID}),
+            field="space.gmr.inputs[0]",
         ),
         BadRequest("n_initial 0", CREATE, study_with(n_initial=0), field="n_initial"),
         BadRequest("negative seed", CREATE, study_with(seed=-1), field="seed"),

@@ -63,7 +63,9 @@ def test_model_and_predict_need_two_completed_trials(client: httpx.Client) -> No
     assert stored_state(client, study_id) == before
 
 
-@pytest.mark.parametrize("kernel", ["gmm-ard", "gmm", "euclidean"])
+@pytest.mark.parametrize(
+    "kernel", ["auto", "trajectory", "euclidean", "ppk-smooth", "gmm-ard", "gmm"]
+)
 def test_model_summary_and_predictions(client: httpx.Client, kernel: str) -> None:
     study_id = create_study(client, kernel=kernel, n_initial=3)
     rng = random.Random(1)
@@ -78,7 +80,19 @@ def test_model_summary_and_predictions(client: httpx.Client, kernel: str) -> Non
     assert response.status_code == 200, response.text
     summary = ModelSummary.model_validate(response.json())
     assert set(response.json()) == set(ModelSummary.model_fields)
-    assert (summary.kernel, summary.n_observations) == (kernel, 12)
+    assert summary.n_observations == 12 and summary.requested_kernel == kernel
+    if kernel == "auto":
+        assert summary.selection == "loo"
+        compared = {c.kernel for c in summary.candidates}
+        assert compared == {"euclidean", "trajectory", "ppk-smooth", "gmm-ard"}
+        assert summary.kernel in compared
+        assert all(c.n_observations == 12 for c in summary.candidates)
+        scores = {c.kernel: c.loo_log_density for c in summary.candidates}
+        assert all(v is not None and math.isfinite(v) for v in scores.values())
+        assert scores[summary.kernel] == max(scores.values())  # type: ignore[type-var]
+    else:
+        assert summary.kernel == kernel
+        assert summary.candidates == [] and summary.selection is None
     assert len(summary.component_relevance) == 3
     assert all(r >= 0 for r in summary.component_relevance)
     assert math.isclose(sum(summary.component_relevance), 1.0, abs_tol=1e-6)
@@ -120,3 +134,28 @@ def test_predict_refuses_a_policy_outside_the_space(client: httpx.Client) -> Non
     response = client.post(f"/v1/studies/{study_id}/predict", json=body)
 
     assert_error(response, 422, field="policies[1].means[2][0]")
+
+
+def test_the_auto_choice_survives_a_restart(database_url: str) -> None:
+    settings = service_settings(database_url)
+    rng = random.Random(7)
+    policies = [random_policy(rng) for _ in range(12)]
+    with live_server(settings) as first, first.client() as client:
+        study_id = create_study(client, kernel="auto", n_initial=3)
+        for policy in policies:
+            attach(client, study_id, policy, cost_of(policy))
+        before = ModelSummary.model_validate(client.get(f"/v1/studies/{study_id}/model").json())
+    assert before.candidates
+    with live_server(settings) as second, second.client() as client:
+        response = client.get(f"/v1/studies/{study_id}/model")
+        assert response.status_code == 200, response.text
+        after = ModelSummary.model_validate(response.json())
+    assert after.kernel == before.kernel
+    # The candidates' scores come from the stored state, not from a new comparison.
+    assert [(c.kernel, c.n_observations) for c in after.candidates] == [
+        (c.kernel, c.n_observations) for c in before.candidates
+    ]
+    others = {c.kernel: c.loo_log_density for c in after.candidates if c.kernel != after.kernel}
+    assert others == {
+        c.kernel: c.loo_log_density for c in before.candidates if c.kernel != before.kernel
+    }
