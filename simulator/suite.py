@@ -244,8 +244,15 @@ class SuiteTask:
         return self.reaching_task.config.n_components
 
     def space(self) -> SpaceSpec:
-        """The policy space a study of this task is created with (a fresh copy, with gmr)."""
-        return self.reaching_task.space()
+        """The policy space a study of this task is created with (a fresh copy, with gmr).
+
+        Stochastic tasks declare ``reference: "sampled"``: their rollouts follow a reference
+        drawn from the GMR conditional, so its spread matters as well as its mean."""
+        spec = self.reaching_task.space()
+        if self.stochastic and spec.gmr is not None:
+            gmr = spec.gmr.model_copy(update={"reference": "sampled"})
+            spec = spec.model_copy(update={"gmr": gmr})
+        return spec
 
     def sample_policy(self, rng: np.random.Generator) -> GMMPolicy:
         """A random policy of the space: means uniform in their boxes, stds log-uniform."""

@@ -72,6 +72,8 @@ def test_space_validates_and_declares_gmr(tasks: dict[str, SuiteTask], name: str
     assert (space.gmr.grid.low, space.gmr.grid.high, space.gmr.grid.n) == (0.0, horizon, 41)
     assert space.gmr_outputs() == [1, 2] and space.n_dims == 3
     assert space.n_components == task.n_components
+    # Stochastic rollouts follow a sampled reference; the others its mean.
+    assert space.gmr.reference == ("sampled" if task.stochastic else "mean")
     copy = task.space()
     copy.n_components = 99
     assert task.space().n_components == task.n_components  # a fresh copy each time
