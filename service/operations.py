@@ -147,6 +147,9 @@ class _StudyCache:
     model: FittedModel | None = None
     summary: ModelSummary | None = None
     fitted_n: int | None = None  # observations of the newest fit
+    #: ``auto``: the newest comparison of candidate kernels, kept even when it finished after
+    #: newer data arrived (then its choice applies to the next model built).
+    choice: ModelState | None = None
     fitting: dict[str, Future[FittedModel]] = field(default_factory=dict)
 
 
@@ -320,19 +323,38 @@ class StudyOperations:
     # ------------------------------------------------------------------ studies
 
     def create_study(self, spec: StudyCreate, owner: str | None = None) -> StudyRecord:
-        try:
-            PolicySpace.from_spec(spec.space)
-        except BOError as exc:
-            raise InvalidInputError(
-                exc.message, field=f"space.{exc.field or ''}".rstrip(".")
-            ) from exc
+        _check_space(spec)
         return self.storage.create_study(spec, owner)
+
+    def create_or_load_study(
+        self, spec: StudyCreate, owner: str | None = None
+    ) -> tuple[StudyRecord, bool]:
+        """The oldest study called ``spec.name`` if it has the same space, objective and
+        kernel (its own ``n_initial`` and seed stay), else a new study; whether it is new.
+
+        Raises:
+            ConflictError: ``study_exists``: a study of that name optimises something else.
+        """
+        _check_space(spec)
+        study, created = self.storage.create_or_load_study(spec, owner)
+        if not created:
+            differences = _differences(study.spec_model(), spec)
+            if differences:
+                raise ConflictError(
+                    f"a study named {spec.name!r} exists (id {study.id}) with another "
+                    f"{', '.join(differences)}; delete it (`gmmbo studies delete {study.id}`) "
+                    "or choose another name",
+                    code="study_exists",
+                )
+        return study, created
 
     def get_study(self, study_id: str, owner: str | None = None) -> StudyRecord:
         return self.storage.get_study(study_id, owner)
 
-    def list_studies(self, owner: str | None = None) -> tuple[StudyRecord, ...]:
-        return self.storage.list_studies(owner)
+    def list_studies(
+        self, owner: str | None = None, *, name: str | None = None
+    ) -> tuple[StudyRecord, ...]:
+        return self.storage.list_studies(owner, name=name)
 
     def delete_study(self, study_id: str, owner: str | None = None) -> None:
         self.storage.delete_study(study_id, owner)
@@ -410,7 +432,7 @@ class StudyOperations:
             and not (compares and previous is not None)
         ):
             return future.result()  # a fit on exactly these data is running: wait for it
-        state = model_state(previous) if previous is not None else _saved_state(study)
+        state = _newest_state(previous, cache.choice) or _saved_state(study)
         if state is not None and self._executor is not None and lag_ok:
             model = model_from_state(
                 data.space,
@@ -425,7 +447,12 @@ class StudyOperations:
                         cache.model_key, cache.model, cache.summary = key, model, None
                 self._schedule_fit(study.id)
                 return model
-        model = self._fit(study, data, key, cache, compare=not compares or previous is None)
+        # Without background fits (tests, and ``background_fits=False``) nothing else would
+        # ever compare the candidates: then the ask's own fit may.
+        background = self._executor is not None
+        model = self._fit(
+            study, data, key, cache, compare=not compares or previous is None or not background
+        )
         if compares:
             self._schedule_fit(study.id)  # the comparison this fit may have skipped
         return model
@@ -439,7 +466,7 @@ class StudyOperations:
         *,
         compare: bool = True,
     ) -> FittedModel:
-        warm = model_state(cache.model) if cache.model is not None else _saved_state(study)
+        warm = _newest_state(cache.model, cache.choice) or _saved_state(study)
         start = time.perf_counter()
         state = self._fits.fit(
             study.spec_model().space,
@@ -471,6 +498,11 @@ class StudyOperations:
         )
         with self._caches_lock:
             cache.fitted_n = max(cache.fitted_n or 0, model.n_observations)
+            if _chosen_at(model) > _chosen_at(cache.choice):
+                # A comparison that finished after newer data arrived loses the race for
+                # the cache slot below, but its choice of kernel must not be lost with it
+                # (with fast rollouts every comparison finishes late).
+                cache.choice = model_state(model)
             # A fit finishing late must not replace a model built on newer data (a study's
             # completed trials only ever grow, so more observations means newer data).
             current = cache.model
@@ -784,6 +816,29 @@ class StudyOperations:
         return PredictResponse(mean=mean.tolist(), std=std.tolist())
 
 
+def _check_space(spec: StudyCreate) -> None:
+    """422 for a space the engine cannot encode, naming the field."""
+    try:
+        PolicySpace.from_spec(spec.space)
+    except BOError as exc:
+        raise InvalidInputError(exc.message, field=f"space.{exc.field or ''}".rstrip(".")) from exc
+
+
+def _differences(stored: StudyCreate, requested: StudyCreate) -> list[str]:
+    """What makes ``requested`` another study than ``stored``: the fields of the space that
+    differ, the objective's metric or goal, the kernel (``n_initial`` and ``seed`` do not)."""
+    out: list[str] = []
+    old_space, new_space = stored.space.model_dump(), requested.space.model_dump()
+    out += [f"space.{key}" for key in old_space if old_space[key] != new_space.get(key)]
+    for key in ("metric", "goal"):
+        old, new = getattr(stored.objective, key), getattr(requested.objective, key)
+        if old != new:
+            out.append(f"objective.{key} ({old!r}, not {new!r})")
+    if stored.kernel != requested.kernel:
+        out.append(f"kernel ({stored.kernel!r}, not {requested.kernel!r})")
+    return out
+
+
 def _saved_state(study: StudyRecord) -> ModelState | None:
     """The model state an earlier fit saved in the database (survives restarts): the
     hyperparameters and, for ``auto``, the chosen kernel and every candidate's fit."""
@@ -792,11 +847,26 @@ def _saved_state(study: StudyRecord) -> ModelState | None:
     return ModelState.from_json(thaw_json(study.model_state), study.spec_model().kernel)
 
 
+def _chosen_at(fit: FittedModel | ModelState | None) -> int:
+    """Observations at the ``auto`` comparison behind ``fit`` (0: none)."""
+    selection = fit.selection if fit is not None else None
+    return selection.chosen_at if selection is not None else 0
+
+
 def _freshness(model: FittedModel) -> tuple[int, int]:
     """Which of two fits is newer: more observations, then the later kernel comparison
     (an ask's quick refit of the kernel in use must not undo a comparison on the same data)."""
-    chosen_at = model.selection.chosen_at if model.selection is not None else 0
-    return model.n_observations, chosen_at
+    return model.n_observations, _chosen_at(model)
+
+
+def _newest_state(model: FittedModel | None, choice: ModelState | None) -> ModelState | None:
+    """The state to build the next model from: the model's own, unless a newer comparison
+    of kernels chose differently since (its kernel and hyperparameters then apply)."""
+    if model is None:
+        return choice
+    if choice is not None and _chosen_at(choice) > _chosen_at(model):
+        return choice
+    return model_state(model)
 
 
 def _finite_or_none(value: float) -> float | None:

@@ -9,7 +9,7 @@ import torch
 
 from client.schema import AttachRequest, GMMPolicy, StudyCreate, TellRequest
 from service.bo.suggest import AcquisitionSettings
-from service.operations import MAX_FIT_LAG, StudyOperations, request_fingerprint
+from service.operations import MAX_FIT_LAG, StudyOperations, _data_key, request_fingerprint
 from service.settings import Settings
 from service.storage import SQLStorage
 from service.storage.records import thaw_json
@@ -173,3 +173,70 @@ def test_the_gp_cache_is_bounded_and_evicted_studies_still_ask(tmp_path: Path) -
     finally:
         operations.close()
         operations.storage.close()
+
+
+AUTO_SPEC = StudyCreate.model_validate(
+    {
+        "name": "auto",
+        "space": {
+            "n_components": 3,
+            "n_dims": 2,
+            "mean_bounds": [[[t, t], [-1.0, 1.0]] for t in (0.0, 0.5, 1.0)],
+            "std_bounds": [[0.2, 0.2], [0.05, 0.3]],
+            "gmr": {"inputs": [0], "grid": {"low": 0.0, "high": 1.0, "n": 11}},
+        },
+        "objective": {"metric": "cost"},
+        "kernel": "auto",
+        "n_initial": 3,
+        "seed": 0,
+    }
+)
+
+
+def test_a_kernel_comparison_that_finishes_late_still_sets_the_kernel(tmp_path: Path) -> None:
+    """With fast rollouts, a background comparison of kernels finishes after newer data
+    arrived; the model built on the newer data must still use its choice."""
+    url = f"sqlite:///{tmp_path / 'ops.db'}"
+    storage = SQLStorage(url)
+    storage.upgrade_schema()
+    settings = Settings(database_url=url, gp_fit_mode="thread", log_level="warning")
+    operations = StudyOperations(storage, settings, acquisition=FAST, background_fits=False)
+    try:
+        study = operations.create_study(AUTO_SPEC)
+        cache = operations._cache(operations.get_study(study.id))
+        policies = cache.space.to_policies(cache.space.sample(17, seed=3))
+
+        def attach(count: int) -> None:
+            for _ in range(count):
+                policy = policies.pop()
+                operations.attach(
+                    study.id,
+                    AttachRequest(policy=policy, values={"cost": cost(policy.model_dump())}),
+                )
+
+        def data_and_key() -> tuple:
+            snapshot = operations.storage.snapshot(study.id)
+            data = operations._study_data(snapshot, cache)
+            key = _data_key(snapshot.trials, "cost")
+            return snapshot.study, data, key
+
+        attach(12)
+        operations.model_summary(study.id)  # the first comparison, at 12 observations
+        assert cache.model is not None and cache.model.selection is not None
+        assert cache.model.selection.chosen_at == 12
+        attach(3)
+        late = data_and_key()  # 15 observations: a comparison is due (ceil(12 * 1.2))
+        attach(1)
+        record, data, key = data_and_key()
+        operations._fit(record, data, key, cache, compare=False)  # an ask's quick refit, n = 16
+        assert cache.model.n_observations == 16 and cache.model.selection.chosen_at == 12
+        operations._fit(*late, cache, compare=True)  # the comparison finishes late
+        assert cache.model.n_observations == 16  # the newer model keeps its slot ...
+        attach(1)
+        operations.model_summary(study.id)  # the model on 17 observations
+        assert cache.model.n_observations == 17
+        assert cache.model.selection is not None
+        assert cache.model.selection.chosen_at == 15  # ... but the late choice is not lost
+        assert {c.n_observations for c in cache.model.selection.candidates} >= {15}
+    finally:
+        operations.close()
