@@ -64,6 +64,7 @@ import numpy as np
 import torch
 
 from benchmarks.machine_info import cpu_model, git_revision, load_average
+from benchmarks.processes import descendants, proc_stat, tree_cpu_seconds, wait_idle
 from client.local_service import LocalService
 from client.schema import GMMPolicy, GMRGrid, GMRSpec, KernelName, SpaceSpec
 from service.bo.space import DTYPE, PolicySpace
@@ -90,11 +91,6 @@ MEAN_BOUNDS = (-1.0, 1.0)
 #: GMR on dimension 0 (the input) over its mean range: what the trajectory kernel compares.
 GMR_INPUT = 0
 GMR_POINTS = 41
-
-#: The server counts as idle when its CPU time grows by less than this over one window.
-IDLE_CPU_SECONDS = 0.02
-IDLE_WINDOW_SECONDS = 0.25
-IDLE_TIMEOUT_SECONDS = 300.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -230,34 +226,6 @@ def machine() -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 
 
-def _proc_stat(pid: int) -> list[str] | None:
-    """The fields of ``/proc/PID/stat`` after the command name (state is field 0)."""
-    try:
-        with open(f"/proc/{pid}/stat", encoding="ascii", errors="replace") as stat:
-            return stat.read().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return None
-
-
-def descendants(pid: int) -> list[int]:
-    """Pids of the living descendants of ``pid`` (Linux; empty elsewhere)."""
-    children: dict[int, list[int]] = {}
-    with contextlib.suppress(OSError):
-        for entry in os.listdir("/proc"):
-            if not entry.isdigit():
-                continue
-            fields = _proc_stat(int(entry))
-            if fields is not None:
-                children.setdefault(int(fields[1]), []).append(int(entry))
-    found: list[int] = []
-    stack = list(children.get(pid, []))
-    while stack:
-        child = stack.pop()
-        found.append(child)
-        stack.extend(children.get(child, []))
-    return found
-
-
 class Server(LocalService):
     """``gmmbo serve`` on 127.0.0.1 with a fresh SQLite file, and its CPU use (for pacing)."""
 
@@ -274,38 +242,12 @@ class Server(LocalService):
         return [self.pid, *descendants(self.pid)]
 
     def cpu_seconds(self) -> float | None:
-        """User + system CPU time of the server and its descendants (all their threads).
-
-        Includes the children that ended, so that the figure never goes back."""
-        total = 0.0
-        for pid in self.processes():
-            fields = _proc_stat(pid)
-            if fields is None:
-                if pid == self.pid:
-                    return None
-                continue
-            total += int(fields[11]) + int(fields[12])  # utime, stime
-            if pid == self.pid:
-                total += int(fields[13]) + int(fields[14])  # cutime, cstime: reaped children
-        return total / os.sysconf("SC_CLK_TCK")
+        """User + system CPU time of the server and its descendants (all their threads)."""
+        return tree_cpu_seconds(self.pid)
 
     def wait_idle(self) -> float:
-        """Wait until the server's CPU time stops growing (its background refit is done).
-
-        Returns the seconds waited. Without /proc it sleeps for two seconds instead.
-        """
-        start = time.perf_counter()
-        last = self.cpu_seconds()
-        if last is None:  # pragma: no cover - not on Linux
-            time.sleep(2.0)
-            return time.perf_counter() - start
-        while time.perf_counter() - start < IDLE_TIMEOUT_SECONDS:
-            time.sleep(IDLE_WINDOW_SECONDS)
-            now = self.cpu_seconds()
-            if now is None or now - last < IDLE_CPU_SECONDS:
-                break
-            last = now
-        return time.perf_counter() - start
+        """Wait until the server's CPU time stops growing (its background refit is done)."""
+        return wait_idle(self.pid)
 
     def stop(self) -> None:
         children = descendants(self.pid) if self.process is not None else []
@@ -313,7 +255,7 @@ class Server(LocalService):
         # A worker the server started and did not take down with it (only those, by pid).
         for pid in children:
             with contextlib.suppress(OSError):
-                if _proc_stat(pid) is not None:
+                if proc_stat(pid) is not None:
                     os.kill(pid, signal.SIGTERM)
 
 

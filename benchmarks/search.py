@@ -36,7 +36,8 @@ Methods, each with its own documented defaults (no tuning for this benchmark):
   (4 restarts, 256 raw samples), in-process; 8 scrambled Sobol points first. NUTS settings
   for 2 cores: 128 warm-up steps, 64 samples, thinning 8 (8 posterior samples; BoTorch's
   defaults are 512 / 256 / 16), tree depth 6; JAX on one thread (``XLA_FLAGS``). It is by far
-  the most expensive method: every run records its NUTS and acquisition seconds per step,
+  the most expensive method (T0-f2, 60 rollouts, on 2 cores shared with other jobs: 52 min
+  per run, 49 of them NUTS): every run records its NUTS and acquisition seconds per step,
   and the table's wall-time column shows the cost per run.
 * ``cma-es``: ``cma.CMAEvolutionStrategy`` from the centre of the box, σ0 = 0.3 (of the unit
   box width), bounds [0, 1]^d (its default ``BoundTransform``), its default population size
@@ -100,7 +101,7 @@ from datetime import UTC, datetime
 from functools import cache
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -115,8 +116,10 @@ from rich.progress import (
 )
 
 from benchmarks.machine_info import cpu_model, git_revision, load_average
+from benchmarks.processes import wait_idle
 from client.local_service import LocalService
 from client.schema import GMMPolicy, Goal, KernelName, SpaceSpec
+from client.study import Progress as TrialProgress
 from client.study import Study
 from client.sync import Client
 from service.bo.space import DTYPE, PolicySpace
@@ -191,13 +194,24 @@ XLA_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_thread
 # --------------------------------------------------------------------------------------------
 
 
+ServicePace = Literal["settled", "back-to-back"]
+
+
 @dataclass(frozen=True)
 class SearchSettings:
     """What every run of a benchmark shares. ``None`` means the method's own default.
 
     Attributes:
         budget: rollouts per run.
-        evaluation_seed: the ``seed`` of every ``task.evaluate`` (only T4 uses it).
+        evaluation_seed: the ``seed`` of a run's first ``task.evaluate``; the k-th
+            evaluation of a run gets ``evaluation_seed + k`` (only T4 uses it: every
+            rollout draws fresh noise, and every method sees the same draws in order).
+        service_pace: ``settled``: after each tell the benchmark waits until the server is
+            idle (its background refit done) before the next ask, as for a robot whose
+            rollout takes longer than a refit, so that every method asks with a model of
+            all the data (the library peers fit on their ask path); ``back-to-back``: the
+            next ask follows at once (hyperparameters and auto's kernel choice then lag
+            behind the data; latency is benchmarks.latency's subject).
         service_n_initial: Sobol trials of a service study (default 8).
         optuna_n_startup_trials: random trials before TPE / the GP (Optuna's default 10).
         ax_initialization_budget: Ax's initial trials (its default: 5, the centre and 4 Sobol).
@@ -209,6 +223,7 @@ class SearchSettings:
 
     budget: int = FULL_BUDGET
     evaluation_seed: int = 0
+    service_pace: ServicePace = "settled"
     service_n_initial: int | None = None
     optuna_n_startup_trials: int | None = None
     ax_initialization_budget: int | None = None
@@ -360,7 +375,9 @@ class Rollouts:
         try:
             metrics = {
                 k: float(v)
-                for k, v in self.task.evaluate(policy, seed=self.evaluation_seed).items()
+                for k, v in self.task.evaluate(
+                    policy, seed=self.evaluation_seed + len(self.log.values)
+                ).items()
             }
             value = metrics[self.log.metric]
             if not math.isfinite(value):
@@ -427,6 +444,11 @@ class ServiceRunner:
     def log_tail(self) -> str:
         return self.service.log_tail(2000) if self.service is not None else ""
 
+    def wait_idle(self) -> float:
+        """Wait until the server and its fit worker stop using CPU; the seconds waited."""
+        process = self.service.process if self.service is not None else None
+        return wait_idle(process.pid) if process is not None else 0.0
+
     def close(self) -> None:
         if self.client is not None:
             self.client.close()
@@ -489,7 +511,15 @@ def run_service(
         assert metrics is not None
         return metrics
 
-    study.optimize(evaluate, settings.budget, n_workers=1)
+    waited: list[float] = []
+
+    def settle(_: TrialProgress) -> None:
+        if settings.service_pace == "settled":
+            waited.append(runner.wait_idle())
+
+    study.optimize(evaluate, settings.budget, n_workers=1, progress=settle)
+    extra["pace"] = settings.service_pace
+    extra["idle_wait_s"] = round(sum(waited), 3)
     told = [study.objective_of(t) for t in study.trials()]
     if told != log.values:  # the service's record must be what we evaluated
         raise RuntimeError(f"the study's trials {told} differ from the rollouts")
@@ -1518,6 +1548,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=parse_seeds, default=None, help="e.g. 0-9 or 0,3,5")
     parser.add_argument("--budget", type=int, default=None, help="rollouts per run")
     parser.add_argument(
+        "--pace",
+        choices=["settled", "back-to-back"],
+        default="settled",
+        help="service methods: wait for the server's refit after each tell (settled, the "
+        "default: a robot whose rollout outlasts a refit) or ask at once (back-to-back)",
+    )
+    parser.add_argument(
         "--fresh", action="store_true", help="discard the runs already in DIR/search.json"
     )
     parser.add_argument(
@@ -1538,6 +1575,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.budget < 1:
             parser.error("--budget: at least 1")
         settings = SearchSettings(**{**asdict(settings), "budget": args.budget})
+    settings = SearchSettings(**{**asdict(settings), "service_pace": args.pace})
     seeds = args.seeds or list(QUICK_SEEDS if args.quick else FULL_SEEDS)
     tasks = args.tasks or list(TASKS)
     methods = args.methods or list(METHODS)

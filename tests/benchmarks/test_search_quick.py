@@ -115,6 +115,9 @@ def test_service_runs_went_through_the_service(quick_run: tuple[Path, str]) -> N
             assert model["kernel"] in search.SINGLE_KERNELS
         else:
             assert model["kernel"] == run["method"]
+        # Settled pace (the default): the benchmark waited for the refit after each tell.
+        assert run["extra"]["pace"] == "settled"
+        assert run["extra"]["idle_wait_s"] > 0.0
     # Same seed, same Sobol design: the kernels start from the same policies.
     starts = [r["u"][:3] for r in runs]
     assert all(s == starts[0] for s in starts)
@@ -320,3 +323,17 @@ def test_task_names_and_aliases() -> None:
     with pytest.raises(Exception, match="T9"):
         search.parse_list("T9", search.TASKS, "--tasks", search.TASK_ALIASES)
     assert math.isclose(search.f1_bound(), 0.0625)
+
+
+def test_each_evaluation_of_a_run_draws_its_own_noise(tmp_path: Path) -> None:
+    """T4's rollouts are stochastic: the k-th evaluation of a run uses seed base + k, so the
+    same policy evaluated twice in a run gets two draws (and every method the same draws)."""
+    task = search.suite_task("T4")
+    space = search.get_space("T4")
+    log = search.RunLog(task="T4", metric=task.metric, goal=task.goal)
+    rollouts = search.Rollouts(task, space, log, evaluation_seed=0)
+    policy = task.centre_policy()
+    first, second = rollouts(policy), rollouts(policy)
+    assert first is not None and second is not None and first != second
+    assert first == task.evaluate(policy, seed=0)[task.metric]
+    assert second == task.evaluate(policy, seed=1)[task.metric]
