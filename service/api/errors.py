@@ -132,6 +132,9 @@ def _field_and_detail(field: str | None, message: str) -> tuple[str | None, str]
 
 _NAMED_FIELD = re.compile(r"[A-Za-z_]\w*(\[[^\]]*\])*(\.[A-Za-z_]\w*(\[[^\]]*\])*)*")
 
+#: A 422's detail lists this many of the body's problems, then counts the rest.
+MAX_PROBLEMS_SHOWN = 8
+
 _HTTP_METHODS = frozenset({"get", "put", "post", "delete", "options", "head", "patch", "trace"})
 
 
@@ -175,14 +178,22 @@ def install_error_handlers(app: FastAPI) -> None:
                 f" (at character {where[-1]})" if where and isinstance(where[-1], int) else ""
             )
             return error_response(422, "invalid_json", f"the body is not valid JSON{position}")
-        field = _location(tuple(first.get("loc", ()))) or None
-        if field is None and first.get("type") == "missing":  # no body at all
+        if not _location(tuple(first.get("loc", ()))) and first.get("type") == "missing":
             return error_response(422, "invalid_input", "the request needs a JSON body")
-        message = str(first.get("msg", "invalid request")).removeprefix("Value error, ")
-        field, detail = _field_and_detail(field, message)
-        if len(errors) > 1:
-            detail += f" (and {len(errors) - 1} more problem{'s' if len(errors) > 2 else ''})"
-        return error_response(422, "invalid_input", detail, field)
+        # Every problem, so that one round trip fixes them all (`{}` lacks three fields);
+        # `field` is the first one's.
+        problems = [
+            _field_and_detail(
+                _location(tuple(error.get("loc", ()))) or None,
+                str(error.get("msg", "invalid request")).removeprefix("Value error, "),
+            )
+            for error in errors or [first]
+        ]
+        details = list(dict.fromkeys(detail for _, detail in problems))
+        shown = "; ".join(details[:MAX_PROBLEMS_SHOWN])
+        if len(details) > MAX_PROBLEMS_SHOWN:
+            shown += f" (and {len(details) - MAX_PROBLEMS_SHOWN} more)"
+        return error_response(422, "invalid_input", shown, problems[0][0])
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:

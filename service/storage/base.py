@@ -86,8 +86,26 @@ class Storage(abc.ABC):
         """
 
     @abc.abstractmethod
-    def list_studies(self, owner: str | None = None) -> tuple[StudyRecord, ...]:
-        """All studies visible to ``owner``, oldest first."""
+    def create_or_load_study(
+        self, spec: StudyCreate, owner: str | None = None
+    ) -> tuple[StudyRecord, bool]:
+        """The oldest study named ``spec.name`` visible to ``owner``, or a new one.
+
+        Finding and creating happen in one transaction, serialised per (owner, name), so
+        workers that start together all get the same study. The found study's spec is
+        returned as stored, whatever ``spec`` says besides the name: comparing is the
+        caller's job.
+
+        Returns:
+            The study, and whether it was created now.
+        """
+
+    @abc.abstractmethod
+    def list_studies(
+        self, owner: str | None = None, *, name: str | None = None
+    ) -> tuple[StudyRecord, ...]:
+        """All studies visible to ``owner`` (only those called ``name``, if given), oldest
+        first."""
 
     @abc.abstractmethod
     def delete_study(self, study_id: str, owner: str | None = None) -> None:

@@ -17,8 +17,10 @@ same SQL; what differs is set up here:
 
 from __future__ import annotations
 
+import re
 import sqlite3
 import time
+from pathlib import Path
 from typing import Any, Final
 
 from sqlalchemy import Engine, create_engine, event
@@ -34,6 +36,7 @@ __all__ = [
     "create_storage_engine",
     "is_sqlite",
     "normalise_database_url",
+    "unfixable_by_retrying",
 ]
 
 #: How long a SQLite writer waits for the write lock before giving up.
@@ -165,3 +168,37 @@ def _switch_to_wal(cursor: sqlite3.Cursor, busy_timeout_ms: float) -> None:
             if "locked" not in str(exc) or time.monotonic() > deadline:
                 raise
             time.sleep(0.02)
+
+
+#: libpq's words for a connection to a database the server does not have.
+_MISSING_DATABASE = re.compile(r'database "(?P<name>[^"]+)" does not exist')
+
+
+def unfixable_by_retrying(error: BaseException, url: URL) -> str | None:
+    """What to do about a database error that no retry can cure, or ``None`` for the others.
+
+    A PostgreSQL database that does not exist (say how to create it) and a SQLite file whose
+    directory does not exist; everything else (a server that is down, a lock) may pass.
+
+    Args:
+        error: The driver's exception (``OperationalError.orig``).
+        url: The database's URL.
+    """
+    if url.get_backend_name() == "postgresql":
+        missing = _MISSING_DATABASE.search(str(error))
+        if missing is None:
+            return None
+        name = missing["name"]
+        host, port = url.host or "localhost", url.port or 5432
+        user = f" -U {url.username}" if url.username else ""
+        return (
+            f'database "{name}" does not exist on the PostgreSQL server at {host}:{port}; '
+            f"create it with `createdb -h {host} -p {port}{user} {name}` (or, in psql, "
+            f'`CREATE DATABASE "{name}";`): retrying will not help'
+        )
+    if url.database and not Path(url.database).parent.is_dir():
+        return (
+            f"the directory of the SQLite database {url.database} does not exist; create it "
+            f"(`mkdir -p {Path(url.database).parent}`) or name a file in an existing one"
+        )
+    return None

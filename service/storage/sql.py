@@ -29,6 +29,7 @@ after the first attempt rolled back and finds neither.
 
 from __future__ import annotations
 
+import hashlib
 import re
 import uuid
 from collections import Counter
@@ -37,7 +38,7 @@ from contextlib import contextmanager
 from datetime import UTC, datetime, timedelta
 from typing import TYPE_CHECKING, Any, cast
 
-from sqlalchemy import ColumnElement, CursorResult, Engine, delete, func, select, update
+from sqlalchemy import ColumnElement, CursorResult, Engine, delete, func, select, text, update
 from sqlalchemy.engine import URL
 from sqlalchemy.exc import DataError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
@@ -60,6 +61,7 @@ from service.storage.engine import (
     WRITE_TRANSACTION_OPTION,
     create_storage_engine,
     is_sqlite,
+    unfixable_by_retrying,
 )
 from service.storage.migrations import upgrade_database
 from service.storage.models import (
@@ -196,6 +198,9 @@ class SQLStorage(Storage):
         try:
             yield
         except OperationalError as exc:
+            unfixable = unfixable_by_retrying(exc.orig or exc, self._engine.url)
+            if unfixable is not None:
+                raise UnavailableError(unfixable, code="database_missing") from exc
             reason = str(exc.orig).strip().splitlines()[0] if exc.orig else type(exc).__name__
             raise UnavailableError(f"the database is unavailable ({reason}); retry later") from exc
         except DataError as exc:  # a value the database cannot store (e.g. NUL on PostgreSQL)
@@ -324,7 +329,7 @@ class SQLStorage(Storage):
             )
         return ConflictError(
             f"trial {trial.id} (number {trial.number}) is already {trial.status}"
-            + (f" with values {trial.values}" if trial.values is not None else "")
+            + (f" with values {_metric_list(trial.values)}" if trial.values is not None else "")
             + f" and {what}; a finished trial cannot change",
             code="trial_finished",
         )
@@ -333,39 +338,42 @@ class SQLStorage(Storage):
 
     def create_study(self, spec: StudyCreate, owner: str | None = None) -> StudyRecord:
         _check_length(owner, OWNER_LENGTH, "owner")
-        spec_json = json_copy(spec.model_dump(mode="json", exclude={"name"}), field="spec")
         with self._writing() as session:
-            row = StudyRow(
-                id=_new_id(),
-                name=spec.name,
-                owner=owner,
-                spec=spec_json,
-                created_at=_db_now(session),
-                version=0,
-                next_trial_number=0,
-                model_state=None,
-                model_state_version=None,
-            )
-            session.add(row)
-            session.flush()
-            return _study_record(row, Counter())
+            return _insert_study(session, spec, owner)
+
+    def create_or_load_study(
+        self, spec: StudyCreate, owner: str | None = None
+    ) -> tuple[StudyRecord, bool]:
+        _check_length(owner, OWNER_LENGTH, "owner")
+        with self._writing() as session:
+            _lock_study_name(session, owner, spec.name)
+            row = session.scalars(
+                select(StudyRow)
+                .where(StudyRow.name == spec.name, *_visible_to(owner))
+                .order_by(StudyRow.created_at, StudyRow.id)
+                .limit(1)
+            ).first()
+            if row is not None:
+                return _study_record(row, _status_counts(session, row.id)), False
+            return _insert_study(session, spec, owner), True
 
     def get_study(self, study_id: str, owner: str | None = None) -> StudyRecord:
         with self._reading() as session:
             row = _find_study(session, study_id, owner)
             return _study_record(row, _status_counts(session, study_id))
 
-    def list_studies(self, owner: str | None = None) -> tuple[StudyRecord, ...]:
+    def list_studies(
+        self, owner: str | None = None, *, name: str | None = None
+    ) -> tuple[StudyRecord, ...]:
+        where = (*_visible_to(owner), *(() if name is None else (StudyRow.name == name,)))
         with self._reading() as session:
             rows = session.scalars(
-                select(StudyRow)
-                .where(*_visible_to(owner))
-                .order_by(StudyRow.created_at, StudyRow.id)
+                select(StudyRow).where(*where).order_by(StudyRow.created_at, StudyRow.id)
             ).all()
             counts_query = (
                 select(TrialRow.study_id, TrialRow.status, func.count())
                 .join(StudyRow, StudyRow.id == TrialRow.study_id)
-                .where(*_visible_to(owner))
+                .where(*where)
                 .group_by(TrialRow.study_id, TrialRow.status)
             )
             counts: dict[str, Counter[str]] = {}
@@ -705,6 +713,38 @@ class SQLStorage(Storage):
 # ---------------------------------------------------------------------------------- queries
 
 
+def _insert_study(session: Session, spec: StudyCreate, owner: str | None) -> StudyRecord:
+    spec_json = json_copy(spec.model_dump(mode="json", exclude={"name"}), field="spec")
+    row = StudyRow(
+        id=_new_id(),
+        name=spec.name,
+        owner=owner,
+        spec=spec_json,
+        created_at=_db_now(session),
+        version=0,
+        next_trial_number=0,
+        model_state=None,
+        model_state_version=None,
+    )
+    session.add(row)
+    session.flush()
+    return _study_record(row, Counter())
+
+
+def _lock_study_name(session: Session, owner: str | None, name: str) -> None:
+    """Serialise the transactions that look a study up by (owner, name) to create it.
+
+    PostgreSQL: a transaction-level advisory lock on a 64-bit digest of the pair (there is
+    no row to lock before the study exists). SQLite: the write transaction's ``BEGIN
+    IMMEDIATE`` already holds the database's only write lock.
+    """
+    if session.get_bind().dialect.name != "postgresql":
+        return
+    digest = hashlib.sha256(f"gmmbo-study-name\0{owner or ''}\0{name}".encode()).digest()
+    key = int.from_bytes(digest[:8], "big", signed=True)
+    session.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": key})
+
+
 def _visible_to(owner: str | None) -> tuple[ColumnElement[bool], ...]:
     """Where-clauses that keep the studies ``owner`` may see (all of them for ``None``)."""
     return () if owner is None else (StudyRow.owner == owner,)
@@ -873,3 +913,9 @@ def _checked_values(values: Mapping[str, float]) -> dict[str, float]:
                 f"values: {name!r} must map a metric name to a number", field="values"
             )
     return cast(dict[str, float], json_copy(dict(values), field="values"))
+
+
+def _metric_list(values: Mapping[str, Any]) -> str:
+    """``{"f1": 0.03, "f2": 0.1}`` as ``f1 = 0.03, f2 = 0.1``: words in a message, not a
+    Python dict (whose quotes a JSON body would have to escape)."""
+    return ", ".join(f"{name} = {value!r}" for name, value in values.items())

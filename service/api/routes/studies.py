@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Response, status
+from fastapi import APIRouter, Query, Response, status
 
 from client.schema import ErrorBody, StudyCreate, StudyList, StudyPublic
 from service.api.deps import OperationsDep, OwnerDep
@@ -40,18 +40,50 @@ CREATE_EXAMPLE = {
     "",
     status_code=status.HTTP_201_CREATED,
     response_model=StudyPublic,
-    responses=INVALID,
+    responses={
+        **INVALID,
+        200: {"model": StudyPublic, "description": "`load_if_exists`: the study of that name"},
+        409: {
+            "model": ErrorBody,
+            "description": "`study_exists`: `load_if_exists`, and the study of that name has "
+            "another space, objective or kernel",
+        },
+    },
     openapi_extra={"requestBody": {"content": {"application/json": {"example": CREATE_EXAMPLE}}}},
 )
-def create_study(body: StudyCreate, operations: OperationsDep, owner: OwnerDep) -> StudyPublic:
+def create_study(
+    body: StudyCreate,
+    response: Response,
+    operations: OperationsDep,
+    owner: OwnerDep,
+    load_if_exists: Annotated[
+        bool,
+        Query(
+            description="Return the oldest study of this name instead of creating one (200), "
+            "if it has the same space, objective and kernel (else 409 `study_exists`). "
+            "Workers that start together get the same study."
+        ),
+    ] = False,
+) -> StudyPublic:
     """Create a study: a policy space, an objective and a kernel."""
-    return operations.create_study(body, owner).to_public()
+    if not load_if_exists:
+        return operations.create_study(body, owner).to_public()
+    study, created = operations.create_or_load_study(body, owner)
+    if not created:
+        response.status_code = status.HTTP_200_OK
+    return study.to_public()
 
 
 @router.get("", response_model=StudyList)
-def list_studies(operations: OperationsDep, owner: OwnerDep) -> StudyList:
+def list_studies(
+    operations: OperationsDep,
+    owner: OwnerDep,
+    name: Annotated[
+        str | None, Query(min_length=1, max_length=200, description="Only studies of this name")
+    ] = None,
+) -> StudyList:
     """Every study you can see, oldest first."""
-    return StudyList(studies=[s.to_public() for s in operations.list_studies(owner)])
+    return StudyList(studies=[s.to_public() for s in operations.list_studies(owner, name=name)])
 
 
 @router.get("/{study_id}", response_model=StudyPublic, responses=NOT_FOUND)

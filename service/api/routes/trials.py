@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Request, status
+from fastapi import APIRouter, Body, Request, status
 from fastapi.responses import JSONResponse
 
 from client.schema import (
@@ -60,10 +60,16 @@ def keyed_response(stored: StoredResponse) -> JSONResponse:
     },
 )
 def ask(
-    study_id: str, body: AskRequest, request: Request, operations: OperationsDep, owner: OwnerDep
+    study_id: str,
+    request: Request,
+    operations: OperationsDep,
+    owner: OwnerDep,
+    body: Annotated[AskRequest | None, Body()] = None,
 ) -> AskResponse:
     """Policies to evaluate next. Asking again with the same `worker_id` while that worker's
-    trials are pending returns those same trials: a retried request never creates new ones."""
+    trials are pending returns those same trials: a retried request never creates new ones.
+    Every field has a default: no body (or `{}`) asks for one trial for no worker."""
+    body = body or AskRequest()
     start = time.perf_counter()
     result = operations.ask(study_id, body.count, body.worker_id, owner)
     if result.source is not None:

@@ -119,16 +119,24 @@ def big(prefix: bytes, size: int = TEN_MB) -> Callable[[], bytes]:
 # ------------------------------------------------------------------------------ the table
 
 
-def common_cases(route: str, path: str, valid: str) -> list[Bad]:
-    """What every route with a JSON body must refuse: its body's shape and transport."""
+def common_cases(route: str, path: str, valid: str, *, body_optional: bool = False) -> list[Bad]:
+    """What every route with a JSON body must refuse: its body's shape and transport.
+
+    ``body_optional``: every field has a default (ask), so no body (or ``null``) is valid.
+    """
     cases = [
         Bad(f"{route}: 10 MB body", path, big(valid[:-1].encode() + b', "pad": '), 413, None),
         Bad(f"{route}: nested 100000 deep", path, nested(100_000), 422, None),
         Bad(f"{route}: nested 100 deep", path, nested(100), 422, None),
         Bad(f"{route}: not JSON", path, "{'count': 1}", 422, None),
         Bad(f"{route}: cut short", path, valid[: len(valid) // 2], 422, None),
-        Bad(f"{route}: empty body", path, "", 422, None),
-        Bad(f"{route}: null", path, "null", 422),
+    ]
+    if not body_optional:
+        cases += [
+            Bad(f"{route}: empty body", path, "", 422, None),
+            Bad(f"{route}: null", path, "null", 422),
+        ]
+    cases += [
         Bad(f"{route}: a list", path, "[]", 422),
         Bad(f"{route}: a string", path, '"x"', 422),
         Bad(f"{route}: two documents", path, valid + valid, 422, None),
@@ -338,7 +346,7 @@ def create_cases() -> list[Bad]:
 
 def ask_cases() -> list[Bad]:
     valid = '{"count": 1, "worker_id": "robot-9"}'
-    cases = common_cases("ask", ASK, valid)
+    cases = common_cases("ask", ASK, valid, body_optional=True)
     for text in NON_FINITE:
         cases.append(Bad(f"ask: count {text}", ASK, '{"count": ' + text + "}", 422, "count"))
     counts = ("0", "-1", "-1000000", "65", str(10**6), str(10**400), "2.5", '"two"', "[1]", "{}")
@@ -854,7 +862,7 @@ def test_405_allows_every_method_of_the_path(plain_server: LiveServer) -> None:
 def test_a_post_without_a_body_is_422_not_415(plain_server: LiveServer) -> None:
     """No body has no media type to be wrong: the route says that it needs one."""
     with plain_server.client() as client:
-        response = client.post(f"/v1/studies/{'0' * 32}/ask")  # no body, no Content-Type
+        response = client.post(f"/v1/studies/{'0' * 32}/tell")  # no body, no Content-Type
     assert response.status_code == 422, response.text
     assert response.json()["detail"] == "the request needs a JSON body"
 
