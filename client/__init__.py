@@ -14,6 +14,7 @@ from client import exceptions
 from client._async import AsyncClient
 from client._base import DEFAULT_TIMEOUT, RetryPolicy
 from client.exceptions import (
+    AmbiguousStudyNameError,
     APIError,
     ConflictError,
     ConnectError,
@@ -44,6 +45,7 @@ from client.sync import Client
 __all__ = [
     "DEFAULT_TIMEOUT",
     "APIError",
+    "AmbiguousStudyNameError",
     "AsyncClient",
     "Client",
     "ConflictError",

@@ -23,7 +23,7 @@ from typing import Any, TypeVar
 import anyio
 import httpx
 
-from client._base import DEFAULT_TIMEOUT, BaseClient, Call, RetryPolicy, transport_error
+from client._base import DEFAULT_TIMEOUT, BaseClient, Call, RetryPolicy
 from client.schema import (
     GMMPolicy,
     Goal,
@@ -97,7 +97,7 @@ class AsyncClient(BaseClient):
 
     async def _send(self, call: Call[T]) -> T:
         request = self._http.build_request(
-            call.method, call.path, json=call.body, headers=call.headers
+            call.method, call.path, json=call.body, headers=call.headers, params=call.params
         )
         attempt = 1
         while True:
@@ -106,7 +106,7 @@ class AsyncClient(BaseClient):
             except httpx.TransportError as exc:
                 delay = self._retry_delay(call, attempt, error=exc)
                 if delay is None:
-                    raise transport_error(exc, request) from exc
+                    raise self._transport_error(exc, request) from exc
             else:
                 delay = self._retry_delay(call, attempt, response=response)
                 if delay is None:
@@ -126,6 +126,7 @@ class AsyncClient(BaseClient):
         kernel: KernelName = "auto",
         n_initial: int = 8,
         seed: int | None = None,
+        load_if_exists: bool = False,
     ) -> StudyPublic:
         """Create a study (``POST /v1/studies``).
 
@@ -139,20 +140,26 @@ class AsyncClient(BaseClient):
                 ``"ppk-smooth"``, ``"gmm-ard"`` (eq. 4) or ``"gmm"`` (eq. 2).
             n_initial: Sobol trials before the GP takes over.
             seed: Seed of the Sobol sequence and the GP fits (``None``: from the id).
+            load_if_exists: Return the oldest study called ``name`` instead, if there is
+                one; it must have the same space, objective and kernel (else
+                ``ConflictError`` with code ``"study_exists"``) and keeps its own
+                ``n_initial`` and seed. Workers that start together get the same study.
 
-        Not retried after a timeout or a dropped response (it would create a second study).
+        Not retried after a timeout or a dropped response (it would create a second study),
+        except with ``load_if_exists``, which finds the first one again.
         """
         return await self._send(
-            self._create_study(name, space, metric, goal, kernel, n_initial, seed)
+            self._create_study(name, space, metric, goal, kernel, n_initial, seed, load_if_exists)
         )
 
     async def get_study(self, study_id: str) -> StudyPublic:
         """One study with its trial counts (``NotFoundError`` if there is none)."""
         return await self._send(self._get_study(study_id))
 
-    async def list_studies(self) -> list[StudyPublic]:
-        """Every study this API key can see, oldest first."""
-        return await self._send(self._list_studies())
+    async def list_studies(self, name: str | None = None) -> list[StudyPublic]:
+        """Every study this API key can see (only those called ``name``, if given), oldest
+        first."""
+        return await self._send(self._list_studies(name))
 
     async def delete_study(self, study_id: str) -> None:
         """Delete a study and its trials."""

@@ -23,6 +23,10 @@ response, a 503) is sent again only if repeating it changes nothing:
 ``create_study`` and ``ask`` without ``worker_id`` would create a second study or trial, so
 they are retried only when the request was not sent. 4xx answers are never retried: the
 same request would get the same answer.
+
+A refused connection is retried only once the client has had an answer from the service (a
+restart, a replica going away). Before that, nothing listens at the URL and waiting will not
+change it: the call fails at once with "is `gmmbo serve` running at URL?".
 """
 
 from __future__ import annotations
@@ -149,6 +153,7 @@ class Call(Generic[T]):
         expect: The success statuses.
         headers: Headers of this call only (the same on every attempt), e.g. its
             ``Idempotency-Key``.
+        params: The query string's parameters.
     """
 
     method: Method
@@ -159,6 +164,7 @@ class Call(Generic[T]):
     gone_is_done: bool = False
     expect: tuple[int, ...] = field(default=(200,))
     headers: dict[str, str] | None = None
+    params: dict[str, str] | None = None
 
 
 M = TypeVar("M", bound=BaseModel)
@@ -258,6 +264,9 @@ class BaseClient:
             self._headers["Authorization"] = f"Bearer {key}"
         self._headers.update(headers or {})
         self._rng = random.Random()
+        #: Whether any response has come from the service (then a refused connection is
+        #: worth retrying: it was there a moment ago).
+        self._reached = False
 
     def __repr__(self) -> str:  # never shows the key
         return f"{type(self).__name__}({str(self.base_url)!r})"
@@ -273,6 +282,7 @@ class BaseClient:
         kernel: KernelName,
         n_initial: int,
         seed: int | None,
+        load_if_exists: bool = False,
     ) -> Call[StudyPublic]:
         body = StudyCreate(
             name=name,
@@ -282,6 +292,15 @@ class BaseClient:
             n_initial=n_initial,
             seed=seed,
         )
+        if load_if_exists:  # the service finds the study again: safe to repeat
+            return Call(
+                "POST",
+                "/v1/studies",
+                _parser(StudyPublic),
+                _body(body),
+                expect=(200, 201),
+                params={"load_if_exists": "true"},
+            )
         return Call(
             "POST",
             "/v1/studies",
@@ -294,8 +313,8 @@ class BaseClient:
     def _get_study(self, study_id: str) -> Call[StudyPublic]:
         return Call("GET", f"/v1/studies/{_segment(study_id)}", _parser(StudyPublic))
 
-    def _list_studies(self) -> Call[list[StudyPublic]]:
-        return Call("GET", "/v1/studies", _studies)
+    def _list_studies(self, name: str | None = None) -> Call[list[StudyPublic]]:
+        return Call("GET", "/v1/studies", _studies, params=None if name is None else {"name": name})
 
     def _delete_study(self, study_id: str) -> Call[None]:
         path = f"/v1/studies/{_segment(study_id)}"
@@ -384,10 +403,18 @@ class BaseClient:
             call.idempotent and isinstance(error, _MAYBE_SENT)
         ):
             return None
+        elif not self._reached and error is not None and _refused(error):
+            return None  # nobody listens there; waiting will not start the service
         return self.retries.delay(attempt, retry_after, self._rng)
+
+    def _transport_error(
+        self, error: httpx.TransportError, request: httpx.Request
+    ) -> exceptions.TransportError:
+        return transport_error(error, request, service_url=self.base_url)
 
     def _result(self, call: Call[T], response: httpx.Response, attempt: int) -> T:
         """The call's result from its (last) response, or the API error it carries."""
+        self._reached = True
         request = response.request
         if response.status_code == 404 and call.gone_is_done and attempt > 1:
             return call.parse(response)  # an earlier attempt did it; its answer was lost
@@ -426,10 +453,31 @@ def _api_error(response: httpx.Response) -> exceptions.APIError:
     return cls(status, code, detail, field_name, request=response.request, response=response)
 
 
+def _refused(error: BaseException) -> bool:
+    """Whether ``error`` (or what caused it) is a refused TCP connection."""
+    seen: BaseException | None = error
+    while seen is not None:
+        if isinstance(seen, ConnectionRefusedError):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
 def transport_error(
-    error: httpx.TransportError, request: httpx.Request
+    error: httpx.TransportError, request: httpx.Request, *, service_url: httpx.URL | None = None
 ) -> exceptions.TransportError:
-    """The SDK's error for an httpx transport error (raise it ``from error``)."""
+    """The SDK's error for an httpx transport error (raise it ``from error``).
+
+    A refused connection says so in one line, with the question to ask: is the service
+    running at ``service_url`` (default: the request's origin)?
+    """
+    if isinstance(error, httpx.ConnectError) and _refused(error):
+        where = str(service_url or request.url.copy_with(path="/", query=None)).rstrip("/")
+        return exceptions.ConnectError(
+            f"{request.method} {request.url}: connection refused: is `gmmbo serve` running "
+            f"at {where}?",
+            request=request,
+        )
     message = f"{request.method} {request.url}: {type(error).__name__}: {error}"
     cls: type[exceptions.TransportError]
     if isinstance(error, httpx.ConnectError | httpx.ConnectTimeout):

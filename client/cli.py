@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Callable, Sequence
 from typing import ClassVar
@@ -18,6 +19,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "rollout": ("simulator.cli", "Roll out a GMM policy on the planar arm and print f1, f2."),
     "optimize": ("client.optimize", "Search the arm task for a policy with the service."),
     "demo": ("client.demo", "A short f2 search on a local service, with pictures."),
+    "studies": ("client.study_commands", "List, show or delete the studies of a service."),
+    "wait": ("client.wait", "Wait until a service answers /healthz (after `gmmbo serve &`)."),
 }
 
 
@@ -64,12 +67,14 @@ class _MissingExtra:
         parser.add_argument("args", nargs="*", help=argparse.SUPPRESS)
 
     def run(self, args: argparse.Namespace) -> int:
-        print(
-            f"gmmbo: this command needs the '{self.extra}' extra "
-            f"(pip install 'gmmbo[{self.extra}]'): {self.exc}",
-            file=sys.stderr,
-        )
+        print(f"gmmbo: {missing_extra(self.extra, self.exc)}", file=sys.stderr)
         return 2
+
+
+def missing_extra(extra: str, exc: ImportError) -> str:
+    """The one line that says which extra a command needs, and how to install it."""
+    missing = f"no module named {exc.name!r}" if exc.name else str(exc)
+    return f"this command needs the '{extra}' extra (pip install 'gmmbo[{extra}]'): {missing}"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -78,7 +83,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if unknown and not isinstance(getattr(args._run, "__self__", None), _MissingExtra):
         parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     run: Callable[[argparse.Namespace], int] = args._run
-    return run(args)
+    try:
+        return run(args)
+    except KeyboardInterrupt:  # Ctrl-C: the command has stopped; a traceback says nothing
+        return 130
+    except BrokenPipeError:  # `gmmbo studies list --json | head`: the reader has gone
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no error at exit
+        return 1
 
 
 if __name__ == "__main__":

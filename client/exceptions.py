@@ -10,7 +10,8 @@
     │   ├── UnavailableError      503  the service cannot answer now; retried, ``.retry_after``
     │   └── ServerError           5xx  any other server failure (a bug of the service)
     ├── TransportError            no answer: the request failed below HTTP
-    │   ├── ConnectError          could not connect; the request was not sent (retried)
+    │   ├── ConnectError          could not connect; the request was not sent (retried,
+    │   │                         but a refusal only once the service has answered)
     │   ├── RequestTimeoutError   no answer within the timeout (retried when safe)
     │   └── NetworkError          the connection broke, the server may have acted (retried
     │                             when safe)
@@ -23,17 +24,23 @@ Every error carries the ``httpx.Request`` it came from (``.request``); API error
 An ``APIError`` with a status this tree does not name (say 405) is raised as ``APIError``
 itself. Arguments the client can check before sending (a malformed policy, a tell with
 neither values nor ``failed``) raise ``pydantic.ValidationError`` (a ``ValueError``) and
-nothing is sent.
+nothing is sent. ``Study.load`` raises ``AmbiguousStudyNameError`` (a ``LookupError``, no
+request of its own) when several studies have the name it was given.
 """
 
 from __future__ import annotations
 
-from typing import ClassVar
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, ClassVar
 
 import httpx
 
+if TYPE_CHECKING:
+    from client.schema import StudyPublic
+
 __all__ = [
     "APIError",
+    "AmbiguousStudyNameError",
     "ConflictError",
     "ConnectError",
     "GmmboClientError",
@@ -182,7 +189,9 @@ class TransportError(GmmboClientError):
 
 class ConnectError(TransportError):
     """Could not connect (refused, unreachable, or timed out while connecting). The request
-    was not sent, so every call retries it."""
+    was not sent, so every call retries it, except a refused connection to a service the
+    client has never reached: nothing listens there, and the message asks whether
+    ``gmmbo serve`` runs at that URL."""
 
 
 class RequestTimeoutError(TransportError):
@@ -206,6 +215,25 @@ class UnexpectedResponseError(GmmboClientError):
     def __init__(self, message: str, *, request: httpx.Request, response: httpx.Response):
         super().__init__(message, request=request)
         self.response = response
+
+
+class AmbiguousStudyNameError(LookupError):
+    """Several studies have the name given to ``Study.load`` (names are not unique unless
+    every program creates with ``load_if_exists=True``).
+
+    Attributes:
+        name: The name.
+        studies: The studies of that name, oldest first.
+    """
+
+    def __init__(self, name: str, studies: Sequence[StudyPublic]) -> None:
+        ids = ", ".join(study.id for study in studies)
+        super().__init__(
+            f"{len(studies)} studies are called {name!r} ({ids}): load one by its id, or "
+            "delete the others (`gmmbo studies delete ID`)"
+        )
+        self.name = name
+        self.studies = list(studies)
 
 
 #: The API error class of each status.

@@ -38,7 +38,12 @@ from dataclasses import dataclass
 from numbers import Real
 from typing import Any
 
-from client.exceptions import ConflictError, GmmboClientError, NotFoundError
+from client.exceptions import (
+    AmbiguousStudyNameError,
+    ConflictError,
+    GmmboClientError,
+    NotFoundError,
+)
 from client.schema import (
     GMMPolicy,
     Goal,
@@ -52,7 +57,7 @@ from client.schema import (
 )
 from client.sync import Client
 
-__all__ = ["Evaluate", "Progress", "Study", "lease_seconds"]
+__all__ = ["Evaluate", "Progress", "Study", "find_study", "lease_seconds"]
 
 logger = logging.getLogger("gmmbo.client.study")
 
@@ -123,17 +128,36 @@ class Study:
         kernel: KernelName = "auto",
         n_initial: int = 8,
         seed: int | None = None,
+        load_if_exists: bool = False,
     ) -> Study:
-        """Create a study on the service (see :meth:`client.Client.create_study`)."""
+        """Create a study on the service (see :meth:`client.Client.create_study`).
+
+        With ``load_if_exists=True`` a program run twice (or by several robots at once)
+        continues the study called ``name`` instead of starting a second one; a study of
+        that name with another space, objective or kernel is a ``ConflictError`` (code
+        ``"study_exists"``) that says what differs.
+        """
         info = client.create_study(
-            name, space, metric=metric, goal=goal, kernel=kernel, n_initial=n_initial, seed=seed
+            name,
+            space,
+            metric=metric,
+            goal=goal,
+            kernel=kernel,
+            n_initial=n_initial,
+            seed=seed,
+            load_if_exists=load_if_exists,
         )
         return cls(client, info)
 
     @classmethod
-    def load(cls, client: Client, study_id: str) -> Study:
-        """The study with this id (``NotFoundError`` if there is none)."""
-        return cls(client, client.get_study(study_id))
+    def load(cls, client: Client, name: str) -> Study:
+        """The study called ``name``, or whose id is ``name``.
+
+        Raises:
+            AmbiguousStudyNameError: several studies have that name (load one by id).
+            NotFoundError: no study has that name or that id.
+        """
+        return cls(client, find_study(client, name))
 
     def __repr__(self) -> str:
         return f"Study(id={self.id!r}, name={self.name!r}, {self.goal} {self.metric!r})"
@@ -489,6 +513,26 @@ class _Heartbeats:
             if trial_id in self._due:
                 interval = self._due[trial_id][1]
                 self._due[trial_id] = (time.monotonic() + interval, interval)
+
+
+def find_study(client: Client, name: str) -> StudyPublic:
+    """The one study called ``name``, else the study whose id is ``name`` (see
+    :meth:`Study.load`)."""
+    named = client.list_studies(name=name)
+    if len(named) > 1:
+        raise AmbiguousStudyNameError(name, named)
+    if named:
+        return named[0]
+    try:
+        return client.get_study(name)
+    except NotFoundError as exc:
+        raise NotFoundError(
+            exc.status,
+            exc.code,
+            f"no study is called {name!r} or has that id",
+            request=exc.request,
+            response=exc.response,
+        ) from exc
 
 
 def _finite(value: Any, name: str) -> float:

@@ -8,6 +8,8 @@ import sys
 
 from pydantic import ValidationError
 
+from client.cli import missing_extra
+
 DESCRIPTION = """\
 Run the gmmbo service: the HTTP ask/tell API, with one GP per study, persisted in SQLite
 (default: ./gmmbo.db) or PostgreSQL. Every option can also be set by an environment
@@ -49,10 +51,16 @@ def is_loopback(host: str) -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    import uvicorn
+    try:
+        import uvicorn
 
-    from service.app import create_app
-    from service.settings import Settings
+        from service.app import create_app
+        from service.errors import GmmboError
+        from service.settings import Settings
+        from service.storage import SQLStorage
+    except ImportError as exc:  # a client-only install: the service package without its extra
+        print(f"gmmbo serve: {missing_extra('service', exc)}", file=sys.stderr)
+        return 2
 
     overrides = {
         key: value
@@ -79,6 +87,12 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    try:  # one line that says what is wrong, before uvicorn would print a traceback
+        with SQLStorage.from_settings(settings) as storage:
+            storage.upgrade_schema()
+    except GmmboError as exc:
+        print(f"gmmbo serve: {settings.database_url_for_logs}: {exc}", file=sys.stderr)
+        return 1
     app = create_app(settings)
     config = uvicorn.Config(
         app,
@@ -89,5 +103,9 @@ def run(args: argparse.Namespace) -> int:
         access_log=False,
     )
     server = uvicorn.Server(config)
-    server.run()
+    try:
+        server.run()
+    except KeyboardInterrupt:
+        # Ctrl-C: uvicorn has shut down cleanly and re-raised the signal; nothing to show.
+        return 130
     return 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import random
 from collections.abc import Iterator
+from pathlib import Path
 
 import httpx
 import pytest
@@ -206,15 +207,32 @@ def test_other_error_statuses_are_not_retried(
     assert isinstance(info.value, ServerError) == (status >= 500)
 
 
-def test_connect_errors_are_retried_even_for_creating_calls() -> None:
+def test_a_refused_connection_to_a_service_never_reached_fails_at_once() -> None:
+    """Nothing listens there: retrying cannot help, and the message asks the question."""
     transport = Counting()
-    url = f"http://127.0.0.1:{free_port()}"  # nothing listens there
+    url = f"http://127.0.0.1:{free_port()}"
     client = Client(url, retries=FAST_RETRIES, transport=transport)
     with client, pytest.raises(ConnectError) as info:
-        client.create_study("nowhere", tiny_space())
+        client.list_studies()
     assert isinstance(info.value.__cause__, httpx.ConnectError)
-    assert len(transport.requests) == FAST_RETRIES.max_attempts
+    assert len(transport.requests) == 1
+    assert str(info.value) == (
+        f"GET {url}/v1/studies: connection refused: is `gmmbo serve` running at {url}?"
+    )
+
+
+def test_a_refused_connection_after_the_service_answered_is_retried(tmp_path: Path) -> None:
+    """Once the service has answered, a refusal is a restart: retried, creating calls too
+    (the request was not sent)."""
+    transport = Counting()
+    with LocalService(tmp_path) as gone:
+        client = Client(gone.url, retries=FAST_RETRIES, transport=transport)
+        client.list_studies()
+    with client, pytest.raises(ConnectError) as info:
+        client.create_study("nowhere", tiny_space())
+    assert len(transport.requests) == 1 + FAST_RETRIES.max_attempts
     assert info.value.request.url.path == "/v1/studies"
+    assert "is `gmmbo serve` running at" in str(info.value)
 
 
 def test_retries_zero_means_one_attempt() -> None:

@@ -1,4 +1,5 @@
-"""``gmmbo serve`` is open by default only on loopback: elsewhere it wants keys, or a flag.
+"""``gmmbo serve`` is open by default only on loopback: elsewhere it wants keys, or a flag;
+a database it cannot use is one line that names the fix; Ctrl-C stops it without a traceback.
 
 Each case runs the real command in a child process; the refusals exit with status 2 before
 the service opens a database or a port.
@@ -7,12 +8,17 @@ the service opens a database or a port.
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
+import uuid
 from pathlib import Path
 
 import pytest
+from sqlalchemy.engine import URL
 
+from client.local_service import free_port
+from client.wait import wait_until_ready
 from service.cli import is_loopback
 
 KEY = "k" * 32
@@ -76,3 +82,58 @@ def test_keys_lift_the_refusal(tmp_path: Path) -> None:
     assert result.returncode == 2
     assert "refusing" not in result.stderr
     assert "port" in result.stderr
+
+
+# ------------------------------------------------- one line where a traceback would be
+
+
+@pytest.mark.postgres
+def test_a_postgresql_database_that_does_not_exist_is_one_line_naming_createdb(
+    postgres_server_url: URL, tmp_path: Path
+) -> None:
+    name = f"gmmbo_missing_{uuid.uuid4().hex[:8]}"
+    url = postgres_server_url.set(database=name).render_as_string(hide_password=False)
+    result = _serve(["--port", "0", "--database-url", url], tmp_path)
+    assert result.returncode == 1
+    assert result.stderr.count("\n") == 1, result.stderr  # one line, no traceback
+    assert f'database "{name}" does not exist' in result.stderr
+    assert f"createdb -h {postgres_server_url.host}" in result.stderr
+    assert f'CREATE DATABASE "{name}"' in result.stderr
+    assert "retry later" not in result.stderr
+
+
+def test_a_sqlite_file_in_a_missing_directory_is_one_line(tmp_path: Path) -> None:
+    missing = tmp_path / "no" / "such" / "dir"
+    result = _serve(["--port", "0", "--database-url", f"sqlite:///{missing}/x.db"], tmp_path)
+    assert result.returncode == 1
+    assert result.stderr.count("\n") == 1, result.stderr
+    assert f"mkdir -p {missing}" in result.stderr
+
+
+def test_ctrl_c_stops_the_service_cleanly_without_a_traceback(tmp_path: Path) -> None:
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("GMMBO_")}
+    port = free_port()
+    log = tmp_path / "serve.log"
+    with log.open("wb") as output:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "client.cli", "serve", "--port", str(port)],
+            env=clean,
+            cwd=tmp_path,
+            stdout=output,
+            stderr=subprocess.STDOUT,
+            # As in a terminal: SIGINT raises KeyboardInterrupt (a background job of a
+            # non-interactive shell would have it ignored).
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )
+        try:
+            assert wait_until_ready(f"http://127.0.0.1:{port}", 120, process.pid) is None
+            process.send_signal(signal.SIGINT)
+            status = process.wait(timeout=60)
+        finally:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    text = log.read_text()
+    assert status == 130, text
+    assert "Application shutdown complete" in text
+    assert "Traceback" not in text and "KeyboardInterrupt" not in text
