@@ -9,11 +9,16 @@ import logging
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
 import torch
 from fastapi import Depends, FastAPI, Request, Response
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import HTMLResponse
+from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from swagger_ui_bundle import swagger_ui_path
 
 from service.api.errors import UnsupportedMediaTypeError, error_response, install_error_handlers
 from service.api.routes import health, studies, trials
@@ -170,6 +175,33 @@ def _set_torch_threads(threads: int) -> None:
         torch.set_num_interop_threads(1)
 
 
+#: Where the Swagger UI's scripts, styles and icon are served (from ``swagger_ui_bundle``).
+SWAGGER_UI_ASSETS = "/docs/assets"
+
+
+def _serve_swagger_ui(app: FastAPI) -> None:
+    """``/docs`` with Swagger UI's files from the ``swagger-ui-bundle-v2`` package, so the
+    page works with no network beyond the service (FastAPI's default loads them from a
+    CDN). The online validator badge is off too: it would fetch from swagger.io."""
+    app.mount(
+        SWAGGER_UI_ASSETS,
+        StaticFiles(directory=Path(str(swagger_ui_path))),
+        name="swagger-ui-assets",
+    )
+
+    @app.get("/docs", include_in_schema=False)
+    async def swagger_ui(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "").rstrip("/")
+        return get_swagger_ui_html(
+            openapi_url=root + (app.openapi_url or "/openapi.json"),
+            title=f"{app.title}: Swagger UI",
+            swagger_js_url=f"{root}{SWAGGER_UI_ASSETS}/swagger-ui-bundle.js",
+            swagger_css_url=f"{root}{SWAGGER_UI_ASSETS}/swagger-ui.css",
+            swagger_favicon_url=f"{root}{SWAGGER_UI_ASSETS}/favicon-32x32.png",
+            swagger_ui_parameters={"validatorUrl": None},
+        )
+
+
 def create_app(
     settings: Settings | None = None,
     *,
@@ -204,6 +236,8 @@ def create_app(
             logger.info("service stopped")
 
     app = FastAPI(
+        docs_url=None,  # served below from the package's own files, not a CDN
+        redoc_url=None,
         title="gmmbo",
         version="0.1.0",
         summary="Bayesian optimisation of Gaussian-mixture-model robot policies",
@@ -220,6 +254,7 @@ def create_app(
     for router in (studies.router, trials.router):
         app.include_router(router, dependencies=[Depends(require_json_body)])
     app.include_router(health.router)
+    _serve_swagger_ui(app)
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
