@@ -6,7 +6,9 @@ BIN := $(VENV)/bin
 FIND_LINKS := $(if $(wildcard /opt/wheels),--find-links /opt/wheels,)
 STAMP := $(VENV)/.installed
 
-.PHONY: test lint typecheck pytest demo clean
+DIST ?= dist
+
+.PHONY: test lint typecheck pytest demo dist clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -31,5 +33,12 @@ test: lint typecheck pytest
 demo: $(STAMP)
 	$(BIN)/gmmbo demo
 
+# The wheel to install elsewhere: `pip install dist/gmmbo-*.whl` is the client (no torch).
+# build/ is removed first: setuptools would otherwise pack files left from earlier builds.
+dist: | $(BIN)/python
+	rm -rf build
+	$(BIN)/python -m pip wheel --quiet --no-deps --no-build-isolation --wheel-dir $(DIST) .
+	rm -rf build
+
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache build $(DIST)
