@@ -9,8 +9,9 @@ better policies in a given number of rollouts than the other Bayesian optimisers
 task of ``simulator.suite`` (``T0-f1``, ``T0-f2``, ``T1`` … ``T5``; ``f1`` and ``f2`` are
 accepted as the old names of ``T0-f1`` and ``T0-f2``)? Each task is a policy space (a
 ``SpaceSpec`` with its GMR execution declared) and an objective (``task.metric`` in the
-direction ``task.goal``), evaluated deterministically (``task.evaluate(policy, seed=0)``:
-the stochastic task T4 uses the same noise seeds for every policy and every method).
+direction ``task.goal``); a run's k-th evaluation is ``task.evaluate(policy, seed=k)``: the
+deterministic tasks ignore the seed, the stochastic T4 draws fresh noise each time, the same
+sequence of draws for every method.
 
 Methods, each with its own documented defaults (no tuning for this benchmark):
 
