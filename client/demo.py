@@ -19,8 +19,13 @@ A short demonstration: start a local gmmbo service (on a temporary SQLite databa
 the simulator's default task for the GMM policy whose final hand position is closest to the
 target (f2 = ||x_T - x_hat||, minimised) in 30 rollouts with the default (auto) kernel, then
 print where the pictures are: the best cost so far, the best policy's rollout, and which
-mixture component the GP found f2 to depend on (it should be the last one, whose box holds
-the target). Takes about a minute.
+mixture component the GP, fitted to all 30 trials at the end, finds f2 to depend on.
+
+Measured with seeds 0, 1 and 2 (docs/client.md): auto chose the trajectory kernel for
+seed 0 and the euclidean one for seeds 1 and 2; each time the relevance named component 4,
+the last one, whose box holds the target (0.99 or more), and the best f2 was 0.11, 1.1 and
+1.7 mm. Which kernel auto picks depends on the seed and the budget. Takes one to a few
+minutes.
 
 It is `gmmbo optimize --task f2` with fewer choices; see `gmmbo optimize --help`."""
 

@@ -14,7 +14,15 @@ from matplotlib.figure import Figure
 
 from client.schema import Goal, ModelSummary
 
-__all__ = ["best_so_far", "best_so_far_figure", "relevance_figure"]
+__all__ = ["PAPER", "RELEVANCE_MEANS", "best_so_far", "best_so_far_figure", "relevance_figure"]
+
+#: The paper whose equations the kernels implement (eq. 2: ``gmm``, eq. 4: ``gmm-ard``).
+PAPER = "Kernel Design for Gaussian Mixture Models in Direct Policy Search"
+#: What a component's relevance is, in one line.
+RELEVANCE_MEANS = (
+    "relevance = total-effect share: the part of the GP mean's variance over the space that "
+    "goes when only that component's parameters are redrawn, normalised to sum to 1"
+)
 
 
 def _figure(size: tuple[float, float]) -> Figure:
@@ -47,6 +55,7 @@ def best_so_far_figure(
     n_initial: int,
     path: str | Path,
     title: str | None = None,
+    axis_label: str | None = None,
 ) -> Figure:
     """Each trial's objective (dots; failed trials as crosses at the bottom) and the best
     so far (a step line) over the trial number, with the end of the Sobol design marked.
@@ -60,6 +69,7 @@ def best_so_far_figure(
         n_initial: Trials of the initial (Sobol) design.
         path: The PNG to write.
         title: The axes title.
+        axis_label: The y axis's label, with the unit (default: ``metric``).
     """
     fig = _figure((7.0, 4.2))
     ax = fig.add_subplot()
@@ -119,7 +129,7 @@ def best_so_far_figure(
     if log_scale:
         ax.set_yscale("log")
     ax.set_xlabel("trial number")
-    ax.set_ylabel(metric)
+    ax.set_ylabel(axis_label or metric)
     ax.grid(True, lw=0.3, alpha=0.6)
     ax.set_title(title or f"{metric}: best so far over {len(numbers)} trials", fontsize=10)
     if done or failed:
@@ -145,7 +155,7 @@ def relevance_figure(
         colours: One colour per component (as in the rollout pictures).
         path: The PNG to write.
     """
-    fig = _figure((9.0, 3.8))
+    fig = _figure((9.0, 4.2))
     ax_rel, ax_len = fig.subplots(1, 2, width_ratios=(1.0, 1.0))
     K = len(model.component_relevance)
     names = [f"{k + 1}" for k in range(K)]
@@ -159,7 +169,7 @@ def relevance_figure(
     if model.component_lengthscales is not None:
         lengths, labels, cols = model.component_lengthscales, names, colour_of
         ax_len.set_xlabel("component")
-        ax_len.set_title("eq. 4 lengthscale ℓ_k of each component", fontsize=10)
+        ax_len.set_title("lengthscale ℓ_k of each component (eq. 4)", fontsize=10)
     else:
         lengths = model.lengthscales
         labels = [f"{i + 1}" for i in range(len(lengths))]
@@ -180,10 +190,16 @@ def relevance_figure(
     ax_len.set_ylabel("lengthscale")
     for ax in (ax_rel, ax_len):
         ax.grid(True, axis="y", lw=0.3, alpha=0.6)
+    chosen = f" (chosen by `{model.requested_kernel}`)" if model.requested_kernel == "auto" else ""
     fig.suptitle(
-        f"{model.kernel} GP on {model.n_observations} trials "
+        f"{model.kernel} GP{chosen} on {model.n_observations} trials "
         f"(outputscale {model.outputscale:.3g}, noise {model.noise:.2g})",
         fontsize=10,
+    )
+    fig.supxlabel(
+        f"{RELEVANCE_MEANS}.\nEquation numbers: “{PAPER}”.",
+        fontsize=7.5,
+        color="0.3",
     )
     fig.savefig(path)
     return fig

@@ -35,7 +35,7 @@ from rich.progress import (
 
 from client.exceptions import ConflictError, GmmboClientError, UnavailableError
 from client.local_service import LocalService, LocalServiceError
-from client.schema import Goal, KernelName, TrialPublic
+from client.schema import Goal, KernelName, ModelSummary, TrialPublic
 from client.study import Progress as TrialProgress
 from client.study import Study
 from client.sync import Client
@@ -46,6 +46,11 @@ TaskName = Literal["f1", "f2"]
 #: smaller-is-better.
 OBJECTIVES: dict[TaskName, Goal] = {"f1": "maximize", "f2": "minimize"}
 UNITS: dict[TaskName, str] = {"f1": "", "f2": " m"}
+#: The y axis of best_so_far.png, with the unit (det(JᵀJ) = (l1 l2 sin q2)², lengths in m).
+AXIS_LABELS: dict[TaskName, str] = {
+    "f1": "f1 = min_t det(JᵀJ) [m⁴]",
+    "f2": "f2 = ‖x_T − x̂‖, distance to the target at the end [m]",
+}
 DEFAULT_OUT = Path("gmmbo-optimize")
 KERNELS: tuple[KernelName, ...] = get_args(KernelName)
 OUTPUTS = (
@@ -180,6 +185,8 @@ class SearchOutcome:
     written: list[Path] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     interrupted: bool = False
+    #: The GP on every completed trial, read after the run (``GET /model``).
+    model: ModelSummary | None = None
 
 
 class UsageError(Exception):
@@ -369,6 +376,7 @@ def write_results(
         metric=metric,
         n_initial=study.info.n_initial,
         path=path,
+        axis_label=AXIS_LABELS[options.task],
         title=f"{metric} ({study.goal}) with the {study.info.kernel} kernel: "
         f"best so far over {len(trials)} trials",
     )
@@ -395,10 +403,11 @@ def write_results(
     outcome.written.append(path)
 
     try:
-        model = study.model()
+        model = study.model()  # fitted to every completed trial (the service waits for it)
     except (ConflictError, UnavailableError) as exc:
         outcome.notes.append(f"no model summary: {exc.detail}")
         return
+    outcome.model = model
     path = out / "model.json"
     path.write_text(model.model_dump_json(indent=2) + "\n", encoding="utf-8")
     outcome.written.append(path)
@@ -406,6 +415,18 @@ def write_results(
     colours = [sim.picture.component_colour(k) for k in range(len(model.component_relevance))]
     figures.relevance_figure(model, metric=metric, colours=colours, path=path)
     outcome.written.append(path)
+
+
+def relevance_line(model: ModelSummary, metric: str) -> str:
+    """Which component the GP on all the trials says ``metric`` depends on, in one line."""
+    relevance = model.component_relevance
+    top = max(range(len(relevance)), key=relevance.__getitem__)
+    chosen = " (chosen by auto)" if model.requested_kernel == "auto" else ""
+    shares = ", ".join(f"{r:.2f}" for r in relevance)
+    return (
+        f"the {model.kernel} GP{chosen} on {model.n_observations} trials: {metric} depends "
+        f"on component {top + 1} (relevance {shares})"
+    )
 
 
 def _cell(value: float | None) -> str:
@@ -427,6 +448,8 @@ def describe(outcome: SearchOutcome, options: SearchOptions) -> list[str]:
         )
     else:
         lines.append(f"no completed trial among {n} in {outcome.seconds:.1f} s")
+    if outcome.model is not None:
+        lines.append(relevance_line(outcome.model, options.task))
     names = " ".join(p.name for p in outcome.written)
     lines.append(f"wrote {options.out}/: {names}")
     lines.extend(outcome.notes)

@@ -63,7 +63,9 @@ def _ellipse(mean: FloatArray, cov: FloatArray, n_std: float, **style: object) -
     )  # type: ignore[arg-type]
 
 
-def _draw_arm(ax: Axes, q: FloatArray, config: RolloutConfig, alpha: float) -> None:
+def _draw_arm(
+    ax: Axes, q: FloatArray, config: RolloutConfig, alpha: float, label: str | None = None
+) -> None:
     points = joint_positions(q, config.arm.lengths, config.arm.base)
     ax.plot(
         points[:, 0],
@@ -74,6 +76,7 @@ def _draw_arm(ax: Axes, q: FloatArray, config: RolloutConfig, alpha: float) -> N
         alpha=alpha,
         solid_capstyle="round",
         zorder=4,
+        label=label,
     )
     ax.plot(points[:2, 0], points[:2, 1], "o", color="0.1", ms=5, alpha=alpha, zorder=5)
 
@@ -104,8 +107,10 @@ def draw_scene(
     """
     mixture = policy_arrays(policy)
     arm = config.arm
-    ax.add_patch(Circle(arm.base, arm.reach, fill=False, ls="--", lw=0.8, color="0.6"))
-    ax.plot(*arm.base, "ks", ms=8, zorder=6)
+    ax.add_patch(
+        Circle(arm.base, arm.reach, fill=False, ls="--", lw=0.8, color="0.6", label="reach")
+    )
+    ax.plot(*arm.base, "ks", ms=8, zorder=6, label="shoulder")
     if space is not None and config.policy_space == "task":
         for k, box in enumerate(space.mean_bounds_per_component() or []):
             (x0, x1), (y0, y1) = box[1], box[2]
@@ -118,11 +123,12 @@ def draw_scene(
                     ls=":",
                     lw=1.0,
                     color=component_colour(k),
+                    label="mean boxes" if k == 0 else None,
                 )
             )
     for k, (mean, cov) in enumerate(marginal_ellipses(mixture, config)):
         colour = component_colour(k)
-        label = f"component {k + 1} (t = {mixture.means[k, 0]:.2f} s)"
+        label = f"component {k + 1} (2σ), t = {mixture.means[k, 0]:.2f} s"
         ax.add_patch(_ellipse(mean, cov, 2.0, color=colour, alpha=0.35, lw=0, label=label))
         ax.plot(*mean, "+", color=colour, ms=9, mew=2)
     for i, other in enumerate(others):
@@ -148,10 +154,13 @@ def draw_scene(
         if upto is None:
             steps = np.linspace(0, result.q.shape[0] - 1, max(n_poses, 1)).round().astype(int)
             for j, step in enumerate(steps):
-                _draw_arm(ax, result.q[step], config, alpha=0.25 + 0.75 * (j + 1) / len(steps))
+                alpha = 0.25 + 0.75 * (j + 1) / len(steps)
+                pose = "arm (fainter: earlier)" if j == 0 else None
+                _draw_arm(ax, result.q[step], config, alpha=alpha, label=pose)
         else:
-            _draw_arm(ax, result.q[upto], config, alpha=1.0)
-    ax.plot(*config.target, "*", color="crimson", ms=16, mec="k", zorder=7, label=r"$\hat{x}$")
+            _draw_arm(ax, result.q[upto], config, alpha=1.0, label="arm")
+    target = r"target $\hat{x}$"
+    ax.plot(*config.target, "*", color="crimson", ms=16, mec="k", zorder=7, label=target)
     reach = arm.reach
     bx, by = arm.base
     ax.set_xlim(bx - 0.55 * reach, bx + 1.15 * reach)
@@ -196,7 +205,7 @@ def draw_rollout(
     Returns:
         The matplotlib figure.
     """
-    fig = _new_figure((10.5, 5.6) if profiles else (6.4, 6.0))
+    fig = _new_figure((10.5, 6.2) if profiles else (6.4, 6.8))
     if profiles:
         grid = fig.add_gridspec(2, 2, width_ratios=(1.35, 1.0))
         ax = fig.add_subplot(grid[:, 0])
@@ -223,7 +232,8 @@ def draw_rollout(
     ax.set_title(
         title if title is not None else f"f1 = {result.f1:.4f}, f2 = {result.f2:.3f} m", fontsize=10
     )
-    ax.legend(loc="lower left", fontsize=7, framealpha=0.85)
+    # Below the plane, where it hides nothing.
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncols=3, fontsize=7)
     if path is not None:
         fig.savefig(path)
     return fig
