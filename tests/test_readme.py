@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from client.local_service import LocalService
+from tests import readme_shell
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 EXAMPLE = re.compile(
@@ -73,3 +74,25 @@ def test_the_sdk_example_runs_against_a_real_service(tmp_path: Path) -> None:
 def test_the_docs_the_readme_links_exist(path: str) -> None:
     assert path in README.read_text()
     assert (README.parent / path).is_file()
+
+
+def test_the_walkthrough_runs_as_written_and_prints_what_the_readme_shows(
+    tmp_path: Path,
+) -> None:
+    """Every ``$`` command of the HTTP walk-through, pasted into one bash in a fresh
+    directory (``tests/readme_shell.py``): each exits 0, prints what the README shows (up
+    to ids, times and numbers), and the service it started stops without a traceback."""
+    found = readme_shell.commands()
+    texts = [command.text for command in found]
+    assert texts[0].startswith("source .venv/bin/activate")
+    assert any(t.startswith("gmmbo serve") and " > serve.log 2>&1 &" in t for t in texts)
+    assert any(t.startswith("gmmbo wait") for t in texts)
+    assert texts[-1].startswith("kill %1")
+    ran = readme_shell.run(found, tmp_path)
+    failed = [(t, s) for t, s in zip(texts, ran.statuses, strict=True) if s != 0]
+    assert failed == [], ran.stderr
+    problems = readme_shell.mismatches(found, ran)
+    assert problems == [], "\n\n".join(problems)
+    log = (tmp_path / "serve.log").read_text()
+    assert "Application shutdown complete" in log
+    assert "Traceback" not in log

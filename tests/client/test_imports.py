@@ -20,7 +20,7 @@ HEAVY = (
 CLIENT_MODULES = (
     "client", "client.sync", "client._async", "client._base", "client.study",
     "client.exceptions", "client.schema", "client.cli", "client.optimize", "client.demo",
-    "client.local_service",
+    "client.local_service", "client.study_commands", "client.wait",
 )  # fmt: skip
 
 
