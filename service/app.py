@@ -145,8 +145,11 @@ def _with_shared_responses(document: dict[str, Any], *, api_keys: bool) -> dict[
             shared = dict(_SHARED_RESPONSES)
             if not path.startswith("/v1/"):
                 shared.pop("401")
+            queried = any(p.get("in") == "query" for p in operation.get("parameters", []))
             if "requestBody" in operation:
                 shared |= _BODY_RESPONSES
+            elif queried:  # a query parameter can be malformed (`?name=` too long, say)
+                shared["422"] = _BODY_RESPONSES["422"]
             elif "422" in responses:  # FastAPI's default for path parameters: never sent
                 del responses["422"]
             for status, description in shared.items():
