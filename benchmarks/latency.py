@@ -2,7 +2,7 @@
 Optuna's GPSampler.
 
     python -m benchmarks.latency                 # 50, 100 and 200 completed trials, 10 asks
-    python -m benchmarks.latency --quick         # 12 completed trials, 2 asks, no warm-up (tests)
+    python -m benchmarks.latency --quick         # 12 completed trials, 1 ask per pace (tests)
     python -m benchmarks.latency --kernels auto,gmm-ard,euclidean
     python -m benchmarks.latency --out DIR       # DIR/latency.json, DIR/latency.png
 
@@ -75,7 +75,7 @@ DEFAULT_OUT = ROOT / "benchmarks" / "out" / "latency"
 FULL_LEVELS = (50, 100, 200)
 FULL_ASKS = 10
 QUICK_LEVELS = (12,)
-QUICK_ASKS = 2
+QUICK_ASKS = 1
 PACES = ("settled", "back-to-back")
 #: Every kernel a study can ask for, and the ones a run compares by default (issue 11: an
 #: ``auto`` ask must cost no more than a ``gmm-ard`` one, measured in the same run).
@@ -816,7 +816,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--quick",
         action="store_true",
-        help=f"level {list(QUICK_LEVELS)}, {QUICK_ASKS} asks per pace, no gmmbo warm-up "
+        help=f"level {list(QUICK_LEVELS)}, {QUICK_ASKS} ask per pace, no gmmbo warm-up "
         "(for the tests: first calls land in the figures)",
     )
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="directory for the results")

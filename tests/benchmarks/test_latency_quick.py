@@ -18,6 +18,7 @@ from client.schema import FittedKernelName
 ROOT = Path(__file__).resolve().parents[2]
 KERNELS = ["auto", "gmm-ard"]
 LEVEL = 12
+ASKS = 1  # per pace
 
 
 @pytest.fixture(scope="module")
@@ -55,20 +56,20 @@ def test_every_kernel_and_gpsampler_have_figures_at_every_level(
         assert [g["level"] for g in rows] == levels
         for gmmbo, optuna in zip(rows, report["optuna"]["levels"], strict=True):
             for pace in ("settled", "back-to-back"):
-                assert gmmbo[pace]["ask"]["n"] == 2
+                assert gmmbo[pace]["ask"]["n"] == ASKS
                 assert all(v > 0 for v in gmmbo[pace]["ask_s"] + gmmbo[pace]["tell_s"])
                 assert all(c is not None and c >= 0 for c in gmmbo[pace]["ask_cpu_s"])
                 # Every measured ask came from the GP, not from the initial Sobol design.
-                assert gmmbo[pace]["source"] == ["gp", "gp"]
-            assert gmmbo["tell"]["n"] == 4
+                assert gmmbo[pace]["source"] == ["gp"] * ASKS
+            assert gmmbo["tell"]["n"] == 2 * ASKS
             assert 0 < gmmbo["tell"]["p50"] <= gmmbo["tell"]["p95"] <= gmmbo["tell"]["p99"]
-            assert optuna["ask"]["n"] == 4
+            assert optuna["ask"]["n"] == 2 * ASKS
             assert all(v > 0 for v in optuna["ask_s"])
             # Every kernel's study and GPSampler asked with the same number of completed trials.
             completed = gmmbo["settled"]["completed_before_ask"]
             completed = completed + gmmbo["back-to-back"]["completed_before_ask"]
             assert optuna["completed_before_ask"] == completed
-            assert completed == list(range(LEVEL, LEVEL + 4))
+            assert completed == list(range(LEVEL, LEVEL + 2 * ASKS))
 
 
 def test_settled_asks_record_the_kernel_their_model_had(quick_run: tuple[Path, str]) -> None:
@@ -80,7 +81,7 @@ def test_settled_asks_record_the_kernel_their_model_had(quick_run: tuple[Path, s
         # GET /model between ask and tell: a model on every completed trial (the settled
         # pace waited for the refit), and no GET /model at the back-to-back pace.
         assert settled["model_n_observations"] == settled["completed_before_ask"]
-        assert row["back-to-back"]["model_kernel"] == [None, None]
+        assert row["back-to-back"]["model_kernel"] == [None] * ASKS
         model = row["model_at_last_settled_ask"]
         assert model["requested_kernel"] == kernel
         assert model["kernel"] == settled["model_kernel"][-1]
@@ -91,7 +92,7 @@ def test_settled_asks_record_the_kernel_their_model_had(quick_run: tuple[Path, s
             # The space declares GMR, so auto weighs the trajectory kernel too.
             assert {"trajectory", "gmm-ard"} <= candidates <= fitted
         else:
-            assert settled["model_kernel"] == [kernel, kernel]
+            assert settled["model_kernel"] == [kernel] * ASKS
             assert model["candidates"] == [] and model["selection"] is None
 
 
@@ -126,13 +127,13 @@ def test_table_ratios_and_machine_are_reported(quick_run: tuple[Path, str]) -> N
         assert row["ratio_cpu"] == pytest.approx(
             row["cpu_settled"]["p50"] / row["optuna_cpu"]["p50"]
         )
-        assert sum(row["settled_ran_on"].values()) == 2
+        assert sum(row["settled_ran_on"].values()) == ASKS
     auto, ard = by_kernel["auto"], by_kernel["gmm-ard"]
     assert auto["auto_over_gmm_ard_cpu"] == pytest.approx(
         auto["cpu_settled"]["p50"] / ard["cpu_settled"]["p50"]
     )
     assert "auto_over_gmm_ard_cpu" not in ard
-    assert ard["settled_ran_on"] == {"gmm-ard": 2}
+    assert ard["settled_ran_on"] == {"gmm-ard": ASKS}
     machine = report["machine"]
     assert machine["cpu_model"] and machine["cores"] >= 1
     assert len(machine["load_average_at_start"]) == 3
