@@ -445,13 +445,13 @@ def test_malformed_json_is_refused(prepared: Prepared) -> None:
         '{"count": 1',
         "{count: 1}",
         '{"count": 1,}',
-        "",
         "[]",
         '"count"',
-        "null",
         "{'count': 1}",
         '{"count": 1} {"count": 2}',
     ]
+    # An empty body (and JSON null, "no body") is not among them: every ask field has a
+    # default, so an ask may have no body (issue 17; tests/service/api/test_newcomer_answers.py).
     cases = [BadRequest(f"ask body {b!r}", ASK, b, status=(400, 422)) for b in bodies]
     cases += [
         BadRequest("tell body cut short", TELL, '{"trial_id": "TRIAL", "val', status=(400, 422)),
