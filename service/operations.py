@@ -28,7 +28,6 @@ import dataclasses
 import hashlib
 import json
 import logging
-import math
 import threading
 import time
 import weakref
@@ -54,7 +53,13 @@ from client.schema import (
 from service.bo.errors import BOError, InvalidPolicyError, ModelFittingError
 from service.bo.model import FittedModel
 from service.bo.relevance import component_relevance
-from service.bo.selection import ModelState, comparison_due, model_from_state, model_state
+from service.bo.selection import (
+    ModelState,
+    comparison_due,
+    finite_or_none,
+    model_from_state,
+    model_state,
+)
 from service.bo.space import DTYPE, PolicySpace
 from service.bo.suggest import (
     AcquisitionSettings,
@@ -781,8 +786,8 @@ class StudyOperations:
                 KernelCandidate(
                     kernel=c.kernel,
                     n_observations=c.n_observations,
-                    loo_log_density=_finite_or_none(c.loo_log_density),
-                    log_evidence=_finite_or_none(c.log_evidence),
+                    loo_log_density=finite_or_none(c.loo_log_density),
+                    log_evidence=finite_or_none(c.log_evidence),
                 )
                 for c in (selection.candidates if selection is not None else ())
             ],
@@ -867,10 +872,6 @@ def _newest_state(model: FittedModel | None, choice: ModelState | None) -> Model
     if choice is not None and _chosen_at(choice) > _chosen_at(model):
         return choice
     return model_state(model)
-
-
-def _finite_or_none(value: float) -> float | None:
-    return value if math.isfinite(value) else None
 
 
 def _seed_from_id(study_id: str) -> int:

@@ -124,8 +124,8 @@ class ModelState:
                     {
                         "kernel": c.kernel,
                         "n_observations": c.n_observations,
-                        "loo_log_density": _finite_or_none(c.loo_log_density),
-                        "log_evidence": _finite_or_none(c.log_evidence),
+                        "loo_log_density": finite_or_none(c.loo_log_density),
+                        "log_evidence": finite_or_none(c.log_evidence),
                         "params": c.state,
                     }
                     for c in s.candidates
@@ -369,7 +369,8 @@ def _params(data: Any) -> HyperparameterState:
     return {str(k): [float(v) for v in values] for k, values in data.items()}
 
 
-def _finite_or_none(value: float) -> float | None:
+def finite_or_none(value: float) -> float | None:
+    """``value``, or ``None`` where JSON has no number for it (NaN, ±inf)."""
     return value if math.isfinite(value) else None
 
 
