@@ -25,7 +25,10 @@ RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
 
 WORKDIR /src
 COPY pyproject.toml README.md ./
+# gmmbo/ holds links to the four folders; the wheel pip builds holds gmmbo/ with real files.
+COPY gmmbo ./gmmbo
 COPY client ./client
+COPY commands ./commands
 COPY service ./service
 COPY simulator ./simulator
 RUN pip install ".[service]"

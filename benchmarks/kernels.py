@@ -19,10 +19,10 @@ from typing import Any
 
 import torch
 
-from client.schema import SpaceSpec
-from service.bo.kernels.ppk import ProbabilityProductKernel
-from service.bo.model import fit_model
-from service.bo.space import DTYPE, PolicySpace
+from gmmbo.client.schema import SpaceSpec
+from gmmbo.service.bo.kernels.ppk import ProbabilityProductKernel
+from gmmbo.service.bo.model import fit_model
+from gmmbo.service.bo.space import DTYPE, PolicySpace
 
 
 def benchmark_space(n_components: int, n_dims: int) -> PolicySpace:

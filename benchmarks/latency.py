@@ -65,9 +65,9 @@ import torch
 
 from benchmarks.machine_info import cpu_model, git_revision, load_average
 from benchmarks.processes import descendants, proc_stat, tree_cpu_seconds, wait_idle
-from client.local_service import LocalService
-from client.schema import GMMPolicy, GMRGrid, GMRSpec, KernelName, SpaceSpec
-from service.bo.space import DTYPE, PolicySpace
+from gmmbo.client.schema import GMMPolicy, GMRGrid, GMRSpec, KernelName, SpaceSpec
+from gmmbo.commands.local_service import LocalService
+from gmmbo.service.bo.space import DTYPE, PolicySpace
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "benchmarks" / "out" / "latency"

@@ -41,7 +41,7 @@ from benchmarks.latency import (
     machine,
     make_history,
 )
-from service.bo.space import PolicySpace
+from gmmbo.service.bo.space import PolicySpace
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "benchmarks" / "out" / "memory"
@@ -161,7 +161,7 @@ def run(plan: Plan, progress: bool = True) -> dict[str, Any]:
 
 
 def _default_cache_size() -> int:
-    from service.settings import Settings
+    from gmmbo.service.settings import Settings
 
     return Settings.model_fields["gp_cache_size"].default  # type: ignore[no-any-return]
 

@@ -4,10 +4,11 @@
     python -m benchmarks.modelcheck --out DIR --quick    # one task, n = 6/10, seed 0 (tests)
     python -m benchmarks.modelcheck --out DIR --tasks T1,T3 --seeds 0-1
 
-For every task of ``simulator.suite`` and every kernel of the service (``trajectory`` where the
-space declares ``gmr``, ``euclidean``, ``ppk-smooth``, ``gmm-ard``, ``gmm``: what
-``service.bo.model.KERNEL_NAMES`` lists), the GP is fitted by the service's own
-``service.bo.model.fit_model`` (its priors, restarts and screening; fit seed = the seed) on
+For every task of ``gmmbo.simulator.suite`` and every kernel of the service
+(``trajectory`` where the space declares ``gmr``, ``euclidean``, ``ppk-smooth``, ``gmm-ard``,
+``gmm``: what
+``gmmbo.service.bo.model.KERNEL_NAMES`` lists), the GP is fitted by the service's own
+``gmmbo.service.bo.model.fit_model`` (its priors, restarts and screening; fit seed = the seed) on
 n random policies of the task's space (uniform points of the service's unit cube, n = 10, 20
 and 40, nested: the first n of one draw per seed) and scored on 300 other random policies:
 the held-out R² of its posterior mean, 1 − Σ(m − y)² / Σ(y − ȳ)², and the Spearman rank
@@ -16,7 +17,7 @@ correlation. Medians over seeds 0, 1, 2. Every policy is evaluated deterministic
 counted.
 
 ``auto`` is what the service does for a study with ``kernel: "auto"``:
-``service.bo.selection.fit_gp(space, "auto", ...)`` on the same data and seed. It fits its
+``gmmbo.service.bo.selection.fit_gp(space, "auto", ...)`` on the same data and seed. It fits its
 candidates and scores each by the closed-form leave-one-out log predictive density
 (``loo``) and by the log evidence (marginal likelihood plus log priors per observation,
 ``evidence``); the check records the kernel it chose under its default criterion, the R² of
@@ -27,7 +28,7 @@ default. Below the service's ``min_observations`` auto does not compare (it uses
 ``euclidean``); those cells do not count for either criterion.
 
 A kernel the service cannot fit yet (not in ``KERNEL_NAMES``), or ``auto`` without
-``service.bo.selection``, is skipped with a note in the outputs, and computed by a later
+``gmmbo.service.bo.selection``, is skipped with a note in the outputs, and computed by a later
 invocation.
 
 Written to DIR: ``modelcheck.json`` (settings, machine, the evaluated objective values per
@@ -81,7 +82,7 @@ from benchmarks.search import (
     parse_seeds,
     strict_json,
 )
-from service.bo.space import DTYPE, PolicySpace
+from gmmbo.service.bo.space import DTYPE, PolicySpace
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "benchmarks" / "out" / "modelcheck"
@@ -136,13 +137,13 @@ class CheckSettings:
 
 
 def supported_kernels() -> tuple[str, ...]:
-    from service.bo import model
+    from gmmbo.service.bo import model
 
     return tuple(getattr(model, "KERNEL_NAMES", ()))
 
 
 def auto_available() -> bool:
-    return importlib.util.find_spec("service.bo.selection") is not None
+    return importlib.util.find_spec("gmmbo.service.bo.selection") is not None
 
 
 def kernel_plan(space: PolicySpace) -> tuple[list[str], dict[str, str]]:
@@ -155,13 +156,13 @@ def kernel_plan(space: PolicySpace) -> tuple[list[str], dict[str, str]]:
             skipped[kernel] = "the space declares no gmr"
         elif kernel not in names:
             skipped[kernel] = (
-                f"not in service.bo.model.KERNEL_NAMES ({', '.join(names) or 'none'}): "
+                f"not in gmmbo.service.bo.model.KERNEL_NAMES ({', '.join(names) or 'none'}): "
                 "this service cannot fit it yet"
             )
         else:
             todo.append(kernel)
     if not auto_available():
-        skipped["auto"] = "service.bo.selection (kernel 'auto') is not in this service yet"
+        skipped["auto"] = "gmmbo.service.bo.selection (kernel 'auto') is not in this service yet"
     return todo, skipped
 
 
@@ -244,7 +245,7 @@ def fit_kernel(
     seed: int,
 ) -> dict[str, Any]:
     """One kernel's fit by the service's ``fit_model`` and its scores."""
-    from service.bo.model import fit_model
+    from gmmbo.service.bo.model import fit_model
 
     start = time.perf_counter()
     try:
@@ -258,7 +259,7 @@ def fit_kernel(
         "fit_seconds": round(time.perf_counter() - start, 3),
     }
     with contextlib.suppress(Exception):
-        from service.bo.selection import loo_log_density
+        from gmmbo.service.bo.selection import loo_log_density
 
         out["loo_log_density"] = float(loo_log_density(fitted.model))
     return out
@@ -273,7 +274,7 @@ def fit_auto(
     seed: int,
 ) -> dict[str, Any]:
     """What a study with ``kernel: "auto"`` fits on these data, and what each criterion picks."""
-    from service.bo.selection import fit_gp
+    from gmmbo.service.bo.selection import fit_gp
 
     start = time.perf_counter()
     try:
@@ -849,7 +850,7 @@ def distance_moves(space: PolicySpace, n: int, seed: int) -> dict[str, dict[str,
     coordinates of a random policy of the default task's space are redrawn: median and 90th
     percentile over ``n`` policies. The x/y standard deviations do not change a
     deterministic rollout at all."""
-    from service.bo.kernels.ppk import squared_ppk_distance
+    from gmmbo.service.bo.kernels.ppk import squared_ppk_distance
 
     names = space.coordinate_names()
     xy_stds = [i for i, name in enumerate(names) if name.startswith("stds") and name[-3:] != "[0]"]

@@ -6,18 +6,18 @@
 Experiment ``r`` (seed ``r``) draws random policies of the simulator's default task (means
 uniform in their boxes, stds log-uniform: ``ReachingTask.sample_policy``), rolls each out
 deterministically for f1 and f2, and fits the ``gmm-ard`` GP to each cost exactly as a
-study of the service would: ``service.bo.suggest.fit_study_model`` on the raw values (the
+study of the service would: ``gmmbo.service.bo.suggest.fit_study_model`` on the raw values (the
 service's only transform is the model's ``Standardize``; a study's goal, maximise f1 and
 minimise f2 as ``gmmbo optimize`` sets them, only enters the acquisition), with the
 service's default fit settings and the study seed ``r``. Per cost it records eq. 4's K
 per-component lengthscales ℓ_k (what the paper plots) and the component relevance that
 ``GET /v1/studies/{id}/model`` reports (total-effect shares of the posterior mean,
-``service.bo.relevance.component_relevance``).
+``gmmbo.service.bo.relevance.component_relevance``).
 
 The main sample size N goes to ``relevance.json`` as ``f1`` / ``f2`` (each ``lengthscales``
 and ``relevance``, experiments x K); the sweep over N (the first N policies of the same
 draws, so designs are nested) goes to ``by_n``. Ground truth: the simulator's own
-pick-freeze total effects per component (``simulator.sensitivity``), under
+pick-freeze total effects per component (``gmmbo.simulator.sensitivity``), under
 ``simulator_sensitivity``. Plots: ``relevance.png`` (main N: box plots of ℓ_k, log scale,
 and of the relevance, for f1 and f2) and ``relevance_by_n.png`` (the same against N).
 """
@@ -43,16 +43,16 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from torch import Tensor
 
 from benchmarks.machine_info import cpu_model
-from client.optimize import OBJECTIVES, TaskName
-from client.schema import GMMPolicy
-from service.bo.kernels.ppk import component_lengthscale_reference
-from service.bo.model import KernelName
-from service.bo.relevance import component_relevance
-from service.bo.space import DTYPE, PolicySpace
-from service.bo.suggest import AcquisitionSettings, StudyData, fit_study_model
-from simulator.picture import component_colour
-from simulator.sensitivity import component_sensitivity, shares
-from simulator.task import ReachingTask, default_task
+from gmmbo.client.schema import GMMPolicy
+from gmmbo.commands.optimize import OBJECTIVES, TaskName
+from gmmbo.service.bo.kernels.ppk import component_lengthscale_reference
+from gmmbo.service.bo.model import KernelName
+from gmmbo.service.bo.relevance import component_relevance
+from gmmbo.service.bo.space import DTYPE, PolicySpace
+from gmmbo.service.bo.suggest import AcquisitionSettings, StudyData, fit_study_model
+from gmmbo.simulator.picture import component_colour
+from gmmbo.simulator.sensitivity import component_sensitivity, shares
+from gmmbo.simulator.task import ReachingTask, default_task
 
 COSTS: tuple[TaskName, ...] = ("f1", "f2")
 KERNEL: KernelName = "gmm-ard"
@@ -275,14 +275,14 @@ def run(sizes: Sizes, *, show_progress: bool = True) -> dict[str, Any]:
         },
         "by_n": by_n,
         "settings": {
-            "task": "simulator.task.default_task(), deterministic rollouts",
+            "task": "gmmbo.simulator.task.default_task(), deterministic rollouts",
             "space": spec.model_dump(),
             "kernel": KERNEL,
             "goals": {cost: OBJECTIVES[cost] for cost in COSTS},
-            "fit": "service.bo.suggest.fit_study_model with the service's defaults "
+            "fit": "gmmbo.service.bo.suggest.fit_study_model with the service's defaults "
             "(Standardize outcome, fit_model max_iterations 200)",
             "acquisition_settings": asdict(settings),
-            "relevance": "service.bo.relevance.component_relevance, n_samples 256, seed 0",
+            "relevance": "gmmbo.service.bo.relevance.component_relevance, n_samples 256, seed 0",
             "component_lengthscale_reference": reference,
             "component_lengthscale_bounds": [reference / 100.0, reference * 100.0],
             # LogNormal(log ℓ_ref, 1): mode ℓ_ref / e, median ℓ_ref.

@@ -25,12 +25,12 @@ from pathlib import Path
 import numpy as np
 import pymunk
 
-from simulator.arm import PlanarArm
-from simulator.control import track
-from simulator.kinematics import inverse_kinematics
-from simulator.policy import policy_arrays
-from simulator.rollout import reference_from_policy
-from simulator.task import default_task
+from gmmbo.simulator.arm import PlanarArm
+from gmmbo.simulator.control import track
+from gmmbo.simulator.kinematics import inverse_kinematics
+from gmmbo.simulator.policy import policy_arrays
+from gmmbo.simulator.rollout import reference_from_policy
+from gmmbo.simulator.task import default_task
 
 
 def _cpu_model() -> str:

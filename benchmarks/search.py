@@ -6,7 +6,7 @@
 
 The proof harness of issue 11 (section 5): does the service's default kernel (``auto``) find
 better policies in a given number of rollouts than the other Bayesian optimisers, on every
-task of ``simulator.suite`` (``T0-f1``, ``T0-f2``, ``T1`` … ``T5``; ``f1`` and ``f2`` are
+task of ``gmmbo.simulator.suite`` (``T0-f1``, ``T0-f2``, ``T1`` … ``T5``; ``f1`` and ``f2`` are
 accepted as the old names of ``T0-f1`` and ``T0-f2``)? Each task is a policy space (a
 ``SpaceSpec`` with its GMR execution declared) and an objective (``task.metric`` in the
 direction ``task.goal``); a run's k-th evaluation is ``task.evaluate(policy, seed=k)``: the
@@ -17,11 +17,11 @@ Methods, each with its own documented defaults (no tuning for this benchmark):
 
 * ``auto``, ``trajectory``, ``ppk-smooth``, ``euclidean``, ``gmm-ard``, ``gmm``: the gmmbo
   service (a real ``gmmbo serve`` on loopback with a temporary SQLite file,
-  ``client.local_service.LocalService``) through the HTTP API and the SDK (``Study.create``
+  ``gmmbo.commands.local_service.LocalService``) through the HTTP API and the SDK (``Study.create``
   + ``Study.optimize``, one worker), with the study's ``kernel`` set; the service's
   defaults otherwise: ``n_initial`` = 8 Sobol trials, its acquisition settings, background
   fits. ``auto`` (the service's default) chooses among the others at its refits. A kernel
-  this service cannot fit yet (not in ``service.bo.model.KERNEL_NAMES``), or ``trajectory``
+  this service cannot fit yet (not in ``gmmbo.service.bo.model.KERNEL_NAMES``), or ``trajectory``
   on a space without ``gmr``, is recorded as *skipped*, and retried by the next invocation.
 * ``optuna-gp``, ``optuna-tpe``: Optuna's ``GPSampler`` and ``TPESampler`` with their defaults
   (10 random startup trials), ask/tell in-process. GPSampler optimises its acquisition with
@@ -46,7 +46,7 @@ Methods, each with its own documented defaults (no tuning for this benchmark):
 * ``random``: uniform random points of the box.
 
 Every method searches the same box: the service's own unit-cube encoding of the task's policy
-space (``service.bo.space.PolicySpace``); the in-process methods get its d coordinates as
+space (``gmmbo.service.bo.space.PolicySpace``); the in-process methods get its d coordinates as
 floats in [0, 1] and every point is decoded to a ``GMMPolicy`` with
 ``PolicySpace.to_policies``, the map the service uses. The budget is counted in rollouts
 (evaluations); one that fails (``SimulationError``: the physics diverged) counts and improves
@@ -118,13 +118,13 @@ from rich.progress import (
 
 from benchmarks.machine_info import cpu_model, git_revision, load_average
 from benchmarks.processes import wait_idle
-from client.local_service import LocalService
-from client.schema import GMMPolicy, Goal, KernelName, SpaceSpec
-from client.study import Progress as TrialProgress
-from client.study import Study
-from client.sync import Client
-from service.bo.space import DTYPE, PolicySpace
-from simulator.suite import SUITE, SuiteTask, suite_task
+from gmmbo.client.schema import GMMPolicy, Goal, KernelName, SpaceSpec
+from gmmbo.client.study import Progress as TrialProgress
+from gmmbo.client.study import Study
+from gmmbo.client.sync import Client
+from gmmbo.commands.local_service import LocalService
+from gmmbo.service.bo.space import DTYPE, PolicySpace
+from gmmbo.simulator.suite import SUITE, SuiteTask, suite_task
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "benchmarks" / "out" / "search"
@@ -463,17 +463,19 @@ def service_skip_reason(kernel: str, spec: SpaceSpec) -> str | None:
     """Why the service cannot run ``kernel`` on ``spec`` here, or ``None`` if it can."""
     if kernel == "trajectory" and spec.gmr is None:
         return "the task's space declares no gmr (the trajectory kernel needs it)"
-    from service.bo import model
+    from gmmbo.service.bo import model
 
     names = tuple(getattr(model, "KERNEL_NAMES", ()))
     if kernel == "auto":
-        supported = "auto" in names or importlib.util.find_spec("service.bo.selection") is not None
+        supported = (
+            "auto" in names or importlib.util.find_spec("gmmbo.service.bo.selection") is not None
+        )
     else:
         supported = kernel in names
     if not supported:
         return (
             f"this service cannot fit {kernel!r} yet "
-            f"(service.bo.model.KERNEL_NAMES = {', '.join(names) or 'none'})"
+            f"(gmmbo.service.bo.model.KERNEL_NAMES = {', '.join(names) or 'none'})"
         )
     return None
 

@@ -23,10 +23,10 @@ from typing import Any
 
 import torch
 
-from client.schema import SpaceSpec
-from service.bo.kernels.divergence import DIVERGENCES, divergence_gram, divergence_matrix
-from service.bo.kernels.ppk import squared_ppk_distance
-from service.bo.space import DTYPE, PolicySpace
+from gmmbo.client.schema import SpaceSpec
+from gmmbo.service.bo.kernels.divergence import DIVERGENCES, divergence_gram, divergence_matrix
+from gmmbo.service.bo.kernels.ppk import squared_ppk_distance
+from gmmbo.service.bo.space import DTYPE, PolicySpace
 
 DISTANCES = ("ppk", *DIVERGENCES)
 LABELS = {

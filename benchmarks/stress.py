@@ -66,10 +66,10 @@ from sqlalchemy.engine import URL
 from sqlalchemy.pool import NullPool
 
 from benchmarks.machine_info import cpu_model, git_revision, load_average
-from client import Client, RetryPolicy
-from client.exceptions import GmmboClientError
-from client.local_service import free_port
-from service.storage.engine import normalise_database_url
+from gmmbo.client import Client, RetryPolicy
+from gmmbo.client.exceptions import GmmboClientError
+from gmmbo.commands.local_service import free_port
+from gmmbo.service.storage.engine import normalise_database_url
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "benchmarks" / "out" / "stress"
@@ -247,7 +247,7 @@ class ServeProcess:
         env = {k: v for k, v in os.environ.items() if not k.startswith("GMMBO_")}
         env["GMMBO_TORCH_THREADS"] = "1"
         env["GMMBO_GP_FIT_MODE"] = self.gp_fit_mode
-        command = [sys.executable, "-m", "client.cli", "serve", "--host", "127.0.0.1"]
+        command = [sys.executable, "-m", "gmmbo.commands.cli", "serve", "--host", "127.0.0.1"]
         command += ["--port", str(self.port), "--database-url", self.database_url]
         command += ["--log-level", "warning"]
         with self.log_path.open("ab") as log:

@@ -2,18 +2,18 @@
 
 Public API::
 
-    from client import Client, AsyncClient, Study, RetryPolicy
-    from client import exceptions              # the error tree (client.exceptions)
-    from client.schema import SpaceSpec, GMMPolicy, ...   # the wire models
+    from gmmbo.client import Client, AsyncClient, Study, RetryPolicy
+    from gmmbo.client import exceptions              # the error tree (gmmbo.client.exceptions)
+    from gmmbo.client.schema import SpaceSpec, GMMPolicy, ...   # the wire models
 
 This package needs pydantic, httpx and rich only (``pip install gmmbo``); torch, numpy and
 pymunk are imported by the commands that need them, when they run.
 """
 
-from client import exceptions
-from client._async import AsyncClient
-from client._base import DEFAULT_TIMEOUT, RetryPolicy
-from client.exceptions import (
+from gmmbo.client import exceptions
+from gmmbo.client._async import AsyncClient
+from gmmbo.client._base import DEFAULT_TIMEOUT, RetryPolicy
+from gmmbo.client.exceptions import (
     AmbiguousStudyNameError,
     APIError,
     ConflictError,
@@ -30,7 +30,7 @@ from client.exceptions import (
     UnavailableError,
     UnexpectedResponseError,
 )
-from client.schema import (
+from gmmbo.client.schema import (
     GMMPolicy,
     ModelSummary,
     ObjectiveSpec,
@@ -39,8 +39,8 @@ from client.schema import (
     StudyPublic,
     TrialPublic,
 )
-from client.study import Progress, Study
-from client.sync import Client
+from gmmbo.client.study import Progress, Study
+from gmmbo.client.sync import Client
 
 __all__ = [
     "DEFAULT_TIMEOUT",

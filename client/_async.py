@@ -2,7 +2,7 @@
 
 Example::
 
-    from client import AsyncClient
+    from gmmbo.client import AsyncClient
 
     async with AsyncClient("http://127.0.0.1:8000") as client:
         study = await client.create_study("reach", space, metric="f2", n_initial=8)
@@ -10,7 +10,7 @@ Example::
         await client.tell(study.id, trial.id, {"f2": 0.04})
 
 The call logic (request building, response parsing, error mapping, when to retry) lives in
-``client._base``, shared with :class:`client.Client`; this module only sends. It runs on
+``gmmbo.client._base``, shared with :class:`gmmbo.client.Client`; this module only sends. It runs on
 asyncio or trio (the waits between retries are ``anyio.sleep``).
 """
 
@@ -23,8 +23,8 @@ from typing import Any, TypeVar
 import anyio
 import httpx
 
-from client._base import DEFAULT_TIMEOUT, BaseClient, Call, RetryPolicy
-from client.schema import (
+from gmmbo.client._base import DEFAULT_TIMEOUT, BaseClient, Call, RetryPolicy
+from gmmbo.client.schema import (
     GMMPolicy,
     Goal,
     KernelName,
@@ -50,14 +50,14 @@ class AsyncClient(BaseClient):
             none).
         timeout: Seconds, or an ``httpx.Timeout`` (default: 5 s to connect, 60 s to answer;
             ``None``: wait forever).
-        retries: Retries after a failed attempt, when safe (see ``client._base``): an int
-            (that many, with the default backoff) or a :class:`client.RetryPolicy`
+        retries: Retries after a failed attempt, when safe (see ``gmmbo.client._base``): an int
+            (that many, with the default backoff) or a :class:`gmmbo.client.RetryPolicy`
             (default: ``RetryPolicy()``, up to 3 retries); ``0`` never retries.
         transport: The httpx transport (default: a fresh ``httpx.AsyncHTTPTransport``); tests
             inject one to drop responses or fake failures.
         headers: Extra headers sent with every request.
 
-    Every method raises a :mod:`client.exceptions` error when the call fails.
+    Every method raises a :mod:`gmmbo.client.exceptions` error when the call fails.
     """
 
     def __init__(

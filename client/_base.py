@@ -44,8 +44,8 @@ import httpx
 from pydantic import BaseModel
 from pydantic import ValidationError as PydanticValidationError
 
-from client import exceptions
-from client.schema import (
+from gmmbo.client import exceptions
+from gmmbo.client.schema import (
     AskRequest,
     AskResponse,
     AttachRequest,
@@ -235,8 +235,8 @@ def _policy(policy: GMMPolicy | Mapping[str, Any]) -> GMMPolicy:
 
 
 class BaseClient:
-    """The configuration and the call logic of :class:`client.Client` and
-    :class:`client.AsyncClient` (see their docstrings for the arguments)."""
+    """The configuration and the call logic of :class:`gmmbo.client.Client` and
+    :class:`gmmbo.client.AsyncClient` (see their docstrings for the arguments)."""
 
     def __init__(
         self,

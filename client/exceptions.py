@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, ClassVar
 import httpx
 
 if TYPE_CHECKING:
-    from client.schema import StudyPublic
+    from gmmbo.client.schema import StudyPublic
 
 __all__ = [
     "APIError",

@@ -2,7 +2,7 @@
 
 Example::
 
-    from client import Client, GMMPolicy, Study
+    from gmmbo.client import Client, GMMPolicy, Study
 
     def evaluate(policy: GMMPolicy) -> float:
         return run_on_the_robot(policy)            # the cost of one rollout
@@ -38,13 +38,13 @@ from dataclasses import dataclass
 from numbers import Real
 from typing import Any
 
-from client.exceptions import (
+from gmmbo.client.exceptions import (
     AmbiguousStudyNameError,
     ConflictError,
     GmmboClientError,
     NotFoundError,
 )
-from client.schema import (
+from gmmbo.client.schema import (
     GMMPolicy,
     Goal,
     KernelName,
@@ -55,7 +55,7 @@ from client.schema import (
     TellRequest,
     TrialPublic,
 )
-from client.sync import Client
+from gmmbo.client.sync import Client
 
 __all__ = ["Evaluate", "Progress", "Study", "find_study", "lease_seconds"]
 
@@ -105,7 +105,7 @@ class Progress:
 
 
 class Study:
-    """A handle on one study of the service, through a :class:`client.Client`.
+    """A handle on one study of the service, through a :class:`gmmbo.client.Client`.
 
     Make one with :meth:`create` or :meth:`load`. ``info`` is the study as last read
     (:meth:`refresh` reads it again); ``best_trial`` is the best trial ``optimize`` found.
@@ -320,7 +320,7 @@ class Study:
             trial has completed.
 
         Raises:
-            client.exceptions.GmmboClientError: a call to the service failed (after the
+            gmmbo.client.exceptions.GmmboClientError: a call to the service failed (after the
                 client's retries); the other workers stop after their current trial.
         """
         if n_trials < 0:

@@ -2,7 +2,7 @@
 
 Example::
 
-    from client import Client
+    from gmmbo.client import Client
 
     with Client("http://127.0.0.1:8000") as client:
         study = client.create_study("reach", space, metric="f2", n_initial=8)
@@ -10,7 +10,7 @@ Example::
         client.tell(study.id, trial.id, {"f2": 0.04})
 
 The call logic (request building, response parsing, error mapping, when to retry) lives in
-``client._base``, shared with :class:`client.AsyncClient`; this module only sends.
+``gmmbo.client._base``, shared with :class:`gmmbo.client.AsyncClient`; this module only sends.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from typing import Any, TypeVar
 
 import httpx
 
-from client._base import DEFAULT_TIMEOUT, BaseClient, Call, RetryPolicy
-from client.schema import (
+from gmmbo.client._base import DEFAULT_TIMEOUT, BaseClient, Call, RetryPolicy
+from gmmbo.client.schema import (
     GMMPolicy,
     Goal,
     KernelName,
@@ -49,14 +49,14 @@ class Client(BaseClient):
             none).
         timeout: Seconds, or an ``httpx.Timeout`` (default: 5 s to connect, 60 s to answer;
             ``None``: wait forever).
-        retries: Retries after a failed attempt, when safe (see ``client._base``): an int
-            (that many, with the default backoff) or a :class:`client.RetryPolicy`
+        retries: Retries after a failed attempt, when safe (see ``gmmbo.client._base``): an int
+            (that many, with the default backoff) or a :class:`gmmbo.client.RetryPolicy`
             (default: ``RetryPolicy()``, up to 3 retries); ``0`` never retries.
         transport: The httpx transport (default: a fresh ``httpx.HTTPTransport``); tests
             inject one to drop responses or fake failures.
         headers: Extra headers sent with every request.
 
-    Every method raises a :mod:`client.exceptions` error when the call fails.
+    Every method raises a :mod:`gmmbo.client.exceptions` error when the call fails.
     """
 
     def __init__(

@@ -20,14 +20,18 @@ from fastapi.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from swagger_ui_bundle import swagger_ui_path
 
-from service.api.errors import UnsupportedMediaTypeError, error_response, install_error_handlers
-from service.api.routes import health, studies, trials
-from service.bo.suggest import AcquisitionSettings
-from service.metrics import ServiceMetrics
-from service.operations import StudyOperations
-from service.settings import Settings
-from service.storage import SQLStorage
-from service.structured_logging import configure_logging
+from gmmbo.service.api.errors import (
+    UnsupportedMediaTypeError,
+    error_response,
+    install_error_handlers,
+)
+from gmmbo.service.api.routes import health, studies, trials
+from gmmbo.service.bo.suggest import AcquisitionSettings
+from gmmbo.service.metrics import ServiceMetrics
+from gmmbo.service.operations import StudyOperations
+from gmmbo.service.settings import Settings
+from gmmbo.service.storage import SQLStorage
+from gmmbo.service.structured_logging import configure_logging
 
 logger = logging.getLogger("gmmbo.app")
 
@@ -118,7 +122,7 @@ def require_json_body(request: Request) -> None:
 
 
 #: Statuses that any route can answer, declared once for the OpenAPI document, so that the
-#: document describes every response the service sends (``service.api.errors``).
+#: document describes every response the service sends (``gmmbo.service.api.errors``).
 _SHARED_RESPONSES: dict[str, str] = {
     "401": "API keys are configured and the request carries none, or an unknown one",
     "503": "The database is unreachable or locked, or no GP fit converged: retry (`Retry-After`)",
@@ -133,7 +137,7 @@ _BODY_RESPONSES: dict[str, str] = {
 def _with_shared_responses(document: dict[str, Any], *, api_keys: bool) -> dict[str, Any]:
     """The OpenAPI ``document`` with the error responses that every route shares.
 
-    Every error body is an ``ErrorBody`` (``service.api.errors``), FastAPI's default 422
+    Every error body is an ``ErrorBody`` (``gmmbo.service.api.errors``), FastAPI's default 422
     body (``HTTPValidationError``) included, so that is replaced too. With ``api_keys``
     the ``/v1`` routes declare their Bearer and ``X-API-Key`` schemes.
     """

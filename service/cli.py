@@ -8,7 +8,7 @@ import sys
 
 from pydantic import ValidationError
 
-from client.cli import missing_extra
+from gmmbo.commands.cli import missing_extra
 
 DESCRIPTION = """\
 Run the gmmbo service: the HTTP ask/tell API, with one GP per study, persisted in SQLite
@@ -54,10 +54,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         import uvicorn
 
-        from service.app import create_app
-        from service.errors import GmmboError
-        from service.settings import Settings
-        from service.storage import SQLStorage
+        from gmmbo.service.app import create_app
+        from gmmbo.service.errors import GmmboError
+        from gmmbo.service.settings import Settings
+        from gmmbo.service.storage import SQLStorage
     except ImportError as exc:  # a client-only install: the service package without its extra
         print(f"gmmbo serve: {missing_extra('service', exc)}", file=sys.stderr)
         return 2

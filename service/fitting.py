@@ -18,9 +18,9 @@ from typing import Any, Literal
 
 import torch
 
-from client.schema import KernelName, SpaceSpec
-from service.bo.selection import ModelState, fit_gp, model_state
-from service.bo.space import DTYPE, PolicySpace
+from gmmbo.client.schema import KernelName, SpaceSpec
+from gmmbo.service.bo.selection import ModelState, fit_gp, model_state
+from gmmbo.service.bo.space import DTYPE, PolicySpace
 
 logger = logging.getLogger("gmmbo.fitting")
 
@@ -49,7 +49,7 @@ def fit_hyperparameters(
         train_y: ``n`` objective values.
         warm_start: the last ``ModelState`` as JSON.
         compare: whether an ``auto`` fit may compare the candidate kernels (see
-            ``service.bo.selection.fit_gp``).
+            ``gmmbo.service.bo.selection.fit_gp``).
     """
     policy_space = PolicySpace.from_spec(SpaceSpec.model_validate(space))
     x = torch.tensor(train_x, dtype=DTYPE).reshape(-1, policy_space.dim)

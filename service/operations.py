@@ -1,6 +1,6 @@
 """Study operations: what the HTTP routes call. Transactions, locks and caches live here.
 
-The routes parse and serialise; the BO engine (``service.bo``) computes; the storage
+The routes parse and serialise; the BO engine (``gmmbo.service.bo``) computes; the storage
 persists. This layer joins them:
 
 * **ask** returns a worker's pending trials if it has any (a retried ask creates nothing);
@@ -41,7 +41,7 @@ from typing import Literal
 import torch
 from pydantic import BaseModel
 
-from client.schema import (
+from gmmbo.client.schema import (
     AttachRequest,
     GMMPolicy,
     KernelCandidate,
@@ -50,24 +50,24 @@ from client.schema import (
     StudyCreate,
     TellRequest,
 )
-from service.bo.errors import BOError, InvalidPolicyError, ModelFittingError
-from service.bo.model import FittedModel
-from service.bo.relevance import component_relevance
-from service.bo.selection import (
+from gmmbo.service.bo.errors import BOError, InvalidPolicyError, ModelFittingError
+from gmmbo.service.bo.model import FittedModel
+from gmmbo.service.bo.relevance import component_relevance
+from gmmbo.service.bo.selection import (
     ModelState,
     comparison_due,
     finite_or_none,
     model_from_state,
     model_state,
 )
-from service.bo.space import DTYPE, PolicySpace
-from service.bo.suggest import (
+from gmmbo.service.bo.space import DTYPE, PolicySpace
+from gmmbo.service.bo.suggest import (
     AcquisitionSettings,
     StudyData,
     suggest,
     uses_sobol,
 )
-from service.errors import (
+from gmmbo.service.errors import (
     ConflictError,
     GmmboError,
     InvalidInputError,
@@ -75,9 +75,9 @@ from service.errors import (
     StaleStateError,
     UnavailableError,
 )
-from service.fitting import FitRunner
-from service.settings import Settings
-from service.storage import (
+from gmmbo.service.fitting import FitRunner
+from gmmbo.service.settings import Settings
+from gmmbo.service.storage import (
     IdempotencyKey,
     Storage,
     StoredResponse,
@@ -85,7 +85,7 @@ from service.storage import (
     StudySnapshot,
     TrialRecord,
 )
-from service.storage.records import thaw_json
+from gmmbo.service.storage.records import thaw_json
 
 logger = logging.getLogger("gmmbo.operations")
 

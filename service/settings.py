@@ -14,10 +14,10 @@ from typing import Annotated, Any, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from client.schema import AskRequest
-from service.errors import InvalidInputError
-from service.storage.base import DEFAULT_IDEMPOTENCY_KEY_RETENTION_SECONDS
-from service.storage.engine import DEFAULT_SQLITE_BUSY_TIMEOUT_MS, normalise_database_url
+from gmmbo.client.schema import AskRequest
+from gmmbo.service.errors import InvalidInputError
+from gmmbo.service.storage.base import DEFAULT_IDEMPOTENCY_KEY_RETENTION_SECONDS
+from gmmbo.service.storage.engine import DEFAULT_SQLITE_BUSY_TIMEOUT_MS, normalise_database_url
 
 __all__ = ["MIN_API_KEY_LENGTH", "Settings", "get_settings"]
 

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import pymunk
 
-from simulator.errors import InvalidConfigError
-from simulator.kinematics import Elbow, Pair, elbow_range
+from gmmbo.simulator.errors import InvalidConfigError
+from gmmbo.simulator.kinematics import Elbow, Pair, elbow_range
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,9 @@
 """``gmmbo rollout``: roll a GMM policy out on a task and print f1, f2 (and its metrics) as JSON.
 
 Without ``--task`` the default task, exactly as before; ``--task NAME`` selects a task of
-:mod:`simulator.suite` (``--list-tasks`` lists them).
+:mod:`gmmbo.simulator.suite` (``--list-tasks`` lists them).
 
-Registered by ``client/cli.py``. numpy and pymunk are imported with this module (so a
+Registered by ``commands/cli.py``. numpy and pymunk are imported with this module (so a
 missing ``sim`` extra is reported as such); matplotlib only when a picture is asked for.
 """
 
@@ -19,10 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from simulator.errors import InvalidConfigError, InvalidPolicyError, SimulatorError
-from simulator.policy import parse_policy
-from simulator.suite import SUITE, SuiteTask, suite_task
-from simulator.task import ReachingTask, default_task
+from gmmbo.simulator.errors import InvalidConfigError, InvalidPolicyError, SimulatorError
+from gmmbo.simulator.policy import parse_policy
+from gmmbo.simulator.suite import SUITE, SuiteTask, suite_task
+from gmmbo.simulator.task import ReachingTask, default_task
 
 DESCRIPTION = """\
 Roll a GMM policy out on the default task (a planar two-link arm in pymunk, Fig. 3 of the
@@ -184,7 +184,7 @@ def _run(args: argparse.Namespace, task: ReachingTask, suite: SuiteTask | None) 
     except InvalidPolicyError as exc:
         raise _UsageError(f"invalid policy in {source}: {exc}") from None
     if args.picture or args.gif:
-        from simulator.picture import animate_rollout, draw_rollout
+        from gmmbo.simulator.picture import animate_rollout, draw_rollout
 
         config = task.config.rollout
         if args.picture:
@@ -198,7 +198,7 @@ def _run(args: argparse.Namespace, task: ReachingTask, suite: SuiteTask | None) 
                     result, policy, config, args.picture, others=others, space=task.space()
                 )
             else:
-                from simulator.suite import draw_task
+                from gmmbo.simulator.suite import draw_task
 
                 draw_task(suite, result, policy, args.picture, others=others)
         if args.gif:
@@ -242,7 +242,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Stand-alone entry point (``python -m simulator.cli``), same as ``gmmbo rollout``."""
+    """Stand-alone entry point (``python -m gmmbo.simulator.cli``), same as ``gmmbo rollout``."""
     parser = argparse.ArgumentParser(
         prog=PROG,
         description=DESCRIPTION,

@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from simulator.arm import PlanarArm
-from simulator.errors import InvalidConfigError, SimulationError
-from simulator.kinematics import FloatArray, Pair
+from gmmbo.simulator.arm import PlanarArm
+from gmmbo.simulator.errors import InvalidConfigError, SimulationError
+from gmmbo.simulator.kinematics import FloatArray, Pair
 
 
 @dataclass(frozen=True)

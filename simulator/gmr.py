@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from simulator.kinematics import FloatArray
+from gmmbo.simulator.kinematics import FloatArray
 
 
 @dataclass(frozen=True)

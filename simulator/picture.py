@@ -20,10 +20,10 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Ellipse, Rectangle
 
-from client.schema import SpaceSpec
-from simulator.kinematics import FloatArray, forward_kinematics, jacobian, joint_positions
-from simulator.policy import MixtureArrays, PolicyLike, policy_arrays
-from simulator.rollout import RolloutConfig, RolloutResult
+from gmmbo.client.schema import SpaceSpec
+from gmmbo.simulator.kinematics import FloatArray, forward_kinematics, jacobian, joint_positions
+from gmmbo.simulator.policy import MixtureArrays, PolicyLike, policy_arrays
+from gmmbo.simulator.rollout import RolloutConfig, RolloutResult
 
 _COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
 
@@ -279,13 +279,13 @@ def animate_rollout(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Write the default task's pictures (``python -m simulator.picture [DIRECTORY]``)."""
+    """Write the default task's pictures (``python -m gmmbo.simulator.picture [DIRECTORY]``)."""
     import argparse
 
-    from simulator.task import default_task
+    from gmmbo.simulator.task import default_task
 
     parser = argparse.ArgumentParser(
-        prog="python -m simulator.picture", description="Pictures of the default task."
+        prog="python -m gmmbo.simulator.picture", description="Pictures of the default task."
     )
     parser.add_argument("directory", nargs="?", default="docs/img")
     parser.add_argument("--random", type=int, default=30, help="random policies in gray")

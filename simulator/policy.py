@@ -1,4 +1,4 @@
-"""Policies on the wire (``client.schema.GMMPolicy``) and as numpy arrays.
+"""Policies on the wire (``gmmbo.client.schema.GMMPolicy``) and as numpy arrays.
 
 The simulator takes the service's policy format, ``{weights: [K], means: [K][D],
 covariances: [K][D][D]}``, and validates it with the wire schema (pydantic only; no torch, no
@@ -15,9 +15,9 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import ValidationError
 
-from client.schema import GMMPolicy
-from simulator.errors import InvalidPolicyError
-from simulator.kinematics import FloatArray
+from gmmbo.client.schema import GMMPolicy
+from gmmbo.simulator.errors import InvalidPolicyError
+from gmmbo.simulator.kinematics import FloatArray
 
 PolicyLike = GMMPolicy | Mapping[str, Any]
 

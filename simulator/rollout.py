@@ -24,11 +24,11 @@ from typing import Any, Literal
 
 import numpy as np
 
-from simulator.arm import ArmConfig, PlanarArm
-from simulator.control import ControllerConfig, track
-from simulator.errors import InvalidConfigError, InvalidPolicyError
-from simulator.gmr import condition
-from simulator.kinematics import (
+from gmmbo.simulator.arm import ArmConfig, PlanarArm
+from gmmbo.simulator.control import ControllerConfig, track
+from gmmbo.simulator.errors import InvalidConfigError, InvalidPolicyError
+from gmmbo.simulator.gmr import condition
+from gmmbo.simulator.kinematics import (
     FloatArray,
     Pair,
     forward_kinematics,
@@ -36,7 +36,7 @@ from simulator.kinematics import (
     jacobian,
     manipulability,
 )
-from simulator.policy import MixtureArrays, PolicyLike, policy_arrays
+from gmmbo.simulator.policy import MixtureArrays, PolicyLike, policy_arrays
 
 PolicySpaceKind = Literal["task", "joint"]
 

@@ -1,4 +1,4 @@
-"""Random policies from a ``client.schema.SpaceSpec``, through a unit-cube parameterisation.
+"""Random policies from a ``gmmbo.client.schema.SpaceSpec``, through a unit-cube parameterisation.
 
 Every policy of the space is the image of a point ``u`` of the unit cube ``[0, 1]^P``,
 laid out component by component, so a sensitivity analysis can swap one component's block:
@@ -28,9 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from client.schema import GMMPolicy, SpaceSpec
-from simulator.kinematics import FloatArray
-from simulator.policy import MixtureArrays
+from gmmbo.client.schema import GMMPolicy, SpaceSpec
+from gmmbo.simulator.kinematics import FloatArray
+from gmmbo.simulator.policy import MixtureArrays
 
 
 def correlation_cholesky(partials: npt.ArrayLike, n_dims: int) -> FloatArray:

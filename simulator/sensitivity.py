@@ -1,6 +1,6 @@
 """How much of each cost's variance each mixture component explains (pick-freeze Sobol).
 
-Random policies are points ``u`` of the space's unit cube (see :mod:`simulator.sampling`),
+Random policies are points ``u`` of the space's unit cube (see :mod:`gmmbo.simulator.sampling`),
 whose coordinates come in one block per component. With two independent ``N x P`` samples
 ``A`` and ``B`` and ``AB_k`` (``A`` with component ``k``'s block taken from ``B``):
 
@@ -10,7 +10,7 @@ whose coordinates come in one block per component. With two independent ``N x P`
   only component ``k``'s block with ``B``, so the mean square is twice the variance that
   remains when only that block is held fixed.
 
-``N (K + 2)`` rollouts in all. Run ``python -m simulator.sensitivity`` for the default task.
+``N (K + 2)`` rollouts in all. Run ``python -m gmmbo.simulator.sensitivity`` for the default task.
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from simulator.kinematics import FloatArray
-from simulator.task import ReachingTask, default_task
+from gmmbo.simulator.kinematics import FloatArray
+from gmmbo.simulator.task import ReachingTask, default_task
 
 
 @dataclass(frozen=True)
@@ -154,7 +154,7 @@ def format_table(sens: Sensitivity) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m simulator.sensitivity",
+        prog="python -m gmmbo.simulator.sensitivity",
         description="Pick-freeze Sobol indices of f1 and f2 per component, default task.",
     )
     parser.add_argument("--n", type=int, default=256, help="base sample size N (default 256)")

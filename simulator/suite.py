@@ -1,10 +1,10 @@
 """A suite of named tasks on the simulated arm, each a study-ready objective (issue 11, §4).
 
-Every task is a policy space (a :class:`client.schema.SpaceSpec` that declares its GMR
+Every task is a policy space (a :class:`gmmbo.client.schema.SpaceSpec` that declares its GMR
 execution: time, dimension 0, is the input; the outputs are x and y) and an objective
 computed from rollouts of the arm::
 
-    from simulator.suite import SUITE, suite_task
+    from gmmbo.simulator.suite import SUITE, suite_task
     task = suite_task("T1")
     space = task.space()                           # fresh SpaceSpec, gmr declared
     policy = task.sample_policy(np.random.default_rng(0))
@@ -31,7 +31,7 @@ the simulated hand **exactly at** the recorded step of ``t_i`` (the via times ar
 the 0.01 s control step): the timing of the hand-over is part of the task, and the servo's
 lag (often 0.1-0.2 m during a hand-over) has to be planned for by the policy.
 
-``python -m simulator.suite --measure`` measures every task (centre policy, 200 random
+``python -m gmmbo.simulator.suite --measure`` measures every task (centre policy, 200 random
 policies, a CMA-ES run, per-component sensitivities); ``--pictures DIR`` draws them. The
 numbers and pictures are in docs/simulator.md, "Task suite".
 """
@@ -52,12 +52,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from client.schema import GMMPolicy, Goal, SpaceSpec
-from simulator.errors import InvalidConfigError
-from simulator.kinematics import FloatArray, Pair
-from simulator.policy import PolicyLike, parse_policy
-from simulator.rollout import RolloutConfig, RolloutResult
-from simulator.task import (
+from gmmbo.client.schema import GMMPolicy, Goal, SpaceSpec
+from gmmbo.simulator.errors import InvalidConfigError
+from gmmbo.simulator.kinematics import FloatArray, Pair
+from gmmbo.simulator.policy import PolicyLike, parse_policy
+from gmmbo.simulator.rollout import RolloutConfig, RolloutResult
+from gmmbo.simulator.task import (
     DEFAULT_ARM,
     DEFAULT_BOXES,
     DEFAULT_CONTROLLER,
@@ -526,7 +526,7 @@ class TaskMeasurement:
         extra: further numbers (``optimised_other_seeds``: a stochastic task's optimised
             policy evaluated on seeds 1-20, the run having seen seed 0 only).
         total_effects: a ``K`` array of pick-freeze total-effect indices of the metric per
-            component (see :mod:`simulator.sensitivity`), or ``None``.
+            component (see :mod:`gmmbo.simulator.sensitivity`), or ``None``.
         seconds: wall time of the measurement.
     """
 
@@ -637,7 +637,7 @@ def measure(
         n_sensitivity: base sample size of the pick-freeze total effects (0: none).
         seed: the seed of the random policies, steps and sensitivity samples.
     """
-    from simulator.sensitivity import pick_freeze
+    from gmmbo.simulator.sensitivity import pick_freeze
 
     start = time.perf_counter()
     sampler = task.reaching_task.sampler
@@ -811,7 +811,7 @@ def draw_task(
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from simulator.picture import component_colour, draw_scene
+    from gmmbo.simulator.picture import component_colour, draw_scene
 
     fig = Figure(figsize=(10.0, 5.2), dpi=dpi, layout="constrained")
     FigureCanvasAgg(fig)
@@ -905,9 +905,9 @@ def draw_pictures(directory: str | Path, n_random: int = 12) -> list[Path]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m simulator.suite``: list, measure or draw the suite's tasks."""
+    """``python -m gmmbo.simulator.suite``: list, measure or draw the suite's tasks."""
     parser = argparse.ArgumentParser(
-        prog="python -m simulator.suite",
+        prog="python -m gmmbo.simulator.suite",
         description="The named task suite: list the tasks, measure them, draw them.",
     )
     parser.add_argument("--pictures", metavar="DIR", help="write suite_<name>.png into DIR")

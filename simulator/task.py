@@ -18,7 +18,7 @@ so that the two costs depend on different components:
   tangentially (along the arc of comfortable ``r``) and contains ``x_hat``, so it decides
   ``f2`` without moving ``f1``.
 
-The measured sensitivities (``python -m simulator.sensitivity``) are in docs/simulator.md.
+The measured sensitivities (``python -m gmmbo.simulator.sensitivity``) are in docs/simulator.md.
 """
 
 from __future__ import annotations
@@ -27,14 +27,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from client.schema import CovarianceKind, GMMPolicy, GMRGrid, GMRSpec, SpaceSpec, WeightsKind
-from simulator.arm import ArmConfig
-from simulator.control import ControllerConfig
-from simulator.errors import InvalidConfigError
-from simulator.kinematics import Pair, inverse_kinematics
-from simulator.policy import PolicyLike
-from simulator.rollout import PolicySpaceKind, RolloutConfig, RolloutResult, rollout
-from simulator.sampling import SpaceSampler
+from gmmbo.client.schema import CovarianceKind, GMMPolicy, GMRGrid, GMRSpec, SpaceSpec, WeightsKind
+from gmmbo.simulator.arm import ArmConfig
+from gmmbo.simulator.control import ControllerConfig
+from gmmbo.simulator.errors import InvalidConfigError
+from gmmbo.simulator.kinematics import Pair, inverse_kinematics
+from gmmbo.simulator.policy import PolicyLike
+from gmmbo.simulator.rollout import PolicySpaceKind, RolloutConfig, RolloutResult, rollout
+from gmmbo.simulator.sampling import SpaceSampler
 
 Box = tuple[Pair, Pair]
 
@@ -228,7 +228,7 @@ class ReachingTask:
     def rollout(
         self, policy: PolicyLike, *, seed: int | None = None, stochastic: bool = False
     ) -> RolloutResult:
-        """Roll ``policy`` out (see :func:`simulator.rollout.rollout`)."""
+        """Roll ``policy`` out (see :func:`gmmbo.simulator.rollout.rollout`)."""
         return rollout(policy, self.config.rollout, seed=seed, stochastic=stochastic)
 
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_args
 
-from client.schema import FittedKernelName
+from gmmbo.client.schema import FittedKernelName
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from client.local_service import LocalService
+from gmmbo.commands.local_service import LocalService
 from tests import readme_shell
 
 README = Path(__file__).resolve().parents[1] / "README.md"

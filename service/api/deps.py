@@ -8,9 +8,9 @@ from typing import Annotated
 
 from fastapi import Depends, Header, Request
 
-from service.api.errors import UnauthorizedError
-from service.operations import StudyOperations
-from service.settings import Settings
+from gmmbo.service.api.errors import UnauthorizedError
+from gmmbo.service.operations import StudyOperations
+from gmmbo.service.settings import Settings
 
 
 def get_operations(request: Request) -> StudyOperations:

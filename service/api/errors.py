@@ -1,6 +1,6 @@
 """The one place where errors become HTTP responses.
 
-Every error body is ``client.schema.ErrorBody``: ``{error, detail, field}``.
+Every error body is ``gmmbo.client.schema.ErrorBody``: ``{error, detail, field}``.
 
 =================================  ======  ============================================
 error                              status  when
@@ -18,7 +18,7 @@ a body JSON cannot decode          422     ``invalid_json`` (FastAPI would say 4
 anything else                      500     a bug: logged with its traceback
 =================================  ======  ============================================
 
-``service.app`` declares the statuses every route shares (401, 413, 415, 503) in the OpenAPI
+``gmmbo.service.app`` declares the statuses every route shares (401, 413, 415, 503) in the OpenAPI
 document, and this module's ``ErrorBody`` for each of them.
 """
 
@@ -33,9 +33,9 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from client.schema import ErrorBody
-from service.bo.errors import BOError, InvalidPolicyError, ModelFittingError
-from service.errors import (
+from gmmbo.client.schema import ErrorBody
+from gmmbo.service.bo.errors import BOError, InvalidPolicyError, ModelFittingError
+from gmmbo.service.errors import (
     ConflictError,
     GmmboError,
     InvalidInputError,

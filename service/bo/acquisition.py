@@ -25,7 +25,7 @@ class CachedPosteriorLogEI(LogExpectedImprovement):
     """``LogExpectedImprovement`` with moments from a cached training solve.
 
     Only for a ``SingleTaskGP`` whose covariance is a ``ScaleKernel`` around a stationary
-    kernel (``k(x, x)`` equals the output scale): every kernel of ``service.bo`` is one.
+    kernel (``k(x, x)`` equals the output scale): every kernel of ``gmmbo.service.bo`` is one.
 
     Args:
         model: a fitted single-output ``SingleTaskGP`` with a ``Standardize`` transform.

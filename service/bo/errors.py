@@ -1,4 +1,4 @@
-"""Errors of the BO engine (``service.bo``).
+"""Errors of the BO engine (``gmmbo.service.bo``).
 
 ::
 

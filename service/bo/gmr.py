@@ -9,7 +9,7 @@ split into inputs ``i`` and outputs ``o``, the conditional mean at an input valu
 with the responsibilities ``h_k`` a softmax of log densities (a time far from every
 component does not underflow to 0/0). Everything here is differentiable in the unit-cube
 vector, so the ``trajectory`` kernel's features can be optimised through by the
-acquisition. ``simulator.gmr`` is the numpy twin that the simulator rolls out with; a test
+acquisition. ``gmmbo.simulator.gmr`` is the numpy twin that the simulator rolls out with; a test
 checks that the two agree.
 """
 
@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from client.schema import GMRSpec
-from service.bo.space import DTYPE, GMMTensors
+from gmmbo.client.schema import GMRSpec
+from gmmbo.service.bo.space import DTYPE, GMMTensors
 
 LOG_2PI = math.log(2.0 * math.pi)
 

@@ -23,18 +23,18 @@ from gpytorch.kernels import Kernel, ScaleKernel
 from gpytorch.mlls import ExactMarginalLogLikelihood
 from torch import Tensor
 
-from client.schema import FittedKernelName, KernelName
-from service.bo.errors import ModelFittingError
-from service.bo.kernels.euclidean import euclidean_kernel
-from service.bo.kernels.ppk import ProbabilityProductKernel
-from service.bo.kernels.ppk_smooth import SmoothedProbabilityProductKernel
-from service.bo.kernels.trajectory import TrajectoryKernel
-from service.bo.space import DTYPE, PolicySpace
+from gmmbo.client.schema import FittedKernelName, KernelName
+from gmmbo.service.bo.errors import ModelFittingError
+from gmmbo.service.bo.kernels.euclidean import euclidean_kernel
+from gmmbo.service.bo.kernels.ppk import ProbabilityProductKernel
+from gmmbo.service.bo.kernels.ppk_smooth import SmoothedProbabilityProductKernel
+from gmmbo.service.bo.kernels.trajectory import TrajectoryKernel
+from gmmbo.service.bo.space import DTYPE, PolicySpace
 
 if TYPE_CHECKING:
-    from service.bo.selection import KernelSelection
+    from gmmbo.service.bo.selection import KernelSelection
 
-#: Every kernel a model can be fitted with (``auto`` chooses among them: service.bo.selection).
+#: Every kernel a model can be fitted with (``auto`` chooses among them in ``bo.selection``).
 KERNEL_NAMES: tuple[FittedKernelName, ...] = (
     "trajectory",
     "euclidean",
@@ -275,7 +275,7 @@ def fit_model(
 
     Args:
         space: the policy space.
-        kernel: one of ``KERNEL_NAMES`` (``auto`` is ``service.bo.selection.fit_gp``).
+        kernel: one of ``KERNEL_NAMES`` (``auto`` is ``gmmbo.service.bo.selection.fit_gp``).
         train_x: ``n x d`` unit-cube vectors, ``n >= 1``.
         train_y: ``n x 1`` objective values.
         warm_start: the last fit's hyperparameters; the first start when it fits the model.

@@ -24,7 +24,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from service.bo.space import DTYPE, PolicySpace
+from gmmbo.service.bo.space import DTYPE, PolicySpace
 
 
 def total_effect_indices(

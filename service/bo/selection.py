@@ -37,16 +37,16 @@ import torch
 from botorch.models import SingleTaskGP
 from torch import Tensor
 
-from client.schema import FittedKernelName, KernelName
-from service.bo.errors import ModelFittingError
-from service.bo.model import (
+from gmmbo.client.schema import FittedKernelName, KernelName
+from gmmbo.service.bo.errors import ModelFittingError
+from gmmbo.service.bo.model import (
     KERNEL_NAMES,
     FittedModel,
     HyperparameterState,
     fit_model,
     model_with_hyperparameters,
 )
-from service.bo.space import DTYPE, PolicySpace
+from gmmbo.service.bo.space import DTYPE, PolicySpace
 
 Criterion = Literal["loo", "evidence"]
 #: The version of :meth:`ModelState.to_json`'s layout (a flat dict of lists is version 1).

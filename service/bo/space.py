@@ -35,8 +35,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from client.schema import GMMPolicy, GMRSpec, SpaceSpec
-from service.bo.errors import InvalidPolicyError, InvalidSpaceError
+from gmmbo.client.schema import GMMPolicy, GMRSpec, SpaceSpec
+from gmmbo.service.bo.errors import InvalidPolicyError, InvalidSpaceError
 
 DTYPE = torch.float64
 #: Relative slack when checking a policy against the bounds (round-off of exp/log).

@@ -3,7 +3,7 @@
 * The first ``n_initial`` trials are points of a scrambled Sobol sequence over the space,
   numbered by trial: trial ``i`` gets point ``i``, so a study's design is reproducible from
   its seed whatever the order of asks.
-* Then a GP is fitted (``service.bo.selection.fit_gp``: the study's kernel, or
+* Then a GP is fitted (``gmmbo.service.bo.selection.fit_gp``: the study's kernel, or
   for ``auto`` the best of the candidates) and an acquisition function is
   optimised over the unit cube: LogEI for a single trial with nothing pending, qLogNEI
   otherwise, with every pending trial as ``X_pending`` so that parallel workers never get
@@ -28,11 +28,11 @@ from botorch.optim import optimize_acqf
 from botorch.sampling import SobolQMCNormalSampler
 from torch import Tensor
 
-from client.schema import KernelName
-from service.bo.acquisition import CachedPosteriorLogEI
-from service.bo.model import FittedModel, posterior_mean
-from service.bo.selection import ModelState, fit_gp, model_from_state, model_state
-from service.bo.space import DTYPE, PolicySpace
+from gmmbo.client.schema import KernelName
+from gmmbo.service.bo.acquisition import CachedPosteriorLogEI
+from gmmbo.service.bo.model import FittedModel, posterior_mean
+from gmmbo.service.bo.selection import ModelState, fit_gp, model_from_state, model_state
+from gmmbo.service.bo.space import DTYPE, PolicySpace
 
 Goal = Literal["minimize", "maximize"]
 

@@ -5,8 +5,8 @@ same code, chosen by the database URL. ``migrations.upgrade_database`` creates a
 the schema.
 """
 
-from service.storage.base import FinishStatus, Storage
-from service.storage.records import (
+from gmmbo.service.storage.base import FinishStatus, Storage
+from gmmbo.service.storage.records import (
     AskedTrials,
     IdempotencyKey,
     StoredResponse,
@@ -15,7 +15,7 @@ from service.storage.records import (
     TrialRecord,
     TrialSource,
 )
-from service.storage.sql import SQLStorage
+from gmmbo.service.storage.sql import SQLStorage
 
 __all__ = [
     "AskedTrials",

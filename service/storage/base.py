@@ -11,8 +11,8 @@ from collections.abc import Mapping, Sequence
 from types import TracebackType
 from typing import Any, Final, Literal, Self
 
-from client.schema import StudyCreate
-from service.storage.records import (
+from gmmbo.client.schema import StudyCreate
+from gmmbo.service.storage.records import (
     AskedTrials,
     IdempotencyKey,
     StoredResponse,
@@ -66,7 +66,7 @@ class Storage(abc.ABC):
       Trial-level methods do not check owners: the caller checks the study first
       (ownership never changes).
 
-    Errors are those of ``service.errors``: ``NotFoundError``, ``ConflictError``,
+    Errors are those of ``gmmbo.service.errors``: ``NotFoundError``, ``ConflictError``,
     ``InvalidInputError``, ``StaleStateError`` and ``UnavailableError`` (database
     unreachable or locked for longer than the timeout; retrying may succeed).
     """

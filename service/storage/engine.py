@@ -28,7 +28,7 @@ from sqlalchemy.engine import URL, Connection, make_url
 from sqlalchemy.exc import ArgumentError
 from sqlalchemy.pool import ConnectionPoolEntry
 
-from service.errors import InvalidInputError
+from gmmbo.service.errors import InvalidInputError
 
 __all__ = [
     "DEFAULT_SQLITE_BUSY_TIMEOUT_MS",

@@ -15,8 +15,8 @@ from datetime import datetime
 from types import MappingProxyType
 from typing import Any, Literal, NamedTuple
 
-from client.schema import FailureReason, StudyCreate, StudyPublic, TrialPublic, TrialStatus
-from service.errors import InvalidInputError
+from gmmbo.client.schema import FailureReason, StudyCreate, StudyPublic, TrialPublic, TrialStatus
+from gmmbo.service.errors import InvalidInputError
 
 __all__ = [
     "AskedTrials",

@@ -43,28 +43,28 @@ from sqlalchemy.engine import URL
 from sqlalchemy.exc import DataError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from client.schema import FailureReason, StudyCreate, TrialStatus
-from service.errors import (
+from gmmbo.client.schema import FailureReason, StudyCreate, TrialStatus
+from gmmbo.service.errors import (
     ConflictError,
     InvalidInputError,
     NotFoundError,
     StaleStateError,
     UnavailableError,
 )
-from service.storage.base import (
+from gmmbo.service.storage.base import (
     DEFAULT_IDEMPOTENCY_KEY_RETENTION_SECONDS,
     FinishStatus,
     Storage,
 )
-from service.storage.engine import (
+from gmmbo.service.storage.engine import (
     DEFAULT_SQLITE_BUSY_TIMEOUT_MS,
     WRITE_TRANSACTION_OPTION,
     create_storage_engine,
     is_sqlite,
     unfixable_by_retrying,
 )
-from service.storage.migrations import upgrade_database
-from service.storage.models import (
+from gmmbo.service.storage.migrations import upgrade_database
+from gmmbo.service.storage.models import (
     IDEMPOTENCY_KEY_LENGTH,
     OWNER_LENGTH,
     WORKER_ID_LENGTH,
@@ -72,7 +72,7 @@ from service.storage.models import (
     StudyRow,
     TrialRow,
 )
-from service.storage.records import (
+from gmmbo.service.storage.records import (
     AskedTrials,
     IdempotencyKey,
     StoredResponse,
@@ -85,7 +85,7 @@ from service.storage.records import (
 )
 
 if TYPE_CHECKING:
-    from service.settings import Settings
+    from gmmbo.service.settings import Settings
 
 __all__ = ["SQLStorage"]
 

@@ -13,7 +13,7 @@ from typing import Any, get_args
 import pytest
 
 from benchmarks import latency
-from client.schema import FittedKernelName
+from gmmbo.client.schema import FittedKernelName
 
 ROOT = Path(__file__).resolve().parents[2]
 KERNELS = ["auto", "gmm-ard"]

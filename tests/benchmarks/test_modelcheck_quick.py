@@ -15,8 +15,8 @@ from typing import Any
 import pytest
 
 from benchmarks import modelcheck
-from service.bo.model import KERNEL_NAMES
-from service.bo.selection import SelectionSettings, candidate_kernels
+from gmmbo.service.bo.model import KERNEL_NAMES
+from gmmbo.service.bo.selection import SelectionSettings, candidate_kernels
 
 ROOT = Path(__file__).resolve().parents[2]
 TASK = modelcheck.QUICK_TASKS[0]
@@ -145,8 +145,8 @@ def test_a_rerun_keeps_finished_records(quick_run: tuple[Path, str], tmp_path: P
 
 
 def test_unsupported_kernels_are_skipped_with_a_note(monkeypatch: pytest.MonkeyPatch) -> None:
-    from client.schema import SpaceSpec
-    from service.bo.space import PolicySpace
+    from gmmbo.client.schema import SpaceSpec
+    from gmmbo.service.bo.space import PolicySpace
 
     spec = modelcheck.get_task(TASK).space()
     bare = PolicySpace.from_spec(SpaceSpec.model_validate({**spec.model_dump(), "gmr": None}))
@@ -169,8 +169,8 @@ def test_unsupported_kernels_are_skipped_with_a_note(monkeypatch: pytest.MonkeyP
     }
     results = {"settings": {"n_test": 40}, "records": [record], "data": {}}
     text = modelcheck.markdown(results, modelcheck.summarise(results))
-    assert "skipped" in text and "ppk-smooth: not in service.bo.model.KERNEL_NAMES" in text
-    assert "auto: service.bo.selection" in text
+    assert "skipped" in text and "ppk-smooth: not in gmmbo.service.bo.model.KERNEL_NAMES" in text
+    assert "auto: gmmbo.service.bo.selection" in text
     assert "Verdict: none yet" in text
     # A record made without ppk-smooth is redone once the service can fit it.
     monkeypatch.undo()

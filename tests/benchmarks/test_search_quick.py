@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from benchmarks import search
-from client.schema import SpaceSpec
+from gmmbo.client.schema import SpaceSpec
 
 ROOT = Path(__file__).resolve().parents[2]
 METHODS = search.METHODS

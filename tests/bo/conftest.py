@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from client.schema import SpaceSpec
-from service.bo.space import PolicySpace
+from gmmbo.client.schema import SpaceSpec
+from gmmbo.service.bo.space import PolicySpace
 
 # As in the server: one intra-op thread. The GP's tensors are small, and two threads on a
 # 2-core machine cost more in synchronisation than they save (measured: 3 ms vs 43 ms for one

@@ -8,13 +8,13 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from client.schema import GMMPolicy, SpaceSpec
-from service.bo.gmr import GMRExecution, conditional_mean, conditional_moments
-from service.bo.kernels.ppk import squared_ppk_distance
-from service.bo.kernels.ppk_smooth import SmoothedProbabilityProductKernel
-from service.bo.kernels.trajectory import TrajectoryKernel
-from service.bo.space import DTYPE, PolicySpace
-from simulator.gmr import condition
+from gmmbo.client.schema import GMMPolicy, SpaceSpec
+from gmmbo.service.bo.gmr import GMRExecution, conditional_mean, conditional_moments
+from gmmbo.service.bo.kernels.ppk import squared_ppk_distance
+from gmmbo.service.bo.kernels.ppk_smooth import SmoothedProbabilityProductKernel
+from gmmbo.service.bo.kernels.trajectory import TrajectoryKernel
+from gmmbo.service.bo.space import DTYPE, PolicySpace
+from gmmbo.simulator.gmr import condition
 from tests.bo.conftest import SPACE_VARIANTS, make_space
 
 
@@ -152,7 +152,7 @@ def test_trajectory_kernel_is_differentiable_in_the_inputs() -> None:
 
 
 def test_trajectory_kernel_refuses_a_space_without_gmr() -> None:
-    from service.bo.errors import InvalidSpaceError
+    from gmmbo.service.bo.errors import InvalidSpaceError
 
     with pytest.raises(InvalidSpaceError, match="GMR"):
         TrajectoryKernel(make_space(gmr=False))

@@ -6,22 +6,22 @@ import pytest
 import torch
 from gpytorch.kernels import ScaleKernel
 
-from client.schema import GMMPolicy, SpaceSpec
-from service.bo.kernels.divergence import (
+from gmmbo.client.schema import GMMPolicy, SpaceSpec
+from gmmbo.service.bo.kernels.divergence import (
     DIVERGENCES,
     divergence_gram,
     divergence_matrix,
     gmm_log_density,
     sample_gmm,
 )
-from service.bo.kernels.ppk import (
+from gmmbo.service.bo.kernels.ppk import (
     ProbabilityProductKernel,
     log_inner_product,
     reference_log_norm,
     squared_ppk_distance,
 )
-from service.bo.model import make_kernel
-from service.bo.space import DTYPE, GMMTensors, PolicySpace
+from gmmbo.service.bo.model import make_kernel
+from gmmbo.service.bo.space import DTYPE, GMMTensors, PolicySpace
 from tests.bo.conftest import make_space
 
 LENGTHSCALES = torch.logspace(-2, 2, 13, dtype=DTYPE).tolist()

@@ -5,9 +5,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-from service.bo.model import KERNEL_NAMES, fit_model
-from service.bo.relevance import component_relevance, normalise_relevance, total_effect_indices
-from service.bo.space import DTYPE, PolicySpace
+from gmmbo.service.bo.model import KERNEL_NAMES, fit_model
+from gmmbo.service.bo.relevance import (
+    component_relevance,
+    normalise_relevance,
+    total_effect_indices,
+)
+from gmmbo.service.bo.space import DTYPE, PolicySpace
 from tests.bo.conftest import make_space
 
 

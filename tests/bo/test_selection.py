@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-from service.bo.model import fit_model
-from service.bo.selection import (
+from gmmbo.service.bo.model import fit_model
+from gmmbo.service.bo.selection import (
     ModelState,
     SelectionSettings,
     candidate_kernels,
@@ -18,7 +18,7 @@ from service.bo.selection import (
     model_from_state,
     model_state,
 )
-from service.bo.space import DTYPE, PolicySpace
+from gmmbo.service.bo.space import DTYPE, PolicySpace
 from tests.bo.conftest import make_space
 
 

@@ -10,9 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from client.schema import GMMPolicy
-from service.bo.errors import InvalidPolicyError
-from service.bo.space import (
+from gmmbo.client.schema import GMMPolicy
+from gmmbo.service.bo.errors import InvalidPolicyError
+from gmmbo.service.bo.space import (
     DTYPE,
     PolicySpace,
     cholesky_to_partial_correlations,

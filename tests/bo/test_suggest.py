@@ -6,11 +6,11 @@ import pytest
 import torch
 from botorch.acquisition import LogExpectedImprovement
 
-from service.bo.acquisition import CachedPosteriorLogEI
-from service.bo.kernels.ppk import ProbabilityProductKernel
-from service.bo.model import KERNEL_NAMES, fit_model
-from service.bo.space import DTYPE, PolicySpace
-from service.bo.suggest import AcquisitionSettings, StudyData, suggest
+from gmmbo.service.bo.acquisition import CachedPosteriorLogEI
+from gmmbo.service.bo.kernels.ppk import ProbabilityProductKernel
+from gmmbo.service.bo.model import KERNEL_NAMES, fit_model
+from gmmbo.service.bo.space import DTYPE, PolicySpace
+from gmmbo.service.bo.suggest import AcquisitionSettings, StudyData, suggest
 from tests.bo.conftest import make_space
 
 FAST = AcquisitionSettings(

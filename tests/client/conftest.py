@@ -1,7 +1,7 @@
 """The client's tests run against a real ``gmmbo serve`` on loopback.
 
 One keyed service per session (``GMMBO_API_KEYS``), started as a child process by
-``client.local_service.LocalService`` on a SQLite file in the session's temporary directory.
+``gmmbo.commands.local_service.LocalService`` on a SQLite file in the session's temporary directory.
 Its GP fits run in a thread (``GMMBO_GP_FIT_MODE=thread``: no second process to spawn) and
 its body limit is 64 KiB, so that a 413 is cheap to provoke. Studies are tiny: K = 2
 components in D = 2 dimensions, diagonal covariances, 3 Sobol trials.
@@ -13,9 +13,9 @@ from collections.abc import Iterator
 
 import pytest
 
-from client import Client, RetryPolicy
-from client.local_service import LocalService
-from client.schema import GMMPolicy, SpaceSpec, StudyPublic
+from gmmbo.client import Client, RetryPolicy
+from gmmbo.client.schema import GMMPolicy, SpaceSpec, StudyPublic
+from gmmbo.commands.local_service import LocalService
 from tests.client.transports import Counting
 
 API_KEY = "client-tests-" + "k" * 24

@@ -11,7 +11,7 @@ from typing import TypeVar
 import httpx
 import pytest
 
-from client import (
+from gmmbo.client import (
     AsyncClient,
     Client,
     ConflictError,
@@ -20,8 +20,8 @@ from client import (
     NotFoundError,
     UnauthorizedError,
 )
-from client.local_service import LocalService
-from client.schema import StudyPublic
+from gmmbo.client.schema import StudyPublic
+from gmmbo.commands.local_service import LocalService
 from tests.client.conftest import API_KEY, FAST_RETRIES, cost_of, tiny_policy, tiny_space
 from tests.client.transports import AsyncDropResponse, AsyncFakeStatus, on
 

@@ -20,10 +20,10 @@ from pathlib import Path
 import httpx
 import pytest
 
-from client import Client
-from client.cli import SUBCOMMANDS, main
-from client.local_service import LocalService
-from client.schema import ModelSummary, StudyPublic, TrialPublic
+from gmmbo.client import Client
+from gmmbo.client.schema import ModelSummary, StudyPublic, TrialPublic
+from gmmbo.commands.cli import SUBCOMMANDS, main
+from gmmbo.commands.local_service import LocalService
 from tests.client.conftest import API_KEY
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -32,7 +32,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 def gmmbo(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "client.cli", *args],
+        [sys.executable, "-m", "gmmbo.commands.cli", *args],
         capture_output=True,
         text=True,
         timeout=300,
@@ -115,7 +115,7 @@ def test_optimize_without_the_key_fails_with_the_services_message(
 ) -> None:
     env = {k: v for k, v in os.environ.items() if k != "GMMBO_API_KEY"}
     result = subprocess.run(
-        [sys.executable, "-m", "client.cli", "optimize", "--budget", "2",
+        [sys.executable, "-m", "gmmbo.commands.cli", "optimize", "--budget", "2",
          "--server", service.url, "--out", str(tmp_path / "x")],
         capture_output=True, text=True, timeout=120, cwd=ROOT, env=env,
     )  # fmt: skip
@@ -143,7 +143,7 @@ def test_an_interrupted_search_stops_its_service_and_keeps_its_trials(
 ) -> None:
     out = tmp_path / "interrupted"
     process = subprocess.Popen(
-        [sys.executable, "-m", "client.cli", "optimize", "--budget", "1000", "--n-initial",
+        [sys.executable, "-m", "gmmbo.commands.cli", "optimize", "--budget", "1000", "--n-initial",
          "1000", "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
     )  # fmt: skip

@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from client.local_service import LocalService
+from gmmbo.commands.local_service import LocalService
 from tests.client.conftest import API_KEY
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "client.md"

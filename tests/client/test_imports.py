@@ -15,12 +15,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 HEAVY = (
     "torch", "botorch", "gpytorch", "numpy", "scipy", "pymunk", "matplotlib",
-    "fastapi", "sqlalchemy", "uvicorn", "simulator", "service",
+    "fastapi", "sqlalchemy", "uvicorn", "gmmbo.simulator", "gmmbo.service",
 )  # fmt: skip
-CLIENT_MODULES = (
-    "client", "client.sync", "client._async", "client._base", "client.study",
-    "client.exceptions", "client.schema", "client.cli", "client.optimize", "client.demo",
-    "client.local_service", "client.study_commands", "client.wait",
+CLIENT_MODULES = tuple(
+    f"gmmbo.{name}"
+    for name in (
+        "client", "client.sync", "client._async", "client._base", "client.study",
+        "client.exceptions", "client.schema", "commands", "commands.cli", "commands.optimize",
+        "commands.demo", "commands.local_service", "commands.study_commands", "commands.wait",
+    )
 )  # fmt: skip
 
 
@@ -40,7 +43,7 @@ def test_importing_the_client_imports_no_heavy_package() -> None:
         import importlib, sys
         for name in {CLIENT_MODULES!r}:
             importlib.import_module(name)
-        from client import AsyncClient, Client, Study
+        from gmmbo.client import AsyncClient, Client, Study
         Client("http://127.0.0.1:1").close()
         loaded = sorted(m for m in {HEAVY!r} if m in sys.modules)
         print("loaded:", loaded)
@@ -55,7 +58,7 @@ import importlib.abc, sys
 
 class BareInstall(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in {HEAVY!r}:
+        if any(name == m or name.startswith(m + ".") for m in {HEAVY!r}):
             raise ModuleNotFoundError(f"No module named {{name!r}}", name=name)
         return None
 
@@ -68,7 +71,7 @@ def test_the_commands_work_without_the_extras() -> None:
         BLOCK_EXTRAS
         + """
 import contextlib, io
-from client.cli import main
+from gmmbo.commands.cli import main
 
 for command in ("optimize", "demo"):
     out = io.StringIO()

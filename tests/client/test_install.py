@@ -20,11 +20,14 @@ from pathlib import Path
 
 import pytest
 
-from client.local_service import LocalService, free_port
+from gmmbo.commands.local_service import LocalService, free_port
 from tests.client.conftest import API_KEY
 
 ROOT = Path(__file__).resolve().parents[2]
-SOURCES = ("pyproject.toml", "README.md", "Makefile", "client", "service", "simulator")
+SOURCES = (
+    "pyproject.toml", "README.md", "Makefile",
+    "gmmbo", "client", "commands", "service", "simulator",
+)  # fmt: skip
 #: What a client-only install must not bring.
 HEAVY = ("torch", "botorch", "gpytorch", "numpy", "scipy", "fastapi", "uvicorn", "sqlalchemy")
 
@@ -59,7 +62,9 @@ def robot(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RobotVenv]:
     for name in SOURCES:
         path = ROOT / name
         if path.is_dir():
-            shutil.copytree(path, source / name, ignore=shutil.ignore_patterns("__pycache__"))
+            shutil.copytree(
+                path, source / name, symlinks=True, ignore=shutil.ignore_patterns("__pycache__")
+            )
         else:
             shutil.copy2(path, source / name)
     built = subprocess.run(
@@ -77,12 +82,18 @@ def robot(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RobotVenv]:
     yield venv
 
 
-def test_make_dist_builds_a_wheel_of_the_three_packages(robot: RobotVenv) -> None:
+def test_make_dist_builds_a_wheel_of_the_gmmbo_package_only(robot: RobotVenv) -> None:
     listing = robot.run("python", "-m", "zipfile", "-l", str(robot.wheel))
     assert listing.returncode == 0, listing.stderr
-    for module in ("client/cli.py", "client/schema.py", "service/app.py", "simulator/arm.py"):
-        assert module in listing.stdout
-    assert "tests/" not in listing.stdout
+    for module in ("client/schema.py", "commands/cli.py", "service/app.py", "simulator/arm.py"):
+        assert f"gmmbo/{module}" in listing.stdout
+    # One top-level import name: nothing that another distribution could shadow.
+    tops = {
+        line.split()[0].split("/")[0]
+        for line in listing.stdout.splitlines()[1:]
+        if line.strip() and not line.split()[0].startswith("gmmbo-")
+    }
+    assert tops == {"gmmbo"}, tops
 
 
 def test_the_install_brings_no_torch_and_the_client_imports(robot: RobotVenv) -> None:
@@ -93,9 +104,9 @@ def test_the_install_brings_no_torch_and_the_client_imports(robot: RobotVenv) ->
     code = textwrap.dedent(
         f"""
         import importlib.util, sys
-        import client, client.cli, client.schema
-        from client import AsyncClient, Client, Study
-        assert client.__file__.startswith(sys.prefix), client.__file__
+        import gmmbo.client, gmmbo.commands.cli, gmmbo.client.schema
+        from gmmbo.client import AsyncClient, Client, Study
+        assert gmmbo.client.__file__.startswith(sys.prefix), gmmbo.client.__file__
         print([m for m in {HEAVY!r} if importlib.util.find_spec(m) is not None])
         """
     )

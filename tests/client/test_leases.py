@@ -11,9 +11,9 @@ from typing import Any
 
 import pytest
 
-from client import AsyncClient, Client, ConflictError, GMMPolicy, Progress, Study
-from client.local_service import LocalService
-from client.study import lease_seconds
+from gmmbo.client import AsyncClient, Client, ConflictError, GMMPolicy, Progress, Study
+from gmmbo.client.study import lease_seconds
+from gmmbo.commands.local_service import LocalService
 from tests.client.conftest import API_KEY, FAST_RETRIES, cost_of, tiny_space
 from tests.client.transports import FakeStatus, on
 

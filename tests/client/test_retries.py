@@ -14,7 +14,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from client import (
+from gmmbo.client import (
     Client,
     ConnectError,
     InvalidInputError,
@@ -26,8 +26,8 @@ from client import (
     UnavailableError,
     UnexpectedResponseError,
 )
-from client.local_service import LocalService, free_port
-from client.schema import StudyPublic
+from gmmbo.client.schema import StudyPublic
+from gmmbo.commands.local_service import LocalService, free_port
 from tests.client.conftest import API_KEY, FAST_RETRIES, tiny_policy, tiny_space
 from tests.client.transports import Counting, DropResponse, FakeStatus, on
 

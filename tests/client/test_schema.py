@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from pydantic import ValidationError
 
-from client.schema import GMMPolicy, SpaceSpec, TellRequest
+from gmmbo.client.schema import GMMPolicy, SpaceSpec, TellRequest
 
 
 def _policy(**overrides: object) -> dict[str, object]:

@@ -8,7 +8,7 @@ from typing import Any
 
 import pytest
 
-from client import Client, GMMPolicy, NotFoundError, Progress, Study
+from gmmbo.client import Client, GMMPolicy, NotFoundError, Progress, Study
 from tests.client.conftest import cost_of, tiny_policy, tiny_space
 
 

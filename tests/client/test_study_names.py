@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from client import (
+from gmmbo.client import (
     AmbiguousStudyNameError,
     Client,
     ConflictError,
@@ -21,7 +21,7 @@ from client import (
     StudyPublic,
     TrialPublic,
 )
-from client.local_service import LocalService
+from gmmbo.commands.local_service import LocalService
 from tests.client.conftest import API_KEY, tiny_policy, tiny_space
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -34,7 +34,7 @@ def unique(prefix: str) -> str:
 def gmmbo_studies(service: LocalService, *args: str) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "GMMBO_URL": service.url, "GMMBO_API_KEY": API_KEY}
     return subprocess.run(
-        [sys.executable, "-m", "client.cli", "studies", *args],
+        [sys.executable, "-m", "gmmbo.commands.cli", "studies", *args],
         capture_output=True,
         text=True,
         timeout=120,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import httpx
 import pytest
 
-from client import (
+from gmmbo.client import (
     Client,
     ConflictError,
     InvalidInputError,
@@ -13,8 +13,8 @@ from client import (
     PayloadTooLargeError,
     UnauthorizedError,
 )
-from client.local_service import LocalService
-from client.schema import GMMPolicy, StudyPublic
+from gmmbo.client.schema import GMMPolicy, StudyPublic
+from gmmbo.commands.local_service import LocalService
 from tests.client.conftest import API_KEY, MAX_BODY_BYTES, cost_of, tiny_policy, tiny_space
 from tests.client.transports import Counting
 

@@ -24,10 +24,10 @@ from sqlalchemy.engine import URL
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.pool import NullPool
 
-from service.storage import SQLStorage
-from service.storage.engine import create_storage_engine, normalise_database_url
-from service.storage.migrations import upgrade_database
-from service.storage.models import Base
+from gmmbo.service.storage import SQLStorage
+from gmmbo.service.storage.engine import create_storage_engine, normalise_database_url
+from gmmbo.service.storage.migrations import upgrade_database
+from gmmbo.service.storage.models import Base
 
 POSTGRES_URL_VARIABLE = "GMMBO_TEST_POSTGRES_URL"
 REQUIRE_POSTGRES_VARIABLE = "GMMBO_REQUIRE_POSTGRES"

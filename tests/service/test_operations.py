@@ -7,12 +7,12 @@ from pathlib import Path
 
 import torch
 
-from client.schema import AttachRequest, GMMPolicy, StudyCreate, TellRequest
-from service.bo.suggest import AcquisitionSettings
-from service.operations import MAX_FIT_LAG, StudyOperations, _data_key, request_fingerprint
-from service.settings import Settings
-from service.storage import SQLStorage
-from service.storage.records import thaw_json
+from gmmbo.client.schema import AttachRequest, GMMPolicy, StudyCreate, TellRequest
+from gmmbo.service.bo.suggest import AcquisitionSettings
+from gmmbo.service.operations import MAX_FIT_LAG, StudyOperations, _data_key, request_fingerprint
+from gmmbo.service.settings import Settings
+from gmmbo.service.storage import SQLStorage
+from gmmbo.service.storage.records import thaw_json
 
 FAST = AcquisitionSettings(num_restarts=2, raw_samples=32, max_iterations=15, fit_restarts=1)
 

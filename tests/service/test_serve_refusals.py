@@ -17,9 +17,9 @@ from pathlib import Path
 import pytest
 from sqlalchemy.engine import URL
 
-from client.local_service import free_port
-from client.wait import wait_until_ready
-from service.cli import is_loopback
+from gmmbo.commands.local_service import free_port
+from gmmbo.commands.wait import wait_until_ready
+from gmmbo.service.cli import is_loopback
 
 KEY = "k" * 32
 
@@ -27,7 +27,7 @@ KEY = "k" * 32
 def _serve(args: list[str], tmp_path: Path, **env: str) -> subprocess.CompletedProcess[str]:
     clean = {k: v for k, v in os.environ.items() if not k.startswith("GMMBO_")}
     return subprocess.run(
-        [sys.executable, "-m", "client.cli", "serve", *args],
+        [sys.executable, "-m", "gmmbo.commands.cli", "serve", *args],
         env={**clean, **env},
         cwd=tmp_path,
         capture_output=True,
@@ -116,7 +116,7 @@ def test_ctrl_c_stops_the_service_cleanly_without_a_traceback(tmp_path: Path) ->
     log = tmp_path / "serve.log"
     with log.open("wb") as output:
         process = subprocess.Popen(
-            [sys.executable, "-m", "client.cli", "serve", "--port", str(port)],
+            [sys.executable, "-m", "gmmbo.commands.cli", "serve", "--port", str(port)],
             env=clean,
             cwd=tmp_path,
             stdout=output,

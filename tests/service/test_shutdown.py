@@ -17,7 +17,7 @@ from typing import Any
 
 import httpx
 
-from client.local_service import LocalService
+from gmmbo.commands.local_service import LocalService
 
 SPEC: dict[str, Any] = {
     "name": "shutdown",

@@ -7,8 +7,8 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from client.schema import GMMPolicy
-from simulator.task import ReachingTask, default_task
+from gmmbo.client.schema import GMMPolicy
+from gmmbo.simulator.task import ReachingTask, default_task
 
 
 @pytest.fixture(scope="session")

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from client import cli as client_cli
-from client.schema import GMMPolicy, SpaceSpec
+from gmmbo.client.schema import GMMPolicy, SpaceSpec
+from gmmbo.commands import cli as client_cli
 
 
 def run_cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
@@ -50,7 +50,7 @@ def test_rollout_prints_json_with_f1_f2(capsys: pytest.CaptureFixture[str], tmp_
     assert {"tracking_rms", "tracking_max", "saturated_fraction"} <= set(body["diagnostics"])
     assert "q" not in body
     # the same numbers as the API
-    from simulator.task import default_task
+    from gmmbo.simulator.task import default_task
 
     result = default_task().rollout(GMMPolicy.model_validate_json(path.read_text()))
     assert (body["f1"], body["f2"]) == (result.f1, result.f2)
@@ -151,7 +151,7 @@ def test_help_has_an_example(capsys: pytest.CaptureFixture[str]):
 
 def test_console_command_runs_in_a_fresh_process(tmp_path: Path):
     example = subprocess.run(
-        [sys.executable, "-m", "client.cli", "rollout", "--example"],
+        [sys.executable, "-m", "gmmbo.commands.cli", "rollout", "--example"],
         capture_output=True,
         text=True,
         check=True,
@@ -159,12 +159,14 @@ def test_console_command_runs_in_a_fresh_process(tmp_path: Path):
     path = tmp_path / "p.json"
     path.write_text(example.stdout)
     done = subprocess.run(
-        [sys.executable, "-m", "client.cli", "rollout", str(path)], capture_output=True, text=True
+        [sys.executable, "-m", "gmmbo.commands.cli", "rollout", str(path)],
+        capture_output=True,
+        text=True,
     )
     assert done.returncode == 0, done.stderr
     assert set(json.loads(done.stdout)) >= {"f1", "f2", "diagnostics"}
     bad = subprocess.run(
-        [sys.executable, "-m", "client.cli", "rollout", str(tmp_path / "nope.json")],
+        [sys.executable, "-m", "gmmbo.commands.cli", "rollout", str(tmp_path / "nope.json")],
         capture_output=True,
         text=True,
     )
@@ -172,7 +174,7 @@ def test_console_command_runs_in_a_fresh_process(tmp_path: Path):
 
 
 def test_list_tasks_names_every_suite_task(capsys: pytest.CaptureFixture[str]):
-    from simulator.suite import SUITE
+    from gmmbo.simulator.suite import SUITE
 
     status, out, _ = run_cli(capsys, "--list-tasks")
     assert status == 0
@@ -180,7 +182,7 @@ def test_list_tasks_names_every_suite_task(capsys: pytest.CaptureFixture[str]):
 
 
 def test_task_adds_its_metrics(capsys: pytest.CaptureFixture[str], tmp_path: Path):
-    from simulator.suite import suite_task
+    from gmmbo.simulator.suite import suite_task
 
     status, out, _ = run_cli(capsys, "--task", "T2", "--policy-space")
     assert status == 0

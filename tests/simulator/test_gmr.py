@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from gmr import GMM
 
-from simulator.gmr import condition, regress
+from gmmbo.simulator.gmr import condition, regress
 
 
 def random_gmm(rng: np.random.Generator, K: int, D: int):

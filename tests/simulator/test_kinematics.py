@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from simulator.kinematics import (
+from gmmbo.simulator.kinematics import (
     forward_kinematics,
     inverse_kinematics,
     jacobian,

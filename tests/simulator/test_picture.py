@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from simulator.picture import animate_rollout, draw_rollout, marginal_ellipses
-from simulator.policy import policy_arrays
-from simulator.task import ReachingTask, TaskConfig
+from gmmbo.simulator.picture import animate_rollout, draw_rollout, marginal_ellipses
+from gmmbo.simulator.policy import policy_arrays
+from gmmbo.simulator.task import ReachingTask, TaskConfig
 
 
 def test_png_of_a_joint_space_policy_with_profiles(tmp_path: Path):

@@ -9,13 +9,13 @@ import math
 import numpy as np
 import pytest
 
-from client.schema import GMMPolicy
-from simulator.arm import ArmConfig, PlanarArm
-from simulator.control import ControllerConfig
-from simulator.errors import InvalidConfigError, InvalidPolicyError
-from simulator.kinematics import forward_kinematics, manipulability
-from simulator.rollout import RolloutConfig, correlated_noise, rollout
-from simulator.task import DEFAULT_TARGET, ReachingTask, TaskConfig
+from gmmbo.client.schema import GMMPolicy
+from gmmbo.simulator.arm import ArmConfig, PlanarArm
+from gmmbo.simulator.control import ControllerConfig
+from gmmbo.simulator.errors import InvalidConfigError, InvalidPolicyError
+from gmmbo.simulator.kinematics import forward_kinematics, manipulability
+from gmmbo.simulator.rollout import RolloutConfig, correlated_noise, rollout
+from gmmbo.simulator.task import DEFAULT_TARGET, ReachingTask, TaskConfig
 
 MAX_DET = 0.25**2  # (l1 l2)^2 of the default arm
 

@@ -7,8 +7,8 @@ import itertools
 import numpy as np
 import pytest
 
-from client.schema import SpaceSpec
-from simulator.sampling import SpaceSampler, correlation_cholesky, sample_policy
+from gmmbo.client.schema import SpaceSpec
+from gmmbo.simulator.sampling import SpaceSampler, correlation_cholesky, sample_policy
 
 
 def make_space(covariance: str = "diagonal", weights: str = "equal") -> SpaceSpec:

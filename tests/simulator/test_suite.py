@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from client.schema import GMMPolicy, SpaceSpec
-from simulator.errors import InvalidConfigError
-from simulator.suite import (
+from gmmbo.client.schema import GMMPolicy, SpaceSpec
+from gmmbo.simulator.errors import InvalidConfigError
+from gmmbo.simulator.suite import (
     SUITE,
     T1_VIA,
     T2_VIAS,
@@ -25,7 +25,7 @@ from simulator.suite import (
     rollout_seeds,
     suite_task,
 )
-from simulator.task import ReachingTask
+from gmmbo.simulator.task import ReachingTask
 
 
 @pytest.fixture(scope="module")
@@ -217,7 +217,7 @@ def test_draw_task_writes_a_small_png(tasks: dict[str, SuiteTask], tmp_path: Pat
 
 
 def test_time_bounds_are_checked():
-    from simulator.task import TaskConfig
+    from gmmbo.simulator.task import TaskConfig
 
     box = ((0.4, 0.5), (-0.4, -0.3))
     with pytest.raises(InvalidConfigError, match="time bounds"):

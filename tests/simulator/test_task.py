@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from client.schema import GMMPolicy, SpaceSpec
-from simulator.errors import InvalidConfigError
-from simulator.sensitivity import component_sensitivity, pick_freeze
-from simulator.task import DEFAULT_TARGET, ReachingTask, TaskConfig
+from gmmbo.client.schema import GMMPolicy, SpaceSpec
+from gmmbo.simulator.errors import InvalidConfigError
+from gmmbo.simulator.sensitivity import component_sensitivity, pick_freeze
+from gmmbo.simulator.task import DEFAULT_TARGET, ReachingTask, TaskConfig
 
 
 def test_space_is_a_valid_spec_with_fixed_component_times(task: ReachingTask):

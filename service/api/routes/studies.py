@@ -6,8 +6,8 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Response, status
 
-from client.schema import ErrorBody, StudyCreate, StudyList, StudyPublic
-from service.api.deps import OperationsDep, OwnerDep
+from gmmbo.client.schema import ErrorBody, StudyCreate, StudyList, StudyPublic
+from gmmbo.service.api.deps import OperationsDep, OwnerDep
 
 router = APIRouter(prefix="/v1/studies", tags=["studies"])
 

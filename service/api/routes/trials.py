@@ -8,7 +8,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Request, status
 from fastapi.responses import JSONResponse
 
-from client.schema import (
+from gmmbo.client.schema import (
     AskRequest,
     AskResponse,
     AttachRequest,
@@ -20,9 +20,9 @@ from client.schema import (
     TrialList,
     TrialPublic,
 )
-from service.api.deps import IdempotencyKeyDep, OperationsDep, OwnerDep
-from service.storage import StoredResponse
-from service.storage.records import thaw_json
+from gmmbo.service.api.deps import IdempotencyKeyDep, OperationsDep, OwnerDep
+from gmmbo.service.storage import StoredResponse
+from gmmbo.service.storage.records import thaw_json
 
 router = APIRouter(prefix="/v1/studies/{study_id}", tags=["trials"])
 

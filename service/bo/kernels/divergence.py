@@ -22,7 +22,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from service.bo.space import GMMTensors
+from gmmbo.service.bo.space import GMMTensors
 
 DivergenceName = Literal["kl-mc", "kl-variational", "jeffreys"]
 DIVERGENCES: tuple[DivergenceName, ...] = ("kl-mc", "kl-variational", "jeffreys")

@@ -5,7 +5,7 @@ from __future__ import annotations
 from botorch.models.utils.gpytorch_modules import get_covar_module_with_dim_scaled_prior
 from gpytorch.kernels import Kernel
 
-from service.bo.space import PolicySpace
+from gmmbo.service.bo.space import PolicySpace
 
 
 def euclidean_kernel(space: PolicySpace) -> Kernel:

@@ -37,7 +37,7 @@ from gpytorch.kernels import Kernel
 from gpytorch.priors import LogNormalPrior, Prior
 from torch import Tensor
 
-from service.bo.space import GMMTensors, PolicySpace
+from gmmbo.service.bo.space import GMMTensors, PolicySpace
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -460,7 +460,7 @@ class ProbabilityProductKernel(Kernel):
 
     ``k(θ, θ') = exp(−d²(θ, θ') / (2λ²))`` with d² normalised as the module docstring says.
     Wrap it in a ``ScaleKernel`` for an output scale. Inputs are the unit-cube vectors of a
-    :class:`~service.bo.space.PolicySpace`, so it drops into BoTorch's ``SingleTaskGP``::
+    :class:`~gmmbo.service.bo.space.PolicySpace`, so it drops into BoTorch's ``SingleTaskGP``::
 
         space = PolicySpace.from_spec(spec)
         covar = ScaleKernel(ProbabilityProductKernel(space, ard=True))
@@ -474,7 +474,7 @@ class ProbabilityProductKernel(Kernel):
         ordinary ARD lengthscales: a component's mean stops mattering both as ℓ_k → ∞ (its
         means collapse together) and as ℓ_k → 0 (its overlaps vanish and its share of d²
         becomes a constant, like a nugget). Report which component matters with
-        :func:`service.bo.relevance.component_relevance`, not with these. The prior is
+        :func:`gmmbo.service.bo.relevance.component_relevance`, not with these. The prior is
         LogNormal(log ℓ_ref, 1) with ``ℓ_ref = median(mean range) / (2√2 σ_ref)``: the
         lengthscale at which a component's own overlap spans about half its mean box, where
         the kernel is neither saturated nor flat in that component. A constraint keeps ℓ_k

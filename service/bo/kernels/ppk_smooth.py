@@ -29,14 +29,14 @@ from gpytorch.kernels import Kernel
 from gpytorch.priors import LogNormalPrior
 from torch import Tensor
 
-from service.bo.kernels.ppk import (
+from gmmbo.service.bo.kernels.ppk import (
     LOG_2PI,
     expand_pairs,
     solve_pair_covariances,
     take_points,
     upper_pairs,
 )
-from service.bo.space import DTYPE, GMMTensors, PolicySpace
+from gmmbo.service.bo.space import DTYPE, GMMTensors, PolicySpace
 
 
 class SmoothedProbabilityProductKernel(Kernel):

@@ -2,7 +2,7 @@
 
 With a fixed controller and deterministic rollouts, a cost depends on a GMM policy θ only
 through the reference that Gaussian mixture regression makes of it: the conditional mean of
-the output dimensions at the query points, ``φ(θ) ∈ R^{P x O}`` (``service.bo.gmr``). The
+the output dimensions at the query points, ``φ(θ) ∈ R^{P x O}`` (``gmmbo.service.bo.gmr``). The
 kernel is a Matérn-5/2 on those features::
 
     r²(θ, θ') = Σ_w Σ_o  (1 / (n_w ℓ_{w,o}²)) Σ_{p ∈ w} (φ_{p,o}(θ) − φ_{p,o}(θ'))² / s_{w,o}²
@@ -36,9 +36,9 @@ from gpytorch.kernels import Kernel
 from gpytorch.priors import LogNormalPrior
 from torch import Tensor
 
-from service.bo.errors import InvalidSpaceError
-from service.bo.gmr import GMRExecution, conditional_moments
-from service.bo.space import DTYPE, PolicySpace
+from gmmbo.service.bo.errors import InvalidSpaceError
+from gmmbo.service.bo.gmr import GMRExecution, conditional_moments
+from gmmbo.service.bo.space import DTYPE, PolicySpace
 
 #: Size of the Sobol sample that fixes the feature scales (a property of the space, not of
 #: the data, so the kernel means the same thing at every refit).

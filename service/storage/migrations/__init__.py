@@ -11,7 +11,7 @@ To write a new migration in development, edit ``models.py``, then autogenerate a
 database migrated to the current head and review the result::
 
     from alembic import command
-    from service.storage.migrations import alembic_config
+    from gmmbo.service.storage.migrations import alembic_config
 
     config = alembic_config(url="sqlite:///./scratch.db")
     command.upgrade(config, "head")
@@ -29,7 +29,7 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Engine, text
 
-from service.storage.engine import WRITE_TRANSACTION_OPTION
+from gmmbo.service.storage.engine import WRITE_TRANSACTION_OPTION
 
 __all__ = ["alembic_config", "current_revision", "head_revision", "upgrade_database"]
 

@@ -1,6 +1,6 @@
 """Alembic environment of gmmbo's storage.
 
-Normally driven by ``service.storage.migrations.upgrade_database``, which hands over an open
+Normally driven by ``gmmbo.service.storage.migrations.upgrade_database``, which hands over an open
 connection (already inside the transaction and holding the migration lock) through
 ``config.attributes["connection"]``. For development with the ``alembic`` command, set
 ``sqlalchemy.url`` in the config instead; ``--sql`` (offline) mode works from the URL too.
@@ -11,8 +11,8 @@ from __future__ import annotations
 from alembic import context
 from sqlalchemy.engine import Connection
 
-from service.storage.engine import create_storage_engine, normalise_database_url
-from service.storage.models import Base
+from gmmbo.service.storage.engine import create_storage_engine, normalise_database_url
+from gmmbo.service.storage.models import Base
 
 config = context.config
 target_metadata = Base.metadata
@@ -52,7 +52,7 @@ def _run_online() -> None:
     url = config.get_main_option("sqlalchemy.url")
     if url is None:
         raise RuntimeError(
-            "no connection given: call service.storage.migrations.upgrade_database, "
+            "no connection given: call gmmbo.service.storage.migrations.upgrade_database, "
             "or set sqlalchemy.url in the Alembic config"
         )
     engine = create_storage_engine(url)

@@ -9,7 +9,7 @@ from typing import Any
 import httpx
 from prometheus_client.parser import text_string_to_metric_families
 
-from client.schema import ErrorBody
+from gmmbo.client.schema import ErrorBody
 
 #: Three components in two dimensions, each component with its own mean box, per-dimension
 #: standard-deviation bounds: a bounds check that mixes up components or dimensions fails.

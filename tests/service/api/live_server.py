@@ -18,9 +18,9 @@ from typing import Any
 import httpx
 import uvicorn
 
-from service.app import create_app
-from service.bo.suggest import AcquisitionSettings
-from service.settings import Settings
+from gmmbo.service.app import create_app
+from gmmbo.service.bo.suggest import AcquisitionSettings
+from gmmbo.service.settings import Settings
 
 #: The acquisition effort of every API test: a few restarts, a few iterations.
 FAST_ACQUISITION = AcquisitionSettings(

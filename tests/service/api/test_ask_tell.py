@@ -9,7 +9,7 @@ from typing import Any
 import httpx
 import pytest
 
-from client.schema import TrialList, TrialPublic
+from gmmbo.client.schema import TrialList, TrialPublic
 from tests.service.api.bodies import (
     ask,
     asks_by_source,

@@ -27,8 +27,8 @@ import pytest
 from sqlalchemy import MetaData, create_engine, select
 from sqlalchemy.pool import NullPool
 
-from client.schema import ErrorBody
-from service.storage.engine import normalise_database_url
+from gmmbo.client.schema import ErrorBody
+from gmmbo.service.storage.engine import normalise_database_url
 from tests.service.api.bodies import ask, create_study, policy_body, study_body, tell
 from tests.service.api.live_server import LiveServer, live_server, service_settings
 

@@ -10,7 +10,7 @@ from typing import Any
 import httpx
 import pytest
 
-from client.schema import ModelSummary, PredictResponse
+from gmmbo.client.schema import ModelSummary, PredictResponse
 from tests.service.api.bodies import (
     ask,
     assert_error,

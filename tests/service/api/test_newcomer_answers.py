@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import httpx
 
-from client.schema import StudyList, StudyPublic
+from gmmbo.client.schema import StudyList, StudyPublic
 from tests.service.api.bodies import ask, assert_error, create_study, study_body, tell
 
 LOAD = {"load_if_exists": "true"}

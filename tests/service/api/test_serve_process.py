@@ -47,7 +47,7 @@ class ServeProcess:
         self.log_path = log_path
         # Only this test's settings: no GMMBO_* variable of the environment leaks in.
         env = {k: v for k, v in os.environ.items() if not k.startswith("GMMBO_")}
-        command = [sys.executable, "-m", "client.cli", "serve", "--port", str(self.port)]
+        command = [sys.executable, "-m", "gmmbo.commands.cli", "serve", "--port", str(self.port)]
         command += ["--database-url", database_url, "--log-level", "info"]
         self._log = log_path.open("wb")
         self.process = subprocess.Popen(

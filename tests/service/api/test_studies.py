@@ -8,7 +8,7 @@ import httpx
 import pytest
 from pydantic import BaseModel
 
-from client.schema import (
+from gmmbo.client.schema import (
     AskRequest,
     AttachRequest,
     PredictRequest,

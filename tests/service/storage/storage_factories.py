@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from client.schema import StudyCreate
+from gmmbo.client.schema import StudyCreate
 
 
 def make_spec(name: str = "reach", **overrides: Any) -> StudyCreate:

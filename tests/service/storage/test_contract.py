@@ -20,14 +20,14 @@ from hypothesis import strategies as st
 from sqlalchemy import create_engine, text
 from sqlalchemy.pool import NullPool
 
-from client.schema import GMMPolicy, StudyPublic, TrialPublic
-from service.errors import (
+from gmmbo.client.schema import GMMPolicy, StudyPublic, TrialPublic
+from gmmbo.service.errors import (
     ConflictError,
     InvalidInputError,
     NotFoundError,
     StaleStateError,
 )
-from service.storage import IdempotencyKey, SQLStorage, Storage, StudyRecord, TrialRecord
+from gmmbo.service.storage import IdempotencyKey, SQLStorage, Storage, StudyRecord, TrialRecord
 from tests.service.storage.storage_factories import make_policy, make_spec
 
 UNKNOWN_ID = "0" * 32

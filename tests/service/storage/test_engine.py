@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 from sqlalchemy import text
 
-from service.errors import InvalidInputError, UnavailableError
-from service.storage import SQLStorage
-from service.storage.engine import (
+from gmmbo.service.errors import InvalidInputError, UnavailableError
+from gmmbo.service.storage import SQLStorage
+from gmmbo.service.storage.engine import (
     WRITE_TRANSACTION_OPTION,
     create_storage_engine,
     normalise_database_url,

@@ -1,11 +1,11 @@
-"""``service.errors``: one tree, a machine-readable code on every error."""
+"""``gmmbo.service.errors``: one tree, a machine-readable code on every error."""
 
 from __future__ import annotations
 
 import pytest
 
-import service.errors as errors_module
-from service.errors import (
+import gmmbo.service.errors as errors_module
+from gmmbo.service.errors import (
     ConflictError,
     GmmboError,
     InvalidInputError,

@@ -15,10 +15,10 @@ from sqlalchemy import create_engine, update
 from sqlalchemy.orm import Session
 from sqlalchemy.pool import NullPool
 
-from service.errors import ConflictError, InvalidInputError, NotFoundError
-from service.storage import IdempotencyKey, SQLStorage, StoredResponse, TrialRecord
-from service.storage.models import IdempotencyKeyRow
-from service.storage.records import thaw_json
+from gmmbo.service.errors import ConflictError, InvalidInputError, NotFoundError
+from gmmbo.service.storage import IdempotencyKey, SQLStorage, StoredResponse, TrialRecord
+from gmmbo.service.storage.models import IdempotencyKeyRow
+from gmmbo.service.storage.records import thaw_json
 from tests.service.storage.storage_factories import make_policy, make_spec
 from tests.service.storage.test_contract import count_rows
 

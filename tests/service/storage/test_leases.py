@@ -17,9 +17,9 @@ import pytest
 from sqlalchemy import create_engine, update
 from sqlalchemy.pool import NullPool
 
-from service.errors import ConflictError, InvalidInputError, NotFoundError
-from service.storage import SQLStorage, TrialRecord
-from service.storage.models import TrialRow
+from gmmbo.service.errors import ConflictError, InvalidInputError, NotFoundError
+from gmmbo.service.storage import SQLStorage, TrialRecord
+from gmmbo.service.storage.models import TrialRow
 from tests.service.storage.storage_factories import make_policy, make_spec
 
 LEASE_SECONDS = 60.0

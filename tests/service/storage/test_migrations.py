@@ -1,4 +1,4 @@
-"""The Alembic migrations shipped in ``service.storage.migrations``, on every backend."""
+"""The Alembic migrations shipped in ``gmmbo.service.storage.migrations``, on every backend."""
 
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from sqlalchemy import Engine, inspect, text
 
-from service.storage import SQLStorage
-from service.storage.engine import create_storage_engine
-from service.storage.migrations import current_revision, head_revision, upgrade_database
-from service.storage.models import Base
+from gmmbo.service.storage import SQLStorage
+from gmmbo.service.storage.engine import create_storage_engine
+from gmmbo.service.storage.migrations import current_revision, head_revision, upgrade_database
+from gmmbo.service.storage.models import Base
 from tests.service.storage.storage_factories import make_policy, make_spec
 
 

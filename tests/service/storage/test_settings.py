@@ -1,11 +1,11 @@
-"""``service.settings.Settings``: defaults, ``GMMBO_*`` variables, and clear refusals."""
+"""``gmmbo.service.settings.Settings``: defaults, ``GMMBO_*`` variables, and clear refusals."""
 
 from __future__ import annotations
 
 import pytest
 from pydantic import SecretStr, ValidationError
 
-from service.settings import Settings, get_settings
+from gmmbo.service.settings import Settings, get_settings
 
 GOOD_KEY = "k" * 24
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
-from service.storage import SQLStorage, Storage
+from gmmbo.service.storage import SQLStorage, Storage
 from tests.service.storage.storage_factories import make_policy, make_spec
 
 WORKERS = 8

@@ -14,7 +14,7 @@ import time
 
 import httpx
 
-from client._base import DEFAULT_URL, URL_VARIABLE
+from gmmbo.client._base import DEFAULT_URL, URL_VARIABLE
 
 DESCRIPTION = """\
 Wait until the gmmbo service at --url (default: $GMMBO_URL, else http://127.0.0.1:8000)

@@ -1,7 +1,7 @@
 """``gmmbo demo``: a short f2 search on a local service, and where its pictures are.
 
 What ``make demo`` runs. It is ``gmmbo optimize --task f2`` with a small budget, the
-``auto`` kernel (the default) and a fixed seed (see ``client/optimize.py``).
+``auto`` kernel (the default) and a fixed seed (see ``commands/optimize.py``).
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from client.optimize import SearchOptions, add_search_arguments, run_search
+from gmmbo.commands.optimize import SearchOptions, add_search_arguments, run_search
 
 DEFAULT_BUDGET = 30
 DEFAULT_OUT = Path("gmmbo-demo")

@@ -15,12 +15,15 @@ from typing import ClassVar
 
 #: subcommand -> (module with add_arguments(parser) and run(args) -> exit status, summary)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "serve": ("service.cli", "Run the ask/tell service (HTTP API, one GP per study)."),
-    "rollout": ("simulator.cli", "Roll out a GMM policy on the planar arm and print f1, f2."),
-    "optimize": ("client.optimize", "Search the arm task for a policy with the service."),
-    "demo": ("client.demo", "A short f2 search on a local service, with pictures."),
-    "studies": ("client.study_commands", "List, show or delete the studies of a service."),
-    "wait": ("client.wait", "Wait until a service answers /healthz (after `gmmbo serve &`)."),
+    "serve": ("gmmbo.service.cli", "Run the ask/tell service (HTTP API, one GP per study)."),
+    "rollout": ("gmmbo.simulator.cli", "Roll out a GMM policy on the planar arm and print f1, f2."),
+    "optimize": ("gmmbo.commands.optimize", "Search the arm task for a policy with the service."),
+    "demo": ("gmmbo.commands.demo", "A short f2 search on a local service, with pictures."),
+    "studies": ("gmmbo.commands.study_commands", "List, show or delete the studies of a service."),
+    "wait": (
+        "gmmbo.commands.wait",
+        "Wait until a service answers /healthz (after `gmmbo serve &`).",
+    ),
 }
 
 
@@ -56,10 +59,11 @@ def _load(module_name: str):  # type: ignore[no-untyped-def]
 class _MissingExtra:
     """Stands in for a subcommand whose extra is not installed, and says which one."""
 
-    EXTRAS: ClassVar[dict[str, str]] = {"simulator": "sim", "service": "service"}
+    EXTRAS: ClassVar[dict[str, str]] = {"gmmbo.simulator": "sim", "gmmbo.service": "service"}
 
     def __init__(self, module_name: str, exc: ImportError) -> None:
-        self.extra = self.EXTRAS.get(module_name.split(".")[0], "all")
+        part = ".".join(module_name.split(".")[:2])  # gmmbo.<part>
+        self.extra = self.EXTRAS.get(part, "all")
         self.exc = exc
         self.DESCRIPTION = f"(needs: pip install 'gmmbo[{self.extra}]')"
 

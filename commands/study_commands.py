@@ -14,11 +14,11 @@ from collections import Counter
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from client._base import API_KEY_VARIABLE, DEFAULT_URL, URL_VARIABLE
-from client.exceptions import AmbiguousStudyNameError, GmmboClientError
-from client.schema import StudyPublic, TrialPublic
-from client.study import Study, find_study
-from client.sync import Client
+from gmmbo.client._base import API_KEY_VARIABLE, DEFAULT_URL, URL_VARIABLE
+from gmmbo.client.exceptions import AmbiguousStudyNameError, GmmboClientError
+from gmmbo.client.schema import StudyPublic, TrialPublic
+from gmmbo.client.study import Study, find_study
+from gmmbo.client.sync import Client
 
 DESCRIPTION = f"""\
 List, show and delete the studies of a running gmmbo service (--url, default: ${URL_VARIABLE},

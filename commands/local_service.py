@@ -3,7 +3,7 @@
 ``gmmbo optimize`` and ``gmmbo demo`` use it when no ``--server`` is given, and the tests
 use it as their server. It picks a free port, starts::
 
-    python -m client.cli serve --host 127.0.0.1 --port PORT --database-url sqlite:///DIR/gmmbo.db
+    python -m gmmbo.commands.cli serve --host 127.0.0.1 --port PORT --database-url sqlite:///DIR/gmmbo.db
 
 in its own session (so a Ctrl-C in the terminal reaches the parent only, which then stops
 the child in order), waits until ``/healthz`` answers, and on exit sends SIGTERM (uvicorn
@@ -134,7 +134,7 @@ class LocalService:
         command = [
             sys.executable,
             "-m",
-            "client.cli",
+            "gmmbo.commands.cli",
             "serve",
             "--host",
             "127.0.0.1",

@@ -1,6 +1,6 @@
 """``gmmbo optimize``: search the simulator's default task for a policy, with the service.
 
-Registered by ``client/cli.py``; ``gmmbo demo`` (``client/demo.py``) is a short run of the
+Registered by ``commands/cli.py``; ``gmmbo demo`` (``commands/demo.py``) is a short run of the
 same search. This module imports the standard library, httpx and rich only; the simulator
 (numpy, pymunk), matplotlib and, for a local service, torch are imported when the command
 runs, so ``gmmbo --help`` works on a bare client install.
@@ -33,12 +33,12 @@ from rich.progress import (
     TimeElapsedColumn,
 )
 
-from client.exceptions import ConflictError, GmmboClientError, UnavailableError
-from client.local_service import LocalService, LocalServiceError
-from client.schema import Goal, KernelName, ModelSummary, TrialPublic
-from client.study import Progress as TrialProgress
-from client.study import Study
-from client.sync import Client
+from gmmbo.client.exceptions import ConflictError, GmmboClientError, UnavailableError
+from gmmbo.client.schema import Goal, KernelName, ModelSummary, TrialPublic
+from gmmbo.client.study import Progress as TrialProgress
+from gmmbo.client.study import Study
+from gmmbo.client.sync import Client
+from gmmbo.commands.local_service import LocalService, LocalServiceError
 
 TaskName = Literal["f1", "f2"]
 
@@ -78,7 +78,7 @@ the best cost so far. Ctrl-C stops the search and still writes what it found.
 
 Written to --out DIR: trials.json (the study and every trial with its policy), trials.csv
 (one row per trial: f1, f2, best so far), best_so_far.png, best_rollout.png (the best
-policy's rollout, via simulator.picture), relevance.png and model.json (the fitted GP:
+policy's rollout, via gmmbo.simulator.picture), relevance.png and model.json (the fitted GP:
 each component's relevance and the lengthscales)."""
 
 EPILOG = """\
@@ -198,14 +198,14 @@ class _Simulator:
 
     def __init__(self) -> None:
         try:
-            import simulator
-            import simulator.picture
+            import gmmbo.simulator as simulator
+            import gmmbo.simulator.picture
         except ImportError as exc:
             raise UsageError(
                 f"needs the simulator: pip install 'gmmbo[sim]' ({exc.name} is missing)"
             ) from exc
         self.simulator: ModuleType = simulator
-        self.picture: ModuleType = simulator.picture
+        self.picture: ModuleType = gmmbo.simulator.picture
         self.task = simulator.default_task()
 
 
@@ -246,7 +246,7 @@ def search(options: SearchOptions, console: Console) -> SearchOutcome:
     Raises:
         UsageError: bad options, or the simulator is not installed.
         LocalServiceError: the local service did not start.
-        client.exceptions.GmmboClientError: the service failed.
+        gmmbo.client.exceptions.GmmboClientError: the service failed.
     """
     check_options(options)
     sim = _Simulator()
@@ -325,7 +325,7 @@ def write_results(
     study: Study, outcome: SearchOutcome, options: SearchOptions, sim: _Simulator
 ) -> None:
     """Write the files of the module docstring to ``options.out`` (adds to ``outcome``)."""
-    from client import figures
+    from gmmbo.commands import figures
 
     out = options.out
     out.mkdir(parents=True, exist_ok=True)

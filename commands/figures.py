@@ -12,7 +12,7 @@ from pathlib import Path
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from client.schema import Goal, ModelSummary
+from gmmbo.client.schema import Goal, ModelSummary
 
 __all__ = ["PAPER", "RELEVANCE_MEANS", "best_so_far", "best_so_far_figure", "relevance_figure"]
 
