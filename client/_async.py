@@ -23,7 +23,7 @@ from typing import Any, TypeVar
 import anyio
 import httpx
 
-from gmmbo.client._base import DEFAULT_TIMEOUT, BaseClient, Call, RetryPolicy
+from gmmbo.client._base import DEFAULT_TIMEOUT, Attempts, BaseClient, Call, RetryPolicy
 from gmmbo.client.schema import (
     GMMPolicy,
     Goal,
@@ -99,20 +99,21 @@ class AsyncClient(BaseClient):
         request = self._http.build_request(
             call.method, call.path, json=call.body, headers=call.headers, params=call.params
         )
-        attempt = 1
+        attempts = Attempts()
         while True:
             try:
                 response = await self._http.send(request)
             except httpx.TransportError as exc:
-                delay = self._retry_delay(call, attempt, error=exc)
+                delay = self._retry_delay(call, attempts, error=exc)
                 if delay is None:
                     raise self._transport_error(exc, request) from exc
+                attempts.retry(error=exc)
             else:
-                delay = self._retry_delay(call, attempt, response=response)
+                delay = self._retry_delay(call, attempts, response=response)
                 if delay is None:
-                    return self._result(call, response, attempt)
+                    return self._result(call, response, attempts)
+                attempts.retry(response=response)
             await anyio.sleep(delay)
-            attempt += 1
 
     # ------------------------------------------------------------------ studies
 

@@ -4,8 +4,9 @@ mapping and the retry policy.
 Like httpx's ``BaseClient``, everything that does not wait on the network lives here, once.
 Each API call is described by a :class:`Call`: its method, path, JSON body, how to parse a
 success, and whether repeating it is safe. ``Client._send`` and ``AsyncClient._send`` only
-carry a call out: send, ask :meth:`BaseClient._retry_delay` whether to try again, sleep
-(``time.sleep`` or ``anyio.sleep``), and finally :meth:`BaseClient._result`.
+carry a call out: send, ask :meth:`BaseClient._retry_delay` whether to try again, note the
+attempt in the call's :class:`Attempts`, sleep (``time.sleep`` or ``anyio.sleep``), and
+finally :meth:`BaseClient._result`.
 
 When is a retry safe? A request that never reached the service (connect errors, a pool
 timeout) can always be sent again. One that may have reached it (a timeout, a dropped
@@ -18,7 +19,9 @@ response, a 503) is sent again only if repeating it changes nothing:
   caller's own), the same on every attempt, so the service stores one result and answers a
   retry with the first response;
 * ``heartbeat``: renewing a lease twice is renewing it;
-* ``delete_study``: a retried delete that finds the study gone has done its job.
+* ``delete_study``: a retried delete that finds the study gone has done its job, if an
+  earlier attempt may have reached the service (a 404 after attempts that were all refused
+  or never sent is the service's answer: there was no such study).
 
 ``create_study`` and ``ask`` without ``worker_id`` would create a second study or trial, so
 they are retried only when the request was not sent. 4xx answers are never retried: the
@@ -72,6 +75,7 @@ __all__ = [
     "DEFAULT_URL",
     "IDEMPOTENCY_KEY_HEADER",
     "URL_VARIABLE",
+    "Attempts",
     "BaseClient",
     "Call",
     "RetryPolicy",
@@ -149,7 +153,8 @@ class Call(Generic[T]):
         body: The JSON body, if any.
         idempotent: Whether sending it twice has the effect of sending it once (then it is
             retried after timeouts, dropped responses and 503s, not only connect errors).
-        gone_is_done: A 404 on a retry means the first attempt did the job (delete).
+        gone_is_done: A 404 on a retry means an earlier attempt did the job (delete), when
+            one may have reached the service.
         expect: The success statuses.
         headers: Headers of this call only (the same on every attempt), e.g. its
             ``Idempotency-Key``.
@@ -165,6 +170,30 @@ class Call(Generic[T]):
     expect: tuple[int, ...] = field(default=(200,))
     headers: dict[str, str] | None = None
     params: dict[str, str] | None = None
+
+
+@dataclass
+class Attempts:
+    """The attempts of one call so far (each send loop keeps its own: a client is shared
+    between threads).
+
+    Attributes:
+        number: The current attempt, from 1.
+        may_have_arrived: Whether an earlier attempt may have reached the service and acted
+            (an answer came, or the request went out before the connection failed); not
+            after connect errors and pool timeouts only, which were provably never sent.
+    """
+
+    number: int = 1
+    may_have_arrived: bool = False
+
+    def retry(
+        self, *, error: httpx.TransportError | None = None, response: httpx.Response | None = None
+    ) -> None:
+        """Note how the current attempt ended (``error`` or ``response``) and go to the next."""
+        if response is not None or not isinstance(error, _UNSENT):
+            self.may_have_arrived = True
+        self.number += 1
 
 
 M = TypeVar("M", bound=BaseModel)
@@ -386,12 +415,13 @@ class BaseClient:
     def _retry_delay(
         self,
         call: Call[Any],
-        attempt: int,
+        attempts: Attempts,
         *,
         error: httpx.TransportError | None = None,
         response: httpx.Response | None = None,
     ) -> float | None:
-        """Seconds to wait before attempt ``attempt + 1``, or ``None``: do not retry."""
+        """Seconds to wait before the next attempt, or ``None``: do not retry."""
+        attempt = attempts.number
         if attempt >= self.retries.max_attempts:
             return None
         retry_after = None
@@ -412,11 +442,11 @@ class BaseClient:
     ) -> exceptions.TransportError:
         return transport_error(error, request, service_url=self.base_url)
 
-    def _result(self, call: Call[T], response: httpx.Response, attempt: int) -> T:
+    def _result(self, call: Call[T], response: httpx.Response, attempts: Attempts) -> T:
         """The call's result from its (last) response, or the API error it carries."""
         self._reached = True
         request = response.request
-        if response.status_code == 404 and call.gone_is_done and attempt > 1:
+        if response.status_code == 404 and call.gone_is_done and attempts.may_have_arrived:
             return call.parse(response)  # an earlier attempt did it; its answer was lost
         if response.status_code >= 400:
             raise _api_error(response)

@@ -7,6 +7,7 @@ of returning the answer; the trial counts are read back from the service.
 
 from __future__ import annotations
 
+import asyncio
 import random
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,6 +16,7 @@ import httpx
 import pytest
 
 from gmmbo.client import (
+    AsyncClient,
     Client,
     ConnectError,
     InvalidInputError,
@@ -29,7 +31,14 @@ from gmmbo.client import (
 from gmmbo.client.schema import StudyPublic
 from gmmbo.commands.local_service import LocalService, free_port
 from tests.client.conftest import API_KEY, FAST_RETRIES, tiny_policy, tiny_space
-from tests.client.transports import Counting, DropResponse, FakeStatus, on
+from tests.client.transports import (
+    AsyncNotSent,
+    Counting,
+    DropResponse,
+    FakeStatus,
+    NotSent,
+    on,
+)
 
 
 @pytest.fixture
@@ -166,6 +175,60 @@ def test_a_retried_delete_that_finds_the_study_gone_succeeds(
             client.delete_study(doomed.id)
     with pytest.raises(NotFoundError):
         reader.get_study(doomed.id)
+
+
+@pytest.mark.parametrize("times", [1, 3], ids=["once", "every-retry-but-the-last"])
+def test_a_delete_whose_earlier_attempts_were_never_sent_reports_the_404(
+    service: LocalService, reader: Client, times: int
+) -> None:
+    """Only an attempt that may have reached the service can have deleted the study: after
+    connect errors alone, the retry's 404 is the service's answer (no such study)."""
+    gone = reader.create_study("gone", tiny_space())
+    reader.delete_study(gone.id)
+    transport = NotSent(on("DELETE", gone.id), times=times)
+    with _client(service, transport) as client, pytest.raises(NotFoundError):
+        client.delete_study(gone.id)
+    assert transport.faked == times
+    assert transport.count("DELETE", gone.id) == times + 1  # retried until it was answered
+
+
+def test_a_delete_after_a_connect_error_then_a_drop_is_done(
+    service: LocalService, reader: Client
+) -> None:
+    """Never sent, then sent and its answer lost: the second attempt did it."""
+    doomed = reader.create_study("doomed", tiny_space())
+
+    class NotSentThenDropped(DropResponse):
+        def handle_request(self, request: httpx.Request) -> httpx.Response:
+            if len(self.requests) == 0:
+                self.requests.append(request)
+                raise httpx.ConnectError("the connection could not be opened", request=request)
+            return super().handle_request(request)
+
+    transport = NotSentThenDropped(on("DELETE", doomed.id))
+    with _client(service, transport) as client:
+        client.delete_study(doomed.id)
+    assert transport.count("DELETE", doomed.id) == 3
+    with pytest.raises(NotFoundError):
+        reader.get_study(doomed.id)
+
+
+def test_an_async_delete_whose_first_attempt_was_never_sent_reports_the_404(
+    service: LocalService, reader: Client
+) -> None:
+    gone = reader.create_study("gone", tiny_space())
+    reader.delete_study(gone.id)
+    transport = AsyncNotSent(on("DELETE", gone.id))
+
+    async def delete() -> None:
+        async with AsyncClient(
+            service.url, api_key=API_KEY, retries=FAST_RETRIES, transport=transport
+        ) as client:
+            await client.delete_study(gone.id)
+
+    with pytest.raises(NotFoundError):
+        asyncio.run(delete())
+    assert transport.count("DELETE", gone.id) == 2
 
 
 def test_503_is_retried(service: LocalService, reader: Client, study: StudyPublic) -> None:

@@ -8,6 +8,9 @@ and records every request it is handed, so a test can count attempts:
   default), as when a connection drops on the way back. The first ``times`` matches only.
 * ``FakeStatus``: answers the first ``times`` matching requests itself with an error status
   and an ``ErrorBody`` (e.g. 503 with ``Retry-After: 0``) without forwarding them.
+* ``NotSent``: fails the first ``times`` matching requests with ``httpx.ConnectError``
+  (not a refusal) without forwarding them, as when a connection cannot be opened: the
+  service never saw them.
 """
 
 from __future__ import annotations
@@ -148,6 +151,34 @@ class AsyncFakeStatus(_Recording, httpx.AsyncBaseTransport):
     async def handle_async_request(self, request: httpx.Request) -> httpx.Response:
         if self._should_fake(request):
             return _fake_response(self.status, self.code, self.headers)
+        return await self.inner.handle_async_request(request)
+
+    async def aclose(self) -> None:
+        await self.inner.aclose()
+
+
+class NotSent(_Recording, httpx.BaseTransport):
+    def __init__(self, match: Match = anything, *, times: int = 1) -> None:
+        super().__init__(match, times)
+        self.inner = httpx.HTTPTransport()
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        if self._should_fake(request):
+            raise httpx.ConnectError("the connection could not be opened", request=request)
+        return self.inner.handle_request(request)
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+class AsyncNotSent(_Recording, httpx.AsyncBaseTransport):
+    def __init__(self, match: Match = anything, *, times: int = 1) -> None:
+        super().__init__(match, times)
+        self.inner = httpx.AsyncHTTPTransport()
+
+    async def handle_async_request(self, request: httpx.Request) -> httpx.Response:
+        if self._should_fake(request):
+            raise httpx.ConnectError("the connection could not be opened", request=request)
         return await self.inner.handle_async_request(request)
 
     async def aclose(self) -> None:
