@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Gauge, Histogram
 
+from gmmbo.service.storage import StorageTotals
+
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30)
 
 
@@ -41,3 +43,9 @@ class ServiceMetrics:
         self.trials = Gauge(
             "gmmbo_trials", "Trials in the database by status", ["status"], registry=self.registry
         )
+
+    def set_totals(self, totals: StorageTotals) -> None:
+        """The studies and trials gauges from the storage's aggregate counts."""
+        self.studies.set(totals.studies)
+        for status, count in totals.trials.items():
+            self.trials.labels(status).set(count)

@@ -9,6 +9,7 @@ from gmmbo.service.storage.base import FinishStatus, Storage
 from gmmbo.service.storage.records import (
     AskedTrials,
     IdempotencyKey,
+    StorageTotals,
     StoredResponse,
     StudyRecord,
     StudySnapshot,
@@ -23,6 +24,7 @@ __all__ = [
     "IdempotencyKey",
     "SQLStorage",
     "Storage",
+    "StorageTotals",
     "StoredResponse",
     "StudyRecord",
     "StudySnapshot",

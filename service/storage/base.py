@@ -15,6 +15,7 @@ from gmmbo.client.schema import StudyCreate
 from gmmbo.service.storage.records import (
     AskedTrials,
     IdempotencyKey,
+    StorageTotals,
     StoredResponse,
     StudyRecord,
     StudySnapshot,
@@ -106,6 +107,12 @@ class Storage(abc.ABC):
     ) -> tuple[StudyRecord, ...]:
         """All studies visible to ``owner`` (only those called ``name``, if given), oldest
         first."""
+
+    @abc.abstractmethod
+    def totals(self) -> StorageTotals:
+        """The number of studies and of trials by status, of every owner, in one aggregate
+        query: its cost does not grow with the number of studies (``/metrics`` reads it on
+        every scrape)."""
 
     @abc.abstractmethod
     def delete_study(self, study_id: str, owner: str | None = None) -> None:

@@ -22,6 +22,7 @@ __all__ = [
     "AskedTrials",
     "FrozenJSON",
     "IdempotencyKey",
+    "StorageTotals",
     "StoredResponse",
     "StudyRecord",
     "StudySnapshot",
@@ -227,6 +228,13 @@ class StudySnapshot(NamedTuple):
 
     study: StudyRecord
     trials: tuple[TrialRecord, ...]
+
+
+class StorageTotals(NamedTuple):
+    """How many studies the database holds, and how many trials by status (all owners)."""
+
+    studies: int
+    trials: Mapping[TrialStatus, int]
 
 
 class AskedTrials(NamedTuple):

@@ -38,7 +38,18 @@ from contextlib import contextmanager
 from datetime import UTC, datetime, timedelta
 from typing import TYPE_CHECKING, Any, cast
 
-from sqlalchemy import ColumnElement, CursorResult, Engine, delete, func, select, text, update
+from sqlalchemy import (
+    ColumnElement,
+    CursorResult,
+    Engine,
+    delete,
+    func,
+    literal,
+    select,
+    text,
+    union_all,
+    update,
+)
 from sqlalchemy.engine import URL
 from sqlalchemy.exc import DataError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
@@ -67,6 +78,7 @@ from gmmbo.service.storage.migrations import upgrade_database
 from gmmbo.service.storage.models import (
     IDEMPOTENCY_KEY_LENGTH,
     OWNER_LENGTH,
+    TRIAL_STATUSES,
     WORKER_ID_LENGTH,
     IdempotencyKeyRow,
     StudyRow,
@@ -75,6 +87,7 @@ from gmmbo.service.storage.models import (
 from gmmbo.service.storage.records import (
     AskedTrials,
     IdempotencyKey,
+    StorageTotals,
     StoredResponse,
     StudyRecord,
     StudySnapshot,
@@ -380,6 +393,18 @@ class SQLStorage(Storage):
             for study_id, status, count in session.execute(counts_query):
                 counts.setdefault(study_id, Counter())[status] = count
             return tuple(_study_record(row, counts.get(row.id, Counter())) for row in rows)
+
+    def totals(self) -> StorageTotals:
+        # One statement, a row per status plus one: no study's spec is read.
+        studies = select(literal("studies"), func.count()).select_from(StudyRow)
+        trials = select(TrialRow.status, func.count()).group_by(TrialRow.status)
+        with self._reading() as session:
+            rows: dict[str, int] = {
+                label: count for label, count in session.execute(union_all(studies, trials))
+            }
+        n_studies = rows.pop("studies", 0)
+        by_status = {status: rows.get(status, 0) for status in TRIAL_STATUSES}
+        return StorageTotals(n_studies, cast(dict[TrialStatus, int], by_status))
 
     def delete_study(self, study_id: str, owner: str | None = None) -> None:
         with self._writing() as session:

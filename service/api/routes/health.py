@@ -22,12 +22,6 @@ def healthz(operations: OperationsDep) -> dict[str, str]:
 def metrics(request: Request, operations: OperationsDep) -> Response:
     """Prometheus metrics: request, ask and fit latency; studies and trials."""
     state = request.app.state.metrics
-    studies = operations.storage.list_studies()
-    state.studies.set(len(studies))
+    state.set_totals(operations.storage.totals())
     state.cached_studies.set(operations.cached_studies)
-    pending = sum(s.n_pending for s in studies)
-    completed = sum(s.n_completed for s in studies)
-    state.trials.labels("pending").set(pending)
-    state.trials.labels("completed").set(completed)
-    state.trials.labels("failed").set(sum(s.n_trials for s in studies) - pending - completed)
     return Response(generate_latest(state.registry), media_type=CONTENT_TYPE_LATEST)

@@ -97,6 +97,21 @@ def test_list_studies_oldest_first_with_counts(storage: Storage) -> None:
     }
 
 
+def test_totals_count_studies_and_trials_by_status_of_every_owner(storage: Storage) -> None:
+    assert storage.totals() == (0, {"pending": 0, "completed": 0, "failed": 0})
+    mine = storage.create_study(make_spec("mine"), owner="alice")
+    storage.create_study(make_spec("theirs"), owner="bob")
+    asked, _ = storage.insert_asked_trials(mine.id, [make_policy()] * 3, "w", None)
+    storage.finish_trial(mine.id, asked[0].id, "completed", {"cost": 1.0})
+    storage.finish_trial(mine.id, asked[1].id, "failed", None)
+    storage.attach_trial(mine.id, make_policy(), {"cost": 2.0})
+
+    totals = storage.totals()
+
+    assert totals.studies == 2
+    assert totals.trials == {"pending": 1, "completed": 2, "failed": 1}
+
+
 def test_owners_see_only_their_studies(storage: Storage) -> None:
     alices = storage.create_study(make_spec("a"), owner="alice")
     bobs = storage.create_study(make_spec("b"), owner="bob")
