@@ -1,13 +1,14 @@
-"""The gmmbo client: the wire schema, the SDK and the ``gmmbo`` command.
+"""The gmmbo SDK: the wire schema, the HTTP clients and ``Study``.
 
 Public API::
 
     from gmmbo.client import Client, AsyncClient, Study, RetryPolicy
-    from gmmbo.client import exceptions              # the error tree (gmmbo.client.exceptions)
+    from gmmbo.client import exceptions        # the error tree (gmmbo.client.exceptions)
     from gmmbo.client.schema import SpaceSpec, GMMPolicy, ...   # the wire models
 
-This package needs pydantic, httpx and rich only (``pip install gmmbo``); torch, numpy and
-pymunk are imported by the commands that need them, when they run.
+This package needs pydantic, httpx and rich only (``pip install gmmbo``) and imports nothing
+of ``gmmbo.service``, ``gmmbo.simulator`` or ``gmmbo.commands``: the ``gmmbo`` command and
+the programs built on this SDK are ``gmmbo.commands``.
 """
 
 from gmmbo.client import exceptions
