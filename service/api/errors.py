@@ -18,8 +18,8 @@ a body JSON cannot decode          422     ``invalid_json`` (FastAPI would say 4
 anything else                      500     a bug: logged with its traceback
 =================================  ======  ============================================
 
-``gmmbo.service.app`` declares the statuses every route shares (401, 413, 415, 503) in the OpenAPI
-document, and this module's ``ErrorBody`` for each of them.
+``gmmbo.service.api.openapi`` declares the statuses every route shares (401, 413, 415, 503)
+in the OpenAPI document, and this module's ``ErrorBody`` for each of them.
 """
 
 from __future__ import annotations

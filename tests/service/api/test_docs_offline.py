@@ -16,7 +16,7 @@ import httpx
 import pytest
 from playwright.sync_api import Route, sync_playwright
 
-from gmmbo.service.app import SWAGGER_UI_ASSETS
+from gmmbo.service.api.openapi import SWAGGER_UI_ASSETS
 from tests.service.api.live_server import LiveServer, live_server, service_settings
 
 CHROMIUM = "/usr/bin/chromium"
