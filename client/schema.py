@@ -14,16 +14,20 @@ from __future__ import annotations
 
 import math
 from datetime import datetime
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import (
     AfterValidator,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
+    GetJsonSchemaHandler,
     Strict,
     model_validator,
 )
+from pydantic.json_schema import JsonSchemaValue
+from pydantic_core import CoreSchema
 
 #: ``auto`` (the default) chooses among the others at every refit; see docs/kernels.md.
 KernelName = Literal["auto", "trajectory", "euclidean", "ppk-smooth", "gmm-ard", "gmm"]
@@ -50,6 +54,20 @@ SIMPLEX_TOLERANCE = 1e-6
 #: A finite JSON number: integers are accepted, ``true`` and ``"1.5"`` are not (pydantic's
 #: lax mode would read them as 1.0 and 1.5, hiding a client's bug).
 FiniteFloat = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+
+
+def _integral_number(value: object) -> object:
+    # JSON has one number type and JSON Schema's "integer" is any number with no fractional
+    # part, so `5.0` is the integer 5; `5.5` stays a float and fails the strict check.
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
+
+
+#: An integer, as JSON Schema's ``"type": "integer"`` means it: ``5`` and ``5.0`` are 5;
+#: ``5.5``, ``true`` and ``"5"`` are refused (lax mode would read the last two as 1 and 5).
+#: Every integer field of the wire schema is one.
+WireInt = Annotated[int, Strict(), BeforeValidator(_integral_number)]
 
 
 class WireModel(BaseModel):
@@ -89,7 +107,7 @@ class GMRGrid(WireModel):
 
     low: FiniteFloat = Field(examples=[0.0])
     high: FiniteFloat = Field(examples=[2.0])
-    n: int = Field(default=41, strict=True, ge=2, le=MAX_GMR_POINTS, examples=[41])
+    n: WireInt = Field(default=41, ge=2, le=MAX_GMR_POINTS, examples=[41])
 
     @model_validator(mode="after")
     def _check_order(self) -> GMRGrid:
@@ -110,9 +128,7 @@ class GMRSpec(WireModel):
     consecutive windows, each with its own lengthscale per output dimension (ARD over time).
     """
 
-    inputs: list[Annotated[int, Strict()]] = Field(
-        min_length=1, max_length=MAX_DIMS, examples=[[0]]
-    )
+    inputs: list[WireInt] = Field(min_length=1, max_length=MAX_DIMS, examples=[[0]])
     grid: GMRGrid | None = None
     points: (
         Annotated[
@@ -127,9 +143,8 @@ class GMRSpec(WireModel):
         "rollouts), or a reference sampled from it (stochastic rollouts; the trajectory "
         "kernel then also compares the conditional standard deviations)",
     )
-    windows: int | None = Field(
+    windows: WireInt | None = Field(
         default=None,
-        strict=True,
         ge=1,
         le=64,
         description="Windows of consecutive points with their own lengthscales "
@@ -192,8 +207,8 @@ class SpaceSpec(WireModel):
     weight_logit_bound]`` with component 0's logit held at 0.
     """
 
-    n_components: int = Field(strict=True, ge=1, le=MAX_COMPONENTS, examples=[4])
-    n_dims: int = Field(strict=True, ge=1, le=MAX_DIMS, examples=[3])
+    n_components: WireInt = Field(ge=1, le=MAX_COMPONENTS, examples=[4])
+    n_dims: WireInt = Field(ge=1, le=MAX_DIMS, examples=[3])
     mean_bounds: list[Bound] | list[Annotated[list[Bound], Field(min_length=1)]] = Field(
         examples=[[[0.0, 1.0], [-0.5, 0.5], [0.2, 0.9]]],
         min_length=1,
@@ -400,9 +415,9 @@ class GMMPolicy(WireModel):
 # Studies
 # --------------------------------------------------------------------------------------------
 
-MetricName = Annotated[
-    str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z_][A-Za-z0-9_.\-]*$")
-]
+#: What a metric's name looks like (the keys of a tell's ``values``).
+METRIC_NAME_PATTERN = r"^[A-Za-z_][A-Za-z0-9_.\-]*$"
+MetricName = Annotated[str, Field(min_length=1, max_length=64, pattern=METRIC_NAME_PATTERN)]
 
 
 class ObjectiveSpec(WireModel):
@@ -419,10 +434,8 @@ class StudyCreate(WireModel):
     space: SpaceSpec
     objective: ObjectiveSpec
     kernel: KernelName = "auto"
-    n_initial: int = Field(
-        default=8, strict=True, ge=1, le=1000, description="Sobol trials before the GP"
-    )
-    seed: int | None = Field(default=None, strict=True, ge=0, le=2**31 - 1)
+    n_initial: WireInt = Field(default=8, ge=1, le=1000, description="Sobol trials before the GP")
+    seed: WireInt | None = Field(default=None, ge=0, le=2**31 - 1)
 
     @model_validator(mode="after")
     def _check_kernel(self) -> StudyCreate:
@@ -442,11 +455,11 @@ class StudyPublic(WireModel):
     space: SpaceSpec
     objective: ObjectiveSpec
     kernel: KernelName
-    n_initial: int
-    seed: int | None
+    n_initial: WireInt
+    seed: WireInt | None
     created_at: datetime
-    n_trials: int = 0
-    n_completed: int = 0
+    n_trials: WireInt = 0
+    n_completed: WireInt = 0
 
 
 class StudyList(WireModel):
@@ -458,14 +471,38 @@ class StudyList(WireModel):
 # --------------------------------------------------------------------------------------------
 
 WorkerId = Annotated[PlainStr, Field(min_length=1, max_length=128)]
-MetricValues = Annotated[dict[MetricName, FiniteFloat], Field(min_length=1, max_length=64)]
+
+
+class KeysInPropertyNames:
+    """Puts every constraint on a dict's keys into its JSON Schema's ``propertyNames``.
+
+    pydantic states a key ``pattern`` as ``patternProperties``, which constrains only the
+    values of keys that match and lets any other key through, so the published schema would
+    allow keys the service refuses; ``propertyNames`` refuses them, and the values' schema
+    becomes ``additionalProperties``.
+    """
+
+    def __get_pydantic_json_schema__(
+        self, core_schema: CoreSchema, handler: GetJsonSchemaHandler
+    ) -> JsonSchemaValue:
+        schema: dict[str, Any] = handler.resolve_ref_schema(handler(core_schema))
+        if len(schema.get("patternProperties", {})) == 1:
+            ((pattern, values),) = schema.pop("patternProperties").items()
+            schema["propertyNames"] = {**schema.get("propertyNames", {}), "pattern": pattern}
+            schema["additionalProperties"] = values
+        return schema
+
+
+MetricValues = Annotated[
+    dict[MetricName, FiniteFloat], Field(min_length=1, max_length=64), KeysInPropertyNames()
+]
 
 
 class AskRequest(WireModel):
     """Body of ``POST /v1/studies/{id}/ask``. A retried ask with the same ``worker_id`` returns
     that worker's pending trials instead of creating new ones."""
 
-    count: int = Field(default=1, strict=True, ge=1, le=64)
+    count: WireInt = Field(default=1, ge=1, le=64)
     worker_id: WorkerId | None = None
 
 
@@ -473,7 +510,7 @@ class TrialPublic(WireModel):
     """A trial: one policy to evaluate, and (once told) its result."""
 
     id: str
-    number: int
+    number: WireInt
     status: TrialStatus
     worker_id: str | None
     policy: GMMPolicy
@@ -537,7 +574,7 @@ class KernelCandidate(WireModel):
     """One kernel that ``auto`` fitted, and how well it explains the data."""
 
     kernel: FittedKernelName
-    n_observations: int = Field(description="Observations the candidate was fitted on")
+    n_observations: WireInt = Field(description="Observations the candidate was fitted on")
     loo_log_density: float | None = Field(
         default=None,
         description="Mean leave-one-out predictive log density per observation (closed "
@@ -563,7 +600,7 @@ class ModelSummary(WireModel):
     selection: Literal["loo", "evidence"] | None = Field(
         default=None, description="`auto` only: the score it chooses by"
     )
-    n_observations: int
+    n_observations: WireInt
     component_relevance: list[float] = Field(
         description="Share of the posterior mean's variance owed to each mixture component "
         "(total-effect sensitivity indices, normalised to sum to 1)."

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import inspect
+from collections.abc import Iterator
+
 import pytest
 from pydantic import ValidationError
 
-from gmmbo.client.schema import GMMPolicy, SpaceSpec, TellRequest
+from gmmbo.client import schema
+from gmmbo.client.schema import AskRequest, GMMPolicy, SpaceSpec, TellRequest, WireModel
 
 
 def _policy(**overrides: object) -> dict[str, object]:
@@ -101,3 +105,41 @@ def test_tell_needs_values_unless_failed() -> None:
     assert TellRequest(trial_id="t", status="failed").values is None
     with pytest.raises(ValidationError, match="no values"):
         TellRequest(trial_id="t", status="failed", values={"cost": 1.0})
+
+
+def _bare_ints(node: object, where: str) -> Iterator[str]:
+    """Paths in a pydantic core schema to ``int`` validators not wrapped by ``WireInt``'s."""
+    if isinstance(node, dict):
+        function = node.get("function")
+        wrapped = isinstance(function, dict) and function.get("function")
+        if node.get("type") == "function-before" and wrapped is schema._integral_number:
+            return  # WireInt: its int takes 5.0
+        if node.get("type") == "int":
+            yield where
+        for key, value in node.items():
+            yield from _bare_ints(value, f"{where}.{key}")
+    elif isinstance(node, list):
+        for i, value in enumerate(node):
+            yield from _bare_ints(value, f"{where}[{i}]")
+
+
+WIRE_MODELS = [
+    model
+    for _, model in inspect.getmembers(schema, inspect.isclass)
+    if issubclass(model, WireModel) and model is not WireModel
+]
+
+
+@pytest.mark.parametrize("model", WIRE_MODELS, ids=lambda model: model.__name__)
+def test_every_integer_field_is_a_wire_int(model: type[WireModel]) -> None:
+    """One rule for every integer of the wire schema: ``5.0`` is 5 (as JSON Schema's
+    ``integer`` says), ``5.5``, ``true`` and ``"5"`` are refused."""
+    assert list(_bare_ints(model.__pydantic_core_schema__, model.__name__)) == []
+
+
+def test_integers_take_integral_numbers_only() -> None:
+    assert AskRequest.model_validate_json('{"count": 5.0}').count == 5
+    assert type(AskRequest.model_validate_json('{"count": 5.0}').count) is int
+    for bad in ("5.5", "true", '"5"', "1e300"):
+        with pytest.raises(ValidationError, match="count"):
+            AskRequest.model_validate_json(f'{{"count": {bad}}}')

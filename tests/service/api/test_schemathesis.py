@@ -15,17 +15,19 @@ Two runs per backend:
 * ``real-study``: ``{study_id}`` fixed to a study that exists, with a long initial design
   (asks stay cheap Sobol asks), three completed trials (model and predictions exist) and
   room for many pending trials, so the requests reach ask, tell, attach and predict.
-  ``DELETE`` is left out: it would remove that study half-way through the run.
+  ``DELETE`` gets a study of its own, so that deleting it leaves the others' study alone.
 
-Two settings are tuned, both because the schema cannot say what the service checks:
+No operation and no check is left out. One check is tuned, because the schema cannot say
+what the service checks: ``positive_data_acceptance`` accepts 422. A body valid by the
+schema may still be refused by checks no JSON Schema expresses (a covariance must be
+positive definite, a policy's shapes must agree and fit the study's space, a tell must carry
+the study's metric); the 422 names the field.
 
-* ``positive_data_acceptance`` accepts 422. A body valid by the schema may still be refused
-  by checks no JSON Schema expresses (a covariance must be positive definite, a policy's
-  shapes must agree and fit the study's space, a tell must carry the study's metric); the
-  422 names the field.
-* ``random-ids`` leaves out ``GET /best``: on a study without completed trials it answers
-  404 ``no_completed_trials`` (documented), which ``ensure_resource_availability`` takes
-  for a created study gone missing. ``real-study`` covers it.
+The tests after the runs pin what such runs found (each only with some seeds): ``GET /best``
+of a study without completed trials answered 404, which ``ensure_resource_availability``
+takes for a created study gone missing (it is 409 ``no_completed_trials`` now,
+``test_ask_tell``); integer fields refused ``5.0``, an integer by JSON Schema; and the
+pattern of metric names, the keys of ``values``, was not in the document.
 """
 
 from __future__ import annotations
@@ -38,7 +40,15 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.service.api.bodies import ask, create_study, policy_body, tell
+from gmmbo.client.schema import METRIC_NAME_PATTERN
+from tests.service.api.bodies import (
+    ask,
+    assert_error,
+    create_study,
+    policy_body,
+    study_body,
+    tell,
+)
 from tests.service.api.live_server import LiveServer, live_server, service_settings
 
 #: Examples per operation and phase: ~1700 cases per backend, 85 s for both on 2 busy cores.
@@ -99,14 +109,89 @@ def st_run(server: LiveServer, config: str, tmp_path: Path, *options: str) -> No
 
 
 def test_every_operation_with_generated_ids(server: LiveServer, tmp_path: Path) -> None:
-    st_run(server, CONFIG, tmp_path, "--exclude-path", "/v1/studies/{study_id}/best")
+    st_run(server, CONFIG, tmp_path)
 
 
 def test_every_operation_on_a_real_study(server: LiveServer, tmp_path: Path) -> None:
     with server.client() as client:
         study_id = real_study(client)
+        deleted_id = create_study(client)
     config = CONFIG + f'\n[parameters]\nstudy_id = "{study_id}"\n'
-    st_run(server, config, tmp_path, "--exclude-method", "DELETE")
-    with server.client() as client:  # the run reached the study: its asks created trials
-        study = client.get(f"/v1/studies/{study_id}").json()
-    assert study["n_trials"] > 4, study
+    config += (
+        '\n[[operations]]\ninclude-name = "DELETE /v1/studies/{study_id}"\n'
+        f'parameters = {{ study_id = "{deleted_id}" }}\n'
+    )
+    st_run(server, config, tmp_path)
+    with server.client() as client:
+        study = client.get(f"/v1/studies/{study_id}")
+        deleted = client.get(f"/v1/studies/{deleted_id}")
+    assert study.status_code == 200, study.text  # DELETE went to its own study
+    assert study.json()["n_trials"] > 4, study.text  # the run's asks reached the study
+    assert deleted.status_code == 404, deleted.text  # and DELETE reached that one
+
+
+# What schemathesis found, pinned: a random run finds each only with some seeds.
+
+
+def test_integer_fields_take_integral_json_numbers(client: httpx.Client) -> None:
+    """JSON Schema's ``integer`` is any number without a fractional part, so ``5.0`` is
+    valid by the document; the service takes it as 5 in every integer field of a request."""
+    body = study_body(n_initial=2.0, seed=11.0)
+    body["space"] |= {"n_components": 3.0, "n_dims": 2.0}
+    body["space"]["gmr"] = {"inputs": [0.0], "grid": {"low": -2, "high": 2, "n": 21.0}}
+    body["space"]["gmr"]["windows"] = 3.0
+    response = client.post("/v1/studies", json=body)
+    assert response.status_code == 201, response.text
+    study = response.json()
+    assert (study["n_initial"], study["seed"]) == (2, 11)
+    assert isinstance(study["n_initial"], int) and isinstance(study["seed"], int)
+    space = study["space"]
+    assert (space["n_components"], space["n_dims"]) == (3, 2)
+    assert space["gmr"]["inputs"] == [0] and space["gmr"]["grid"]["n"] == 21
+    assert space["gmr"]["windows"] == 3
+    asked = client.post(f"/v1/studies/{study['id']}/ask", json={"count": 2.0})
+    assert asked.status_code == 200, asked.text
+    assert len(asked.json()["trials"]) == 2
+
+
+@pytest.mark.parametrize("count", [1.5, True, "2"], ids=["fraction", "boolean", "string"])
+def test_integer_fields_refuse_what_is_not_an_integer(client: httpx.Client, count: object) -> None:
+    study_id = create_study(client)
+    response = client.post(f"/v1/studies/{study_id}/ask", json={"count": count})
+    assert_error(response, 422, field="count")
+    assert client.get(f"/v1/studies/{study_id}/trials").json()["trials"] == []
+
+
+def _schemas(node: object) -> Iterator[dict[str, object]]:
+    """Every JSON Schema object under ``node`` (dicts of the document, depth first)."""
+    if isinstance(node, dict):
+        yield node
+        for value in node.values():
+            yield from _schemas(value)
+    elif isinstance(node, list):
+        for value in node:
+            yield from _schemas(value)
+
+
+def test_map_keys_pattern_is_in_the_openapi_document(client: httpx.Client) -> None:
+    """Metric names are the keys of ``values``: the document states their pattern in
+    ``propertyNames``, so a key the service refuses is invalid by the document too
+    (``patternProperties`` would let any other key through)."""
+    document = client.get("/openapi.json").json()
+    assert not [s for s in _schemas(document) if "patternProperties" in s]
+    schemas = document["components"]["schemas"]
+    for model in ("TellRequest", "AttachRequest"):
+        values = schemas[model]["properties"]["values"]
+        (mapping,) = [s for s in values.get("anyOf", [values]) if s.get("type") == "object"]
+        assert mapping["propertyNames"] == {
+            "pattern": METRIC_NAME_PATTERN,
+            "minLength": 1,
+            "maxLength": 64,
+        }
+        assert mapping["additionalProperties"] == {"type": "number"}
+    study_id = create_study(client)
+    (trial,) = ask(client, study_id)
+    response = client.post(
+        f"/v1/studies/{study_id}/tell", json={"trial_id": trial["id"], "values": {"1cost": 1.0}}
+    )
+    assert_error(response, 422)
