@@ -1,13 +1,11 @@
-"""``gmmbo serve`` as a real process on loopback: a round trip, then a restart on the same
-database (SQLite file and PostgreSQL) that loses nothing."""
+"""``gmmbo serve`` as a real process on loopback (through ``LocalService``, the one launcher
+of the tests, benchmarks and commands): a round trip, then a restart on the same database
+(SQLite file and PostgreSQL) that loses nothing; and the launcher's SIGKILL fallback takes
+the service's GP-fit worker down with it."""
 
 from __future__ import annotations
 
-import os
 import signal
-import socket
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -16,12 +14,11 @@ from typing import Any
 
 import httpx
 
+from gmmbo.commands.local_service import LocalService
 from tests.service.api.bodies import asks_by_source, assert_inside_space, policy_distance
 
-REPO = Path(__file__).resolve().parents[3]
 STARTUP_TIMEOUT_SECONDS = 90.0
 SHUTDOWN_TIMEOUT_SECONDS = 60.0
-LOG_TAIL_CHARS = 4000
 
 SPACE = {
     "n_components": 2,
@@ -31,83 +28,37 @@ SPACE = {
 }
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        port: int = probe.getsockname()[1]
-        return port
-
-
-class ServeProcess:
-    """One ``gmmbo serve`` process; its output goes to a file shown when something fails."""
-
-    def __init__(self, database_url: str, log_path: Path) -> None:
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log_path = log_path
-        # Only this test's settings: no GMMBO_* variable of the environment leaks in.
-        env = {k: v for k, v in os.environ.items() if not k.startswith("GMMBO_")}
-        command = [sys.executable, "-m", "gmmbo.commands.cli", "serve", "--port", str(self.port)]
-        command += ["--database-url", database_url, "--log-level", "info"]
-        self._log = log_path.open("wb")
-        self.process = subprocess.Popen(
-            command, cwd=REPO, env=env, stdout=self._log, stderr=subprocess.STDOUT
-        )
-
-    def log(self) -> str:
-        """The end of the process's output (its traceback, if it has one)."""
-        return self.log_path.read_text(errors="replace")[-LOG_TAIL_CHARS:]
-
-    def wait_until_healthy(self) -> None:
-        deadline = time.monotonic() + STARTUP_TIMEOUT_SECONDS
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise AssertionError(
-                    f"gmmbo serve exited with {self.process.returncode}:\n{self.log()}"
-                )
-            try:
-                response = httpx.get(f"{self.url}/healthz", timeout=2.0)
-            except httpx.TransportError:
-                time.sleep(0.2)
-                continue  # not listening yet
-            if response.status_code == 200:
-                return
-            if response.status_code != 503:  # up, and broken: waiting will not help
-                raise AssertionError(
-                    f"/healthz answered {response.status_code} {response.text}\n{self.log()}"
-                )
-            time.sleep(0.2)
-        raise AssertionError(f"gmmbo serve was not healthy in time:\n{self.log()}")
-
-    def terminate(self) -> None:
-        """SIGTERM; the service must shut down gracefully (its lifespan runs to the end).
-
-        uvicorn re-raises the signal once it has shut down, so the exit status is -SIGTERM
-        (or 0), which is what a supervisor expects of a process it stopped.
-        """
-        self.process.send_signal(signal.SIGTERM)
-        try:
-            status = self.process.wait(timeout=SHUTDOWN_TIMEOUT_SECONDS)
-        finally:
-            self.kill()
-        assert status in (0, -signal.SIGTERM), f"exit status {status}\n{self.log()}"
-        assert '"message": "service stopped"' in self.log(), self.log()
-
-    def kill(self) -> None:
-        if self.process.poll() is None:
-            self.process.kill()
-            self.process.wait(timeout=SHUTDOWN_TIMEOUT_SECONDS)
-        self._log.close()
-
-
 @contextmanager
-def serve(database_url: str, log_path: Path) -> Iterator[ServeProcess]:
-    process = ServeProcess(database_url, log_path)
+def serve(database_url: str, log_path: Path, **settings: str) -> Iterator[LocalService]:
+    """One ``gmmbo serve`` with only this test's settings (no ``GMMBO_*`` variable of the
+    environment leaks in), stopped (SIGKILL to its group at the latest) on the way out."""
+    service = LocalService(
+        log_path.parent,
+        database_url=database_url,
+        env=settings,
+        inherit_settings=False,
+        log_level="info",
+        log_path=log_path,
+        startup_timeout=STARTUP_TIMEOUT_SECONDS,
+        stop_timeout=SHUTDOWN_TIMEOUT_SECONDS,
+    )
+    service.start()
     try:
-        process.wait_until_healthy()
-        yield process
+        yield service
     finally:
-        process.kill()
+        service.stop()
+
+
+def terminate(service: LocalService) -> None:
+    """SIGTERM; the service must shut down gracefully (its lifespan runs to the end).
+
+    uvicorn re-raises the signal once it has shut down, so the exit status is -SIGTERM
+    (or 0), which is what a supervisor expects of a process it stopped.
+    """
+    status = service.stop()
+    log = service.log_path.read_text(errors="replace")
+    assert status in (0, -signal.SIGTERM), f"exit status {status}\n{log[-4000:]}"
+    assert '"message": "service stopped"' in log, log[-4000:]
 
 
 def tell(client: httpx.Client, study_id: str, trial: dict[str, Any], cost: float) -> dict[str, Any]:
@@ -158,7 +109,7 @@ def test_serve_round_trip_then_restart_keeps_the_study(database_url: str, tmp_pa
             assert asks_by_source(client) == {"sobol": 2, "gp": 1}
             trials_before = client.get(f"/v1/studies/{study_id}/trials").json()
             study_before = client.get(f"/v1/studies/{study_id}").json()
-        first.terminate()
+        terminate(first)
 
     with serve(database_url, tmp_path / "second.log") as second:
         with httpx.Client(base_url=second.url, timeout=120.0) as client:
@@ -180,4 +131,57 @@ def test_serve_round_trip_then_restart_keeps_the_study(database_url: str, tmp_pa
             best = client.get(f"/v1/studies/{study_id}/best").json()
             costs = [cost_of(t) for t in [*told, pending]]
             assert best["values"]["cost"] == min(costs)
-        second.terminate()
+        terminate(second)
+
+
+def living_members(group: int) -> list[int]:
+    """The processes of process group ``group`` that have not ended (zombies have)."""
+    members = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue  # ended while we looked
+        state, pgrp = fields[0], int(fields[2])
+        if pgrp == group and state not in ("Z", "X"):
+            members.append(int(entry.name))
+    return members
+
+
+def wait_for(condition: Any, seconds: float) -> bool:
+    """Poll ``condition`` until it holds or ``seconds`` have passed (a deadline, not a
+    measurement: processes end asynchronously)."""
+    deadline = time.monotonic() + seconds
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.1)
+    return True
+
+
+def test_the_sigkill_fallback_leaves_no_process_of_the_service(tmp_path: Path) -> None:
+    """A service that does not stop in time is killed with its GP-fit worker: SIGKILL goes
+    to its process group, not to the ``gmmbo serve`` process alone."""
+    database_url = f"sqlite:///{tmp_path / 'gmmbo.db'}"
+    with serve(database_url, tmp_path / "kill.log", GMMBO_GP_FIT_MODE="process") as service:
+        with httpx.Client(base_url=service.url, timeout=120.0) as client:
+            body = {"name": "k", "space": SPACE, "objective": {"metric": "cost"}, "n_initial": 2}
+            created = client.post("/v1/studies", json=body)
+            assert created.status_code == 201, created.text
+            study_id = created.json()["id"]
+            for _ in range(3):  # past the initial design: the GP is fitted in the worker
+                trial = ask_one(client, study_id, "robot")
+                tell(client, study_id, trial, cost_of(trial))
+            ask_one(client, study_id, "robot")
+        group = service.pid
+        assert wait_for(lambda: len(living_members(group)) > 1, 120.0), service.log_tail()
+        spawned = set(living_members(group)) - {group}
+
+        status = service.stop(timeout=0.0)  # no time to shut down: the fallback
+
+        assert status == -signal.SIGKILL
+        assert wait_for(lambda: not living_members(group), 30.0), (
+            f"still running of {spawned}: {living_members(group)}"
+        )
