@@ -1,14 +1,10 @@
 """How much of each cost's variance each mixture component explains (pick-freeze Sobol).
 
 Random policies are points ``u`` of the space's unit cube (see :mod:`gmmbo.simulator.sampling`),
-whose coordinates come in one block per component. With two independent ``N x P`` samples
-``A`` and ``B`` and ``AB_k`` (``A`` with component ``k``'s block taken from ``B``):
-
-* total effect (Jansen): ``S_T,k = mean((f(A) - f(AB_k))^2) / (2 Var f)``, the share of the
-  variance that goes away when component ``k`` is frozen (its own effect plus interactions);
-* first order (Jansen): ``S_k = 1 - mean((f(B) - f(AB_k))^2) / (2 Var f)``; ``AB_k`` shares
-  only component ``k``'s block with ``B``, so the mean square is twice the variance that
-  remains when only that block is held fixed.
+whose coordinates come in one block per component. The estimator is
+:mod:`gmmbo.simulator.pick_freeze`'s (Jansen's total-effect and first-order indices), the
+one the service's component relevance uses too; this module draws uniform designs, rolls
+the policies out and adds a bootstrap interval.
 
 ``N (K + 2)`` rollouts in all. Run ``python -m gmmbo.simulator.sensitivity`` for the default task.
 """
@@ -22,10 +18,14 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import get_args
 
 import numpy as np
+import numpy.typing as npt
 
+from gmmbo.client.schema import CovarianceKind, WeightsKind
 from gmmbo.simulator.kinematics import FloatArray
+from gmmbo.simulator.pick_freeze import frozen_designs, jansen_indices
 from gmmbo.simulator.task import ReachingTask, default_task
 
 
@@ -49,19 +49,10 @@ class Sensitivity:
     n_evaluations: int
 
 
-def _indices(fa: FloatArray, fb: FloatArray, fab: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Total and first-order indices from ``N x M``, ``N x M`` and ``K x N x M`` runs."""
-    var = np.var(np.concatenate([fa, fb]), axis=0)
-    var = np.where(var > 0, var, np.nan)
-    total = np.mean((fa[None] - fab) ** 2, axis=1) / (2 * var)
-    first = 1.0 - np.mean((fb[None] - fab) ** 2, axis=1) / (2 * var)
-    return total, first
-
-
 def pick_freeze(
     model: Callable[[FloatArray], FloatArray],
     n_params: int,
-    groups: Sequence[slice],
+    groups: Sequence[slice | npt.NDArray[np.intp]],
     n_base: int,
     rng: np.random.Generator,
     n_bootstrap: int = 500,
@@ -71,7 +62,8 @@ def pick_freeze(
     Args:
         model: maps a ``P`` array in ``[0, 1]`` to an ``M`` array of outputs.
         n_params: the cube's dimension ``P``.
-        groups: ``K`` disjoint blocks of coordinates (e.g. one per mixture component).
+        groups: ``K`` disjoint sets of coordinates, slices or index arrays (e.g. one per
+            mixture component).
         n_base: the base sample size ``N``.
         rng: the generator of the samples and of the bootstrap.
         n_bootstrap: bootstrap resamples of the ``N`` rows for the interval.
@@ -81,19 +73,18 @@ def pick_freeze(
     """
     a = rng.random((n_base, n_params))
     b = rng.random((n_base, n_params))
+    owner = np.full(n_params, -1)
+    for k, block in enumerate(groups):
+        owner[block] = k
     fa = np.array([model(u) for u in a], dtype=np.float64)
     fb = np.array([model(u) for u in b], dtype=np.float64)
-    fab = []
-    for block in groups:
-        ab = a.copy()
-        ab[:, block] = b[:, block]
-        fab.append([model(u) for u in ab])
-    fab_arr = np.array(fab, dtype=np.float64)
-    total, first = _indices(fa, fb, fab_arr)
+    designs = frozen_designs(a, b, owner, len(groups))
+    fab = np.array([[model(u) for u in ab] for ab in designs], dtype=np.float64)
+    total, first = jansen_indices(fa, fb, fab)
     boot = []
     for _ in range(n_bootstrap):
         rows = rng.integers(0, n_base, n_base)
-        boot.append(_indices(fa[rows], fb[rows], fab_arr[:, rows])[0])
+        boot.append(jansen_indices(fa[rows], fb[rows], fab[:, rows])[0])
     boot_arr = np.array(boot)
     return Sensitivity(
         total=total,
@@ -162,13 +153,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print JSON instead of Markdown")
     parser.add_argument(
         "--covariance",
-        choices=["diagonal", "full"],
+        choices=get_args(CovarianceKind),
         default=None,
         help="override the space's covariance kind (to compare designs)",
     )
     parser.add_argument(
         "--weights",
-        choices=["equal", "learned"],
+        choices=get_args(WeightsKind),
         default=None,
         help="override the space's weights kind (to compare designs)",
     )

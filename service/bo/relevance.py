@@ -4,7 +4,8 @@ Eq. 4's lengthscales are not a relevance ranking (see ``ProbabilityProductKernel
 component stops mattering both as ℓ_k → 0 and as ℓ_k → ∞. So we ask the fitted model
 directly: how much of the posterior mean's variance over the space goes away when one
 component's parameters are held fixed? That is the component's **total-effect sensitivity
-index** (Homma & Saltelli 1996), estimated with Jansen's pick-freeze estimator on a
+index** (Homma & Saltelli 1996), estimated with Jansen's pick-freeze estimator
+(:mod:`gmmbo.simulator.pick_freeze`, the one the simulator's rollout sensitivity uses) on a
 scrambled Sobol design::
 
     S_k = E[(m(A) − m(A_B^k))²] / (2 Var m)
@@ -21,10 +22,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from gmmbo.service.bo.space import DTYPE, PolicySpace
+from gmmbo.simulator.pick_freeze import frozen_designs, jansen_indices
 
 
 def total_effect_indices(
@@ -43,23 +46,19 @@ def total_effect_indices(
         seed: seeds the Sobol scrambling.
 
     Returns:
-        ``K`` indices ``S_k`` (0 for a component without free parameters).
+        ``K`` indices ``S_k`` (0 for a component without free parameters, and all 0 for a
+        function without variance).
     """
     d, K = space.dim, space.n_components
     sobol = torch.quasirandom.SobolEngine(2 * d, scramble=True, seed=seed)
-    design = sobol.draw(n_samples, dtype=DTYPE)
+    design = sobol.draw(n_samples, dtype=DTYPE).numpy()
     a, b = design[:, :d], design[:, d:]
-    owners = space.coordinate_components()
-    mixed = a.unsqueeze(0).repeat(K, 1, 1)  # K x N x d
-    for_k = owners.unsqueeze(0) == torch.arange(K).unsqueeze(-1)  # K x d
-    mixed = torch.where(for_k.unsqueeze(1), b.unsqueeze(0), mixed)
-    values = function(torch.cat([a, b, mixed.reshape(-1, d)]))
+    mixed = frozen_designs(a, b, space.coordinate_components().numpy(), K)  # K x N x d
+    points = torch.from_numpy(np.concatenate([a, b, mixed.reshape(-1, d)]))
+    values = function(points).detach().to(DTYPE).numpy()  # no gradients: m is only read
     f_a, f_b = values[:n_samples], values[n_samples : 2 * n_samples]
-    f_mixed = values[2 * n_samples :].reshape(K, n_samples)
-    variance = torch.cat([f_a, f_b]).var()
-    if not variance > 0:
-        return torch.zeros(K, dtype=DTYPE)
-    return ((f_a.unsqueeze(0) - f_mixed) ** 2).mean(-1) / (2.0 * variance)
+    total, _first = jansen_indices(f_a, f_b, values[2 * n_samples :].reshape(K, n_samples))
+    return torch.from_numpy(np.nan_to_num(total, nan=0.0))
 
 
 def normalise_relevance(indices: Tensor) -> Tensor:
