@@ -43,6 +43,10 @@ def correlation_cholesky(partials: npt.ArrayLike, n_dims: int) -> FloatArray:
 
     Returns:
         A ``D x D`` lower-triangular array with unit-norm rows and a positive diagonal.
+
+    The service's ``PolicySpace`` decodes with the same map in torch (it needs gradients
+    through it; this module must not need torch): ``tests/bo/test_space.py`` checks that the
+    two agree.
     """
     z = np.asarray(partials, dtype=np.float64)
     if z.shape != (n_dims * (n_dims - 1) // 2,):

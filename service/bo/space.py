@@ -30,12 +30,11 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
 
 import torch
 from torch import Tensor
 
-from gmmbo.client.schema import GMMPolicy, GMRSpec, SpaceSpec
+from gmmbo.client.schema import CovarianceKind, GMMPolicy, GMRSpec, SpaceSpec, WeightsKind
 from gmmbo.service.bo.errors import InvalidPolicyError, InvalidSpaceError
 
 DTYPE = torch.float64
@@ -84,8 +83,8 @@ class PolicySpace:
     mean_high: Tensor
     std_low: Tensor
     std_high: Tensor
-    covariance: Literal["diagonal", "full"] = "diagonal"
-    weights: Literal["learned", "equal"] = "equal"
+    covariance: CovarianceKind = "diagonal"
+    weights: WeightsKind = "equal"
     correlation_bound: float = 0.9
     weight_logit_bound: float = 3.0
     #: How policies are executed (GMR inputs and query points), if the study declared it.
@@ -445,6 +444,11 @@ def partial_correlations_to_cholesky(partial: Tensor, n_dims: int) -> Tensor:
     Row ``i`` of the factor is ``L[i, j] = z[i, j] ∏_{m<j} √(1 − z[i, m]²)`` for ``j < i``
     and ``L[i, i] = ∏_{m<i} √(1 − z[i, m]²)``: a unit vector, so ``L Lᵀ`` has a unit diagonal,
     and positive definite whenever every ``|z| < 1``.
+
+    The simulator's ``gmmbo.simulator.sampling.correlation_cholesky`` is the same map in numpy
+    (the simulator installs without torch); this one stays in torch because the acquisition
+    optimiser differentiates through :meth:`PolicySpace.decode`. ``tests/bo/test_space.py``
+    checks that the two agree.
 
     Args:
         partial: ``batch x D(D−1)/2`` values in ``(−1, 1)``, row-major over the strictly lower

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import copy
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from gmmbo.client.schema import GMMPolicy
+from gmmbo.client.schema import GMMPolicy, SpaceSpec
 from gmmbo.service.bo.errors import InvalidPolicyError
 from gmmbo.service.bo.space import (
     DTYPE,
@@ -18,6 +19,7 @@ from gmmbo.service.bo.space import (
     cholesky_to_partial_correlations,
     partial_correlations_to_cholesky,
 )
+from gmmbo.simulator.sampling import SpaceSampler, correlation_cholesky
 from tests.bo.conftest import SPACE_VARIANTS, make_space
 
 SPACES = [make_space(**variant) for variant in SPACE_VARIANTS]
@@ -173,3 +175,69 @@ def test_the_layout_names_every_coordinate_and_its_component() -> None:
     assert all(
         f"[{int(k)}]" in name.split("]")[0] + "]" for name, k in zip(names, owners, strict=True)
     )
+
+
+# One C-vine, two array libraries: the simulator's numpy map (it installs without torch) and
+# this torch one, which the acquisition optimiser differentiates through ``decode``.
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    n_dims=st.integers(1, 7),
+    data=st.data(),
+)
+def test_the_simulators_c_vine_is_this_one(n_dims: int, data: st.DataObject) -> None:
+    n = n_dims * (n_dims - 1) // 2
+    partial = data.draw(arrays("float64", (n,), elements=st.floats(-0.999, 0.999)))
+    numpy_factor = correlation_cholesky(partial, n_dims)
+    torch_factor = partial_correlations_to_cholesky(torch.from_numpy(partial), n_dims)
+    np.testing.assert_allclose(torch_factor.numpy(), numpy_factor, rtol=0, atol=1e-12)
+
+
+def _simulator_point(space: PolicySpace, sampler: SpaceSampler, u: torch.Tensor) -> np.ndarray:
+    """The point of the simulator's cube (one block per component) that stands for the
+    same policy as ``u`` of this space's cube (one segment per kind of parameter)."""
+    K, D = space.n_components, space.n_dims
+    s_weight, s_mean, s_std, s_corr = space._segments()
+    point = np.full(sampler.n_params, 0.5)  # fixed dimensions: any value decodes the same
+    blocks = sampler.component_slices()
+    for k in range(1, K) if space.weights == "learned" else ():
+        point[blocks[k].stop - 1] = float(u[s_weight][k - 1])
+    means = iter(u[s_mean].tolist())
+    for k, d in space.free_mean_mask.nonzero().tolist():
+        point[blocks[k].start + d] = next(means)
+    free_stds = space.free_std_mask.nonzero().squeeze(-1).tolist()
+    stds = u[s_std].reshape(K, len(free_stds))
+    for k in range(K):
+        for j, d in enumerate(free_stds):
+            point[blocks[k].start + D + d] = float(stds[k, j])
+    if space.covariance == "full":
+        corr = u[s_corr].reshape(K, D * (D - 1) // 2)
+        for k in range(K):
+            start = blocks[k].start + 2 * D
+            point[start : start + corr.shape[1]] = corr[k].numpy()
+    return point
+
+
+@pytest.mark.parametrize("variant", SPACE_VARIANTS, ids=str)
+def test_the_simulators_sampler_decodes_as_the_service_does(variant: dict) -> None:
+    """The same maps (means, log-uniform stds, C-vine, logits) on both sides: the policy at
+    a point of the service's cube is the simulator's at the same values laid out its way."""
+    space = make_space(**variant)
+    spec = SpaceSpec(
+        n_components=space.n_components,
+        n_dims=space.n_dims,
+        mean_bounds=torch.stack([space.mean_low, space.mean_high], -1).tolist(),
+        std_bounds=torch.stack([space.std_low, space.std_high], -1).tolist(),
+        covariance=space.covariance,
+        weights=space.weights,
+        correlation_bound=space.correlation_bound,
+        weight_logit_bound=space.weight_logit_bound,
+    )
+    sampler = SpaceSampler(spec)
+    for u in space.sample(20, seed=5):
+        gmm = space.decode(u.unsqueeze(0))
+        arrays_ = sampler.decode_arrays(_simulator_point(space, sampler, u))
+        np.testing.assert_allclose(arrays_.weights, gmm.log_weights.exp()[0].numpy(), atol=1e-12)
+        np.testing.assert_allclose(arrays_.means, gmm.means[0].numpy(), atol=1e-12)
+        np.testing.assert_allclose(arrays_.covariances, gmm.covariances[0].numpy(), atol=1e-12)
