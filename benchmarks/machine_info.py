@@ -1,4 +1,9 @@
-"""What every benchmark records about the machine and the code it ran on."""
+"""What every benchmark records about the machine and the code it ran on.
+
+:func:`describe` is the ``"machine"`` entry of a benchmark's JSON: the same first keys for
+all of them (``cpu_model``, ``cores``, ``load_average_at_start``, ``platform``, ``python``),
+then what that benchmark adds (library versions, torch threads, the git revision, ...).
+"""
 
 from __future__ import annotations
 
@@ -7,8 +12,9 @@ import os
 import platform
 import subprocess
 from pathlib import Path
+from typing import Any
 
-__all__ = ["cpu_model", "git_revision", "load_average"]
+__all__ = ["cpu_model", "describe", "git_revision", "load_average", "usable_cores"]
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -43,3 +49,23 @@ def git_revision() -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return result.stdout.strip() or None
+
+
+def usable_cores() -> int | None:
+    """The cores this process may run on (its affinity), ``None`` where the OS does not say."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return None  # pragma: no cover - not on Linux
+
+
+def describe(**extra: Any) -> dict[str, Any]:
+    """The machine, as every benchmark records it (call it when the run starts: it reads the
+    load average), followed by ``extra``."""
+    return {
+        "cpu_model": cpu_model(),
+        "cores": os.cpu_count(),
+        "load_average_at_start": load_average(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        **extra,
+    }

@@ -32,6 +32,10 @@ every acknowledged write (of every round so far) is stored as acknowledged; an a
 in flight is all there or not at all; nothing is stored twice. The crash studies keep
 asks in the Sobol design (``n_initial`` 1000), so that requests are short and many are in
 flight when the kill lands.
+
+The checks are the system tests' oracles, in ``tests/system/oracles.py`` (this script runs
+from a checkout, like the tests); the servers are ``gmmbo.commands.local_service``'s
+``LocalService``, the launcher of the tests and commands too.
 """
 
 from __future__ import annotations
@@ -44,15 +48,12 @@ import json
 import math
 import multiprocessing
 import os
-import platform
 import random
 import signal
-import sqlite3
-import subprocess
 import sys
 import threading
 import time
-from collections import Counter, defaultdict
+from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -61,15 +62,25 @@ from typing import Any
 import httpx
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-from sqlalchemy import MetaData, create_engine, select, text
+from sqlalchemy import create_engine, text
 from sqlalchemy.engine import URL
 from sqlalchemy.pool import NullPool
 
-from benchmarks.machine_info import cpu_model, git_revision, load_average
+from benchmarks.machine_info import describe, git_revision, load_average
+from benchmarks.results import write_json, write_text
 from gmmbo.client import Client, RetryPolicy
 from gmmbo.client.exceptions import GmmboClientError
-from gmmbo.commands.local_service import free_port
+from gmmbo.commands.local_service import LocalService, start_all
 from gmmbo.service.storage.engine import normalise_database_url
+from tests.system.oracles import (
+    Write,
+    check_concurrency,
+    check_crash_ledger,
+    consistency_problems,
+    dump_database,
+    integrity_problems,
+    unacknowledged_outcomes,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "benchmarks" / "out" / "stress"
@@ -87,8 +98,6 @@ SPACE: dict[str, Any] = {
     "weights": "equal",
 }
 TARGET = (0.2, 0.6)
-#: Two policies closer than this (largest absolute difference of their numbers) are the same.
-SAME_POLICY = 1e-9
 STARTUP_TIMEOUT_SECONDS = 240.0
 REQUEST_TIMEOUT_SECONDS = 300.0
 
@@ -148,22 +157,6 @@ def random_policy(rng: random.Random) -> dict[str, Any]:
             [[s * s if i == j else 0.0 for j in range(3)] for i, s in enumerate(stds)]
         )
     return {"weights": [0.25] * 4, "means": means, "covariances": covariances}
-
-
-def _numbers(value: Any) -> list[float]:
-    if isinstance(value, Mapping):
-        return [x for key in sorted(value) for x in _numbers(value[key])]
-    if isinstance(value, list | tuple):
-        return [x for item in value for x in _numbers(item)]
-    return [float(value)]
-
-
-def policy_distance(a: Mapping[str, Any], b: Mapping[str, Any]) -> float:
-    """Largest absolute difference between two policies' numbers (inf if shapes differ)."""
-    xs, ys = _numbers(a), _numbers(b)
-    if len(xs) != len(ys):
-        return math.inf
-    return max((abs(x - y) for x, y in zip(xs, ys, strict=True)), default=0.0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -229,200 +222,19 @@ def postgres_server(raw_url: str) -> tuple[URL | None, str | None]:
     return url, None
 
 
-class ServeProcess:
-    """One ``gmmbo serve`` in its own process group (so that SIGKILL takes its GP-fit worker
-    along, as a crashed container would), on a fixed port across restarts."""
-
-    def __init__(self, database_url: str, log_path: Path, gp_fit_mode: str = "process") -> None:
-        self.database_url = database_url
-        self.gp_fit_mode = gp_fit_mode
-        self.log_path = log_path
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.process: subprocess.Popen[bytes] | None = None
-        self.starts = 0
-
-    def spawn(self) -> None:
-        # Only the flags' settings: no GMMBO_* variable of the caller leaks in.
-        env = {k: v for k, v in os.environ.items() if not k.startswith("GMMBO_")}
-        env["GMMBO_TORCH_THREADS"] = "1"
-        env["GMMBO_GP_FIT_MODE"] = self.gp_fit_mode
-        command = [sys.executable, "-m", "gmmbo.commands.cli", "serve", "--host", "127.0.0.1"]
-        command += ["--port", str(self.port), "--database-url", self.database_url]
-        command += ["--log-level", "warning"]
-        with self.log_path.open("ab") as log:
-            log.write(f"\n--- start {self.starts + 1} at {time.time():.3f}\n".encode())
-            log.flush()
-            self.process = subprocess.Popen(
-                command,
-                cwd=ROOT,
-                env=env,
-                stdin=subprocess.DEVNULL,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                start_new_session=True,
-            )
-        self.starts += 1
-
-    def wait_healthy(self) -> None:
-        assert self.process is not None
-        deadline = time.monotonic() + STARTUP_TIMEOUT_SECONDS
-        with httpx.Client(base_url=self.url, timeout=5.0) as http:
-            while time.monotonic() < deadline:
-                if self.process.poll() is not None:
-                    raise RuntimeError(f"gmmbo serve exited early:\n{self.log_tail()}")
-                with contextlib.suppress(httpx.TransportError):
-                    if http.get("/healthz").status_code == 200:
-                        return
-                time.sleep(0.1)
-        raise RuntimeError(f"gmmbo serve was not healthy in time:\n{self.log_tail()}")
-
-    def start(self) -> None:
-        self.spawn()
-        self.wait_healthy()
-
-    def kill9(self) -> int:
-        """SIGKILL to the server's process group; returns the server's exit status."""
-        assert self.process is not None
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(self.process.pid, signal.SIGKILL)
-        return self.process.wait(timeout=30)
-
-    def stop(self) -> None:
-        """SIGTERM (graceful), then SIGKILL to what is left of the process group."""
-        process = self.process
-        if process is None:
-            return
-        if process.poll() is None:
-            process.send_signal(signal.SIGTERM)
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                process.wait(timeout=30)
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(process.pid, signal.SIGKILL)  # the group: a fit worker left behind
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            process.wait(timeout=30)
-
-    def log_tail(self, chars: int = 3000) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")[-chars:]
-        except OSError:
-            return ""
-
-
-# --------------------------------------------------------------------------------------------
-# The database as it is: a dump, integrity and consistency
-# --------------------------------------------------------------------------------------------
-
-
-def dump_database(url: str) -> dict[str, list[dict[str, Any]]]:
-    """Every row of every table (SQLAlchemy reflection, so no model is assumed)."""
-    engine = create_engine(normalise_database_url(url), poolclass=NullPool)
-    try:
-        metadata = MetaData()
-        metadata.reflect(engine)
-        with engine.connect() as connection:
-            return {
-                name: [dict(row._mapping) for row in connection.execute(select(table))]
-                for name, table in metadata.tables.items()
-            }
-    finally:
-        engine.dispose()
-
-
-def integrity_problems(url: str, kind: str) -> list[str]:
-    """SQLite's own checks; on both backends, trials whose study does not exist."""
-    problems: list[str] = []
-    if kind == "sqlite":
-        database = sqlite3.connect(url.removeprefix("sqlite:///"))
-        try:
-            (result,) = database.execute("PRAGMA integrity_check").fetchone()
-            if result != "ok":
-                problems.append(f"PRAGMA integrity_check: {result}")
-            violations = database.execute("PRAGMA foreign_key_check").fetchall()
-            if violations:
-                problems.append(f"PRAGMA foreign_key_check: {violations[:5]}")
-        finally:
-            database.close()
-    engine = create_engine(normalise_database_url(url), poolclass=NullPool)
-    try:
-        with engine.connect() as connection:
-            orphans = connection.execute(
-                text(
-                    "SELECT count(*) FROM trials t LEFT JOIN studies s ON s.id = t.study_id "
-                    "WHERE s.id IS NULL"
-                )
-            ).scalar_one()
-    finally:
-        engine.dispose()
-    if orphans:
-        problems.append(f"{orphans} trials belong to no study")
-    return problems
-
-
-def _json(value: Any) -> Any:
-    """A JSON column as Python (SQLite may hand back text)."""
-    return json.loads(value) if isinstance(value, str) else value
-
-
-def consistency_problems(tables: Mapping[str, list[dict[str, Any]]]) -> list[str]:
-    """What must hold of every study and its trials, as rows."""
-    problems: list[str] = []
-    by_study: dict[str, list[dict[str, Any]]] = defaultdict(list)
-    for trial in tables.get("trials", []):
-        by_study[trial["study_id"]].append(trial)
-    for study in tables.get("studies", []):
-        sid = study["id"][:8]
-        trials = sorted(by_study.get(study["id"], []), key=lambda t: t["number"])
-        numbers = [t["number"] for t in trials]
-        if numbers != list(range(len(trials))):
-            problems.append(f"study {sid}: trial numbers are not 0..{len(trials) - 1}")
-        if study["next_trial_number"] != len(trials):
-            problems.append(
-                f"study {sid}: next_trial_number {study['next_trial_number']} "
-                f"but {len(trials)} trials"
-            )
-        # One version per ask transaction (a batch shares worker_id and created_at), per
-        # attach and per finish of an asked trial.
-        batches = {(t["worker_id"], str(t["created_at"])) for t in trials if t["source"] == "ask"}
-        attached = sum(t["source"] == "attach" for t in trials)
-        finished = sum(t["source"] == "ask" and t["status"] != "pending" for t in trials)
-        if study["version"] != len(batches) + attached + finished:
-            problems.append(
-                f"study {sid}: version {study['version']} but {len(batches)} asks + "
-                f"{attached} attaches + {finished} finished trials"
-            )
-        if study["model_state_version"] is not None and (
-            study["model_state_version"] > study["version"]
-        ):
-            problems.append(f"study {sid}: model_state_version beyond version")
-        metric = _json(study["spec"])["objective"]["metric"]
-        for trial in trials:
-            problems += _trial_problems(sid, metric, trial)
-    return problems
-
-
-def _trial_problems(sid: str, metric: str, trial: Mapping[str, Any]) -> list[str]:
-    where = f"study {sid} trial {trial['number']}"
-    values = _json(trial["values"])
-    status = trial["status"]
-    if status == "completed":
-        if not isinstance(values, dict) or metric not in values:
-            return [f"{where}: completed without the metric {metric!r}"]
-        if not all(isinstance(v, int | float) and math.isfinite(v) for v in values.values()):
-            return [f"{where}: completed with a non-finite value"]
-        if trial["finished_at"] is None:
-            return [f"{where}: completed without finished_at"]
-    elif status == "pending":
-        if values is not None or trial["finished_at"] is not None:
-            return [f"{where}: pending with values or finished_at"]
-    elif status == "failed":
-        if values is not None or trial["finished_at"] is None:
-            return [f"{where}: failed with values, or without finished_at"]
-    else:
-        return [f"{where}: unknown status {status!r}"]
-    if trial["source"] == "attach" and (status != "completed" or trial["worker_id"] is not None):
-        return [f"{where}: an attached trial that is not completed, or has a worker"]
-    return []
+def new_server(database_url: str, log_path: Path, gp_fit_mode: str) -> LocalService:
+    """One ``gmmbo serve`` on ``database_url`` with only these settings (no ``GMMBO_*`` of the
+    caller's). ``LocalService`` runs it in its own process group, so that ``kill()`` takes
+    its GP-fit worker along, as a crashed container would, and restarts it on the same
+    port; each start appends to ``log_path``."""
+    return LocalService(
+        log_path.parent,
+        database_url=database_url,
+        env={"GMMBO_TORCH_THREADS": "1", "GMMBO_GP_FIT_MODE": gp_fit_mode},
+        inherit_settings=False,
+        log_path=log_path,
+        startup_timeout=STARTUP_TIMEOUT_SECONDS,
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -575,136 +387,9 @@ def run_concurrency(
     return result
 
 
-def check_concurrency(
-    ledgers: Sequence[Mapping[str, Any]],
-    trials: Sequence[Mapping[str, Any]],
-    study: Mapping[str, Any],
-) -> dict[str, Any]:
-    """The part-1 checks of the module docstring; each with its count of violations."""
-    stored = {t["id"]: t for t in trials}
-    asks = [a for ledger in ledgers for a in ledger["asks"]]
-    tells = [t for ledger in ledgers for t in ledger["tells"]]
-    errors = [e for ledger in ledgers for e in ledger["errors"]]
-    asked_ids = Counter(a["trial_id"] for a in asks)
-    lost_asks = [a["trial_id"] for a in asks if a["trial_id"] not in stored]
-    shared_trials = [tid for tid, n in asked_ids.items() if n > 1]
-    mismatched = [
-        a["trial_id"]
-        for a in asks
-        if a["trial_id"] in stored
-        and (
-            stored[a["trial_id"]]["number"] != a["number"]
-            or policy_distance(stored[a["trial_id"]]["policy"], a["policy"]) > 0.0
-        )
-    ]
-    unacknowledged = [tid for tid in stored if tid not in asked_ids]
-    failed_asks = sum(e["call"] == "ask" for e in errors)
-    numbers = sorted(t["number"] for t in trials)
-    lost_tells = [
-        t["trial_id"]
-        for t in tells
-        if stored.get(t["trial_id"], {}).get("status") != "completed"
-        or stored[t["trial_id"]]["values"] != t["values"]
-    ]
-    repeats = [t for t in tells if len(t["responses"]) == 2]
-    inconsistent_repeats = [
-        t["trial_id"] for t in repeats if t["responses"][0] != t["responses"][1]
-    ]
-    abandoned = [a["trial_id"] for a in asks if a["abandoned"]]
-    still_pending = sum(stored.get(tid, {}).get("status") == "pending" for tid in abandoned)
-    same_policy_pairs = _same_policies_while_pending(trials)
-    counts = Counter(t["status"] for t in trials)
-    counters_ok = study["n_trials"] == len(trials) and study["n_completed"] == counts["completed"]
-    checks = {
-        "every acknowledged ask is one stored trial": not lost_asks and not shared_trials,
-        "stored number and policy are the ones acknowledged": not mismatched,
-        "no trial without an acknowledged ask (beyond failed asks)": (
-            len(unacknowledged) <= failed_asks
-        ),
-        "numbers are 0..n-1": numbers == list(range(len(trials))),
-        "every acknowledged tell is stored with its values": not lost_tells,
-        "a repeated tell returns the same trial": not inconsistent_repeats,
-        "no two trials pending at once share a policy": not same_policy_pairs,
-        "study counters match the rows": counters_ok,
-    }
-    ask_seconds = sorted(a["seconds"] for a in asks)
-    return {
-        "passed": all(checks.values()),
-        "checks": checks,
-        "requests": len(asks) + len(errors) + sum(len(t["responses"]) for t in tells),
-        "ask_seconds": {
-            "p50": _quantile(ask_seconds, 0.5),
-            "p95": _quantile(ask_seconds, 0.95),
-            "max": ask_seconds[-1] if ask_seconds else None,
-        },
-        "asks_acknowledged": len(asks),
-        "trials_stored": len(trials),
-        "tells_acknowledged": len(tells),
-        "tells_sent_twice": len(repeats),
-        "abandoned": len(abandoned),
-        "abandoned_still_pending": still_pending,
-        "errors": errors,
-        "lost": len(lost_asks) + len(lost_tells),
-        "duplicated": len(shared_trials)
-        + max(0, len(unacknowledged) - failed_asks)
-        + (len(numbers) - len(set(numbers)))
-        + len(same_policy_pairs),
-        "mismatched": len(mismatched) + len(inconsistent_repeats),
-        "same_policy_pairs_while_pending": same_policy_pairs,
-        "status_counts": dict(counts),
-    }
-
-
-def _quantile(values: Sequence[float], q: float) -> float | None:
-    """The ``q`` quantile of sorted ``values`` (nearest rank), ``None`` if empty."""
-    if not values:
-        return None
-    return values[min(len(values) - 1, max(0, math.ceil(q * len(values)) - 1))]
-
-
-def _same_policies_while_pending(trials: Sequence[Mapping[str, Any]]) -> list[list[int]]:
-    """Pairs of trial numbers that were pending at the same time with the same policy."""
-
-    def interval(t: Mapping[str, Any]) -> tuple[dt.datetime, dt.datetime]:
-        created = dt.datetime.fromisoformat(t["created_at"])
-        finished = t["finished_at"]
-        end = (
-            dt.datetime.fromisoformat(finished)
-            if finished
-            else dt.datetime.max.replace(tzinfo=dt.UTC)
-        )
-        return created, end
-
-    pairs = []
-    spans = [(t, *interval(t)) for t in trials]
-    for (a, a0, a1), (b, b0, b1) in itertools.combinations(spans, 2):
-        overlap = a0 < b1 and b0 < a1
-        if overlap and policy_distance(a["policy"], b["policy"]) < SAME_POLICY:
-            pairs.append([a["number"], b["number"]])
-    return pairs
-
-
 # --------------------------------------------------------------------------------------------
 # Part 2: crash safety
 # --------------------------------------------------------------------------------------------
-
-
-@dataclass
-class Write:
-    """One write request of the hammer, and what came back."""
-
-    kind: str  # "create", "ask", "tell", "attach"
-    round: int
-    study_id: str
-    acked: bool = False
-    outcome: str = "in flight"  # "acked", "refused <status>", or the transport error
-    worker_id: str | None = None
-    count: int = 0
-    trial_id: str | None = None
-    status: str | None = None
-    values: dict[str, float] | None = None
-    policy: dict[str, Any] | None = None
-    response: Any = None
 
 
 @dataclass
@@ -809,98 +494,10 @@ class Hammer(threading.Thread):
         return self._answered(self.ledger.add(write), "/trials", body, 201)
 
 
-def unacknowledged_outcomes(
-    tables: Mapping[str, list[dict[str, Any]]], writes: Sequence[Write]
-) -> Counter[str]:
-    """Of the writes whose answer never came: how many the database holds, whole, and how
-    many it does not (a kill that lands between commit and response leaves the first)."""
-    trials = {t["id"]: t for t in tables.get("trials", [])}
-    workers = Counter(t["worker_id"] for t in trials.values())
-    values = Counter(
-        json.dumps(_json(t["values"]), sort_keys=True) for t in trials.values() if t["values"]
-    )
-    outcomes: Counter[str] = Counter()
-    for write in writes:
-        if write.acked or write.kind == "create":
-            continue
-        if write.kind == "ask":
-            stored = workers[write.worker_id] == write.count
-        elif write.kind == "attach":
-            stored = values[json.dumps(write.values, sort_keys=True)] == 1
-        else:
-            row = trials.get(write.trial_id or "", {})
-            stored = (row.get("status"), _json(row.get("values"))) == (write.status, write.values)
-        outcomes["stored" if stored else "not stored"] += 1
-    return outcomes
-
-
-def check_crash_ledger(
-    tables: Mapping[str, list[dict[str, Any]]], writes: Sequence[Write]
-) -> dict[str, list[str]]:
-    """Acknowledged writes stored as acknowledged; unacknowledged ones all or nothing."""
-    trials = {t["id"]: t for t in tables.get("trials", [])}
-    studies = {s["id"] for s in tables.get("studies", [])}
-    by_worker: dict[str | None, list[dict[str, Any]]] = defaultdict(list)
-    by_value: dict[float, list[dict[str, Any]]] = defaultdict(list)
-    for trial in trials.values():
-        by_worker[trial["worker_id"]].append(trial)
-        values = _json(trial["values"])
-        if values:
-            by_value[values[METRIC]].append(trial)
-    told: dict[str | None, list[Write]] = defaultdict(list)
-    for write in writes:
-        if write.kind == "tell":
-            told[write.trial_id].append(write)
-    lost: list[str] = []
-    duplicated: list[str] = []
-    half: list[str] = []
-    for write in writes:
-        if write.kind == "create":
-            if write.acked and write.study_id not in studies:
-                lost.append(f"study {write.study_id}")
-        elif write.kind == "ask":
-            rows = by_worker.get(write.worker_id, [])
-            if len(rows) > write.count:
-                duplicated.append(f"ask {write.worker_id}: {len(rows)} trials for {write.count}")
-            elif rows and len(rows) != write.count:
-                half.append(f"ask {write.worker_id}: {len(rows)} of {write.count} trials")
-            if write.acked:
-                for trial in write.response["trials"]:
-                    row = trials.get(trial["id"])
-                    if row is None:
-                        lost.append(f"asked trial {trial['id']}")
-                    elif row["number"] != trial["number"] or policy_distance(
-                        _json(row["policy"]), trial["policy"]
-                    ):
-                        lost.append(f"asked trial {trial['id']}: number or policy changed")
-        elif write.kind == "tell" and write.trial_id in trials:
-            row = trials[write.trial_id]
-            stored = (row["status"], _json(row["values"]))
-            if write.acked and stored != (write.status, write.values):
-                lost.append(f"tell {write.trial_id}: stored {stored}")
-            elif stored[0] != "pending" and not any(
-                stored == (w.status, w.values) for w in told[write.trial_id]
-            ):
-                half.append(f"tell {write.trial_id}: stored {stored}, never sent")
-        elif write.kind == "tell" and write.acked:
-            lost.append(f"tell {write.trial_id}: the trial is gone")
-        elif write.kind == "attach":
-            assert write.values is not None and write.policy is not None
-            rows = by_value.get(write.values[METRIC], [])
-            if len(rows) > 1:
-                duplicated.append(f"attach {write.values}: {len(rows)} trials")
-            if write.acked and not rows:
-                lost.append(f"attach {write.values}")
-            for row in rows:
-                if row["source"] != "attach" or policy_distance(_json(row["policy"]), write.policy):
-                    half.append(f"attach {write.values}: stored differently")
-    return {"lost": lost, "duplicated": duplicated, "half_written": half}
-
-
 def run_crash(
     name: str,
     database: Database,
-    server: ServeProcess,
+    server: LocalService,
     config: StressConfig,
     seed: int,
     progress: Progress,
@@ -931,7 +528,7 @@ def run_crash(
             hammer.start()
         time.sleep(rng.uniform(*config.kill_window))
         in_flight = sum(h.busy.is_set() for h in hammers)
-        status = server.kill9()
+        status = server.kill()
         for hammer in hammers:
             hammer.stop.set()
         for hammer in hammers:
@@ -941,7 +538,7 @@ def run_crash(
         tables = dump_database(database.url)
         integrity = integrity_problems(database.url, database.kind)
         consistency = consistency_problems(tables)
-        ledger_problems = check_crash_ledger(tables, ledger.writes)
+        ledger_problems = check_crash_ledger(tables, ledger.writes, METRIC)
         unanswered = unacknowledged_outcomes(tables, round_writes)
         n_before = sum(t["study_id"] == create.study_id for t in tables["trials"])
         server.start()
@@ -1007,27 +604,20 @@ def run_crash(
 
 
 def machine() -> dict[str, Any]:
-    return {
-        "cpu_model": cpu_model(),
-        "cores": os.cpu_count(),
-        "load_average_at_start": load_average(),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "gmmbo_revision": git_revision(),
-    }
+    return describe(gmmbo_revision=git_revision())
 
 
 @contextlib.contextmanager
-def cleaned_up() -> Iterator[tuple[list[Database], list[ServeProcess]]]:
+def cleaned_up() -> Iterator[tuple[list[Database], list[LocalService]]]:
     """Lists to put the run's databases and servers in: on exit, whatever happened, every
     server is stopped and every database dropped."""
     databases: list[Database] = []
-    servers: list[ServeProcess] = []
+    servers: list[LocalService] = []
     try:
         yield databases, servers
     finally:
-        for server in servers:
-            server.stop()
+        for replica in servers:
+            replica.stop()
         for database in databases:
             with contextlib.suppress(Exception):
                 database.drop()
@@ -1067,17 +657,14 @@ def run(
         for name, database, replicas in plans:
             databases.append(database)
             group = [
-                ServeProcess(database.url, logs / f"{name}-replica{i}.log", config.gp_fit_mode)
+                new_server(database.url, logs / f"{name}-replica{i}.log", config.gp_fit_mode)
                 for i in range(replicas)
             ]
             servers.extend(group)
             groups.append(group)
-        for server in servers:  # all start at once: start-up is mostly importing torch
-            server.spawn()
+        start_all(servers)  # all at once: start-up is mostly importing torch
         for (name, database, replicas), group in zip(plans, groups, strict=True):
-            for server in group:
-                server.wait_healthy()
-            urls = [server.url for server in group]
+            urls = [replica.url for replica in group]
             result = run_concurrency(name, urls, config, out, seed, progress)
             result["integrity"] = integrity_problems(database.url, database.kind)
             result["consistency"] = consistency_problems(dump_database(database.url))
@@ -1088,8 +675,8 @@ def run(
                 report["crash"].append(
                     run_crash(database.kind, database, group[0], config, seed, progress)
                 )
-            for server in group:
-                server.stop()
+            for replica in group:
+                replica.stop()
     report["duration_s"] = round((dt.datetime.now(dt.UTC) - started).total_seconds(), 1)
     report["machine"]["load_average_at_end"] = load_average()
     report["totals"] = {
@@ -1100,8 +687,8 @@ def run(
         "crash_requests": sum(r["requests"] for r in report["crash"]),
         "passed": all(r["passed"] for r in report["concurrency"] + report["crash"]),
     }
-    (out / "stress.json").write_text(json.dumps(report, indent=2, default=str))
-    (out / "stress.md").write_text(markdown(report))
+    write_json(out / "stress.json", report)
+    write_text(out / "stress.md", markdown(report))
     return report
 
 

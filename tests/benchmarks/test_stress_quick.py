@@ -1,6 +1,7 @@
 """``python -m benchmarks.stress --quick``: concurrent workers and kill -9 rounds against real
-``gmmbo serve`` processes lose and duplicate nothing; and the checks it relies on do fail
-on a ledger or a database that is wrong.
+``gmmbo serve`` processes lose and duplicate nothing (by the oracles of
+``tests/system/oracles.py``; ``tests/system/test_oracles.py`` shows that they do fail on a
+ledger or a database that is wrong).
 
 PostgreSQL is included when ``GMMBO_TEST_POSTGRES_URL`` names a server (as in
 ``tests/service/conftest.py``); without it the run is SQLite only, unless
@@ -11,21 +12,12 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
-
-from benchmarks.stress import (
-    Write,
-    check_concurrency,
-    check_crash_ledger,
-    consistency_problems,
-    random_policy,
-)
 
 ROOT = Path(__file__).resolve().parents[2]
 POSTGRES_URL_VARIABLE = "GMMBO_TEST_POSTGRES_URL"
@@ -92,75 +84,3 @@ def test_every_kill_round_recovers_everything(
         assert unanswered == result["unacknowledged"] > 0
     assert "| backend | rounds | kills |" in stdout
     assert "lost 0, duplicated 0" in stdout
-
-
-# ----------------------------------------------------------------- the checks can fail
-
-
-def _trial(number: int, policy: dict[str, Any], finished: str | None = None) -> dict[str, Any]:
-    return {
-        "id": f"t{number}",
-        "number": number,
-        "status": "completed" if finished else "pending",
-        "policy": policy,
-        "values": {"cost": 1.0} if finished else None,
-        "created_at": f"2026-01-01T00:00:0{number}+00:00",
-        "finished_at": finished,
-    }
-
-
-def test_concurrency_checks_catch_a_lost_ask_a_gap_and_a_shared_policy() -> None:
-    rng = random.Random(0)
-    a, b = random_policy(rng), random_policy(rng)
-    trials = [_trial(0, a), _trial(2, a), _trial(3, b)]  # number 1 missing; 0 and 2 alike
-    ask = {"trial_id": "t9", "number": 1, "policy": b, "abandoned": True, "seconds": 0.1}
-    ledger = {"asks": [ask], "tells": [], "errors": []}
-    study = {"n_trials": 3, "n_completed": 0}
-
-    result = check_concurrency([ledger], trials, study)
-
-    checks = result["checks"]
-    assert not checks["every acknowledged ask is one stored trial"]
-    assert not checks["numbers are 0..n-1"]
-    assert not checks["no two trials pending at once share a policy"]
-    assert not checks["no trial without an acknowledged ask (beyond failed asks)"]
-    assert result["lost"] == 1 and result["same_policy_pairs_while_pending"] == [[0, 2]]
-    assert result["passed"] is False
-
-
-def test_consistency_and_ledger_checks_catch_what_a_crash_could_leave() -> None:
-    policy = random_policy(random.Random(1))
-    study_id = "s" * 32
-    study: dict[str, Any] = {
-        "id": study_id,
-        "next_trial_number": 3,
-        "version": 5,
-        "model_state_version": None,
-        "spec": {"objective": {"metric": "cost"}},
-    }
-    rows = [
-        {
-            "id": f"t{n}",
-            "study_id": study_id,
-            "number": n,
-            "status": "pending",
-            "worker_id": "w",
-            "policy": policy,
-            "values": None,
-            "source": "ask",
-            "created_at": "same batch",
-            "finished_at": None,
-        }
-        for n in (0, 1)
-    ]
-    tables = {"studies": [study], "trials": rows}
-
-    problems = consistency_problems(tables)
-
-    assert any("next_trial_number 3 but 2 trials" in p for p in problems)
-    assert any("version 5 but 1 asks" in p for p in problems)
-    half = Write("ask", 0, study_id, worker_id="w", count=3)  # 2 of 3 trials stored
-    acked = Write("attach", 0, study_id, acked=True, policy=policy, values={"cost": 7.5})
-    found = check_crash_ledger(tables, [half, acked])
-    assert found["half_written"] == ["ask w: 2 of 3 trials"]
-    assert found["lost"] == ["attach {'cost': 7.5}"]
