@@ -17,9 +17,10 @@ persists. This layer joins them:
   heartbeats is failed (``"lease_expired"``) by the storage, inside the study's next write
   transaction; an ask expires stale trials before it reads the study (so they stop counting
   as pending), and a maintenance thread sweeps every study a few times per lease.
-* **Idempotency keys**: ``tell_once`` and ``attach_once`` pass the key and a fingerprint of
-  the request to the storage, which stores the first response with the effect. The same
-  thread prunes keys older than ``idempotency_key_retention_seconds``.
+* **Idempotency keys**: ``tell`` and ``attach`` pass an ``Idempotency-Key`` and a
+  fingerprint of the request to the storage, which stores them with the trial written, in
+  the transaction of the effect; a retry gets that trial back (``replayed``). The
+  maintenance thread prunes keys older than ``idempotency_key_retention_seconds``.
 """
 
 from __future__ import annotations
@@ -80,10 +81,10 @@ from gmmbo.service.settings import Settings
 from gmmbo.service.storage import (
     IdempotencyKey,
     Storage,
-    StoredResponse,
     StudyRecord,
     StudySnapshot,
     TrialRecord,
+    TrialWrite,
 )
 from gmmbo.service.storage.records import thaw_json
 
@@ -104,9 +105,8 @@ SWEEPS_PER_LEASE = 4
 SWEEP_INTERVAL_BOUNDS = (0.05, 30.0)
 PRUNE_INTERVAL_SECONDS = 600.0
 
-#: The routes whose requests may carry an ``Idempotency-Key``, and their success status.
+#: The routes whose requests may carry an ``Idempotency-Key``.
 KeyedRoute = Literal["tell", "attach"]
-SUCCESS_STATUS: dict[KeyedRoute, int] = {"tell": 200, "attach": 201}
 
 
 def request_fingerprint(route: KeyedRoute, request: BaseModel) -> str:
@@ -620,31 +620,27 @@ class StudyOperations:
             "the study is busy: other asks kept changing it; retry", code="study_busy"
         )
 
-    def tell(self, study_id: str, request: TellRequest, owner: str | None = None) -> TrialRecord:
+    def tell(
+        self,
+        study_id: str,
+        request: TellRequest,
+        owner: str | None = None,
+        *,
+        idempotency_key: str | None = None,
+    ) -> TrialWrite:
+        """Finish a trial; with an ``Idempotency-Key``, at most once per key (a retry gets
+        the trial back, ``replayed``, and changes nothing)."""
         self._check_tell(study_id, request, owner)
-        trial = self.storage.finish_trial(
-            study_id, request.trial_id, request.status, request.values
-        )
-        if request.status == "completed":
-            self._schedule_fit(study_id)
-        return trial
-
-    def tell_once(
-        self, study_id: str, request: TellRequest, key: str, owner: str | None = None
-    ) -> StoredResponse:
-        """``tell`` with an ``Idempotency-Key``: the first response to this key, stored with
-        the result in one transaction (a retry gets it back, ``replayed``)."""
-        self._check_tell(study_id, request, owner)
-        response = self.storage.finish_trial_once(
+        written = self.storage.finish_trial(
             study_id,
             request.trial_id,
             request.status,
             request.values,
-            self._idempotency("tell", request, key, owner),
+            idempotency_key=_idempotency("tell", request, idempotency_key, owner),
         )
-        if request.status == "completed" and not response.replayed:
+        if request.status == "completed" and not written.replayed:
             self._schedule_fit(study_id)
-        return response
+        return written
 
     def _check_tell(self, study_id: str, request: TellRequest, owner: str | None) -> None:
         metric = self._spec(study_id, owner).objective.metric
@@ -657,30 +653,26 @@ class StudyOperations:
                 )
 
     def attach(
-        self, study_id: str, request: AttachRequest, owner: str | None = None
-    ) -> TrialRecord:
+        self,
+        study_id: str,
+        request: AttachRequest,
+        owner: str | None = None,
+        *,
+        idempotency_key: str | None = None,
+    ) -> TrialWrite:
+        """Add a trial evaluated elsewhere; with an ``Idempotency-Key`` (see ``tell``), a
+        retry after a lost response attaches nothing more."""
         cache, vector = self._check_attach(study_id, request, owner)
-        trial = self.storage.attach_trial(study_id, request.policy.model_dump(), request.values)
-        cache.encoded[trial.id] = vector
-        self._schedule_fit(study_id)
-        return trial
-
-    def attach_once(
-        self, study_id: str, request: AttachRequest, key: str, owner: str | None = None
-    ) -> StoredResponse:
-        """``attach`` with an ``Idempotency-Key`` (see ``tell_once``): a retry after a lost
-        response attaches nothing more."""
-        cache, vector = self._check_attach(study_id, request, owner)
-        response = self.storage.attach_trial_once(
+        written = self.storage.attach_trial(
             study_id,
             request.policy.model_dump(),
             request.values,
-            self._idempotency("attach", request, key, owner),
+            idempotency_key=_idempotency("attach", request, idempotency_key, owner),
         )
-        if not response.replayed:
-            cache.encoded[response.trial_id] = vector
+        if not written.replayed:
+            cache.encoded[written.trial.id] = vector
             self._schedule_fit(study_id)
-        return response
+        return written
 
     def _check_attach(
         self, study_id: str, request: AttachRequest, owner: str | None
@@ -694,18 +686,6 @@ class StudyOperations:
             )
         cache = self._cache(study)
         return cache, self._checked_encoding(cache.space, request.policy, "policy")
-
-    @staticmethod
-    def _idempotency(
-        route: KeyedRoute, request: BaseModel, key: str, owner: str | None
-    ) -> IdempotencyKey:
-        return IdempotencyKey(
-            key=key,
-            owner=owner,
-            route=route,
-            fingerprint=request_fingerprint(route, request),
-            status=SUCCESS_STATUS[route],
-        )
 
     def heartbeat(self, study_id: str, trial_id: str, owner: str | None = None) -> TrialRecord:
         """Renew a pending trial's lease (``ConflictError`` ``trial_expired`` if too late)."""
@@ -819,6 +799,15 @@ class StudyOperations:
         model, _ = self._current_model(study_id, owner)
         mean, std = model.predict(x)
         return PredictResponse(mean=mean.tolist(), std=std.tolist())
+
+
+def _idempotency(
+    route: KeyedRoute, request: BaseModel, key: str | None, owner: str | None
+) -> IdempotencyKey | None:
+    """What the storage keeps of a keyed request (``None`` without a key)."""
+    if key is None:
+        return None
+    return IdempotencyKey(key, owner, route, request_fingerprint(route, request))
 
 
 def _check_space(spec: StudyCreate) -> None:

@@ -10,11 +10,11 @@ from gmmbo.service.storage.records import (
     AskedTrials,
     IdempotencyKey,
     StorageTotals,
-    StoredResponse,
     StudyRecord,
     StudySnapshot,
     TrialRecord,
     TrialSource,
+    TrialWrite,
 )
 from gmmbo.service.storage.sql import SQLStorage
 
@@ -25,9 +25,9 @@ __all__ = [
     "SQLStorage",
     "Storage",
     "StorageTotals",
-    "StoredResponse",
     "StudyRecord",
     "StudySnapshot",
     "TrialRecord",
     "TrialSource",
+    "TrialWrite",
 ]

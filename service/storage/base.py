@@ -16,17 +16,17 @@ from gmmbo.service.storage.records import (
     AskedTrials,
     IdempotencyKey,
     StorageTotals,
-    StoredResponse,
     StudyRecord,
     StudySnapshot,
     TrialRecord,
+    TrialWrite,
 )
 
 __all__ = ["DEFAULT_IDEMPOTENCY_KEY_RETENTION_SECONDS", "FinishStatus", "Storage"]
 
 FinishStatus = Literal["completed", "failed"]
 
-#: How long the response to an ``Idempotency-Key`` answers its retries: 24 hours.
+#: How long an ``Idempotency-Key`` answers its retries: 24 hours.
 DEFAULT_IDEMPOTENCY_KEY_RETENTION_SECONDS: Final = 24 * 3600.0
 
 
@@ -58,9 +58,11 @@ class Storage(abc.ABC):
       attach, tell, heartbeat) and by ``expire_trials`` (a sweep). Reads never write; a
       retried ask (``pending_trials_of``) never returns an expired trial, marked or not.
       All timestamps come from one clock, the database's (see ``sql._db_now``).
-    * **Idempotency keys.** ``finish_trial_once`` and ``attach_trial_once`` store the
-      response to a keyed request in the transaction of its effect, so that neither is ever
-      stored without the other; a retry with the same key gets that response back.
+    * **Idempotency keys.** ``finish_trial`` and ``attach_trial`` with an
+      ``idempotency_key`` store (key, request fingerprint, trial id) in the transaction of
+      their effect, so that neither is ever stored without the other; a retry with the
+      same key gets that trial back (``replayed``) and changes nothing. The storage keeps
+      no HTTP response: a finished trial never changes, so re-rendering it is the answer.
     * **Ownership.** A study created with an ``owner`` is visible to calls that pass the
       same owner, or no owner at all (``owner=None`` means the service runs without API
       keys and does not filter). To any other owner it does not exist (``NotFoundError``).
@@ -219,13 +221,21 @@ class Storage(abc.ABC):
 
     @abc.abstractmethod
     def attach_trial(
-        self, study_id: str, policy: Mapping[str, Any], values: Mapping[str, float]
-    ) -> TrialRecord:
+        self,
+        study_id: str,
+        policy: Mapping[str, Any],
+        values: Mapping[str, float],
+        *,
+        idempotency_key: IdempotencyKey | None = None,
+    ) -> TrialWrite:
         """Add a completed trial evaluated elsewhere (source ``"attach"``); bumps the version.
+
+        With ``idempotency_key``, at most once per key (as ``finish_trial``).
 
         Raises:
             NotFoundError: No such study.
-            InvalidInputError: ``policy`` or ``values`` is not JSON.
+            InvalidInputError: ``policy`` or ``values`` is not JSON; the key, as for
+                ``finish_trial``.
         """
 
     @abc.abstractmethod
@@ -235,60 +245,38 @@ class Storage(abc.ABC):
         trial_id: str,
         status: FinishStatus,
         values: Mapping[str, float] | None,
-    ) -> TrialRecord:
+        *,
+        idempotency_key: IdempotencyKey | None = None,
+    ) -> TrialWrite:
         """Complete or fail a pending trial; bumps the version.
 
         Finishing a finished trial the same way again (same status and values) returns it
         unchanged and bumps nothing, so a retried tell is harmless. A failed trial records
         ``failure_reason`` ``"reported"``.
 
+        With ``idempotency_key``, in the same transaction under the study's write lock: if
+        the key (of this owner and study) was stored within the retention, return its trial
+        (``replayed``) and change nothing; otherwise finish the trial and store the key with
+        the request's fingerprint and the trial's id. Only successes are stored: a call
+        that raises stores no key.
+
         Args:
             study_id: The study.
             trial_id: The trial.
             status: ``"completed"`` (``values`` required) or ``"failed"`` (``values`` None).
             values: The reported metrics.
+            idempotency_key: The request's ``Idempotency-Key``, or ``None``.
 
         Raises:
             NotFoundError: No such study, or no such trial in it.
             ConflictError: The trial is already finished differently (code
                 ``"trial_finished"``), or its lease ran out (``"trial_expired"``, whatever
-                the finish: an expired trial takes no result).
-            InvalidInputError: ``status`` and ``values`` do not fit together.
+                the finish: an expired trial takes no result). Not for a replay.
+            InvalidInputError: ``status`` and ``values`` do not fit together; the key was
+                stored with another ``fingerprint`` (``field`` ``"Idempotency-Key"``, code
+                ``"idempotency_key_reused"``), or it is not 1 to 255 visible ASCII
+                characters.
         """
-
-    @abc.abstractmethod
-    def finish_trial_once(
-        self,
-        study_id: str,
-        trial_id: str,
-        status: FinishStatus,
-        values: Mapping[str, float] | None,
-        idempotency: IdempotencyKey,
-    ) -> StoredResponse:
-        """``finish_trial`` at most once per ``Idempotency-Key``.
-
-        In one transaction under the study's write lock: if ``idempotency.key`` (of this
-        owner and study) was stored within the retention, return its response
-        (``replayed``) and change nothing; otherwise finish the trial and store the key
-        with the response (``idempotency.status`` and the trial's ``TrialPublic``).
-        Only successes are stored: a call that raises stores nothing.
-
-        Raises:
-            InvalidInputError: The key was stored with another ``fingerprint``
-                (``field`` ``"Idempotency-Key"``, code ``"idempotency_key_reused"``), or it
-                is not 1 to 255 visible ASCII characters; and as ``finish_trial``.
-            NotFoundError, ConflictError: As ``finish_trial`` (not for a replay).
-        """
-
-    @abc.abstractmethod
-    def attach_trial_once(
-        self,
-        study_id: str,
-        policy: Mapping[str, Any],
-        values: Mapping[str, float],
-        idempotency: IdempotencyKey,
-    ) -> StoredResponse:
-        """``attach_trial`` at most once per ``Idempotency-Key`` (as ``finish_trial_once``)."""
 
     @abc.abstractmethod
     def prune_idempotency_keys(self) -> int:

@@ -7,12 +7,12 @@
 ``trials``
     One row per trial, numbered ``0..n-1`` within its study.
 ``idempotency_keys``
-    The first successful response to a tell or attach sent with an ``Idempotency-Key``
-    header, per (study, owner, key), written in the transaction of the effect itself.
+    A tell or attach sent with an ``Idempotency-Key`` header, per (study, owner, key): the
+    request's fingerprint and the trial it wrote, in the transaction of the effect itself.
 
 The Alembic migrations in ``migrations/versions`` create exactly these tables; a test
 compares the migrated database with this metadata. Change both together: edit the models,
-then add a migration (``0003_...``).
+then add a migration (the next ``versions/NNNN_...``).
 """
 
 from __future__ import annotations
@@ -153,15 +153,19 @@ class TrialRow(Base):
 
 
 class IdempotencyKeyRow(Base):
-    """The first successful response to a request sent with an ``Idempotency-Key``.
+    """A request sent with an ``Idempotency-Key``, and the trial it wrote.
 
     ``owner`` is ``""`` when the service runs without API keys (a primary-key column cannot
     be NULL). ``fingerprint`` is the SHA-256 of the canonical request (route and parsed
-    body), so that a retry can be told from a different request reusing the key.
+    body), so that a retry can be told from a different request reusing the key. No HTTP
+    response is kept: the trial is finished, so rendering it again gives the first answer.
     """
 
     __tablename__ = "idempotency_keys"
-    __table_args__ = (Index(None, "created_at"),)  # pruning by age
+    __table_args__ = (
+        Index(None, "created_at"),  # pruning by age
+        Index(None, "trial_id"),  # PostgreSQL checks the foreign key per deleted trial
+    )
 
     study_id: Mapped[str] = mapped_column(
         String(ID_LENGTH), ForeignKey("studies.id", ondelete="CASCADE"), primary_key=True
@@ -170,6 +174,7 @@ class IdempotencyKeyRow(Base):
     key: Mapped[str] = mapped_column(String(IDEMPOTENCY_KEY_LENGTH), primary_key=True)
     route: Mapped[str] = mapped_column(String(16))
     fingerprint: Mapped[str] = mapped_column(String(64))
-    response_status: Mapped[int] = mapped_column(Integer)
-    response_body: Mapped[dict[str, Any]]
+    trial_id: Mapped[str] = mapped_column(
+        String(ID_LENGTH), ForeignKey("trials.id", ondelete="CASCADE")
+    )
     created_at: Mapped[datetime]

@@ -23,11 +23,11 @@ __all__ = [
     "FrozenJSON",
     "IdempotencyKey",
     "StorageTotals",
-    "StoredResponse",
     "StudyRecord",
     "StudySnapshot",
     "TrialRecord",
     "TrialSource",
+    "TrialWrite",
     "freeze_json",
     "json_copy",
     "thaw_json",
@@ -191,35 +191,27 @@ class TrialRecord:
 class IdempotencyKey:
     """An ``Idempotency-Key`` sent with a write, with what identifies its request.
 
+    Storing (key, fingerprint, trial id) is enough to answer a retry: a finished trial never
+    changes, so the route re-renders it as the first response rendered it.
+
     Attributes:
         key: The header's value.
         owner: The caller's owner id, or ``None`` (no API keys).
-        route: Which write it is (``"tell"``, ``"attach"``).
+        route: Which write it is (``"tell"``, ``"attach"``), named in a refusal.
         fingerprint: SHA-256 hex of the canonical request: a retry has the same one.
-        status: The HTTP status a success answers with (200 for tell, 201 for attach).
     """
 
     key: str
     owner: str | None
     route: str
     fingerprint: str
-    status: int
 
 
-@dataclass(frozen=True, slots=True)
-class StoredResponse:
-    """The response to a keyed write: the first one, stored with the key.
+class TrialWrite(NamedTuple):
+    """The trial a tell or attach left, and whether an earlier request with the same
+    ``Idempotency-Key`` wrote it (``replayed``: this call changed nothing)."""
 
-    Attributes:
-        status: HTTP status of the first response.
-        body: Its JSON body (``TrialPublic``), frozen.
-        trial_id: The trial it is about.
-        replayed: Whether this call found the key stored (a retry), rather than writing.
-    """
-
-    status: int
-    body: FrozenJSON
-    trial_id: str
+    trial: TrialRecord
     replayed: bool
 
 

@@ -23,7 +23,7 @@ expired commits that expiry before it answers 409. ``now`` is the database's clo
 (``_db_now``), for heartbeats and expiries alike.
 
 **Idempotency keys** are read and written under the same study lock as the effect they
-guard, in its transaction: a retry either finds the key with the first response, or runs
+guard, in its transaction: a retry either finds the key with the trial it wrote, or runs
 after the first attempt rolled back and finds neither.
 """
 
@@ -57,6 +57,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from gmmbo.client.schema import FailureReason, StudyCreate, TrialStatus
 from gmmbo.service.errors import (
     ConflictError,
+    GmmboError,
     InvalidInputError,
     NotFoundError,
     StaleStateError,
@@ -88,11 +89,11 @@ from gmmbo.service.storage.records import (
     AskedTrials,
     IdempotencyKey,
     StorageTotals,
-    StoredResponse,
     StudyRecord,
     StudySnapshot,
     TrialRecord,
     TrialSource,
+    TrialWrite,
     freeze_json,
     json_copy,
 )
@@ -227,8 +228,16 @@ class SQLStorage(Storage):
 
     @contextmanager
     def _writing(self) -> Iterator[Session]:
+        """A write transaction; ``_CommitThenRaise(error)`` inside it commits what the
+        transaction did (the expiries it found), then raises ``error``."""
+        deferred: GmmboError | None = None
         with self._unavailable_on_operational_error(), self._write_sessions.begin() as session:
-            yield session
+            try:
+                yield session
+            except _CommitThenRaise as commit_then_raise:
+                deferred = commit_then_raise.error
+        if deferred is not None:
+            raise deferred
 
     # ------------------------------------------------------------------------------ leases
 
@@ -315,16 +324,13 @@ class SQLStorage(Storage):
         with self._writing() as session:
             study = _find_study(session, study_id, None, for_update=True)
             now = _db_now(session)
-            expired_now = self._expire_stale(session, study, now)
+            self._expire_stale(session, study, now)
             trial = _find_trial(session, study_id, trial_id)
-            if trial.status == "pending":
-                trial.heartbeat_at = now
-                session.flush()
-                return self._record(trial)
-            error = self._not_pending(trial, "takes no heartbeat")
-            if not expired_now:
-                raise error
-        raise error  # after committing the expiry this call found
+            if trial.status != "pending":
+                raise _CommitThenRaise(self._not_pending(trial, "takes no heartbeat"))
+            trial.heartbeat_at = now
+            session.flush()
+            return self._record(trial)
 
     def _not_pending(self, trial: TrialRow, what: str) -> ConflictError:
         """The conflict of a call that needs a pending trial and found a finished one."""
@@ -547,61 +553,40 @@ class SQLStorage(Storage):
             return AskedTrials(tuple(self._record(row) for row in rows), created=True)
 
     def attach_trial(
-        self, study_id: str, policy: Mapping[str, Any], values: Mapping[str, float]
-    ) -> TrialRecord:
-        policy_json = json_copy(dict(policy), field="policy")
-        values_json = _checked_values(values)
-        with self._writing() as session:
-            return self._attach(session, study_id, policy_json, values_json)
-
-    def attach_trial_once(
         self,
         study_id: str,
         policy: Mapping[str, Any],
         values: Mapping[str, float],
-        idempotency: IdempotencyKey,
-    ) -> StoredResponse:
+        *,
+        idempotency_key: IdempotencyKey | None = None,
+    ) -> TrialWrite:
         policy_json = json_copy(dict(policy), field="policy")
         values_json = _checked_values(values)
-        _check_idempotency_key(idempotency)
+        _check_idempotency_key(idempotency_key)
         with self._writing() as session:
-            _find_study(session, study_id, None, for_update=True)
-            now = _db_now(session)
-            replayed = self._replay(session, study_id, idempotency, now)
+            study, now, replayed = self._keyed_write(session, study_id, idempotency_key)
             if replayed is not None:
                 return replayed
-            trial = self._attach(session, study_id, policy_json, values_json)
-            return self._remember(session, study_id, idempotency, trial, now)
-
-    def _attach(
-        self,
-        session: Session,
-        study_id: str,
-        policy_json: dict[str, Any],
-        values_json: dict[str, float],
-    ) -> TrialRecord:
-        study = _find_study(session, study_id, None, for_update=True)
-        now = _db_now(session)
-        self._expire_stale(session, study, now)
-        row = TrialRow(
-            id=_new_id(),
-            study_id=study_id,
-            number=study.next_trial_number,
-            status="completed",
-            worker_id=None,
-            policy=policy_json,
-            values=values_json,
-            source="attach",
-            created_at=now,
-            finished_at=now,
-            heartbeat_at=None,
-            failure_reason=None,
-        )
-        study.next_trial_number += 1
-        study.version += 1
-        session.add(row)
-        session.flush()
-        return self._record(row)
+            row = TrialRow(
+                id=_new_id(),
+                study_id=study_id,
+                number=study.next_trial_number,
+                status="completed",
+                worker_id=None,
+                policy=policy_json,
+                values=values_json,
+                source="attach",
+                created_at=now,
+                finished_at=now,
+                heartbeat_at=None,
+                failure_reason=None,
+            )
+            study.next_trial_number += 1
+            study.version += 1
+            session.add(row)
+            session.flush()
+            self._remember(session, study_id, idempotency_key, row.id, now)
+            return TrialWrite(self._record(row), replayed=False)
 
     def finish_trial(
         self,
@@ -609,79 +594,58 @@ class SQLStorage(Storage):
         trial_id: str,
         status: FinishStatus,
         values: Mapping[str, float] | None,
-    ) -> TrialRecord:
+        *,
+        idempotency_key: IdempotencyKey | None = None,
+    ) -> TrialWrite:
         values_json = _checked_finish(status, values)
+        _check_idempotency_key(idempotency_key)
         with self._writing() as session:
-            outcome = self._finish(session, study_id, trial_id, status, values_json)
-            if isinstance(outcome, TrialRecord):
-                return outcome
-            error, expired_now = outcome
-            if not expired_now:
-                raise error
-        raise error  # after committing the expiry this call found
-
-    def finish_trial_once(
-        self,
-        study_id: str,
-        trial_id: str,
-        status: FinishStatus,
-        values: Mapping[str, float] | None,
-        idempotency: IdempotencyKey,
-    ) -> StoredResponse:
-        values_json = _checked_finish(status, values)
-        _check_idempotency_key(idempotency)
-        with self._writing() as session:
-            _find_study(session, study_id, None, for_update=True)
-            now = _db_now(session)
-            replayed = self._replay(session, study_id, idempotency, now)
+            study, now, replayed = self._keyed_write(session, study_id, idempotency_key)
             if replayed is not None:
                 return replayed
-            outcome = self._finish(session, study_id, trial_id, status, values_json)
-            if isinstance(outcome, TrialRecord):
-                return self._remember(session, study_id, idempotency, outcome, now)
-            error, expired_now = outcome
-            if not expired_now:
-                raise error
-        raise error
-
-    def _finish(
-        self,
-        session: Session,
-        study_id: str,
-        trial_id: str,
-        status: FinishStatus,
-        values_json: dict[str, float] | None,
-    ) -> TrialRecord | tuple[ConflictError, int]:
-        """Finish the trial in ``session``; or the conflict to raise and how many trials
-        this transaction expired (then the caller commits before raising, so that the
-        expiry it found is stored)."""
-        study = _find_study(session, study_id, None, for_update=True)
-        now = _db_now(session)
-        expired_now = self._expire_stale(session, study, now)
-        trial = _find_trial(session, study_id, trial_id)
-        if trial.status != "pending":
-            same = trial.status == status and trial.values == values_json
-            if same and trial.failure_reason != "lease_expired":
-                return self._record(trial)  # a retried tell
-            return self._not_pending(trial, "takes no other result"), expired_now
-        trial.status = status
-        trial.values = values_json
-        trial.finished_at = now
-        trial.failure_reason = "reported" if status == "failed" else None
-        study.version += 1
-        session.flush()
-        return self._record(trial)
+            trial = _find_trial(session, study_id, trial_id)
+            if trial.status != "pending":
+                same = trial.status == status and trial.values == values_json
+                if not same or trial.failure_reason == "lease_expired":
+                    # Committed first: the expiry this transaction found is kept.
+                    raise _CommitThenRaise(self._not_pending(trial, "takes no other result"))
+                # A retried tell: nothing changes (a key sent with it is stored).
+            else:
+                trial.status = status
+                trial.values = values_json
+                trial.finished_at = now
+                trial.failure_reason = "reported" if status == "failed" else None
+                study.version += 1
+                session.flush()
+            self._remember(session, study_id, idempotency_key, trial.id, now)
+            return TrialWrite(self._record(trial), replayed=False)
 
     # ---------------------------------------------------------------------- idempotency
 
+    def _keyed_write(
+        self, session: Session, study_id: str, idempotency: IdempotencyKey | None
+    ) -> tuple[StudyRow, datetime, TrialWrite | None]:
+        """Start a tell or attach: lock the study, expire its stale trials, and find the
+        trial an earlier request with this key wrote (then there is nothing to do)."""
+        study = _find_study(session, study_id, None, for_update=True)
+        now = _db_now(session)
+        self._expire_stale(session, study, now)
+        return study, now, self._replay(session, study_id, idempotency, now)
+
     def _replay(
-        self, session: Session, study_id: str, idempotency: IdempotencyKey, now: datetime
-    ) -> StoredResponse | None:
-        """The stored response to this key, if a request with it succeeded before.
+        self,
+        session: Session,
+        study_id: str,
+        idempotency: IdempotencyKey | None,
+        now: datetime,
+    ) -> TrialWrite | None:
+        """The trial an earlier request with this key wrote, if there was one.
 
         Raises:
             InvalidInputError: The key was first sent with a different request.
         """
+        if idempotency is None:
+            return None
         row = session.get(IdempotencyKeyRow, (study_id, idempotency.owner or "", idempotency.key))
         if row is None:
             return None
@@ -697,19 +661,21 @@ class SQLStorage(Storage):
                 field="Idempotency-Key",
                 code="idempotency_key_reused",
             )
-        body = freeze_json(row.response_body)
-        return StoredResponse(row.response_status, body, str(body["id"]), replayed=True)
+        # The trial is finished, so exactly as the first request left it.
+        return TrialWrite(self._record(_find_trial(session, study_id, row.trial_id)), True)
 
     def _remember(
         self,
         session: Session,
         study_id: str,
-        idempotency: IdempotencyKey,
-        trial: TrialRecord,
+        idempotency: IdempotencyKey | None,
+        trial_id: str,
         now: datetime,
-    ) -> StoredResponse:
-        """Store the response to a keyed request, in the transaction of its effect."""
-        body = json_copy(trial.to_public().model_dump(mode="json"), field="response")
+    ) -> None:
+        """Store a keyed request's key, fingerprint and trial, in the transaction of its
+        effect."""
+        if idempotency is None:
+            return
         session.add(
             IdempotencyKeyRow(
                 study_id=study_id,
@@ -717,13 +683,11 @@ class SQLStorage(Storage):
                 key=idempotency.key,
                 route=idempotency.route,
                 fingerprint=idempotency.fingerprint,
-                response_status=idempotency.status,
-                response_body=body,
+                trial_id=trial_id,
                 created_at=now,
             )
         )
         session.flush()
-        return StoredResponse(idempotency.status, freeze_json(body), trial.id, replayed=False)
 
     def prune_idempotency_keys(self) -> int:
         with self._writing() as session:
@@ -733,6 +697,14 @@ class SQLStorage(Storage):
                 .execution_options(synchronize_session=False)
             )
             return cast(CursorResult[Any], result).rowcount
+
+
+class _CommitThenRaise(Exception):
+    """Raised inside ``SQLStorage._writing``: commit the transaction, then raise ``error``."""
+
+    def __init__(self, error: GmmboError) -> None:
+        super().__init__(error.message)
+        self.error = error
 
 
 # ---------------------------------------------------------------------------------- queries
@@ -917,7 +889,9 @@ def _checked_finish(status: str, values: Mapping[str, float] | None) -> dict[str
     )
 
 
-def _check_idempotency_key(idempotency: IdempotencyKey) -> None:
+def _check_idempotency_key(idempotency: IdempotencyKey | None) -> None:
+    if idempotency is None:
+        return
     key = idempotency.key
     if not 1 <= len(key) <= IDEMPOTENCY_KEY_LENGTH or not all("!" <= c <= "~" for c in key):
         raise InvalidInputError(

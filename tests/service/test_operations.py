@@ -130,12 +130,12 @@ def test_a_keyed_attach_replayed_by_operations_attaches_once(tmp_path: Path) -> 
         (policy,) = space.to_policies(space.sample(1, seed=3))
         request = AttachRequest(policy=policy, values={"cost": 1.0})
 
-        first = operations.attach_once(study.id, request, "key")
-        again = operations.attach_once(study.id, request, "key")
+        first = operations.attach(study.id, request, idempotency_key="key")
+        again = operations.attach(study.id, request, idempotency_key="key")
 
         assert (first.replayed, again.replayed) == (False, True)
-        assert first.body == again.body and first.status == again.status == 201
-        assert [t.id for t in operations.trials(study.id)] == [first.trial_id]
+        assert first.trial == again.trial
+        assert [t.id for t in operations.trials(study.id)] == [first.trial.id]
     finally:
         operations.close()
         operations.storage.close()

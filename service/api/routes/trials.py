@@ -5,8 +5,7 @@ from __future__ import annotations
 import time
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Request, status
-from fastapi.responses import JSONResponse
+from fastapi import APIRouter, Body, Request, Response, status
 
 from gmmbo.client.schema import (
     AskRequest,
@@ -21,8 +20,7 @@ from gmmbo.client.schema import (
     TrialPublic,
 )
 from gmmbo.service.api.deps import IdempotencyKeyDep, OperationsDep, OwnerDep
-from gmmbo.service.storage import StoredResponse
-from gmmbo.service.storage.records import thaw_json
+from gmmbo.service.storage import TrialWrite
 
 router = APIRouter(prefix="/v1/studies/{study_id}", tags=["trials"])
 
@@ -43,10 +41,16 @@ TRIAL_ERRORS: dict[int | str, dict[str, Any]] = {
 }
 
 
-def keyed_response(stored: StoredResponse) -> JSONResponse:
-    """The first response to an ``Idempotency-Key``, as it was sent (status and body)."""
-    headers = {"Idempotent-Replayed": "true"} if stored.replayed else None
-    return JSONResponse(thaw_json(stored.body), status_code=stored.status, headers=headers)
+#: Marks the answer to a retry that an earlier request with its ``Idempotency-Key`` wrote.
+REPLAYED_HEADER = "Idempotent-Replayed"
+
+
+def written_trial(written: TrialWrite, response: Response) -> TrialPublic:
+    """The trial a tell or attach left. A replay gets the first answer's status and body (a
+    finished trial never changes, so rendering it again gives them), and says it is one."""
+    if written.replayed:
+        response.headers[REPLAYED_HEADER] = "true"
+    return written.trial.to_public()
 
 
 @router.post(
@@ -95,18 +99,18 @@ def ask(
 def tell(
     study_id: str,
     body: TellRequest,
+    response: Response,
     operations: OperationsDep,
     owner: OwnerDep,
     idempotency_key: IdempotencyKeyDep = None,
-) -> TrialPublic | JSONResponse:
+) -> TrialPublic:
     """Report a trial's result (`values`, which must hold the objective's metric) or its
     failure (`status: "failed"`). An identical repeated tell returns the same trial; a
     different tell on a finished trial is 409 `trial_finished`, any tell on a trial whose
     lease expired 409 `trial_expired`. With an `Idempotency-Key`, a retry gets the first
     response back."""
-    if idempotency_key is None:
-        return operations.tell(study_id, body, owner).to_public()
-    return keyed_response(operations.tell_once(study_id, body, idempotency_key, owner))
+    written = operations.tell(study_id, body, owner, idempotency_key=idempotency_key)
+    return written_trial(written, response)
 
 
 EXAMPLE_POLICY = {
@@ -137,16 +141,16 @@ EXAMPLE_POLICY = {
 def attach_trial(
     study_id: str,
     body: AttachRequest,
+    response: Response,
     operations: OperationsDep,
     owner: OwnerDep,
     idempotency_key: IdempotencyKeyDep = None,
-) -> TrialPublic | JSONResponse:
+) -> TrialPublic:
     """Attach a policy evaluated elsewhere (warm start from data you already have). With an
     `Idempotency-Key`, a retry after a lost response attaches nothing more and gets the
     first response back."""
-    if idempotency_key is None:
-        return operations.attach(study_id, body, owner).to_public()
-    return keyed_response(operations.attach_once(study_id, body, idempotency_key, owner))
+    written = operations.attach(study_id, body, owner, idempotency_key=idempotency_key)
+    return written_trial(written, response)
 
 
 @router.get("/trials", response_model=TrialList, responses=ERRORS)

@@ -8,6 +8,8 @@ import httpx
 import pytest
 
 from tests.service.api.bodies import ask, assert_error, create_study, policy_body, stored_state
+from tests.service.api.live_server import live_server, service_settings
+from tests.service.storage.test_migrations import seed_0002_keys
 
 HEADER = "Idempotency-Key"
 
@@ -115,3 +117,31 @@ def test_the_openapi_schema_documents_the_header(client: httpx.Client) -> None:
         assert (string["minLength"], string["maxLength"]) == (1, 255)
     heartbeat = paths["/v1/studies/{study_id}/trials/{trial_id}/heartbeat"]["post"]
     assert {"200", "404", "409"} <= set(heartbeat["responses"])
+
+
+def test_keys_stored_before_the_upgrade_to_0003_replay_the_same_response(
+    empty_database_url: str,
+) -> None:
+    # A 0002 database with a keyed tell and a keyed attach; the service upgrades it at start.
+    seeded = seed_0002_keys(empty_database_url)
+    with live_server(service_settings(empty_database_url)) as server, server.client() as client:
+        tell_path = f"/v1/studies/{seeded.study_id}/tell"
+        told = post(client, tell_path, seeded.tell.model_dump(mode="json"), "tell-0002")
+        attached = post(
+            client,
+            f"/v1/studies/{seeded.study_id}/trials",
+            seeded.attach.model_dump(mode="json"),
+            "attach-0002",
+        )
+        before = stored_state(client, seeded.study_id)
+        reused = post(
+            client, tell_path, {"trial_id": seeded.pending, "status": "failed"}, "tell-0002"
+        )
+
+        assert (told.status_code, told.headers["idempotent-replayed"]) == (200, "true")
+        assert told.json() == seeded.bodies["tell-0002"]
+        assert (attached.status_code, attached.headers["idempotent-replayed"]) == (201, "true")
+        assert attached.json() == seeded.bodies["attach-0002"]
+        assert assert_error(reused, 422, field=HEADER).error == "idempotency_key_reused"
+        assert stored_state(client, seeded.study_id) == before
+        assert client.get(f"/v1/studies/{seeded.study_id}").json()["n_trials"] == 3

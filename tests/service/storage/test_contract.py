@@ -31,7 +31,7 @@ from gmmbo.service.storage import IdempotencyKey, SQLStorage, Storage, StudyReco
 from tests.service.storage.storage_factories import make_policy, make_spec
 
 UNKNOWN_ID = "0" * 32
-ANY_KEY = IdempotencyKey(key="k", owner=None, route="tell", fingerprint="f" * 64, status=200)
+ANY_KEY = IdempotencyKey(key="k", owner=None, route="tell", fingerprint="f" * 64)
 
 
 def count_rows(url: str, table: str) -> int:
@@ -170,11 +170,11 @@ UNKNOWN_STUDY_CALLS: dict[str, Callable[[Storage], object]] = {
     "save_model_state": lambda s: s.save_model_state(UNKNOWN_ID, {"a": 1}, 0),
     "heartbeat_trial": lambda s: s.heartbeat_trial(UNKNOWN_ID, UNKNOWN_ID),
     "expire_trials": lambda s: s.expire_trials(UNKNOWN_ID),
-    "finish_trial_once": lambda s: s.finish_trial_once(
-        UNKNOWN_ID, UNKNOWN_ID, "failed", None, ANY_KEY
+    "finish_trial-keyed": lambda s: s.finish_trial(
+        UNKNOWN_ID, UNKNOWN_ID, "failed", None, idempotency_key=ANY_KEY
     ),
-    "attach_trial_once": lambda s: s.attach_trial_once(
-        UNKNOWN_ID, make_policy(), {"cost": 1.0}, ANY_KEY
+    "attach_trial-keyed": lambda s: s.attach_trial(
+        UNKNOWN_ID, make_policy(), {"cost": 1.0}, idempotency_key=ANY_KEY
     ),
 }
 
@@ -213,7 +213,7 @@ def test_numbers_are_consecutive_across_asks_and_attaches(storage: Storage) -> N
     study = storage.create_study(make_spec())
 
     first, _ = storage.insert_asked_trials(study.id, [make_policy()] * 3, "w1", None)
-    attached = storage.attach_trial(study.id, make_policy(), {"cost": 0.5})
+    attached = storage.attach_trial(study.id, make_policy(), {"cost": 0.5}).trial
     second, _ = storage.insert_asked_trials(study.id, [make_policy()] * 2, "w2", None)
 
     assert [t.number for t in first] == [0, 1, 2]
@@ -425,9 +425,11 @@ def test_finish_completes_a_trial_and_bumps_the_version(storage: Storage) -> Non
     study = storage.create_study(make_spec())
     (trial,), _ = storage.insert_asked_trials(study.id, [make_policy()], "w", None)
 
-    finished = storage.finish_trial(study.id, trial.id, "completed", {"cost": 0.25, "time": 3})
+    finished, replayed = storage.finish_trial(
+        study.id, trial.id, "completed", {"cost": 0.25, "time": 3}
+    )
 
-    assert finished.status == "completed"
+    assert finished.status == "completed" and not replayed
     assert finished.values == {"cost": 0.25, "time": 3}
     assert finished.finished_at is not None and finished.finished_at >= trial.created_at
     assert (finished.id, finished.number, finished.policy) == (trial.id, 0, trial.policy)
@@ -439,12 +441,14 @@ def test_finish_completes_a_trial_and_bumps_the_version(storage: Storage) -> Non
 def test_repeated_identical_finish_returns_the_stored_trial(storage: Storage) -> None:
     study = storage.create_study(make_spec())
     (done, broken), _ = storage.insert_asked_trials(study.id, [make_policy()] * 2, "w", None)
-    completed = storage.finish_trial(study.id, done.id, "completed", {"cost": 0.1})
-    failed = storage.finish_trial(study.id, broken.id, "failed", None)
+    completed = storage.finish_trial(study.id, done.id, "completed", {"cost": 0.1}).trial
+    failed = storage.finish_trial(study.id, broken.id, "failed", None).trial
     version = storage.get_study(study.id).version
 
-    assert storage.finish_trial(study.id, done.id, "completed", {"cost": 0.1}) == completed
-    assert storage.finish_trial(study.id, broken.id, "failed", None) == failed
+    # Without an Idempotency-Key nothing is a replay: the trial is simply as stored.
+    again = storage.finish_trial(study.id, done.id, "completed", {"cost": 0.1})
+    assert again == (completed, False)
+    assert storage.finish_trial(study.id, broken.id, "failed", None) == (failed, False)
     assert storage.get_study(study.id).version == version
 
 
@@ -465,7 +469,7 @@ def test_a_different_finish_of_a_finished_trial_conflicts(
 ) -> None:
     study = storage.create_study(make_spec())
     (trial,), _ = storage.insert_asked_trials(study.id, [make_policy()], "w", None)
-    stored = storage.finish_trial(study.id, trial.id, *first)
+    stored = storage.finish_trial(study.id, trial.id, *first).trial
 
     with pytest.raises(ConflictError) as caught:
         storage.finish_trial(study.id, trial.id, *second)
@@ -507,7 +511,7 @@ def test_attach_adds_a_completed_trial(storage: Storage) -> None:
     study = storage.create_study(make_spec())
     policy = make_policy(0.2)
 
-    attached = storage.attach_trial(study.id, policy, {"cost": 4.5})
+    attached = storage.attach_trial(study.id, policy, {"cost": 4.5}).trial
 
     assert (attached.number, attached.status, attached.source, attached.worker_id) == (
         0,
@@ -698,13 +702,16 @@ def test_any_sequence_of_operations_keeps_the_invariants(
         elif operation in ("complete", "fail") and pending:
             trial = pending.pop(0)
             if operation == "complete":
-                finished.append(storage.finish_trial(study.id, trial.id, "completed", {"c": 1.0}))
+                finished.append(
+                    storage.finish_trial(study.id, trial.id, "completed", {"c": 1.0}).trial
+                )
             else:
-                finished.append(storage.finish_trial(study.id, trial.id, "failed", None))
+                finished.append(storage.finish_trial(study.id, trial.id, "failed", None).trial)
             expected_version += 1
         elif operation == "retell" and finished:
             again = finished[-1]
-            assert storage.finish_trial(study.id, again.id, again.status, again.values) == again  # type: ignore[arg-type]
+            retold = storage.finish_trial(study.id, again.id, again.status, again.values)  # type: ignore[arg-type]
+            assert retold.trial == again
 
     current: StudyRecord = storage.get_study(study.id)
     trials = storage.list_trials(study.id)

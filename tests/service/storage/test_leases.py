@@ -61,7 +61,7 @@ def test_a_pending_trial_carries_its_lease(leased: SQLStorage) -> None:
     public = trial.to_public()
     assert public.lease_expires_at == trial.lease_expires_at
     assert public.heartbeat_at == trial.heartbeat_at
-    done = leased.finish_trial(study.id, trial.id, "failed", None)
+    done = leased.finish_trial(study.id, trial.id, "failed", None).trial
     assert (done.lease_expires_at, done.failure_reason) == (None, "reported")
 
 
@@ -120,9 +120,8 @@ def test_without_a_lease_nothing_expires(storage: SQLStorage, database_url: str)
     assert storage.expire_trials(study.id) == ()
     assert storage.pending_trials_of(study.id, "w")[0].id == trial.id
     assert storage.heartbeat_trial(study.id, trial.id).status == "pending"
-    assert storage.finish_trial(study.id, trial.id, "completed", {"cost": 1.0}).values == {
-        "cost": 1.0
-    }
+    finished = storage.finish_trial(study.id, trial.id, "completed", {"cost": 1.0}).trial
+    assert finished.values == {"cost": 1.0}
 
 
 def test_a_heartbeat_renews_the_lease_without_changing_the_version(

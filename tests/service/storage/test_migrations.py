@@ -6,17 +6,30 @@ import json
 import threading
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import pytest
+import sqlalchemy as sa
+from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
-from sqlalchemy import Engine, inspect, text
+from sqlalchemy import Engine, insert, inspect, text
 
-from gmmbo.service.storage import SQLStorage
+from gmmbo.client.schema import AttachRequest, TellRequest
+from gmmbo.service.errors import InvalidInputError
+from gmmbo.service.operations import request_fingerprint
+from gmmbo.service.storage import IdempotencyKey, SQLStorage, TrialRecord
 from gmmbo.service.storage.engine import create_storage_engine
-from gmmbo.service.storage.migrations import current_revision, head_revision, upgrade_database
-from gmmbo.service.storage.models import Base
+from gmmbo.service.storage.migrations import (
+    alembic_config,
+    current_revision,
+    head_revision,
+    upgrade_database,
+)
+from gmmbo.service.storage.models import Base, StudyRow, TrialRow, UTCDateTime
 from tests.service.storage.storage_factories import make_policy, make_spec
 
 
@@ -33,7 +46,7 @@ def test_upgrade_creates_the_schema_on_an_empty_database(empty_engine: Engine) -
 
     upgrade_database(empty_engine)
 
-    assert current_revision(empty_engine) == head_revision() == "0002"
+    assert current_revision(empty_engine) == head_revision() == "0003"
     tables = {"studies", "trials", "idempotency_keys", "alembic_version"}
     assert tables <= set(inspect(empty_engine).get_table_names())
 
@@ -141,3 +154,172 @@ def test_migrations_are_found_from_any_working_directory(
     upgrade_database(empty_engine)
 
     assert current_revision(empty_engine) == head_revision()
+
+
+# ------------------------------------------------------------- 0002 -> 0003: keyed writes
+
+#: ``idempotency_keys`` as revision 0002 made it: the first HTTP response, stored whole.
+KEYS_0002 = sa.table(
+    "idempotency_keys",
+    sa.column("study_id", sa.String),
+    sa.column("owner", sa.String),
+    sa.column("key", sa.String),
+    sa.column("route", sa.String),
+    sa.column("fingerprint", sa.String),
+    sa.column("response_status", sa.Integer),
+    sa.column("response_body", sa.JSON),
+    sa.column("created_at", UTCDateTime),
+)
+
+
+#: ``make_spec()`` with learned weights and full covariances, so that ``make_policy()`` can
+#: be attached through the API too.
+ATTACHABLE_SPEC = make_spec(
+    space={
+        **make_spec().space.model_dump(mode="json", exclude_none=True),
+        "covariance": "full",
+        "weights": "learned",
+    }
+)
+
+
+@dataclass(frozen=True)
+class Keys0002:
+    """What ``seed_0002_keys`` stored: a study, its trials and two keys' first responses."""
+
+    study_id: str
+    told: TrialRecord  # completed by a keyed tell
+    attached: TrialRecord  # attached by a keyed attach
+    pending: str  # a trial still pending
+    tell: TellRequest
+    attach: AttachRequest
+    bodies: dict[str, Any]  # key -> the response body 0002 stored for it
+
+
+def seed_0002_keys(url: str) -> Keys0002:
+    """A database at revision 0002 holding what a 0002 service stores for a keyed tell
+    (``tell-0002``) and a keyed attach (``attach-0002``), written in SQL (the storage of this
+    version writes the new schema)."""
+    engine = create_storage_engine(url)
+    try:
+        upgrade_database(engine, "0002")
+        study_id = "a" * 32
+        at = datetime(2026, 12, 1, 12, 0, 0, tzinfo=UTC)
+        told = TrialRecord(
+            id="1" * 32, study_id=study_id, number=0, status="completed", worker_id="w",
+            policy=make_policy(), values={"cost": 0.5}, source="ask", created_at=at,
+            finished_at=at, heartbeat_at=at,
+        )  # fmt: skip
+        attached = TrialRecord(
+            id="2" * 32, study_id=study_id, number=1, status="completed", worker_id=None,
+            policy=make_policy(0.1), values={"cost": 1.0}, source="attach", created_at=at,
+            finished_at=at, heartbeat_at=None,
+        )  # fmt: skip
+        tell = TellRequest(trial_id=told.id, values={"cost": 0.5})
+        attach = AttachRequest.model_validate({"policy": make_policy(0.1), "values": {"cost": 1.0}})
+        with engine.begin() as connection:
+            connection.execute(
+                insert(StudyRow),
+                {
+                    "id": study_id, "name": "old", "owner": None,
+                    "spec": ATTACHABLE_SPEC.model_dump(mode="json", exclude={"name"}),
+                    "created_at": at, "version": 3, "next_trial_number": 3,
+                    "model_state": None, "model_state_version": None,
+                },
+            )  # fmt: skip
+            rows = [
+                {
+                    "id": t.id, "study_id": study_id, "number": t.number, "status": t.status,
+                    "worker_id": t.worker_id, "policy": t.policy, "values": t.values,
+                    "source": t.source, "created_at": at, "finished_at": at,
+                    "heartbeat_at": t.heartbeat_at, "failure_reason": None,
+                }
+                for t in (told, attached)
+            ]  # fmt: skip
+            rows.append(
+                {
+                    **rows[0], "id": "3" * 32, "number": 2, "status": "pending", "values": None,
+                    "finished_at": None,
+                }
+            )  # fmt: skip
+            connection.execute(insert(TrialRow), rows)
+            bodies = {}
+            for key, route, request, trial, status in [
+                ("tell-0002", "tell", tell, told, 200),
+                ("attach-0002", "attach", attach, attached, 201),
+            ]:
+                bodies[key] = trial.to_public().model_dump(mode="json")  # as 0002 stored it
+                connection.execute(
+                    insert(KEYS_0002),
+                    {
+                        "study_id": study_id, "owner": "", "key": key, "route": route,
+                        "fingerprint": request_fingerprint(route, request),  # type: ignore[arg-type]
+                        "response_status": status, "response_body": bodies[key],
+                        "created_at": datetime.now(UTC),
+                    },
+                )  # fmt: skip
+    finally:
+        engine.dispose()
+    return Keys0002(study_id, told, attached, "3" * 32, tell, attach, bodies)
+
+
+def test_keys_stored_by_0002_answer_their_retries_after_the_upgrade(
+    empty_database_url: str,
+) -> None:
+    seeded = seed_0002_keys(empty_database_url)
+
+    with SQLStorage(empty_database_url) as storage:
+        storage.upgrade_schema()
+        tell_key = IdempotencyKey(
+            "tell-0002", None, "tell", request_fingerprint("tell", seeded.tell)
+        )
+        attach_key = IdempotencyKey(
+            "attach-0002", None, "attach", request_fingerprint("attach", seeded.attach)
+        )
+        told = storage.finish_trial(
+            seeded.study_id, seeded.told.id, "completed", {"cost": 0.5}, idempotency_key=tell_key
+        )
+        attached = storage.attach_trial(
+            seeded.study_id, make_policy(0.1), {"cost": 1.0}, idempotency_key=attach_key
+        )
+        # The same key with another request (a tell of the pending trial) is still refused.
+        other = IdempotencyKey("tell-0002", None, "tell", "0" * 64)
+        with pytest.raises(InvalidInputError) as caught:
+            storage.finish_trial(
+                seeded.study_id, seeded.pending, "failed", None, idempotency_key=other
+            )
+
+        assert told.replayed and attached.replayed
+        assert told.trial.to_public().model_dump(mode="json") == seeded.bodies["tell-0002"]
+        assert attached.trial.to_public().model_dump(mode="json") == seeded.bodies["attach-0002"]
+        assert caught.value.code == "idempotency_key_reused"
+        snapshot = storage.snapshot(seeded.study_id)
+        assert [t.status for t in snapshot.trials] == ["completed", "completed", "pending"]
+        assert snapshot.study.version == 3
+
+
+def test_downgrading_0003_drops_the_keys_and_keeps_the_trials(empty_database_url: str) -> None:
+    seeded = seed_0002_keys(empty_database_url)
+    engine = create_storage_engine(empty_database_url)
+    try:
+        upgrade_database(engine, "0003")
+        config = alembic_config()
+        with engine.begin() as connection:
+            config.attributes["connection"] = connection
+            command.downgrade(config, "0002")
+        columns = {c["name"] for c in inspect(engine).get_columns("idempotency_keys")}
+        assert {"response_status", "response_body"} <= columns and "trial_id" not in columns
+        upgrade_database(engine)
+    finally:
+        engine.dispose()
+    with SQLStorage(empty_database_url) as storage:
+        assert len(storage.list_trials(seeded.study_id)) == 3
+        # The keys went with the downgrade: a retry now is a new request (documented).
+        told = storage.finish_trial(
+            seeded.study_id,
+            seeded.told.id,
+            "completed",
+            {"cost": 0.5},
+            idempotency_key=IdempotencyKey("tell-0002", None, "tell", "f" * 64),
+        )
+        assert not told.replayed
