@@ -1,26 +1,35 @@
-# gmmbo: `make test` and `make demo` create .venv when it is missing and install from pyproject.toml.
+# gmmbo: `make test` and `make demo` create .venv when it is missing and install from pyproject.toml,
+# pinned by requirements/test.lock (`make lock` regenerates it).
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 # The CPU torch wheel lies on disk on our machines; pip looks there first when it exists.
 FIND_LINKS := $(if $(wildcard /opt/wheels),--find-links /opt/wheels,)
 STAMP := $(VENV)/.installed
+# Every package of the test environment at the version CI last passed with: a pip
+# constraints file (`pip freeze` of a fresh install of '.[all]'), so pyproject.toml stays the
+# list of what is needed and the lock only says which versions.
+LOCK := requirements/test.lock
 
 DIST ?= dist
 
-.PHONY: test lint typecheck pytest demo dist clean
+.PHONY: test lint imports typecheck pytest demo dist lock clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet --constraint $(LOCK) --upgrade pip
 
-$(STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet $(FIND_LINKS) -e '.[all]'
+$(STAMP): pyproject.toml $(LOCK) | $(BIN)/python
+	$(BIN)/python -m pip install --quiet $(FIND_LINKS) --constraint $(LOCK) -e '.[all]'
 	touch $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+
+# The layer contracts in pyproject.toml's [tool.importlinter].
+imports: $(STAMP)
+	$(BIN)/lint-imports --no-cache
 
 typecheck: $(STAMP)
 	$(BIN)/mypy gmmbo benchmarks
@@ -28,10 +37,24 @@ typecheck: $(STAMP)
 pytest: $(STAMP)
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
-test: lint typecheck pytest
+test: lint imports typecheck pytest
 
 demo: $(STAMP)
 	$(BIN)/gmmbo demo
+
+# Resolve pyproject.toml's ranges afresh (newest releases inside the bounds) in a throwaway
+# venv and freeze it. torch's local label (+cpu) is dropped: `torch==2.13.0` matches the
+# wheel on disk and, elsewhere, PyPI's release of the same version.
+lock:
+	set -e; tmp=$$(mktemp -d); trap 'rm -rf "$$tmp"' EXIT; \
+	$(PYTHON) -m venv "$$tmp/venv"; \
+	"$$tmp/venv/bin/python" -m pip install --quiet --upgrade pip; \
+	"$$tmp/venv/bin/python" -m pip install --quiet $(FIND_LINKS) -e '.[all]'; \
+	{ echo "# The test environment's versions: a pip constraints file written by \`make lock\`"; \
+	  echo "# (pip freeze of a fresh install of '.[all]'; CPython 3.11, Linux x86_64)."; \
+	  "$$tmp/venv/bin/python" -m pip freeze --all --exclude-editable \
+	    | grep -v '^gmmbo' | sed 's/^\(torch==[^+]*\)+.*/\1/'; } > $(LOCK).new; \
+	mv $(LOCK).new $(LOCK)
 
 # The wheel to install elsewhere: `pip install dist/gmmbo-*.whl` is the client (no torch).
 # build/ is removed first: setuptools would otherwise pack files left from earlier builds.
