@@ -43,12 +43,8 @@ import contextlib
 import datetime as dt
 import hashlib
 import importlib
-import json
 import math
-import os
-import platform
 import re
-import signal
 import subprocess
 import sys
 import tempfile
@@ -63,8 +59,9 @@ import httpx
 import numpy as np
 import torch
 
-from benchmarks.machine_info import cpu_model, git_revision, load_average
-from benchmarks.processes import descendants, proc_stat, tree_cpu_seconds, wait_idle
+from benchmarks.machine_info import describe, git_revision, load_average, usable_cores
+from benchmarks.processes import descendants, tree_cpu_seconds, wait_idle
+from benchmarks.results import write_json
 from gmmbo.client.schema import GMMPolicy, GMRGrid, GMRSpec, KernelName, SpaceSpec
 from gmmbo.commands.local_service import LocalService
 from gmmbo.service.bo.space import DTYPE, PolicySpace
@@ -206,19 +203,14 @@ def working_tree_digest() -> str | None:
 def machine() -> dict[str, Any]:
     import optuna
 
-    return {
-        "cpu_model": cpu_model(),
-        "cores": os.cpu_count(),
-        "usable_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-        "load_average_at_start": load_average(),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "optuna": optuna.__version__,
-        "greenlet": greenlet_status(),
-        "gmmbo_revision": git_revision(),
-        "service_client_diff_sha256": working_tree_digest(),
-    }
+    return describe(
+        usable_cores=usable_cores(),
+        torch=torch.__version__,
+        optuna=optuna.__version__,
+        greenlet=greenlet_status(),
+        gmmbo_revision=git_revision(),
+        service_client_diff_sha256=working_tree_digest(),
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -227,15 +219,13 @@ def machine() -> dict[str, Any]:
 
 
 class Server(LocalService):
-    """``gmmbo serve`` on 127.0.0.1 with a fresh SQLite file, and its CPU use (for pacing)."""
+    """``gmmbo serve`` on 127.0.0.1 with a fresh SQLite file, and its CPU use (for pacing).
+
+    Stopping it takes its GP-fit worker along (``LocalService`` kills what is left of its
+    process group)."""
 
     def __init__(self, directory: Path, env: dict[str, str] | None = None) -> None:
         super().__init__(directory, env=env, log_level="warning")
-
-    @property
-    def pid(self) -> int:
-        assert self.process is not None, "the server is not running"
-        return self.process.pid
 
     def processes(self) -> list[int]:
         """The server's pid and its descendants' (e.g. a GP-fit worker process)."""
@@ -248,15 +238,6 @@ class Server(LocalService):
     def wait_idle(self) -> float:
         """Wait until the server's CPU time stops growing (its background refit is done)."""
         return wait_idle(self.pid)
-
-    def stop(self) -> None:
-        children = descendants(self.pid) if self.process is not None else []
-        super().stop()
-        # A worker the server started and did not take down with it (only those, by pid).
-        for pid in children:
-            with contextlib.suppress(OSError):
-                if proc_stat(pid) is not None:
-                    os.kill(pid, signal.SIGTERM)
 
 
 @contextlib.contextmanager
@@ -791,7 +772,7 @@ def run(
     report["machine"]["load_average_at_end"] = load_average()
     report["duration_s"] = (dt.datetime.now(dt.UTC) - started).total_seconds()
     out.mkdir(parents=True, exist_ok=True)
-    (out / "latency.json").write_text(json.dumps(report, indent=2))
+    write_json(out / "latency.json", report)
     plot(report, out / "latency.png")
     return report
 

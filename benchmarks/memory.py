@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import json
 import sys
 import tempfile
 import time
@@ -41,6 +40,7 @@ from benchmarks.latency import (
     machine,
     make_history,
 )
+from benchmarks.results import write_json
 from gmmbo.service.bo.space import PolicySpace
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -259,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--studies must be at least 1 and --trials at least 2")
     result = run(plan, progress=not args.no_progress and sys.stderr.isatty())
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "memory.json").write_text(json.dumps(result, indent=2) + "\n")
+    write_json(args.out / "memory.json", result)
     plot(result, args.out / "memory.png")
     print(markdown(result))
     print(f"wrote {args.out / 'memory.json'} and {args.out / 'memory.png'}")

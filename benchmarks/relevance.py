@@ -26,10 +26,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import math
-import os
-import platform
 import time
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
@@ -42,7 +39,8 @@ import torch
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from torch import Tensor
 
-from benchmarks.machine_info import cpu_model
+from benchmarks.machine_info import describe
+from benchmarks.results import write_json
 from gmmbo.client.schema import GMMPolicy
 from gmmbo.commands.optimize import OBJECTIVES, TaskName
 from gmmbo.service.bo.kernels.ppk import component_lengthscale_reference
@@ -163,15 +161,7 @@ def machine() -> dict[str, Any]:
     for package in ("torch", "gpytorch", "botorch", "numpy", "pymunk"):
         with contextlib.suppress(metadata.PackageNotFoundError):
             versions[package] = metadata.version(package)
-    return {
-        "cpu_model": cpu_model(),
-        "cores": os.cpu_count(),
-        "load_average_at_start": [round(v, 2) for v in os.getloadavg()],
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "torch_threads": torch.get_num_threads(),
-        "versions": versions,
-    }
+    return describe(torch_threads=torch.get_num_threads(), versions=versions)
 
 
 @dataclass(frozen=True)
@@ -437,7 +427,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     results = run(QUICK if args.quick else FULL, show_progress=not args.no_progress)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "relevance.json").write_text(json.dumps(results, indent=1, allow_nan=False))
+    write_json(args.out / "relevance.json", results, indent=1, allow_nan=False)
     plot(results, args.out)
     print(report(results))
     took = results["timings"]["total_seconds"]

@@ -25,23 +25,14 @@ from pathlib import Path
 import numpy as np
 import pymunk
 
+from benchmarks.machine_info import cpu_model
+from benchmarks.results import write_json
 from gmmbo.simulator.arm import PlanarArm
 from gmmbo.simulator.control import track
 from gmmbo.simulator.kinematics import inverse_kinematics
 from gmmbo.simulator.policy import policy_arrays
 from gmmbo.simulator.rollout import reference_from_policy
 from gmmbo.simulator.task import default_task
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as info:
-            for line in info:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _pin_to_one_core() -> str:
@@ -123,7 +114,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "simulated_seconds": config.horizon,
         "servo_steps": config.n_steps * config.controller.substeps,
         "rollouts_timed": n,
-        "cpu": _cpu_model(),
+        "cpu": cpu_model(),
         "cores_visible": os.cpu_count(),
         "pinning": pinning,
         "python": platform.python_version(),
@@ -131,8 +122,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "pymunk": pymunk.version,
     }
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(report, indent=2))
+        write_json(args.out, report)
     if args.json:
         print(json.dumps(report, indent=2))
     else:
