@@ -144,7 +144,7 @@ def test_unanswered_writes_are_counted_stored_whole_or_not_stored() -> None:
         {"id": "t0", "worker_id": "w1", "status": "completed", "values": '{"cost": 0.5}'},
         {"id": "t1", "worker_id": "w2", "status": "pending", "values": None},
     ]
-    tables = {"studies": [], "trials": rows}
+    tables: dict[str, list[dict[str, Any]]] = {"studies": [], "trials": rows}
     writes = [
         Write("ask", 0, "s", worker_id="w2", count=1),  # its one trial is there: stored
         Write("ask", 0, "s", worker_id="w3", count=2),  # nothing: not stored
