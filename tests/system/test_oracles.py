@@ -140,7 +140,7 @@ def test_integrity_problems_finds_trials_of_no_study_in_a_real_sqlite_file(
 
 
 def test_unanswered_writes_are_counted_stored_whole_or_not_stored() -> None:
-    rows = [
+    rows: list[dict[str, Any]] = [
         {"id": "t0", "worker_id": "w1", "status": "completed", "values": '{"cost": 0.5}'},
         {"id": "t1", "worker_id": "w2", "status": "pending", "values": None},
     ]
