@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 
 from gmmbo.commands.local_service import LocalService
 from tests.service.api.bodies import asks_by_source, assert_inside_space, policy_distance
@@ -185,3 +186,38 @@ def test_the_sigkill_fallback_leaves_no_process_of_the_service(tmp_path: Path) -
         assert wait_for(lambda: not living_members(group), 30.0), (
             f"still running of {spawned}: {living_members(group)}"
         )
+
+
+def test_a_killed_service_restarts_on_its_port_with_its_data_and_only_its_settings(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``kill()`` is a crash (SIGKILL, no shutdown), ``start()`` brings the service back on
+    the same port and database; ``inherit_settings=False`` keeps the caller's ``GMMBO_*``
+    variables out, and ``args`` reach ``gmmbo serve`` (the last ``--log-level`` wins)."""
+    monkeypatch.setenv("GMMBO_MAX_BODY_BYTES", "64")  # would refuse every study's body
+    service = LocalService(
+        tmp_path,
+        inherit_settings=False,
+        args=["--log-level", "info"],
+        startup_timeout=STARTUP_TIMEOUT_SECONDS,
+    )
+    body = {"name": "kept", "space": SPACE, "objective": {"metric": "cost"}}
+    try:
+        service.start()
+        port = service.port
+        created = httpx.post(f"{service.url}/v1/studies", json=body, timeout=60.0)
+        assert created.status_code == 201, created.text
+
+        assert service.kill() == -signal.SIGKILL
+
+        service.start()
+        assert service.port == port
+        study = httpx.get(f"{service.url}/v1/studies/{created.json()['id']}", timeout=60.0)
+        assert study.status_code == 200 and study.json()["name"] == "kept"
+    finally:
+        status = service.stop()
+    assert status in (0, -signal.SIGTERM)
+    log = service.log_path.read_text(errors="replace")
+    assert "--- start 1 at" in log and "--- start 2 at" in log
+    assert log.count('"message": "service started"') == 2  # info level: the args won
+    assert log.count('"message": "service stopped"') == 1  # the killed one never said it
