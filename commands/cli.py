@@ -20,6 +20,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "optimize": ("gmmbo.commands.optimize", "Search the arm task for a policy with the service."),
     "demo": ("gmmbo.commands.demo", "A short f2 search on a local service, with pictures."),
     "studies": ("gmmbo.commands.study_commands", "List, show or delete the studies of a service."),
+    "keys": ("gmmbo.commands.keys", "Add, list or revoke API keys, on the service's database."),
     "wait": (
         "gmmbo.commands.wait",
         "Wait until a service answers /healthz (after `gmmbo serve &`).",

@@ -53,14 +53,17 @@ class Settings(BaseSettings):
         trial_lease_seconds: A pending trial without a heartbeat for this long expires:
             it is marked failed (``failure_reason`` ``"lease_expired"``) and a late tell
             gets 409 ``trial_expired``. ``None``: pending trials never expire.
-        idempotency_key_retention_seconds: How long the response to a request with an
-            ``Idempotency-Key`` is kept for its retries (default 24 h); older keys are
+        idempotency_key_retention_seconds: How long a request's ``Idempotency-Key``
+            answers its retries with the trial it wrote (default 24 h); older keys are
             pruned and count as new.
         gp_cache_size: How many studies' fitted GPs are kept in memory (0: none).
         torch_threads: Threads torch may use per process.
         gp_fit_mode: Where background GP fits run: ``"process"`` (a worker process, so a
             fit never competes with asks for the interpreter lock) or ``"thread"``.
-        api_keys: Keys accepted in requests; ``None``: no authentication. From the
+        api_keys: Keys accepted in requests, imported at start-up into the database's
+            keys (each as a key of the owner its studies were created under; one revoked
+            with ``gmmbo keys revoke`` stays revoked). ``None``: no keys besides those
+            ``gmmbo keys add`` stored; without any, no authentication. From the
             environment either a JSON list or a comma-separated string.
         sqlite_busy_timeout_ms: How long a SQLite writer waits for the write lock held by
             another connection or process before the request fails as unavailable.

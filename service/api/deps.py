@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import hashlib
-import hmac
+import threading
 from typing import Annotated
 
 from fastapi import Depends, Header, Request
 
-from gmmbo.service.api.errors import UnauthorizedError
+from gmmbo.service.api.keys import ApiKeys
 from gmmbo.service.operations import StudyOperations
 from gmmbo.service.settings import Settings
 
@@ -23,9 +22,20 @@ def get_settings_of_app(request: Request) -> Settings:
     return settings
 
 
-def owner_of_key(key: str) -> str:
-    """The owner id stored with a key's studies: a digest, so the key itself is never stored."""
-    return hashlib.sha256(key.encode()).hexdigest()[:32]
+#: One ``ApiKeys`` per application, made on first use (the storage exists from start-up on).
+_API_KEYS_LOCK = threading.Lock()
+
+
+def get_api_keys(request: Request) -> ApiKeys:
+    state = request.app.state
+    keys: ApiKeys | None = getattr(state, "api_keys", None)
+    if keys is None:
+        with _API_KEYS_LOCK:
+            keys = getattr(state, "api_keys", None)
+            if keys is None:
+                keys = ApiKeys(get_operations(request).storage, state.settings)
+                state.api_keys = keys
+    return keys
 
 
 def get_owner(request: Request) -> str | None:
@@ -33,21 +43,12 @@ def get_owner(request: Request) -> str | None:
 
     ``None`` when the service runs without keys (every study is visible).
     """
-    settings: Settings = request.app.state.settings
-    if settings.api_keys is None:
+    keys = get_api_keys(request)
+    if not keys.required:
         return None
     header = request.headers.get("authorization", "")
     key = header[7:].strip() if header.lower().startswith("bearer ") else None
-    key = key or request.headers.get("x-api-key")
-    if not key:
-        raise UnauthorizedError("an API key is required: send 'Authorization: Bearer KEY'")
-    matched = False
-    for known in settings.api_keys:
-        # Constant time, and every key is compared, so timing does not tell which one matched.
-        matched |= hmac.compare_digest(known.get_secret_value().encode(), key.encode())
-    if not matched:
-        raise UnauthorizedError("unknown API key")
-    return owner_of_key(key)
+    return keys.owner_of(key or request.headers.get("x-api-key"))
 
 
 #: The header that makes a tell or an attach safe to retry.

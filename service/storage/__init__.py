@@ -7,6 +7,7 @@ the schema.
 
 from gmmbo.service.storage.base import FinishStatus, Storage
 from gmmbo.service.storage.records import (
+    ApiKeyRecord,
     AskedTrials,
     IdempotencyKey,
     StorageTotals,
@@ -19,6 +20,7 @@ from gmmbo.service.storage.records import (
 from gmmbo.service.storage.sql import SQLStorage
 
 __all__ = [
+    "ApiKeyRecord",
     "AskedTrials",
     "FinishStatus",
     "IdempotencyKey",

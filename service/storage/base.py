@@ -13,6 +13,7 @@ from typing import Any, Final, Literal, Self
 
 from gmmbo.client.schema import StudyCreate
 from gmmbo.service.storage.records import (
+    ApiKeyRecord,
     AskedTrials,
     IdempotencyKey,
     StorageTotals,
@@ -63,6 +64,8 @@ class Storage(abc.ABC):
       their effect, so that neither is ever stored without the other; a retry with the
       same key gets that trial back (``replayed``) and changes nothing. The storage keeps
       no HTTP response: a finished trial never changes, so re-rendering it is the answer.
+    * **API keys** are attached to owners by their SHA-256 digest (the key itself is never
+      stored); a revoked key stays stored, revoked, and is never un-revoked.
     * **Ownership.** A study created with an ``owner`` is visible to calls that pass the
       same owner, or no owner at all (``owner=None`` means the service runs without API
       keys and does not filter). To any other owner it does not exist (``NotFoundError``).
@@ -281,6 +284,46 @@ class Storage(abc.ABC):
     @abc.abstractmethod
     def prune_idempotency_keys(self) -> int:
         """Delete the keys older than the retention; returns how many."""
+
+    # --------------------------------------------------------------------------- api keys
+
+    @abc.abstractmethod
+    def add_api_key(
+        self, owner: str, digest: str, *, label: str | None = None, exist_ok: bool = False
+    ) -> ApiKeyRecord:
+        """Attach the key whose SHA-256 hex is ``digest`` to ``owner``.
+
+        Serialised per digest, so replicas that import the same configured key at once add
+        it once.
+
+        Args:
+            owner: The owner id (its studies' ``owner``).
+            digest: SHA-256 hex of the key (64 lowercase hex digits).
+            label: Whose key it is, in words.
+            exist_ok: Return the stored key if this digest is known (whatever its owner and
+                whether it is revoked) instead of refusing it.
+
+        Raises:
+            ConflictError: The digest is stored already (``"api_key_exists"``) and not
+                ``exist_ok``.
+            InvalidInputError: ``digest``, ``owner`` or ``label`` is malformed.
+        """
+
+    @abc.abstractmethod
+    def find_api_key(self, digest: str) -> ApiKeyRecord | None:
+        """The key with this digest (revoked or not), or ``None``."""
+
+    @abc.abstractmethod
+    def list_api_keys(self, owner: str | None = None) -> tuple[ApiKeyRecord, ...]:
+        """Every key (of ``owner``, if given), revoked ones too, oldest first."""
+
+    @abc.abstractmethod
+    def revoke_api_key(self, key_id: str) -> ApiKeyRecord:
+        """Revoke a key: it authenticates no more. Revoking it again keeps the first time.
+
+        Raises:
+            NotFoundError: No key with this id.
+        """
 
     # ----------------------------------------------------------------------------- leases
 

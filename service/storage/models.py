@@ -6,6 +6,10 @@
     start) tagged with the version of the data it was fitted to.
 ``trials``
     One row per trial, numbered ``0..n-1`` within its study.
+``api_keys``
+    The API keys of the owners of studies, by SHA-256 digest (a key itself is never
+    stored): an owner is an id that keys are attached to, so a key can be rotated (a new
+    one added, the old one revoked) without the owner losing its studies.
 ``idempotency_keys``
     A tell or attach sent with an ``Idempotency-Key`` header, per (study, owner, key): the
     request's fingerprint and the trial it wrote, in the transaction of the effect itself.
@@ -39,6 +43,7 @@ __all__ = [
     "FAILURE_REASONS",
     "TRIAL_SOURCES",
     "TRIAL_STATUSES",
+    "ApiKeyRow",
     "Base",
     "IdempotencyKeyRow",
     "StudyRow",
@@ -65,6 +70,8 @@ NAME_LENGTH: Final = 200
 OWNER_LENGTH: Final = 128
 WORKER_ID_LENGTH: Final = 128
 IDEMPOTENCY_KEY_LENGTH: Final = 255
+DIGEST_LENGTH: Final = 64  # SHA-256 hex
+LABEL_LENGTH: Final = 200
 
 
 class UTCDateTime(TypeDecorator[datetime]):
@@ -178,3 +185,23 @@ class IdempotencyKeyRow(Base):
         String(ID_LENGTH), ForeignKey("trials.id", ondelete="CASCADE")
     )
     created_at: Mapped[datetime]
+
+
+class ApiKeyRow(Base):
+    """An API key of an owner: its SHA-256 ``digest``, and when it was revoked, if it was.
+
+    ``owner`` is the id stored with the owner's studies (``studies.owner``). Rows are never
+    deleted: a revoked key stays, so that it keeps answering 401 and is never re-imported
+    from ``GMMBO_API_KEYS``.
+    """
+
+    __tablename__ = "api_keys"
+    __table_args__ = (UniqueConstraint("digest"),)
+
+    id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
+    owner: Mapped[str] = mapped_column(String(OWNER_LENGTH), index=True)
+    digest: Mapped[str] = mapped_column(String(DIGEST_LENGTH))
+    #: Whose key it is, in words (``gmmbo keys add --label``), or where it came from.
+    label: Mapped[str | None] = mapped_column(String(LABEL_LENGTH))
+    created_at: Mapped[datetime]
+    revoked_at: Mapped[datetime | None]

@@ -19,6 +19,7 @@ from gmmbo.client.schema import FailureReason, StudyCreate, StudyPublic, TrialPu
 from gmmbo.service.errors import InvalidInputError
 
 __all__ = [
+    "ApiKeyRecord",
     "AskedTrials",
     "FrozenJSON",
     "IdempotencyKey",
@@ -213,6 +214,25 @@ class TrialWrite(NamedTuple):
 
     trial: TrialRecord
     replayed: bool
+
+
+@dataclass(frozen=True, slots=True)
+class ApiKeyRecord:
+    """An API key as stored (without the key: only its digest is kept, and not shown).
+
+    Attributes:
+        id: uuid4 hex string, what ``gmmbo keys revoke`` takes.
+        owner: The owner id the key authenticates as (``StudyRecord.owner``).
+        label: Whose key it is, in words, or ``None``.
+        created_at: When it was added (aware, UTC).
+        revoked_at: When it was revoked, or ``None`` while it is valid.
+    """
+
+    id: str
+    owner: str
+    label: str | None
+    created_at: datetime
+    revoked_at: datetime | None
 
 
 class StudySnapshot(NamedTuple):

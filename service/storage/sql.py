@@ -77,15 +77,19 @@ from gmmbo.service.storage.engine import (
 )
 from gmmbo.service.storage.migrations import upgrade_database
 from gmmbo.service.storage.models import (
+    DIGEST_LENGTH,
     IDEMPOTENCY_KEY_LENGTH,
+    LABEL_LENGTH,
     OWNER_LENGTH,
     TRIAL_STATUSES,
     WORKER_ID_LENGTH,
+    ApiKeyRow,
     IdempotencyKeyRow,
     StudyRow,
     TrialRow,
 )
 from gmmbo.service.storage.records import (
+    ApiKeyRecord,
     AskedTrials,
     IdempotencyKey,
     StorageTotals,
@@ -689,6 +693,64 @@ class SQLStorage(Storage):
         )
         session.flush()
 
+    # -------------------------------------------------------------------------- api keys
+
+    def add_api_key(
+        self, owner: str, digest: str, *, label: str | None = None, exist_ok: bool = False
+    ) -> ApiKeyRecord:
+        _check_length(owner, OWNER_LENGTH, "owner")
+        _check_length(label, LABEL_LENGTH, "label")
+        if not _DIGEST.fullmatch(digest):
+            raise InvalidInputError(
+                f"digest: must be {DIGEST_LENGTH} lowercase hex digits (SHA-256)", field="digest"
+            )
+        with self._writing() as session:
+            _advisory_lock(session, "gmmbo-api-key", digest)
+            row = session.scalars(select(ApiKeyRow).where(ApiKeyRow.digest == digest)).one_or_none()
+            if row is not None:
+                if exist_ok:
+                    return _api_key_record(row)
+                raise ConflictError(
+                    f"this key is stored already (id {row.id}, owner {row.owner})",
+                    code="api_key_exists",
+                )
+            row = ApiKeyRow(
+                id=_new_id(),
+                owner=owner,
+                digest=digest,
+                label=label,
+                created_at=_db_now(session),
+                revoked_at=None,
+            )
+            session.add(row)
+            session.flush()
+            return _api_key_record(row)
+
+    def find_api_key(self, digest: str) -> ApiKeyRecord | None:
+        with self._reading() as session:
+            row = session.scalars(select(ApiKeyRow).where(ApiKeyRow.digest == digest)).one_or_none()
+            return _api_key_record(row) if row is not None else None
+
+    def list_api_keys(self, owner: str | None = None) -> tuple[ApiKeyRecord, ...]:
+        where = () if owner is None else (ApiKeyRow.owner == owner,)
+        with self._reading() as session:
+            rows = session.scalars(
+                select(ApiKeyRow).where(*where).order_by(ApiKeyRow.created_at, ApiKeyRow.id)
+            ).all()
+            return tuple(_api_key_record(row) for row in rows)
+
+    def revoke_api_key(self, key_id: str) -> ApiKeyRecord:
+        with self._writing() as session:
+            row = session.get(ApiKeyRow, key_id) if _ID.fullmatch(key_id) else None
+            if row is None:
+                raise NotFoundError(
+                    f"no API key with id {key_id!r}", resource="api_key", resource_id=key_id
+                )
+            if row.revoked_at is None:
+                row.revoked_at = _db_now(session)
+            session.flush()
+            return _api_key_record(row)
+
     def prune_idempotency_keys(self) -> int:
         with self._writing() as session:
             result = session.execute(
@@ -729,15 +791,20 @@ def _insert_study(session: Session, spec: StudyCreate, owner: str | None) -> Stu
 
 
 def _lock_study_name(session: Session, owner: str | None, name: str) -> None:
-    """Serialise the transactions that look a study up by (owner, name) to create it.
+    """Serialise the transactions that look a study up by (owner, name) to create it."""
+    _advisory_lock(session, "gmmbo-study-name", owner or "", name)
 
-    PostgreSQL: a transaction-level advisory lock on a 64-bit digest of the pair (there is
-    no row to lock before the study exists). SQLite: the write transaction's ``BEGIN
-    IMMEDIATE`` already holds the database's only write lock.
+
+def _advisory_lock(session: Session, *parts: str) -> None:
+    """Serialise the write transactions about ``parts``, where there is no row to lock yet.
+
+    PostgreSQL: a transaction-level advisory lock on a 64-bit digest of the parts. SQLite:
+    the write transaction's ``BEGIN IMMEDIATE`` already holds the database's only write
+    lock.
     """
     if session.get_bind().dialect.name != "postgresql":
         return
-    digest = hashlib.sha256(f"gmmbo-study-name\0{owner or ''}\0{name}".encode()).digest()
+    digest = hashlib.sha256("\0".join(parts).encode()).digest()
     key = int.from_bytes(digest[:8], "big", signed=True)
     session.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": key})
 
@@ -747,8 +814,10 @@ def _visible_to(owner: str | None) -> tuple[ColumnElement[bool], ...]:
     return () if owner is None else (StudyRow.owner == owner,)
 
 
-#: Study and trial ids are uuid4 hex strings (``_new_id``).
+#: Study, trial and key ids are uuid4 hex strings (``_new_id``).
 _ID = re.compile(r"[0-9a-f]{32}")
+#: A key's SHA-256, as stored.
+_DIGEST = re.compile(r"[0-9a-f]{64}")
 
 
 def _find_study(
@@ -837,6 +906,16 @@ def _study_record(row: StudyRow, status_counts: Counter[str]) -> StudyRecord:
         n_pending=status_counts["pending"],
         model_state=freeze_json(row.model_state) if row.model_state is not None else None,
         model_state_version=row.model_state_version,
+    )
+
+
+def _api_key_record(row: ApiKeyRow) -> ApiKeyRecord:
+    return ApiKeyRecord(
+        id=row.id,
+        owner=row.owner,
+        label=row.label,
+        created_at=row.created_at,
+        revoked_at=row.revoked_at,
     )
 
 

@@ -46,8 +46,8 @@ def test_upgrade_creates_the_schema_on_an_empty_database(empty_engine: Engine) -
 
     upgrade_database(empty_engine)
 
-    assert current_revision(empty_engine) == head_revision() == "0003"
-    tables = {"studies", "trials", "idempotency_keys", "alembic_version"}
+    assert current_revision(empty_engine) == head_revision() == "0004"
+    tables = {"studies", "trials", "idempotency_keys", "api_keys", "alembic_version"}
     assert tables <= set(inspect(empty_engine).get_table_names())
 
 
