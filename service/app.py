@@ -16,6 +16,7 @@ import torch
 from fastapi import Depends, FastAPI
 
 from gmmbo.service.api.errors import install_error_handlers
+from gmmbo.service.api.keys import ApiKeys
 from gmmbo.service.api.middleware import BodySizeLimit, record_latency, require_json_body
 from gmmbo.service.api.openapi import install_openapi, serve_swagger_ui
 from gmmbo.service.api.routes import health, studies, trials
@@ -59,6 +60,8 @@ def create_app(
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         storage = SQLStorage.from_settings(settings)
         storage.upgrade_schema()
+        app.state.api_keys = ApiKeys(storage, settings)
+        app.state.api_keys.start()  # imports GMMBO_API_KEYS; are keys required?
         app.state.operations = StudyOperations(
             storage, settings, acquisition=acquisition, background_fits=background_fits
         )

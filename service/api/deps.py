@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import threading
 from typing import Annotated
 
 from fastapi import Depends, Header, Request
@@ -22,19 +21,8 @@ def get_settings_of_app(request: Request) -> Settings:
     return settings
 
 
-#: One ``ApiKeys`` per application, made on first use (the storage exists from start-up on).
-_API_KEYS_LOCK = threading.Lock()
-
-
 def get_api_keys(request: Request) -> ApiKeys:
-    state = request.app.state
-    keys: ApiKeys | None = getattr(state, "api_keys", None)
-    if keys is None:
-        with _API_KEYS_LOCK:
-            keys = getattr(state, "api_keys", None)
-            if keys is None:
-                keys = ApiKeys(get_operations(request).storage, state.settings)
-                state.api_keys = keys
+    keys: ApiKeys = request.app.state.api_keys
     return keys
 
 

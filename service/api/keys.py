@@ -11,8 +11,7 @@ had owners (``configured_owner``: the first 32 hex digits of the key's SHA-256).
 revoked since stays revoked, even while it is still listed.
 
 Authentication is on when ``GMMBO_API_KEYS`` is set or the storage holds any key (revoked
-ones too: revoking every key must not open the service); it is decided once, when the
-service first authenticates a request.
+ones too: revoking every key must not open the service); it is decided once, at start-up.
 """
 
 from __future__ import annotations
@@ -75,7 +74,7 @@ class ApiKeys:
 
     Args:
         storage: Where the keys are.
-        settings: ``api_keys`` are imported on first use.
+        settings: Its ``api_keys`` are imported by ``start()``.
     """
 
     def __init__(self, storage: Storage, settings: Settings) -> None:
@@ -84,17 +83,22 @@ class ApiKeys:
         self._required: bool | None = None
         self._lock = threading.Lock()
 
+    def start(self) -> None:
+        """Import ``GMMBO_API_KEYS`` and decide whether requests need a key (the service
+        calls it at start-up; ``required`` does if nobody did)."""
+        with self._lock:
+            if self._required is None:
+                import_configured_keys(self._storage, self._settings)
+                self._required = self._settings.api_keys is not None or bool(
+                    self._storage.list_api_keys()
+                )
+
     @property
     def required(self) -> bool:
-        """Whether requests need a key (decided on first use; see the module)."""
+        """Whether requests need a key (see the module)."""
         if self._required is None:
-            with self._lock:
-                if self._required is None:
-                    import_configured_keys(self._storage, self._settings)
-                    self._required = self._settings.api_keys is not None or bool(
-                        self._storage.list_api_keys()
-                    )
-        return self._required
+            self.start()
+        return bool(self._required)
 
     def owner_of(self, key: str | None) -> str | None:
         """The owner id ``key`` authenticates as; ``None`` when no key is required.

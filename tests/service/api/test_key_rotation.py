@@ -55,6 +55,18 @@ def client_with(server: LiveServer, key: str) -> httpx.Client:
     return server.client(headers={"Authorization": f"Bearer {key}"})
 
 
+def test_configured_keys_are_imported_at_start_up_with_their_studies_owner(
+    database_url: str, keys: Keys
+) -> None:
+    with live_server(service_settings(database_url, api_keys=[KEY_A, KEY_B])):
+        listed = keys.json("list")  # before any request
+
+    assert [(k["label"], k["owner"], k["revoked_at"]) for k in listed] == [
+        ("GMMBO_API_KEYS #1", configured_owner(KEY_A), None),
+        ("GMMBO_API_KEYS #2", configured_owner(KEY_B), None),
+    ]
+
+
 def test_a_rotated_key_keeps_its_owners_studies_and_the_old_key_gets_401(
     database_url: str, keys: Keys
 ) -> None:
