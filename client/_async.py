@@ -235,7 +235,7 @@ class AsyncClient(BaseClient):
         return await self._send(self._trials(study_id))
 
     async def best(self, study_id: str) -> TrialPublic:
-        """The best completed trial (``NotFoundError`` with code ``"no_completed_trials"``
+        """The best completed trial (``ConflictError`` with code ``"no_completed_trials"``
         while there is none)."""
         return await self._send(self._best(study_id))
 

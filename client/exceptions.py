@@ -117,8 +117,7 @@ class APIError(GmmboClientError):
 
 
 class NotFoundError(APIError):
-    """404: no such study or trial, or it belongs to another API key; also ``best`` of a
-    study without completed trials (``code == "no_completed_trials"``)."""
+    """404: no such study or trial, or it belongs to another API key."""
 
     status_code = 404
 
@@ -127,7 +126,8 @@ class ConflictError(APIError):
     """409: the request contradicts the stored state. ``code`` tells the cases apart:
     ``"trial_finished"`` (a different tell on a finished trial), ``"trial_expired"`` (a tell
     or heartbeat on a trial whose lease ran out: it is failed), ``"too_many_pending"``,
-    ``"no_model_yet"`` (fewer than 2 completed trials)."""
+    ``"no_model_yet"`` (fewer than 2 completed trials), ``"no_completed_trials"`` (``best``
+    of a study with none yet)."""
 
     status_code = 409
 

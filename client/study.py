@@ -241,10 +241,11 @@ class Study:
         return self.client.trials(self.id)
 
     def best(self) -> TrialPublic | None:
-        """The best completed trial, or ``None`` while there is none."""
+        """The best completed trial, or ``None`` while there is none (the service's 409
+        ``no_completed_trials``); ``NotFoundError`` if the study is gone."""
         try:
             return self.client.best(self.id)
-        except NotFoundError as exc:
+        except ConflictError as exc:
             if exc.code == "no_completed_trials":
                 return None
             raise

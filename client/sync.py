@@ -233,7 +233,7 @@ class Client(BaseClient):
         return self._send(self._trials(study_id))
 
     def best(self, study_id: str) -> TrialPublic:
-        """The best completed trial (``NotFoundError`` with code ``"no_completed_trials"``
+        """The best completed trial (``ConflictError`` with code ``"no_completed_trials"``
         while there is none)."""
         return self._send(self._best(study_id))
 

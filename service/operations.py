@@ -716,11 +716,9 @@ class StudyOperations:
         completed = [
             t for t in self.storage.list_trials(study_id) if t.status == "completed" and t.values
         ]
-        if not completed:
-            raise NotFoundError(
-                f"study {study_id} has no completed trials yet",
-                resource="trial",
-                code="no_completed_trials",
+        if not completed:  # the study exists: 409 like `model`, not a 404 for a missing one
+            raise ConflictError(
+                f"study {study_id} has no completed trials yet", code="no_completed_trials"
             )
         sign = 1.0 if objective.goal == "maximize" else -1.0
         return max(completed, key=lambda t: (sign * float(t.values[objective.metric]), -t.number))  # type: ignore[index]

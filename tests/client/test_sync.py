@@ -54,9 +54,10 @@ def test_ask_tell_and_the_trials(client: Client, study: StudyPublic) -> None:
 
 
 def test_attach_best_model_and_predict(client: Client, study: StudyPublic) -> None:
-    with pytest.raises(NotFoundError) as no_best:
+    with pytest.raises(ConflictError) as no_best:
         client.best(study.id)
     assert no_best.value.code == "no_completed_trials"
+    assert no_best.value.status == 409
     with pytest.raises(ConflictError) as no_model:
         client.model(study.id)
     assert no_model.value.code == "no_model_yet"

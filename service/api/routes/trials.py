@@ -181,7 +181,7 @@ def heartbeat(
 
 @router.get("/best", response_model=TrialPublic, responses=ERRORS)
 def best_trial(study_id: str, operations: OperationsDep, owner: OwnerDep) -> TrialPublic:
-    """The best completed trial (404 while there is none)."""
+    """The best completed trial (409 `no_completed_trials` while there is none)."""
     return operations.best(study_id, owner).to_public()
 
 

@@ -416,11 +416,13 @@ def test_best_is_the_best_completed_trial(
     client: httpx.Client, goal: str, best_cost: float
 ) -> None:
     study_id = create_study(client, n_initial=10, objective={"metric": "cost", "goal": goal})
-    assert assert_error(client.get(f"/v1/studies/{study_id}/best"), 404).error == (
+    # The study exists: 409 like `/model`, not the 404 of a study that does not.
+    assert assert_error(client.get(f"/v1/studies/{study_id}/best"), 409).error == (
         "no_completed_trials"
     )
     trials = ask(client, study_id, count=5)
-    assert_error(client.get(f"/v1/studies/{study_id}/best"), 404)  # pending is not completed
+    no_best = assert_error(client.get(f"/v1/studies/{study_id}/best"), 409)
+    assert no_best.error == "no_completed_trials"  # pending is not completed
     for trial, cost in zip(trials[:4], [3.0, -2.0, 7.0, 0.5], strict=True):
         tell(client, study_id, trial["id"], cost)
     client.post(
