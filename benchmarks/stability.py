@@ -23,8 +23,8 @@ from typing import Any
 
 import torch
 
+from benchmarks.divergence import DIVERGENCES, divergence_gram, divergence_matrix
 from gmmbo.client.schema import SpaceSpec
-from gmmbo.service.bo.kernels.divergence import DIVERGENCES, divergence_gram, divergence_matrix
 from gmmbo.service.bo.kernels.ppk import squared_ppk_distance
 from gmmbo.service.bo.space import DTYPE, PolicySpace
 

@@ -29,10 +29,13 @@ from pydantic import (
 from pydantic.json_schema import JsonSchemaValue
 from pydantic_core import CoreSchema
 
-#: ``auto`` (the default) chooses among the others at every refit; see docs/kernels.md.
-KernelName = Literal["auto", "trajectory", "euclidean", "ppk-smooth", "gmm-ard", "gmm"]
-#: The kernels a fitted model can have (``auto`` always resolves to one of these).
+#: The kernels a fitted model can have (``auto`` always resolves to one of these). The one
+#: list of kernel names: the service and the commands take theirs from these Literals
+#: (``typing.get_args``).
 FittedKernelName = Literal["trajectory", "euclidean", "ppk-smooth", "gmm-ard", "gmm"]
+#: A study's kernel: ``auto`` (the default) chooses among the others at every refit; see
+#: docs/kernels.md.
+KernelName = Literal["auto", FittedKernelName]
 CovarianceKind = Literal["diagonal", "full"]
 WeightsKind = Literal["learned", "equal"]
 Goal = Literal["minimize", "maximize"]

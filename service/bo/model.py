@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, get_args
 
 import torch
 from botorch.exceptions.warnings import OptimizationWarning
@@ -34,14 +34,9 @@ from gmmbo.service.bo.space import DTYPE, PolicySpace
 if TYPE_CHECKING:
     from gmmbo.service.bo.selection import KernelSelection
 
-#: Every kernel a model can be fitted with (``auto`` chooses among them in ``bo.selection``).
-KERNEL_NAMES: tuple[FittedKernelName, ...] = (
-    "trajectory",
-    "euclidean",
-    "ppk-smooth",
-    "gmm-ard",
-    "gmm",
-)
+#: Every kernel a model can be fitted with (``auto`` chooses among them in ``bo.selection``):
+#: the wire schema's names.
+KERNEL_NAMES: tuple[FittedKernelName, ...] = get_args(FittedKernelName)
 __all__ = ["KERNEL_NAMES", "FittedKernelName", "KernelName"]
 
 #: Random starts whose marginal likelihood is evaluated before the best are optimised.

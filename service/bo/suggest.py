@@ -28,13 +28,11 @@ from botorch.optim import optimize_acqf
 from botorch.sampling import SobolQMCNormalSampler
 from torch import Tensor
 
-from gmmbo.client.schema import KernelName
+from gmmbo.client.schema import Goal, KernelName
 from gmmbo.service.bo.acquisition import CachedPosteriorLogEI
 from gmmbo.service.bo.model import FittedModel, posterior_mean
 from gmmbo.service.bo.selection import ModelState, fit_gp, model_from_state, model_state
 from gmmbo.service.bo.space import DTYPE, PolicySpace
-
-Goal = Literal["minimize", "maximize"]
 
 #: Two unit-cube points closer than this (max-norm) are the same policy.
 DUPLICATE_TOLERANCE = 1e-6

@@ -6,14 +6,14 @@ import pytest
 import torch
 from gpytorch.kernels import ScaleKernel
 
-from gmmbo.client.schema import GMMPolicy, SpaceSpec
-from gmmbo.service.bo.kernels.divergence import (
+from benchmarks.divergence import (
     DIVERGENCES,
     divergence_gram,
     divergence_matrix,
     gmm_log_density,
     sample_gmm,
 )
+from gmmbo.client.schema import GMMPolicy, SpaceSpec
 from gmmbo.service.bo.kernels.ppk import (
     ProbabilityProductKernel,
     log_inner_product,

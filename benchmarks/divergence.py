@@ -1,4 +1,7 @@
-"""RBF kernels on KL-based divergences between GMMs — for the experiments only.
+"""RBF kernels on KL-based divergences between GMMs, for the stability experiment only.
+
+``benchmarks.stability`` contrasts them with the PPK distance; the service never uses them,
+so they live with the benchmarks, not in ``gmmbo.service.bo.kernels``.
 
 The KL divergence between GMMs has no closed form. The paper's Fig. 2 compares its PPK
 kernel with RBF kernels on two standard approximations (Hershey & Olsen, "Approximating the
