@@ -14,7 +14,6 @@ DIR/stability.png.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import time
 from datetime import UTC, datetime
@@ -24,6 +23,7 @@ from typing import Any
 import torch
 
 from benchmarks.divergence import DIVERGENCES, divergence_gram, divergence_matrix
+from benchmarks.results import write_json
 from gmmbo.client.schema import SpaceSpec
 from gmmbo.service.bo.kernels.ppk import squared_ppk_distance
 from gmmbo.service.bo.space import DTYPE, PolicySpace
@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         results = run(n_repetitions=20, n_gmms=20, n_lengthscales=25, n_mc_samples=500)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "stability.json").write_text(json.dumps(results, indent=2))
+    write_json(args.out / "stability.json", results)
     plot(results, args.out / "stability.png")
     for name, curves in results["distances"].items():
         lowest = min(range(len(curves["median"])), key=curves["median"].__getitem__)
