@@ -254,7 +254,8 @@ def test_tell_failed_marks_the_trial_failed(client: httpx.Client) -> None:
     assert client.post(f"/v1/studies/{study_id}/tell", json=body).json() == trial
     study = study_of(client, study_id)
     assert (study["n_trials"], study["n_completed"]) == (1, 0)
-    assert_error(client.get(f"/v1/studies/{study_id}/best"), 404)
+    no_best = assert_error(client.get(f"/v1/studies/{study_id}/best"), 409)
+    assert no_best.error == "no_completed_trials"  # a failed trial is not a completed one
     # The worker has nothing pending any more: its next ask creates a new trial.
     assert ask(client, study_id, worker_id="robot-1")[0]["number"] == 1
 
