@@ -136,8 +136,8 @@ def run(found: list[Command], directory: Path, *, timeout: float = 900.0) -> Run
         if line.startswith(_BEGIN):
             current = int(line.split()[1])
         elif line.startswith(_END):
-            _, index, status = line.split()
-            statuses[int(index)] = int(status)
+            _, ended, status = line.split()
+            statuses[int(ended)] = int(status)
             current = None
         elif current is not None:
             outputs[current].append(line)

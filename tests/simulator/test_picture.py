@@ -45,4 +45,5 @@ def test_gif_of_a_short_rollout(tmp_path: Path):
     animate_rollout(result, policy, short.config.rollout, path, fps=25)
     with Image.open(path) as image:
         assert image.format == "GIF"
-        assert image.n_frames == 6  # 0.2 s at 25 fps, both ends included
+        # 0.2 s at 25 fps, both ends included (n_frames is GIF's: PIL's stubs say ImageFile)
+        assert image.n_frames == 6  # type: ignore[attr-defined]

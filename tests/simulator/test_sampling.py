@@ -65,7 +65,8 @@ def test_every_corner_of_the_correlation_box_is_positive_definite():
 def test_partial_correlation_of_the_first_pair_is_the_correlation():
     chol = correlation_cholesky(np.array([0.6, 0.0, 0.0]), 3)
     corr = chol @ chol.T
-    np.testing.assert_allclose(corr, [[1, 0.6, 0], [0.6, 1, 0], [0, 0, 1]], atol=1e-12)
+    expected = [[1.0, 0.6, 0.0], [0.6, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    np.testing.assert_allclose(corr, expected, atol=1e-12)
 
 
 def test_component_blocks_partition_the_cube():
