@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import pytest
 import torch
 
-from gmmbo.client.schema import SpaceSpec
+from gmmbo.client.schema import GMRSpec, SpaceSpec
 from gmmbo.service.bo.space import PolicySpace
 
 # As in the server: one intra-op thread. The GP's tensors are small, and two threads on a
@@ -42,7 +44,12 @@ def make_space(
         covariance=covariance,  # type: ignore[arg-type]
         weights=weights,  # type: ignore[arg-type]
         gmr=(
-            {"inputs": [0], "grid": {"low": 0.0 if time_indexed else -1.0, "high": 1.0, "n": 21}}
+            GMRSpec.model_validate(
+                {
+                    "inputs": [0],
+                    "grid": {"low": 0.0 if time_indexed else -1.0, "high": 1.0, "n": 21},
+                }
+            )
             if gmr and n_dims > 1
             else None
         ),
@@ -50,7 +57,7 @@ def make_space(
     return PolicySpace.from_spec(spec)
 
 
-SPACE_VARIANTS = [
+SPACE_VARIANTS: list[dict[str, Any]] = [
     {"covariance": "full", "weights": "learned"},
     {"covariance": "diagonal", "weights": "equal"},
     {"covariance": "full", "weights": "equal", "time_indexed": True},

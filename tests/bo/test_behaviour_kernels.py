@@ -8,7 +8,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gmmbo.client.schema import GMMPolicy, SpaceSpec
+from gmmbo.client.schema import GMMPolicy, GMRSpec, SpaceSpec
 from gmmbo.service.bo.gmr import GMRExecution, conditional_mean, conditional_moments
 from gmmbo.service.bo.kernels.ppk import squared_ppk_distance
 from gmmbo.service.bo.kernels.ppk_smooth import SmoothedProbabilityProductKernel
@@ -111,7 +111,7 @@ def test_trajectory_kernel_correlates_policies_with_the_same_reference_fully() -
         n_dims=2,
         mean_bounds=[[0.0, 1.0], [-1.0, 1.0]],
         std_bounds=[[0.1, 0.3], [0.05, 0.5]],
-        gmr={"inputs": [0], "grid": {"low": 0.0, "high": 1.0, "n": 11}},
+        gmr=GMRSpec.model_validate({"inputs": [0], "grid": {"low": 0.0, "high": 1.0, "n": 11}}),
     )
     space = PolicySpace.from_spec(spec)
     cov = [[[0.04, 0.0], [0.0, 0.01]], [[0.04, 0.0], [0.0, 0.01]]]
@@ -212,7 +212,7 @@ def test_smoothing_makes_the_stds_matter_less() -> None:
 
 
 def test_smoothed_ppk_is_invariant_to_swapping_components() -> None:
-    spec = SpaceSpec(n_components=2, n_dims=1, mean_bounds=[[-2, 2]], std_bounds=[0.5, 0.5])
+    spec = SpaceSpec(n_components=2, n_dims=1, mean_bounds=[[-2.0, 2.0]], std_bounds=[0.5, 0.5])
     space = PolicySpace.from_spec(spec)
     theta = GMMPolicy(weights=[0.5, 0.5], means=[[-1.0], [1.0]], covariances=[[[0.25]], [[0.25]]])
     swapped = GMMPolicy(weights=[0.5, 0.5], means=[[1.0], [-1.0]], covariances=[[[0.25]], [[0.25]]])

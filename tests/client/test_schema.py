@@ -63,14 +63,14 @@ def test_nan_and_infinity_never_parse() -> None:
 
 def test_space_layouts() -> None:
     shared = SpaceSpec(
-        n_components=3, n_dims=2, mean_bounds=[[0, 1], [-1, 1]], std_bounds=[0.1, 0.5]
+        n_components=3, n_dims=2, mean_bounds=[[0.0, 1.0], [-1.0, 1.0]], std_bounds=[0.1, 0.5]
     )
     assert shared.mean_bounds_per_component() == [[[0, 1], [-1, 1]]] * 3
     assert shared.std_bounds_per_dim() == [[0.1, 0.5], [0.1, 0.5]]
     per_component = SpaceSpec(
         n_components=2,
         n_dims=1,
-        mean_bounds=[[[0, 0]], [[1, 2]]],
+        mean_bounds=[[[0.0, 0.0]], [[1.0, 2.0]]],
         std_bounds=[[0.1, 0.2]],
     )
     assert per_component.mean_bounds_per_component() == [[[0, 0]], [[1, 2]]]
