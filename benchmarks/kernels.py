@@ -3,7 +3,8 @@
     python -m benchmarks.kernels            # K = 4, D = 3, full covariances, n = 500 / 200
     python -m benchmarks.kernels --quick    # small sizes, for the test suite
 
-Reports wall-clock medians over repeats on one torch thread (as the server runs).
+Reports medians over repeats of CPU seconds (the process's, on one torch thread, as the server
+runs): on a shared machine wall time measures the load as much as the code.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import torch
 
 from gmmbo.client.schema import SpaceSpec
 from gmmbo.service.bo.kernels.ppk import ProbabilityProductKernel
+from gmmbo.service.bo.kernels.terms import training_terms
 from gmmbo.service.bo.model import fit_model
 from gmmbo.service.bo.space import DTYPE, PolicySpace
 
@@ -40,9 +42,9 @@ def benchmark_space(n_components: int, n_dims: int) -> PolicySpace:
 def timed(function: Callable[[], object], repeats: int) -> list[float]:
     times = []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = time.process_time()
         function()
-        times.append(time.perf_counter() - start)
+        times.append(time.process_time() - start)
     return times
 
 
@@ -59,24 +61,28 @@ def run(n_gram: int, n_fit: int, n_components: int, n_dims: int, repeats: int) -
     x = space.sample(n_gram, seed=0)
     for ard in (False, True):
         name = "gmm-ard" if ard else "gmm"
-        kernel = ProbabilityProductKernel(space, ard=ard).to(DTYPE)
+        # Without terms the kernel computes everything at every call (the from-scratch
+        # figures); with the training set's terms, a step only applies new hyperparameters.
+        scratch = ProbabilityProductKernel(space, ard=ard).to(DTYPE)
+        kernel = ProbabilityProductKernel(
+            space,
+            ard=ard,
+            terms=training_terms(space, name, x),  # type: ignore[arg-type]
+        ).to(DTYPE)
 
-        def gram(kernel: ProbabilityProductKernel = kernel) -> None:
-            kernel._cached = None  # time the whole computation, not the cache
+        def gram(kernel: ProbabilityProductKernel = scratch) -> None:
             with torch.no_grad():
                 kernel(x).to_dense()
 
-        def gram_and_gradient(kernel: ProbabilityProductKernel = kernel) -> None:
-            kernel._cached = None
+        def gram_and_gradient(kernel: ProbabilityProductKernel = scratch) -> None:
             inputs = x.clone().requires_grad_(True)
             kernel(inputs).to_dense().sum().backward()
 
         def cached_step(kernel: ProbabilityProductKernel = kernel) -> None:
-            # One marginal-likelihood step's kernel work: the terms are cached, λ and ℓ change.
+            # One marginal-likelihood step's kernel work: the terms are given, λ and ℓ change.
             kernel.zero_grad()
             kernel(x).to_dense().sum().backward()
 
-        kernel(x)  # warm the cache for cached_step
         results[f"{name}_gram_{n_gram}_s"] = statistics.median(timed(gram, repeats))
         results[f"{name}_gram_grad_inputs_{n_gram}_s"] = statistics.median(
             timed(gram_and_gradient, repeats)
@@ -86,7 +92,7 @@ def run(n_gram: int, n_fit: int, n_components: int, n_dims: int, repeats: int) -
     train_x = space.sample(n_fit, seed=1)
     means = space.decode(train_x).means
     train_y = (means[:, 1, 0] - 0.3).abs().unsqueeze(-1) + 0.1 * means[:, -1, -1:] ** 2
-    for name in ("gmm-ard", "gmm", "euclidean"):
+    for name in ("gmm-ard", "gmm", "ppk-smooth", "euclidean"):
         fit_times = timed(
             lambda name=name: fit_model(space, name, train_x, train_y, n_restarts=1),  # type: ignore[misc]
             max(1, repeats // 2),

@@ -44,6 +44,7 @@ from pydantic import BaseModel
 
 from gmmbo.client.schema import (
     AttachRequest,
+    FittedKernelName,
     GMMPolicy,
     KernelCandidate,
     ModelSummary,
@@ -52,6 +53,7 @@ from gmmbo.client.schema import (
     TellRequest,
 )
 from gmmbo.service.bo.errors import BOError, InvalidPolicyError, ModelFittingError
+from gmmbo.service.bo.kernels.terms import AnyTerms, updated_terms
 from gmmbo.service.bo.model import FittedModel
 from gmmbo.service.bo.relevance import component_relevance
 from gmmbo.service.bo.selection import (
@@ -156,6 +158,9 @@ class _StudyCache:
     #: newer data arrived (then its choice applies to the next model built).
     choice: ModelState | None = None
     fitting: dict[str, Future[FittedModel]] = field(default_factory=dict)
+    #: The kernel in use's terms of the newest completed trials a model was built on (one
+    #: entry): the next model extends them by the trials appended since.
+    terms: dict[str, AnyTerms] = field(default_factory=dict)
 
 
 #: How long a shutdown waits for the lease sweep to finish its transaction.
@@ -444,7 +449,8 @@ class StudyOperations:
                 data.completed_x,
                 data.completed_y.unsqueeze(-1),
                 state,
-                reuse=previous,  # its Gram terms: only the new trials' pairs are computed
+                # The last model's terms: only the new trials' pairs are computed.
+                terms=self._terms(cache, state.kernel, data.completed_x),
             )
             if model is not None:
                 with self._caches_lock:
@@ -484,7 +490,11 @@ class StudyOperations:
             compare=compare,
         )
         rebuilt = model_from_state(
-            data.space, data.completed_x, data.completed_y.unsqueeze(-1), state
+            data.space,
+            data.completed_x,
+            data.completed_y.unsqueeze(-1),
+            state,
+            terms=self._terms(cache, state.kernel, data.completed_x),
         )
         if rebuilt is None:  # pragma: no cover - the worker fitted this very model
             raise ModelFittingError("the fitted hyperparameters do not fit the model")
@@ -515,6 +525,25 @@ class StudyOperations:
                 cache.model_key, cache.model, cache.summary = key, model, None
         self.storage.save_model_state(study.id, state.to_json(), study.version)
         return model
+
+    def _terms(
+        self, cache: _StudyCache, kernel: FittedKernelName, x: torch.Tensor
+    ) -> AnyTerms | None:
+        """``kernel``'s terms of the completed trials ``x``, from the cached ones: the same
+        object while no trial was completed, extended when trials were appended."""
+        with self._caches_lock:
+            previous = cache.terms.get(kernel)
+        terms = updated_terms(previous, cache.space, kernel, x)
+        if terms is not None and terms is not previous:
+            with self._caches_lock:
+                # Completed trials only grow: a model built late on older data (a fit that
+                # finished after an ask saw newer data) keeps the newer terms in place.
+                known = cache.terms.get(kernel)
+                if known is None or known.n <= terms.n:
+                    # Only the kernel in use keeps terms: those of a kernel ``auto`` moved
+                    # away from would only take memory.
+                    cache.terms = {kernel: terms}
+        return terms
 
     def _schedule_fit(self, study_id: str) -> None:
         """Refit in the background on the study's new data (after a tell or an attach).

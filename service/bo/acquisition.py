@@ -10,9 +10,17 @@ kernel ``k(x, X)`` and the training solve, which we cache once per acquisition::
 
 Measured on a study with 50 trials (K = 4, D = 3, full covariances): about half the time
 per acquisition step. The LogEI formula itself is BoTorch's.
+
+The hyperparameters do not change during an acquisition search either, so where the base
+kernel offers ``prepared_cross(train_x)`` (every kernel of ``gmmbo.service.bo.kernels``
+but the Euclidean one), ``k(x, X)`` comes from it: the training side's share of the kernel
+(decoded policies, their self products, their features at the current lengthscales) is then
+computed once per acquisition instead of at every step.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import torch
 from botorch.acquisition import LogExpectedImprovement
@@ -49,6 +57,7 @@ class CachedPosteriorLogEI(LogExpectedImprovement):
             constant = model.mean_module.constant.reshape(())
             alpha = torch.cholesky_solve((train_y - constant).unsqueeze(-1), chol).squeeze(-1)
         transform = model.outcome_transform
+        self._cross = _prepared_cross(covar, train_x)
         self._train_x = train_x
         self._chol = chol
         self._alpha = alpha
@@ -63,7 +72,7 @@ class CachedPosteriorLogEI(LogExpectedImprovement):
         batch = X.shape[:-2]
         x = X.reshape(-1, X.shape[-1])
         covar: ScaleKernel = self.model.covar_module  # type: ignore[assignment]
-        cross = covar(x, self._train_x).to_dense()  # b x n
+        cross = self._cross(x)  # b x n
         mean = (self._constant + cross @ self._alpha) * self._y_std + self._y_mean
         mean = mean.reshape(*batch, 1)
         if not compute_sigma:
@@ -73,3 +82,13 @@ class CachedPosteriorLogEI(LogExpectedImprovement):
         variance = (prior - (solved**2).sum(0)).clamp_min(min_var)
         sigma = variance.sqrt() * self._y_std
         return mean, sigma.reshape(*batch, 1)
+
+
+def _prepared_cross(covar: ScaleKernel, train_x: Tensor) -> Callable[[Tensor], Tensor]:
+    """``x -> k(x, X)`` (``b x d`` -> ``b x n``), the output scale included."""
+    prepare = getattr(covar.base_kernel, "prepared_cross", None)
+    if prepare is None:
+        return lambda x: covar(x, train_x).to_dense()
+    base = prepare(train_x)
+    outputscale = covar.outputscale.detach().clone().reshape(())
+    return lambda x: outputscale * base(x)

@@ -5,6 +5,10 @@ outcome by maximum marginal likelihood (plus the kernels' priors). The ARD kerne
 likelihood surface has several modes (FACTS: fits can collapse), so it restarts from a few
 starting points: the last fit's hyperparameters (warm start), the priors' defaults and
 draws from the priors, and keeps the best.
+
+A model is built with its training set's terms (``gmmbo.service.bo.kernels.terms``): the
+work its kernel can do once per training set. A fit computes them for its data; a caller
+that keeps them between models (the service's study cache) passes them in.
 """
 
 from __future__ import annotations
@@ -28,6 +32,14 @@ from gmmbo.service.bo.errors import ModelFittingError
 from gmmbo.service.bo.kernels.euclidean import euclidean_kernel
 from gmmbo.service.bo.kernels.ppk import ProbabilityProductKernel
 from gmmbo.service.bo.kernels.ppk_smooth import SmoothedProbabilityProductKernel
+from gmmbo.service.bo.kernels.terms import (
+    AnyTerms,
+    DecodedTerms,
+    FeatureTerms,
+    PPKTerms,
+    terms_fit,
+    training_terms,
+)
 from gmmbo.service.bo.kernels.trajectory import TrajectoryKernel
 from gmmbo.service.bo.space import DTYPE, PolicySpace
 
@@ -46,17 +58,25 @@ SCREENED_STARTS = 32
 HyperparameterState = dict[str, list[float]]
 
 
-def make_kernel(space: PolicySpace, kernel: FittedKernelName) -> ScaleKernel:
-    """The study's covariance module: a ``ScaleKernel`` around the named base kernel."""
+def make_kernel(
+    space: PolicySpace, kernel: FittedKernelName, terms: AnyTerms | None = None
+) -> ScaleKernel:
+    """The study's covariance module: a ``ScaleKernel`` around the named base kernel.
+
+    Args:
+        terms: the training set's terms for this kernel (``training_terms``), or ``None``.
+    """
     base: Kernel
+    if terms is not None and not terms_fit(terms, kernel):
+        raise ValueError(f"{type(terms).__name__} are not terms of the {kernel!r} kernel")
     if kernel == "trajectory":
-        base = TrajectoryKernel(space)
+        base = TrajectoryKernel(space, terms=terms if isinstance(terms, FeatureTerms) else None)
     elif kernel == "ppk-smooth":
-        base = SmoothedProbabilityProductKernel(space)
-    elif kernel == "gmm-ard":
-        base = ProbabilityProductKernel(space, ard=True)
-    elif kernel == "gmm":
-        base = ProbabilityProductKernel(space, ard=False)
+        smooth_terms = terms if isinstance(terms, DecodedTerms) else None
+        base = SmoothedProbabilityProductKernel(space, terms=smooth_terms)
+    elif kernel in ("gmm-ard", "gmm"):
+        ppk_terms = terms if isinstance(terms, PPKTerms) else None
+        base = ProbabilityProductKernel(space, ard=kernel == "gmm-ard", terms=ppk_terms)
     elif kernel == "euclidean":
         base = euclidean_kernel(space)
     else:
@@ -65,18 +85,26 @@ def make_kernel(space: PolicySpace, kernel: FittedKernelName) -> ScaleKernel:
 
 
 def build_model(
-    space: PolicySpace, kernel: FittedKernelName, train_x: Tensor, train_y: Tensor
+    space: PolicySpace,
+    kernel: FittedKernelName,
+    train_x: Tensor,
+    train_y: Tensor,
+    terms: AnyTerms | None = None,
 ) -> SingleTaskGP:
     """An unfitted ``SingleTaskGP``.
 
     Args:
         train_x: ``n x d`` unit-cube vectors.
         train_y: ``n x 1`` objective values in their own units.
+        terms: ``kernel``'s terms of exactly ``train_x`` (``ValueError`` otherwise), or
+            ``None`` (the kernel then computes everything at every call).
     """
+    if terms is not None and not terms.covers(train_x.to(DTYPE)):
+        raise ValueError("the terms were computed for other training inputs")
     return SingleTaskGP(
         train_x.to(DTYPE),
         train_y.to(DTYPE),
-        covar_module=make_kernel(space, kernel),
+        covar_module=make_kernel(space, kernel, terms),
         outcome_transform=Standardize(m=1),
     )
 
@@ -132,6 +160,8 @@ class FittedModel:
         state: the raw hyperparameters, for warm starts.
         fitted: whether the hyperparameters were fitted to this model's data.
         selection: ``auto`` studies: the candidates compared when ``kernel`` was chosen.
+        terms: the training set's terms the model's kernel was built with (``None`` for a
+            kernel without any): what a model on more trials extends.
     """
 
     space: PolicySpace
@@ -141,6 +171,7 @@ class FittedModel:
     state: HyperparameterState = field(default_factory=dict)
     fitted: bool = True  # False: hyperparameters carried over from an earlier fit
     selection: KernelSelection | None = None
+    terms: AnyTerms | None = field(default=None, repr=False)
 
     @property
     def n_observations(self) -> int:
@@ -226,7 +257,7 @@ def model_with_hyperparameters(
     train_y: Tensor,
     state: HyperparameterState,
     *,
-    reuse: FittedModel | None = None,
+    terms: AnyTerms | None = None,
 ) -> FittedModel | None:
     """A GP on new data with given hyperparameters, without a fit; ``None`` if they don't fit.
 
@@ -235,24 +266,16 @@ def model_with_hyperparameters(
     observation to the next, and a background refit catches up.
 
     Args:
-        reuse: a model whose training points are the first rows of ``train_x`` (the last
-            ask's model): the PPK kernel then computes only the pairs with the new points.
+        terms: ``kernel``'s terms of exactly ``train_x`` (the study cache extends the last
+            model's by the new trials: ``terms.updated_terms``); computed here if ``None``.
     """
-    model = build_model(space, kernel, train_x, train_y)
+    if terms is None:
+        terms = training_terms(space, kernel, train_x.to(DTYPE))
+    model = build_model(space, kernel, train_x, train_y, terms)
     if not load_hyperparameters(model, state):
         return None
-    if reuse is not None:
-        new_base, old_base = _ppk_of(model), _ppk_of(reuse.model)
-        if new_base is not None and old_base is not None:
-            new_base.adopt_gram_terms(old_base)
     model.eval()
-    return FittedModel(space, kernel, model, math.nan, state, fitted=False)
-
-
-def _ppk_of(model: SingleTaskGP) -> ProbabilityProductKernel | None:
-    covar = model.covar_module
-    base = covar.base_kernel if isinstance(covar, ScaleKernel) else covar
-    return base if isinstance(base, ProbabilityProductKernel) else None
+    return FittedModel(space, kernel, model, math.nan, state, fitted=False, terms=terms)
 
 
 def fit_model(
@@ -284,7 +307,9 @@ def fit_model(
     """
     if train_x.shape[0] == 0:
         raise ModelFittingError("no observations to fit")
-    model = build_model(space, kernel, train_x, train_y)
+    # Computed once: every marginal-likelihood step then reuses them.
+    terms = training_terms(space, kernel, train_x.to(DTYPE))
+    model = build_model(space, kernel, train_x, train_y, terms)
     mll = ExactMarginalLogLikelihood(model.likelihood, model)
     defaults = hyperparameter_state(model)
     starts: list[HyperparameterState] = []
@@ -330,4 +355,4 @@ def fit_model(
         raise ModelFittingError(f"no marginal-likelihood fit converged ({len(starts)} starts)")
     load_hyperparameters(model, best_state)
     model.eval()
-    return FittedModel(space, kernel, model, best_value, best_state)
+    return FittedModel(space, kernel, model, best_value, best_state, terms=terms)

@@ -39,6 +39,7 @@ from torch import Tensor
 
 from gmmbo.client.schema import FittedKernelName, KernelName
 from gmmbo.service.bo.errors import ModelFittingError
+from gmmbo.service.bo.kernels.terms import AnyTerms, terms_fit
 from gmmbo.service.bo.model import (
     KERNEL_NAMES,
     FittedModel,
@@ -329,16 +330,22 @@ def model_from_state(
     train_y: Tensor,
     state: ModelState,
     *,
-    reuse: FittedModel | None = None,
+    terms: AnyTerms | None = None,
 ) -> FittedModel | None:
     """The GP of ``state``'s kernel and hyperparameters on new data, without a fit.
 
     ``None`` if the state does not fit this space (see ``model_with_hyperparameters``).
+
+    Args:
+        terms: ``state.kernel``'s terms of exactly ``train_x``, if the caller keeps them;
+            terms of another kernel are ignored (computed afresh).
     """
     if state.kernel not in KERNEL_NAMES or (state.kernel == "trajectory" and space.gmr is None):
         return None
+    if terms is not None and not terms_fit(terms, state.kernel):
+        terms = None
     model = model_with_hyperparameters(
-        space, state.kernel, train_x, train_y, state.params, reuse=reuse
+        space, state.kernel, train_x, train_y, state.params, terms=terms
     )
     if model is None:
         return None

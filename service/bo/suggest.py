@@ -30,6 +30,7 @@ from torch import Tensor
 
 from gmmbo.client.schema import Goal, KernelName
 from gmmbo.service.bo.acquisition import CachedPosteriorLogEI
+from gmmbo.service.bo.kernels.terms import updated_terms
 from gmmbo.service.bo.model import FittedModel, posterior_mean
 from gmmbo.service.bo.selection import ModelState, fit_gp, model_from_state, model_state
 from gmmbo.service.bo.space import DTYPE, PolicySpace
@@ -135,12 +136,14 @@ def _acquisition(
         # is sent elsewhere, at the cost of one LogEI instead of an MC qLogNEI (measured at
         # n = 50, K = 4, D = 3: 0.5 s instead of 2.5-3 s per ask).
         believed = posterior_mean(model.model, data.pending_x)
+        x = torch.cat([data.completed_x, data.pending_x])
         believer = model_from_state(
             data.space,
-            torch.cat([data.completed_x, data.pending_x]),
+            x,
             torch.cat([data.completed_y, believed]).unsqueeze(-1),
             model_state(model),
-            reuse=model,
+            # The model's terms, extended by the pending trials' pairs only.
+            terms=updated_terms(model.terms, data.space, model.kernel, x),
         )
         if believer is not None:
             return CachedPosteriorLogEI(believer.model, best_f=best, maximize=maximize)

@@ -14,8 +14,8 @@ from benchmarks.divergence import (
     sample_gmm,
 )
 from gmmbo.client.schema import GMMPolicy, SpaceSpec
-from gmmbo.service.bo.kernels.ppk import (
-    ProbabilityProductKernel,
+from gmmbo.service.bo.kernels.ppk import ProbabilityProductKernel
+from gmmbo.service.bo.kernels.ppk_math import (
     log_inner_product,
     reference_log_norm,
     squared_ppk_distance,
@@ -176,33 +176,3 @@ def test_gradient_is_finite_where_two_policies_coincide() -> None:
     x = space.sample(1, seed=10).repeat(2, 1).requires_grad_(True)
     kernel(x[:1], x[1:]).to_dense().sum().backward()
     assert x.grad is not None and torch.isfinite(x.grad).all()
-
-
-@pytest.mark.parametrize("covariance", ["full", "diagonal"])
-def test_a_gram_extended_by_new_trials_equals_one_computed_afresh(covariance: str) -> None:
-    # The next ask's model adopts the last one's Gram terms and computes only the pairs
-    # with the new points; the matrix must be the same as computed from scratch.
-    space = make_space(n_components=3, covariance=covariance)
-    x = space.sample(12, seed=7)
-    old = ProbabilityProductKernel(space, ard=True).to(DTYPE)
-    old.component_lengthscale = torch.tensor([0.5, 1.0, 2.0], dtype=DTYPE)
-    old(x[:9]).to_dense()  # caches the terms of the first 9 points
-    for n in (10, 12):
-        grown = ProbabilityProductKernel(space, ard=True).to(DTYPE)
-        grown.component_lengthscale = torch.tensor([0.5, 1.0, 2.0], dtype=DTYPE)
-        grown.adopt_gram_terms(old)
-        fresh = ProbabilityProductKernel(space, ard=True).to(DTYPE)
-        fresh.component_lengthscale = torch.tensor([0.5, 1.0, 2.0], dtype=DTYPE)
-        extended = grown(x[:n]).to_dense()
-        assert grown._cached is not None and grown._cached.terms.upper is not None
-        assert grown._cached.terms.upper[0].numel() == n * (n - 1) // 2
-        assert torch.allclose(extended, fresh(x[:n]).to_dense(), rtol=1e-12, atol=1e-14)
-    # Not an extension (a point replaced): computed afresh, still right.
-    other = x[:10].clone()
-    other[3] = space.sample(1, seed=99)[0]
-    grown = ProbabilityProductKernel(space, ard=True).to(DTYPE)
-    grown.component_lengthscale = torch.tensor([0.5, 1.0, 2.0], dtype=DTYPE)
-    grown.adopt_gram_terms(old)
-    fresh = ProbabilityProductKernel(space, ard=True).to(DTYPE)
-    fresh.component_lengthscale = torch.tensor([0.5, 1.0, 2.0], dtype=DTYPE)
-    assert torch.allclose(grown(other).to_dense(), fresh(other).to_dense(), rtol=1e-12)

@@ -7,9 +7,8 @@ import torch
 from botorch.acquisition import LogExpectedImprovement
 
 from gmmbo.service.bo.acquisition import CachedPosteriorLogEI
-from gmmbo.service.bo.kernels.ppk import ProbabilityProductKernel
 from gmmbo.service.bo.model import KERNEL_NAMES, fit_model
-from gmmbo.service.bo.space import DTYPE, PolicySpace
+from gmmbo.service.bo.space import PolicySpace
 from gmmbo.service.bo.suggest import AcquisitionSettings, StudyData, suggest
 from tests.bo.conftest import make_space
 
@@ -62,23 +61,24 @@ def test_cached_posterior_log_ei_equals_botorch_log_ei(kernel: str) -> None:
         assert torch.allclose(actual, expected, rtol=1e-9, atol=1e-9)
 
 
-def test_the_acquisition_fast_path_has_the_same_gradient() -> None:
+@pytest.mark.parametrize("kernel", KERNEL_NAMES)
+def test_the_acquisition_fast_path_has_botorchs_gradient(kernel: str) -> None:
+    """The prepared training side (``prepared_cross``) is differentiable in the candidates
+    like the kernel itself: the gradient the L-BFGS-B search follows is BoTorch's."""
     space = make_space(n_components=3, n_dims=3, covariance="full", weights="learned")
-    train = space.sample(12, seed=0)
-    kernel = ProbabilityProductKernel(space, ard=True).to(DTYPE)
-    start = space.sample(3, seed=1)
-
-    def gradient(use_known_side: bool) -> torch.Tensor:
-        if not use_known_side:
-            kernel._known_side = lambda x2: None  # type: ignore[method-assign]
-        x = start.clone().requires_grad_(True)
-        kernel(x, train).to_dense().sum().backward()
-        if not use_known_side:
-            del kernel._known_side
-        assert x.grad is not None
-        return x.grad
-
-    assert torch.allclose(gradient(True), gradient(False), rtol=1e-10, atol=1e-12)
+    x = space.sample(12, seed=0)
+    y = objective(space, x).unsqueeze(-1)
+    model = fit_model(space, kernel, x, y, n_restarts=1, max_iterations=20).model  # type: ignore[arg-type]
+    start = space.sample(3, seed=1).unsqueeze(-2)
+    grads = []
+    for acquisition in (
+        LogExpectedImprovement(model, best_f=y.min(), maximize=False),
+        CachedPosteriorLogEI(model, best_f=y.min(), maximize=False),
+    ):
+        point = start.clone().requires_grad_(True)
+        acquisition(point).sum().backward()
+        grads.append(point.grad)
+    assert torch.allclose(grads[1], grads[0], rtol=1e-8, atol=1e-10)  # type: ignore[arg-type]
 
 
 def test_gp_suggestions_stay_in_the_box_and_avoid_known_points() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import threading
 from pathlib import Path
 
@@ -17,12 +18,14 @@ from gmmbo.service.storage.records import thaw_json
 FAST = AcquisitionSettings(num_restarts=2, raw_samples=32, max_iterations=15, fit_restarts=1)
 
 
-def make_operations(tmp_path: Path) -> StudyOperations:
+def make_operations(
+    tmp_path: Path, *, background_fits: bool = True, **settings: object
+) -> StudyOperations:
     url = f"sqlite:///{tmp_path / 'ops.db'}"
     storage = SQLStorage(url)
     storage.upgrade_schema()
-    settings = Settings(database_url=url, gp_fit_mode="thread", log_level="warning")
-    return StudyOperations(storage, settings, acquisition=FAST, background_fits=True)
+    options = Settings(database_url=url, gp_fit_mode="thread", log_level="warning", **settings)  # type: ignore[arg-type]
+    return StudyOperations(storage, options, acquisition=FAST, background_fits=background_fits)
 
 
 SPEC = StudyCreate.model_validate(
@@ -52,7 +55,7 @@ def test_an_ask_never_uses_hyperparameters_fitted_on_much_less_data(tmp_path: Pa
         for _ in range(4):  # Sobol trials, then a first GP ask (which fits)
             (trial,) = operations.ask(study.id, 1, "w").trials
             operations.tell(
-                study.id, TellRequest(trial_id=trial.id, values={"cost": cost(trial.policy)})
+                study.id, TellRequest(trial_id=trial.id, values={"cost": cost(dict(trial.policy))})
             )
         # Many observations arrive at once (warm start from elsewhere): the last fit saw 4.
         space = operations._cache(operations.get_study(study.id)).space
@@ -84,7 +87,7 @@ def test_concurrent_identical_asks_return_one_set_of_trials_with_their_own_polic
         for _ in range(4):
             (trial,) = operations.ask(study.id, 1, "w").trials
             operations.tell(
-                study.id, TellRequest(trial_id=trial.id, values={"cost": cost(trial.policy)})
+                study.id, TellRequest(trial_id=trial.id, values={"cost": cost(dict(trial.policy))})
             )
         results: list = []
         barrier = threading.Barrier(2)
@@ -230,7 +233,9 @@ def test_a_kernel_comparison_that_finishes_late_still_sets_the_kernel(tmp_path: 
         record, data, key = data_and_key()
         operations._fit(record, data, key, cache, compare=False)  # an ask's quick refit, n = 16
         assert cache.model.n_observations == 16 and cache.model.selection.chosen_at == 12
-        operations._fit(*late, cache, compare=True)  # the comparison finishes late
+        late_record, late_data, late_key = late
+        # The comparison finishes late.
+        operations._fit(late_record, late_data, late_key, cache, compare=True)
         assert cache.model.n_observations == 16  # the newer model keeps its slot ...
         attach(1)
         operations.model_summary(study.id)  # the model on 17 observations
@@ -240,3 +245,44 @@ def test_a_kernel_comparison_that_finishes_late_still_sets_the_kernel(tmp_path: 
         assert {c.n_observations for c in cache.model.selection.candidates} >= {15}
     finally:
         operations.close()
+
+
+def test_the_study_cache_extends_its_kernel_terms_as_trials_are_appended(tmp_path: Path) -> None:
+    """The Gram terms are the study cache's: each ask's model extends the last ones by the
+    new trials (the same object while nothing changed), and they equal terms built afresh."""
+    from gmmbo.service.bo.kernels.terms import PPKTerms, training_terms
+
+    operations = make_operations(tmp_path, background_fits=False)
+    try:
+        study = operations.create_study(SPEC.model_copy(update={"kernel": "gmm-ard"}))
+        space = operations._cache(study).space
+        for policy in space.to_policies(space.sample(4, seed=1)):
+            operations.attach(
+                study.id, AttachRequest(policy=policy, values={"cost": cost(policy.model_dump())})
+            )
+        seen: list[PPKTerms] = []
+        for _ in range(3):
+            (trial,) = operations.ask(study.id, 1, "w").trials
+            cache = operations._cache(operations.get_study(study.id))
+            terms = cache.terms["gmm-ard"]
+            assert isinstance(terms, PPKTerms)
+            assert cache.model is not None and cache.model.terms is terms
+            seen.append(terms)
+            operations.tell(
+                study.id, TellRequest(trial_id=trial.id, values={"cost": cost(dict(trial.policy))})
+            )
+        assert [t.n for t in seen] == [4, 5, 6]
+        # Each was the previous one extended: the old pairs are the very same values.
+        for old, new in itertools.pairwise(seen):
+            pairs = old.gram.cross.aa.shape[0]
+            assert torch.equal(new.gram.cross.aa[:pairs], old.gram.cross.aa)
+        x = operations._study_data(operations.storage.snapshot(study.id), cache).completed_x
+        fresh = training_terms(space, "gmm-ard", x[:6])
+        assert isinstance(fresh, PPKTerms)
+        assert torch.allclose(seen[-1].gram.cross.ab, fresh.gram.cross.ab, rtol=1e-10, atol=1e-10)
+        assert torch.allclose(
+            seen[-1].gram.self_a.log_const, fresh.gram.self_a.log_const, rtol=1e-10, atol=1e-10
+        )
+    finally:
+        operations.close()
+        operations.storage.close()

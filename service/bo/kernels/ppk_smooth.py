@@ -15,12 +15,17 @@ normalising constant plays the part of the ``|2πΛ|^½`` factor of an MMD and k
 meaningful for every Λ. Each ``⟨·,·⟩_Λ`` is an L2 inner product of the smoothed densities,
 so ``d_Λ`` is a Hilbert-space distance and the kernel is positive definite for every Λ and λ.
 
-Stateless: ``forward`` is a pure function of its inputs and hyperparameters (the pair terms
-depend on Λ, so there is nothing to reuse between marginal-likelihood steps anyway).
+Stateless: ``forward`` is a pure function of its inputs and hyperparameters. The pair terms
+depend on Λ, so between marginal-likelihood steps only the decoded training policies and
+their pairs can be reused: they are handed in (``terms``, a
+:class:`~gmmbo.service.bo.kernels.terms.DecodedTerms`). An acquisition search, during which Λ
+does not change, also reuses the training side's smoothed covariances and self products
+(:meth:`SmoothedProbabilityProductKernel.prepared_cross`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -29,13 +34,21 @@ from gpytorch.kernels import Kernel
 from gpytorch.priors import LogNormalPrior
 from torch import Tensor
 
-from gmmbo.service.bo.kernels.ppk import (
+from gmmbo.service.bo.kernels.ppk_math import (
     LOG_2PI,
+    ONE_PASS_MAX_POINTS,
+    SmoothedSide,
+    concat_sides,
     expand_pairs,
-    solve_pair_covariances,
+    log_inner_from_sums,
+    side_points,
+    smoothed_log_inner,
+    smoothed_log_inner_side,
+    smoothed_side,
     take_points,
     upper_pairs,
 )
+from gmmbo.service.bo.kernels.terms import DecodedTerms
 from gmmbo.service.bo.space import DTYPE, GMMTensors, PolicySpace
 
 
@@ -50,17 +63,24 @@ class SmoothedProbabilityProductKernel(Kernel):
         dimension's units; prior LogNormal(log b_ref,d, 1) with ``b_ref,d`` a quarter of the
         dimension's widest mean range (its reference std where the means are fixed),
         constrained to ``[b_ref,d / 100, 100 b_ref,d]``.
+
+    Args:
+        terms: the training policies decoded (``DecodedTerms``), used wherever the kernel is
+            evaluated on exactly those points; the result is the same without them.
     """
 
     has_lengthscale = True
 
-    def __init__(self, space: PolicySpace, **kwargs: Any) -> None:
+    def __init__(
+        self, space: PolicySpace, *, terms: DecodedTerms | None = None, **kwargs: Any
+    ) -> None:
         super().__init__(
             lengthscale_prior=LogNormalPrior(loc=0.0, scale=1.0),
             lengthscale_constraint=GreaterThan(1e-4, transform=None, initial_value=1.0),
             **kwargs,
         )
         self.space = space
+        self.terms = terms
         reference = bandwidth_reference(space)  # D
         self.register_buffer("reference_var", reference_std(space) ** 2)  # D
         self.register_parameter(
@@ -86,32 +106,45 @@ class SmoothedProbabilityProductKernel(Kernel):
         value = torch.as_tensor(value).to(self.raw_bandwidth).expand_as(self.raw_bandwidth)
         self.initialize(raw_bandwidth=self.raw_bandwidth_constraint.inverse_transform(value))
 
+    def _log_norm(self, smoothing: Tensor) -> Tensor:
+        return -0.5 * (
+            LOG_2PI * self.space.n_dims + (2 * self.reference_var + smoothing).log().sum()
+        )
+
     def squared_distance(self, x1: Tensor, x2: Tensor, diag: bool = False) -> Tensor:
         """Normalised ``d²_Λ``: ``... x n x m`` (or ``... x n`` with ``diag``)."""
         smoothing = self.bandwidth**2  # D
-        a, b = self.space.decode(x1), self.space.decode(x2)
+        terms = self.terms
+        if terms is not None and not diag and terms.covers(x2):
+            if x1 is x2 or terms.covers(x1):
+                # The training Gram matrix (every marginal-likelihood step).
+                log_aa = log_inner_from_sums(terms.selves, smoothing)
+                log_ij = log_inner_from_sums(terms.pairs, smoothing)
+                d2 = _mirror(log_aa.exp(), log_ij.exp(), terms.rows, terms.cols, x1.shape[:-2])
+                return (d2 / self._log_norm(smoothing).exp()).clamp_min(0.0)
+            b = smoothed_side(terms.decoded, smoothing)
+            log_bb = smoothed_log_inner_side(terms.decoded, b)
+            d2 = _cross_d2(self.space.decode(x1), b, log_bb.exp(), smoothing)
+            return (d2 / self._log_norm(smoothing).exp()).clamp_min(0.0)
+        a = self.space.decode(x1)
+        same = x1 is x2
+        b_gmm = a if same else self.space.decode(x2)
         log_aa = smoothed_log_inner(a, a, smoothing)  # ... x n
-        log_bb = log_aa if x1 is x2 else smoothed_log_inner(b, b, smoothing)
-        log_norm = -0.5 * (
-            LOG_2PI * self.space.n_dims + (2 * self.reference_var + smoothing).log().sum()
-        )
+        log_bb = log_aa if same else smoothed_log_inner(b_gmm, b_gmm, smoothing)
         if diag:
-            log_ab = smoothed_log_inner(a, b, smoothing)
+            log_ab = smoothed_log_inner(a, b_gmm, smoothing)
             d2 = log_aa.exp() + log_bb.exp() - 2.0 * log_ab.exp()
-        elif x1 is x2 and x1.dim() == 2:
-            # A Gram matrix (every marginal-likelihood step): d² is symmetric with a zero
-            # diagonal, so only the pairs i < j are computed, then mirrored.
-            n = x1.shape[0]
-            i, j = upper_pairs(n, device=x1.device)
+        elif same and x1.dim() == 2:
+            # A Gram matrix: d² is symmetric with a zero diagonal, so only the pairs i < j are
+            # computed, then mirrored.
+            i, j = upper_pairs(x1.shape[0], device=x1.device)
             log_ij = smoothed_log_inner(take_points(a, i), take_points(a, j), smoothing)
-            upper = log_aa.exp()[i] + log_aa.exp()[j] - 2.0 * log_ij.exp()
-            d2 = torch.zeros(n, n, dtype=upper.dtype, device=upper.device)
-            d2 = d2.index_put((i, j), upper).index_put((j, i), upper)
+            d2 = _mirror(log_aa.exp(), log_ij.exp(), i, j, x1.shape[:-2])
         else:
-            a_rows, b_cols = expand_pairs(a, -1), expand_pairs(b, -2)
+            a_rows, b_cols = expand_pairs(a, -1), expand_pairs(b_gmm, -2)
             log_ab = smoothed_log_inner(a_rows, b_cols, smoothing)  # ... x n x m
             d2 = log_aa.exp().unsqueeze(-1) + log_bb.exp().unsqueeze(-2) - 2.0 * log_ab.exp()
-        return (d2 / log_norm.exp()).clamp_min(0.0)
+        return (d2 / self._log_norm(smoothing).exp()).clamp_min(0.0)
 
     def forward(
         self,
@@ -128,33 +161,68 @@ class SmoothedProbabilityProductKernel(Kernel):
             # Exactly 0 on the diagonal (round-off would leave ~1e-16 there).
             eye = torch.eye(d2.shape[-1], dtype=torch.bool, device=d2.device)
             d2 = d2.masked_fill(eye, 0.0)
+        return self._rbf(d2, diag)
+
+    def _rbf(self, d2: Tensor, diag: bool) -> Tensor:
         lengthscale = self.lengthscale  # 1 x 1
         if diag:
             lengthscale = lengthscale.squeeze(-1)
         return torch.exp(-0.5 * d2 / lengthscale**2)
 
+    def prepared_cross(self, train_x: Tensor) -> Callable[[Tensor], Tensor]:
+        """``x -> k(x, train_x)`` (``m x d`` -> ``m x n``, ``m`` new points) with the training
+        side (decoded, its covariances smoothed by Λ, its self products) computed once, for an
+        acquisition search (during which the hyperparameters do not change). Differentiable
+        in ``x``, not in the hyperparameters.
+        """
+        terms = self.terms
+        decoded = terms.decoded if terms is not None and terms.covers(train_x) else None
+        with torch.no_grad():
+            if decoded is None:
+                decoded = self.space.decode(train_x.detach())
+            smoothing = (self.bandwidth**2).detach().clone()
+            b = smoothed_side(decoded, smoothing)
+            self_b = smoothed_log_inner_side(decoded, b).exp()
+            norm = self._log_norm(smoothing).exp()
+            lengthscale = self.lengthscale.detach().clone()
 
-def smoothed_log_inner(a: GMMTensors, b: GMMTensors, smoothing: Tensor) -> Tensor:
-    """``log ⟨a, b⟩_Λ`` for GMMs whose batch shapes broadcast; ``smoothing`` is diag(Λ), ``D``.
+        def cross(x: Tensor) -> Tensor:
+            d2 = (_cross_d2(self.space.decode(x), b, self_b, smoothing) / norm).clamp_min(0.0)
+            return torch.exp(-0.5 * d2 / lengthscale**2)
 
-    Returns:
-        The broadcast batch shape.
+        return cross
+
+
+def _cross_d2(a: GMMTensors, b: SmoothedSide, self_b: Tensor, smoothing: Tensor) -> Tensor:
+    """Unnormalised ``d²_Λ`` of new points ``a`` (``... x m``) against a known side ``b``
+    (``n``, bandwidth added, self products ``self_b``): ``... x m x n``.
+
+    Up to ``ONE_PASS_MAX_POINTS`` new points, their self products come out of the same pass
+    as the cross products (``a`` against ``[b; a]``): per-operation overhead, not arithmetic,
+    dominates at acquisition sizes.
     """
-    mu_a = a.means.unsqueeze(-2)  # ... x K x 1 x D
-    mu_b = b.means.unsqueeze(-3)  # ... x 1 x K' x D
-    D = a.means.shape[-1]
-    if a.corr_cholesky is None and b.corr_cholesky is None:
-        var = (a.stds**2).unsqueeze(-2) + (b.stds**2).unsqueeze(-3) + smoothing
-        log_det = var.log().sum(-1)
-        maha = ((mu_a - mu_b) ** 2 / var).sum(-1)
+    n = b.means.shape[-3]
+    if a.means.shape[-3] <= ONE_PASS_MAX_POINTS:
+        both = concat_sides(b, smoothed_side(a, smoothing))
+        log_all = smoothed_log_inner_side(expand_pairs(a, -1), side_points(both, -2))
+        log_ab = log_all[..., :n]  # ... x m x n
+        log_aa = torch.diagonal(log_all[..., n:], dim1=-2, dim2=-1)  # ... x m
     else:
-        cov_a = a.covariances.unsqueeze(-3)  # ... x K x 1 x D x D
-        cov_b = (b.covariances + torch.diag_embed(smoothing.expand(D))).unsqueeze(-4)
-        log_det, aa, bb, ab = solve_pair_covariances(cov_a, cov_b, mu_a, mu_b)
-        maha = (aa + bb - 2.0 * ab).clamp_min(0.0)
-    log_w = a.log_weights.unsqueeze(-1) + b.log_weights.unsqueeze(-2)
-    log_n = log_w - 0.5 * (D * LOG_2PI + log_det + maha)
-    return torch.logsumexp(log_n.flatten(-2), dim=-1)
+        log_ab = smoothed_log_inner_side(expand_pairs(a, -1), side_points(b, -2))
+        log_aa = smoothed_log_inner_side(a, smoothed_side(a, smoothing))
+    return log_aa.exp().unsqueeze(-1) + self_b.unsqueeze(-2) - 2.0 * log_ab.exp()
+
+
+def _mirror(
+    self_products: Tensor, pairs: Tensor, rows: Tensor, cols: Tensor, batch: torch.Size
+) -> Tensor:
+    """The symmetric ``batch x n x n`` d² (zero diagonal) from each point's self product
+    (``n``) and the products of the pairs ``(rows, cols)`` (``P``)."""
+    n = self_products.shape[-1]
+    upper = self_products[rows] + self_products[cols] - 2.0 * pairs
+    d2 = torch.zeros(n, n, dtype=upper.dtype, device=upper.device)
+    d2 = d2.index_put((rows, cols), upper).index_put((cols, rows), upper)
+    return d2.expand(*batch, n, n) if len(batch) else d2
 
 
 def reference_std(space: PolicySpace) -> Tensor:

@@ -22,12 +22,14 @@ does on the unit cube.
 It is positive semi-definite (a Matérn on a feature map), not definite: two policies with
 the same reference correlate fully, which is the point; the GP's noise term keeps the Gram
 matrix invertible. Stateless: ``forward`` is a pure function of its inputs and the
-hyperparameters.
+hyperparameters. The feature map and its per-space scale are in ``trajectory_features``; the
+training policies' features can be handed in precomputed (``terms``, see ``terms``).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -36,13 +38,14 @@ from gpytorch.kernels import Kernel
 from gpytorch.priors import LogNormalPrior
 from torch import Tensor
 
-from gmmbo.service.bo.errors import InvalidSpaceError
-from gmmbo.service.bo.gmr import GMRExecution, conditional_moments
+from gmmbo.service.bo.kernels.terms import FeatureTerms
+from gmmbo.service.bo.kernels.trajectory_features import (
+    execution_of,
+    reference_channels,
+    reference_statistics,
+)
 from gmmbo.service.bo.space import DTYPE, PolicySpace
 
-#: Size of the Sobol sample that fixes the feature scales (a property of the space, not of
-#: the data, so the kernel means the same thing at every refit).
-SCALE_SAMPLE = 256
 SQRT5 = math.sqrt(5.0)
 
 
@@ -56,14 +59,16 @@ class TrajectoryKernel(Kernel):
         ``lengthscale``: ``1 x (W·C)``, ordered window-major (``w * C + c``); the channels
         are the ``O`` outputs' conditional means, then (``reference: "sampled"``) their
         conditional standard deviations.
+
+    Args:
+        terms: the training policies' reference channels (``FeatureTerms``), used wherever
+            the kernel is evaluated on exactly those points; the result is the same without.
     """
 
-    def __init__(self, space: PolicySpace, **kwargs: Any) -> None:
-        if space.gmr is None:
-            raise InvalidSpaceError(
-                "the trajectory kernel needs the space's GMR execution", field="space.gmr"
-            )
-        execution = GMRExecution.from_spec(space.gmr, space.n_dims)
+    def __init__(
+        self, space: PolicySpace, *, terms: FeatureTerms | None = None, **kwargs: Any
+    ) -> None:
+        execution = execution_of(space)
         # Channels: the conditional mean of each output, and for sampled references its
         # standard deviation too (how far a rollout's reference strays from the mean).
         n_channels = len(execution.outputs) * (2 if execution.sampled else 1)
@@ -87,13 +92,14 @@ class TrajectoryKernel(Kernel):
         self._set_lengthscale(median)
         self.space = space
         self.execution = execution
+        self.terms = terms
         # Each feature (p, c) carries 1 / (√n_w s_{w,c}); its lengthscale index is w * C + c.
         W, C = execution.n_windows, n_channels
         counts = torch.bincount(execution.windows, minlength=W).to(DTYPE)  # W
-        centre, spread = _reference_statistics(space, execution)  # P x C, W x C
+        centre, spread = reference_statistics(space, execution)  # P x C, W x C
         weight = 1.0 / (counts.sqrt().unsqueeze(-1) * spread)  # W x C
         # Centred features: the squared distance's expansion loses no digits to the offset.
-        self.register_buffer("feature_centre", centre)  # P x C
+        self.register_buffer("feature_centre", centre.clone())  # P x C (the shared one stays)
         self.register_buffer("feature_weight", weight[execution.windows])  # P x C
         index = execution.windows.unsqueeze(-1) * C + torch.arange(C)  # P x C
         self.register_buffer("feature_index", index)
@@ -116,8 +122,15 @@ class TrajectoryKernel(Kernel):
 
     def features(self, x: Tensor) -> Tensor:
         """``... x n x d`` unit-cube vectors -> ``... x n x (P·C)`` scaled GMR references."""
-        phi = reference_channels(self.space, self.execution, x)  # ... x n x P x C
+        terms = self.terms
+        if terms is not None and terms.covers(x):
+            phi = terms.channels.expand(*x.shape[:-2], *terms.channels.shape)
+        else:
+            phi = reference_channels(self.space, self.execution, x)  # ... x n x P x C
         return ((phi - self.feature_centre.to(phi)) * self.feature_weight.to(phi)).flatten(-2)
+
+    def _per_feature(self) -> Tensor:
+        return self.lengthscale[..., self.feature_index.reshape(-1)]  # 1 x (P·C)
 
     def forward(
         self,
@@ -129,34 +142,25 @@ class TrajectoryKernel(Kernel):
     ) -> Tensor:
         if last_dim_is_batch:
             raise NotImplementedError("TrajectoryKernel has no last_dim_is_batch mode")
-        per_feature = self.lengthscale[..., self.feature_index.reshape(-1)]  # 1 x (P·C)
+        per_feature = self._per_feature()
         z1 = self.features(x1) / per_feature
         z2 = z1 if x1 is x2 else self.features(x2) / per_feature
-        distance = self.covar_dist(z1, z2, diag=diag, **params)
-        return (1.0 + SQRT5 * distance + (5.0 / 3.0) * distance**2) * torch.exp(-SQRT5 * distance)
+        return _matern52(self.covar_dist(z1, z2, diag=diag, **params))
+
+    def prepared_cross(self, train_x: Tensor) -> Callable[[Tensor], Tensor]:
+        """``x -> k(x, train_x)`` (``... x m x d`` -> ``... x m x n``) with the training side
+        scaled by the current lengthscales once, for an acquisition search (during which the
+        hyperparameters do not change). Differentiable in ``x``, not in the hyperparameters.
+        """
+        with torch.no_grad():
+            per_feature = self._per_feature().detach().clone()
+            z2 = self.features(train_x) / per_feature
+
+        def cross(x: Tensor) -> Tensor:
+            return _matern52(self.covar_dist(self.features(x) / per_feature, z2))
+
+        return cross
 
 
-def reference_channels(space: PolicySpace, execution: GMRExecution, x: Tensor) -> Tensor:
-    """``... x n x d`` unit-cube vectors -> ``... x n x P x C``: each policy's conditional
-    mean at the query points, and for sampled references its standard deviation."""
-    mean, std = conditional_moments(space.decode(x), execution, with_std=execution.sampled)
-    return mean if std is None else torch.cat([mean, std], dim=-1)
-
-
-def _reference_statistics(space: PolicySpace, execution: GMRExecution) -> tuple[Tensor, Tensor]:
-    """The features' mean (``P x C``) and spread (``W x C``) over a Sobol sample.
-
-    The spread is √12 × the RMS standard deviation over the window's points.
-    A (window, output) the space cannot move (a fixed start, say) gets the largest spread of
-    its output instead of 0, so its features stay finite and simply carry no information.
-    """
-    with torch.no_grad():
-        u = space.sobol(SCALE_SAMPLE, seed=0)
-        phi = reference_channels(space, execution, u)  # S x P x C
-        var = phi.var(dim=0)  # P x C
-        W = execution.n_windows
-        sums = torch.zeros(W, var.shape[-1], dtype=DTYPE).index_add_(0, execution.windows, var)
-        counts = torch.bincount(execution.windows, minlength=W).to(DTYPE).unsqueeze(-1)
-        spread = (sums / counts).sqrt() * math.sqrt(12.0)
-        ceiling = spread.max(dim=0, keepdim=True).values.clamp_min(1e-12)
-        return phi.mean(dim=0), torch.where(spread > 1e-9 * ceiling, spread, ceiling)
+def _matern52(distance: Tensor) -> Tensor:
+    return (1.0 + SQRT5 * distance + (5.0 / 3.0) * distance**2) * torch.exp(-SQRT5 * distance)

@@ -1,0 +1,574 @@
+"""The closed forms behind the PPK kernels (the paper's eqs. 1–4): pure functions of GMMs.
+
+For GMMs ``θ = {π_k, μ_k, Σ_k}`` the L2 inner product of the densities has the closed form
+(eq. 3)::
+
+    ⟨θ, θ'⟩ = Σ_k Σ_k' π_k π'_k' N(μ_k | μ'_k', Σ_k + Σ'_k')
+
+and the squared distance it induces (eq. 2) is ``d² = ⟨θ,θ⟩ + ⟨θ',θ'⟩ − 2⟨θ,θ'⟩``. The ARD
+variant (eq. 4) divides each component's mean by its own lengthscale ``ℓ_k`` before the
+product: ``N(μ_k/ℓ_k | μ'_k'/ℓ_k', Σ_k + Σ'_k')``. The smoothed variant (``ppk-smooth``) adds
+a bandwidth ``Λ`` to every ``Σ_k + Σ'_k'``.
+
+Numerics: every Gaussian density is evaluated as a log density through a Cholesky factor
+and a triangular solve, the double sum is a logsumexp, d² is clamped at 0 and set to exactly
+0 on the diagonal, and its square root is never taken (its gradient is infinite at 0).
+
+Scale: ``N(μ | μ, 2Σ)`` grows like ``σ^−D``, so raw d² ranges over orders of magnitude with the
+space's standard-deviation bounds. We divide d² by ``c = N(0 | 0, 2 Σ_ref)`` with
+``Σ_ref = diag(σ_ref²)``, ``σ_ref`` the geometric mean of each dimension's std bounds: a single
+component of reference width then has ``⟨θ,θ⟩ = 1`` and two disjoint GMMs have d² ≈ 2.
+
+Nothing here keeps state: what can be reused between calls (the terms of a training set) is
+``gmmbo.service.bo.kernels.terms``' business, the kernels are in ``ppk`` and ``ppk_smooth``.
+
+Glossary: ``n``, ``m`` points (policies) of two sets; ``K`` components; ``D`` dimensions;
+``P`` pairs ``i < j`` of a set with itself.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from gmmbo.service.bo.space import GMMTensors, PolicySpace
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+@dataclass(frozen=True)
+class PairTerms:
+    """What eq. 4 needs of every pair of components, independent of the lengthscales.
+
+    With ``S = Σ_k + Σ'_k' = L Lᵀ``, ``z = L⁻¹ μ_k`` and ``z' = L⁻¹ μ'_k'``, the exponent of
+    ``N(μ_k/ℓ_k | μ'_k'/ℓ_k', S)`` is ``−½ |z/ℓ_k − z'/ℓ_k'|²``, which expands into
+    ``aa/ℓ_k² + bb/ℓ_k'² − 2 ab/(ℓ_k ℓ_k')``. Computing ``aa, bb, ab`` once per data set
+    makes each marginal-likelihood step a handful of elementwise operations, whatever D is.
+
+    Attributes (all ``... x K x K'``):
+        log_const: ``log π_k + log π'_k' − ½ (D log 2π + log |S|)``.
+        aa, bb, ab: ``zᵀz``, ``z'ᵀz'`` and ``zᵀz'``.
+    """
+
+    log_const: Tensor
+    aa: Tensor
+    bb: Tensor
+    ab: Tensor
+
+
+def unrolled_cholesky(
+    entry: Callable[[int, int], Tensor], D: int
+) -> tuple[list[list[Tensor]], Tensor]:
+    """The lower Cholesky factor of a batch of ``D x D`` matrices given entry by entry
+    (``entry(i, j)``, ``i ≥ j``, each a batch of values), unrolled over D, and ``log |S|``.
+
+    Returns:
+        ``lower[i][j]`` (``j ≤ i``) and ``log |S|``, of the entries' batch shape.
+    """
+    lower: list[list[Tensor]] = [[] for _ in range(D)]
+    log_det: Tensor | float = 0.0
+    for j in range(D):
+        pivot = entry(j, j)
+        for m in range(j):
+            pivot = pivot - lower[j][m] ** 2
+        diag = pivot.clamp_min(1e-300).sqrt()
+        log_det = log_det + 2.0 * diag.log()
+        lower[j].append(diag)
+        for i in range(j + 1, D):
+            value = entry(i, j)
+            for m in range(j):
+                value = value - lower[i][m] * lower[j][m]
+            lower[i].append(value / diag)
+    return lower, torch.as_tensor(log_det)
+
+
+def solve_pair_covariances(
+    cov_a: Tensor, cov_b: Tensor, mu_a: Tensor, mu_b: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Cholesky of ``S = cov_a + cov_b`` and triangular solves, unrolled over the (small) D.
+
+    Batched ``torch.linalg.cholesky`` on millions of 3 x 3 matrices costs a LAPACK call
+    each, and materialising ``S`` for every pair costs D² times the memory of the result;
+    here each entry ``S[i, j]`` is formed once, by broadcasting, and every step is one
+    vectorised operation over all pairs.
+
+    Args:
+        cov_a, cov_b: ``... x D x D`` covariances whose batch shapes broadcast.
+        mu_a, mu_b: ``... x D`` right-hand sides (broadcastable likewise).
+
+    Returns:
+        ``log |S|``, ``|L⁻¹ mu_a|²``, ``|L⁻¹ mu_b|²``, ``(L⁻¹ mu_a)ᵀ (L⁻¹ mu_b)``, each of the
+        broadcast batch shape.
+    """
+    D = cov_a.shape[-1]
+    lower, log_det = unrolled_cholesky(lambda i, j: cov_a[..., i, j] + cov_b[..., i, j], D)
+    aa: Tensor | float = 0.0
+    bb: Tensor | float = 0.0
+    ab: Tensor | float = 0.0
+    za: list[Tensor] = []
+    zb: list[Tensor] = []
+    for i in range(D):
+        ya, yb = mu_a[..., i], mu_b[..., i]
+        for m in range(i):
+            ya = ya - lower[i][m] * za[m]
+            yb = yb - lower[i][m] * zb[m]
+        ya, yb = ya / lower[i][i], yb / lower[i][i]
+        za.append(ya)
+        zb.append(yb)
+        aa, bb, ab = aa + ya**2, bb + yb**2, ab + ya * yb
+    return log_det, aa, bb, ab  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class PairSums:
+    """What ``N(μ_k | μ'_k', Σ_k + Σ'_k' + Λ)`` needs of two components, before Λ: for the
+    smoothed kernel's Gram matrix, whose bandwidth changes at every marginal-likelihood step.
+
+    Attributes (batch ``... x K x K'``):
+        log_weights: ``log π_k + log π'_k'``.
+        diff: ``μ_k − μ'_k'``, ``... x D``.
+        cov: the entries ``(i, j)``, ``i ≥ j``, of ``Σ_k + Σ'_k'`` in row order (``D`` of
+            them, the variances, for diagonal covariances).
+        diagonal: whether the covariances are diagonal.
+    """
+
+    log_weights: Tensor
+    diff: Tensor
+    cov: tuple[Tensor, ...]
+    diagonal: bool
+
+
+def pair_sums(a: GMMTensors, b: GMMTensors) -> PairSums:
+    """:class:`PairSums` of every component of ``a`` with every component of ``b`` (batch
+    shapes that broadcast)."""
+    log_w = a.log_weights.unsqueeze(-1) + b.log_weights.unsqueeze(-2)
+    diff = a.means.unsqueeze(-2) - b.means.unsqueeze(-3)  # ... x K x K' x D
+    D = a.means.shape[-1]
+    if a.corr_cholesky is None and b.corr_cholesky is None:
+        var = (a.stds**2).unsqueeze(-2) + (b.stds**2).unsqueeze(-3)
+        return PairSums(log_w, diff, tuple(var[..., i] for i in range(D)), True)
+    cov_a, cov_b = a.covariances.unsqueeze(-3), b.covariances.unsqueeze(-4)
+    entries = tuple(cov_a[..., i, j] + cov_b[..., i, j] for i in range(D) for j in range(i + 1))
+    return PairSums(log_w, diff, entries, False)
+
+
+def log_inner_from_sums(sums: PairSums, smoothing: Tensor) -> Tensor:
+    """``log ⟨a, b⟩_Λ`` from :class:`PairSums` and diag(Λ) = ``smoothing`` (``D``): the
+    broadcast batch shape."""
+    D = sums.diff.shape[-1]
+    if sums.diagonal:
+        var = torch.stack(sums.cov, dim=-1) + smoothing
+        log_det = var.log().sum(-1)
+        maha = (sums.diff**2 / var).sum(-1)
+    else:
+        # ``sums.cov`` holds the entries i >= j row by row: (i, j) is at i (i + 1) / 2 + j.
+        def entry(i: int, j: int) -> Tensor:
+            value = sums.cov[i * (i + 1) // 2 + j]
+            return value + smoothing[j] if i == j else value
+
+        lower, log_det_sum = unrolled_cholesky(entry, D)
+        maha_sum: Tensor | float = 0.0
+        z: list[Tensor] = []
+        for i in range(D):
+            y = sums.diff[..., i]
+            for m in range(i):
+                y = y - lower[i][m] * z[m]
+            y = y / lower[i][i]
+            z.append(y)
+            maha_sum = maha_sum + y**2
+        log_det, maha = torch.as_tensor(log_det_sum), torch.as_tensor(maha_sum)
+    log_n = sums.log_weights - 0.5 * (D * LOG_2PI + log_det + maha)
+    return torch.logsumexp(log_n.flatten(-2), dim=-1)
+
+
+def concat_sums(a: PairSums, b: PairSums) -> PairSums:
+    """The sums of more pairs: along the leading (pair) axis."""
+    return PairSums(
+        torch.cat([a.log_weights, b.log_weights]),
+        torch.cat([a.diff, b.diff]),
+        tuple(torch.cat([x, y]) for x, y in zip(a.cov, b.cov, strict=True)),
+        a.diagonal,
+    )
+
+
+def pair_terms(a: GMMTensors, b: GMMTensors) -> PairTerms:
+    """:class:`PairTerms` of every component of ``a`` with every component of ``b``.
+
+    Args:
+        a, b: GMMs whose batch shapes broadcast against each other (e.g. ``n x 1`` and
+            ``1 x m`` for a Gram matrix).
+
+    Returns:
+        Terms of shape ``broadcast batch x K x K'``.
+    """
+    mu_a = a.means.unsqueeze(-2)  # ... x K x 1 x D
+    mu_b = b.means.unsqueeze(-3)  # ... x 1 x K' x D
+    D = a.means.shape[-1]
+    if a.corr_cholesky is None and b.corr_cholesky is None:
+        var = (a.stds**2).unsqueeze(-2) + (b.stds**2).unsqueeze(-3)  # ... x K x K' x D
+        log_det = var.log().sum(-1)
+        aa = (mu_a**2 / var).sum(-1)
+        bb = (mu_b**2 / var).sum(-1)
+        ab = (mu_a * mu_b / var).sum(-1)
+    else:
+        cov_a = a.covariances.unsqueeze(-3)  # ... x K x 1 x D x D
+        cov_b = b.covariances.unsqueeze(-4)  # ... x 1 x K' x D x D
+        log_det, aa, bb, ab = solve_pair_covariances(cov_a, cov_b, mu_a, mu_b)
+    log_w = a.log_weights.unsqueeze(-1) + b.log_weights.unsqueeze(-2)
+    return PairTerms(log_w - 0.5 * (D * LOG_2PI + log_det), aa, bb, ab)
+
+
+def log_inner_from_terms(
+    terms: PairTerms, scale_a: Tensor | None = None, scale_b: Tensor | None = None
+) -> Tensor:
+    """``log ⟨a, b⟩`` from precomputed terms (eq. 3, or eq. 4 with scales ``1/ℓ``).
+
+    Args:
+        terms: ``... x K x K'``.
+        scale_a, scale_b: ``... x K`` and ``... x K'`` factors ``1/ℓ_k``, or ``None``.
+
+    Returns:
+        ``...``.
+    """
+    if scale_a is None or scale_b is None:
+        maha = terms.aa + terms.bb - 2.0 * terms.ab
+    else:
+        sa, sb = scale_a.unsqueeze(-1), scale_b.unsqueeze(-2)
+        maha = terms.aa * sa**2 + terms.bb * sb**2 - 2.0 * terms.ab * (sa * sb)
+    # |z/ℓ − z'/ℓ'|² ≥ 0; the expansion can dip below by round-off.
+    log_n = terms.log_const - 0.5 * maha.clamp_min(0.0)
+    return torch.logsumexp(log_n.flatten(-2), dim=-1)
+
+
+def log_inner_product(
+    a: GMMTensors,
+    b: GMMTensors,
+    mean_scale: Tensor | None = None,
+) -> Tensor:
+    """``log ⟨a, b⟩`` (eq. 3, or eq. 4 with ``mean_scale``), for broadcastable batches.
+
+    Args:
+        a, b: GMMs whose batch shapes broadcast against each other.
+        mean_scale: ``K`` (or broadcastable ``... x K``) factors ``1/ℓ_k`` applied to the
+            component means, or ``None`` for the plain kernel.
+
+    Returns:
+        The broadcast batch shape.
+    """
+    return log_inner_from_terms(pair_terms(a, b), mean_scale, mean_scale)
+
+
+def reference_log_norm(space: PolicySpace) -> float:
+    """``log N(0 | 0, 2 Σ_ref)``, the log of the constant d² is divided by (see module doc)."""
+    log_sigma_ref = 0.5 * (space.std_low.log() + space.std_high.log())
+    return float(-0.5 * space.n_dims * math.log(4.0 * math.pi) - log_sigma_ref.sum())
+
+
+def expand_pairs(gmm: GMMTensors, axis: int) -> GMMTensors:
+    """Insert a broadcast axis next to the point axis: ``... x n`` -> ``... x n x 1`` (axis=-1)
+    or ``... x 1 x n`` (axis=-2)."""
+
+    def expand(t: Tensor | None, tail: int) -> Tensor | None:
+        if t is None:
+            return None
+        dim = t.dim() - tail - (0 if axis == -1 else 1)
+        return t.unsqueeze(dim)
+
+    return GMMTensors(
+        log_weights=expand(gmm.log_weights, 1),  # type: ignore[arg-type]
+        means=expand(gmm.means, 2),  # type: ignore[arg-type]
+        stds=expand(gmm.stds, 2),  # type: ignore[arg-type]
+        corr_cholesky=expand(gmm.corr_cholesky, 3),
+    )
+
+
+@dataclass(frozen=True)
+class DistanceTerms:
+    """Everything d² needs of two sets of policies except the lengthscales.
+
+    Attributes:
+        cross: pair terms of ``x1[i]`` with ``x2[j]``, ``batch x n x m x K x K``
+            (``batch x n x K x K`` in diag mode).
+        self_a, self_b: each policy with itself, ``batch x n x K x K`` and ``batch x m x K x K``.
+        same_points: ``x1`` and ``x2`` are the same points (d² is then 0 on the diagonal).
+        upper: for a Gram matrix of one set with itself, the ``(rows, cols)`` indices of the
+            pairs ``i < j`` that ``cross`` holds (``batch x P x K x K``): d² is symmetric, so
+            only half of it is computed and stored.
+    """
+
+    cross: PairTerms
+    self_a: PairTerms
+    self_b: PairTerms
+    diag: bool
+    same_points: bool
+    upper: tuple[Tensor, Tensor] | None = None
+
+
+#: Up to this many points, :func:`distance_terms` compares new points with known ones and
+#: with themselves in one pass (cheaper while per-operation overhead dominates); above it,
+#: the ``n x n`` block the pass would compute costs more than a second pass (raw samples).
+ONE_PASS_MAX_POINTS = 16
+
+
+def distance_terms(
+    space: PolicySpace,
+    x1: Tensor,
+    x2: Tensor,
+    *,
+    diag: bool = False,
+    known_b: tuple[GMMTensors, PairTerms] | None = None,
+) -> DistanceTerms:
+    """Decode ``batch x n x d`` and ``batch x m x d`` vectors into :class:`DistanceTerms`.
+
+    Args:
+        known_b: ``x2`` already decoded, with its self terms (the training points, while an
+            acquisition function is optimised); their batch shape may be just ``m``.
+    """
+    a = space.decode(x1)
+    same = x1.shape == x2.shape and bool(torch.equal(x1, x2))
+    if known_b is not None and not diag and x1.shape[-2] <= ONE_PASS_MAX_POINTS:
+        # One pass for the cross terms and a's own: compare a with [b; a] and read a's self
+        # terms off the diagonal of the last block. Per-operation overhead, not arithmetic,
+        # dominates at acquisition sizes, so one pass instead of two halves the cost.
+        b, self_b = known_b
+        n_b = b.means.shape[-3]
+        both = pair_terms(expand_pairs(a, -1), expand_pairs(concat_points(b, a), -2))
+        cross = slice_points(both, slice(0, n_b))
+        block = slice_points(both, slice(n_b, None))  # ... x n_a x n_a x K x K
+        self_a = PairTerms(*(point_diagonal(t) for t in pair_fields(block)))
+        return DistanceTerms(cross, self_a, self_b, diag, same)
+    if same and not diag and x1.shape[-2] > 1:
+        rows, cols = upper_pairs(x1.shape[-2], device=x1.device)
+        cross = pair_terms(take_points(a, rows), take_points(a, cols))
+        self_a = pair_terms(a, a)
+        return DistanceTerms(cross, self_a, self_a, diag, same, upper=(rows, cols))
+    b = space.decode(x2) if known_b is None else known_b[0]
+    cross = pair_terms(a, b) if diag else pair_terms(expand_pairs(a, -1), expand_pairs(b, -2))
+    self_a = pair_terms(a, a)
+    if known_b is None:
+        return DistanceTerms(cross, self_a, self_a if same else pair_terms(b, b), diag, same)
+    return DistanceTerms(cross, self_a, known_b[1], diag, same)
+
+
+def upper_pairs(
+    n: int, start: int = 0, device: torch.device | None = None
+) -> tuple[Tensor, Tensor]:
+    """Indices ``(i, j)`` of the pairs ``i < j < n`` with ``j ≥ start``, ordered by ``j``.
+
+    Ordered by the later point, the pairs of ``n`` points are those of their first ``m``
+    followed by the pairs that involve the new points: a Gram matrix's terms grow by
+    appending when trials are added (``terms.PPKTerms.extended``).
+    """
+    later, earlier = torch.tril_indices(n, n, offset=-1, device=device)  # row-major: by later
+    first = start * (start - 1) // 2 if start > 1 else 0
+    return earlier[first:], later[first:]
+
+
+def take_points(gmm: GMMTensors, index: Tensor) -> GMMTensors:
+    """The GMMs at ``index`` along the point axis: ``... x n`` -> ``... x len(index)``."""
+    return GMMTensors(
+        log_weights=gmm.log_weights[..., index, :],
+        means=gmm.means[..., index, :, :],
+        stds=gmm.stds[..., index, :, :],
+        corr_cholesky=None if gmm.corr_cholesky is None else gmm.corr_cholesky[..., index, :, :, :],
+    )
+
+
+def pair_fields(terms: PairTerms) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    return terms.log_const, terms.aa, terms.bb, terms.ab
+
+
+def slice_points(terms: PairTerms, points: slice) -> PairTerms:
+    """Select along the second point axis of ``... x n x m x K x K`` terms."""
+    return PairTerms(*(t[..., points, :, :] for t in pair_fields(terms)))
+
+
+def point_diagonal(t: Tensor) -> Tensor:
+    """``... x n x n x K x K`` -> ``... x n x K x K``: each point with itself."""
+    return torch.diagonal(t, dim1=-4, dim2=-3).movedim(-1, -3)
+
+
+def concat_points(b: GMMTensors, a: GMMTensors) -> GMMTensors:
+    """``b``'s points, broadcast to ``a``'s batch, followed by ``a``'s: ``... x (m + n)``."""
+    batch = a.means.shape[:-3]
+
+    def cat(tb: Tensor | None, ta: Tensor | None, tail: int) -> Tensor | None:
+        if tb is None or ta is None:
+            return None
+        tb = tb.expand(*batch, *tb.shape[-(tail + 1) :])
+        return torch.cat([tb, ta], dim=-(tail + 1))
+
+    return GMMTensors(
+        log_weights=cat(b.log_weights, a.log_weights, 1),  # type: ignore[arg-type]
+        means=cat(b.means, a.means, 2),  # type: ignore[arg-type]
+        stds=cat(b.stds, a.stds, 2),  # type: ignore[arg-type]
+        corr_cholesky=cat(b.corr_cholesky, a.corr_cholesky, 3),
+    )
+
+
+def distance_from_terms(
+    terms: DistanceTerms,
+    *,
+    log_norm: float,
+    mean_scale: Tensor | None = None,
+    self_b: Tensor | None = None,
+) -> Tensor:
+    """Squared PPK distances (eq. 2), normalised by ``exp(log_norm)``.
+
+    Args:
+        terms: from :func:`distance_terms`.
+        log_norm: log of the constant d² is divided by (:func:`reference_log_norm`, or 0).
+        mean_scale: ``batch_shape x K`` (or ``K``) factors ``1/ℓ_k`` for eq. 4; ``None`` for
+            eq. 3.
+        self_b: ``⟨b, b⟩ / exp(log_norm)`` of the second set (``m``), if already known at
+            these ``mean_scale`` (an acquisition search's training side); else from ``terms``.
+
+    Returns:
+        ``batch x n x m`` (``batch x n`` in diag mode), clamped at 0, and exactly 0 on the
+        diagonal when the two sets are the same points.
+    """
+    point_scale = None if mean_scale is None else mean_scale.unsqueeze(-2)  # ... x 1 x K
+    self_a = (log_inner_from_terms(terms.self_a, point_scale, point_scale) - log_norm).exp()
+    if self_b is None:
+        self_b = (log_inner_from_terms(terms.self_b, point_scale, point_scale) - log_norm).exp()
+    if terms.diag:
+        cross = log_inner_from_terms(terms.cross, point_scale, point_scale) - log_norm
+        d2 = (self_a + self_b - 2.0 * cross.exp()).clamp_min(0.0)
+        return (
+            d2.masked_fill(torch.ones_like(d2, dtype=torch.bool), 0.0) if terms.same_points else d2
+        )
+    if terms.upper is not None:
+        rows, cols = terms.upper
+        cross = log_inner_from_terms(terms.cross, point_scale, point_scale) - log_norm
+        upper = (self_a[..., rows] + self_a[..., cols] - 2.0 * cross.exp()).clamp_min(0.0)
+        n = self_a.shape[-1]
+        flat = upper.new_zeros(*upper.shape[:-1], n * n)
+        flat = flat.index_copy(-1, rows * n + cols, upper).index_copy(-1, cols * n + rows, upper)
+        return flat.reshape(*upper.shape[:-1], n, n)
+    pair_scale = None if point_scale is None else point_scale.unsqueeze(-2)  # ... x 1 x 1 x K
+    cross = log_inner_from_terms(terms.cross, pair_scale, pair_scale) - log_norm
+    d2 = (self_a.unsqueeze(-1) + self_b.unsqueeze(-2) - 2.0 * cross.exp()).clamp_min(0.0)
+    if terms.same_points:
+        eye = torch.eye(d2.shape[-1], dtype=torch.bool, device=d2.device)
+        d2 = d2.masked_fill(eye, 0.0)
+    return d2
+
+
+def squared_ppk_distance(
+    space: PolicySpace,
+    x1: Tensor,
+    x2: Tensor,
+    *,
+    mean_scale: Tensor | None = None,
+    diag: bool = False,
+    normalise: bool = True,
+) -> Tensor:
+    """Squared PPK distances (eq. 2) between encoded policies.
+
+    Args:
+        space: the space the vectors belong to.
+        x1: ``batch x n x d`` unit-cube vectors.
+        x2: ``batch x m x d``.
+        mean_scale: ``batch x K`` (or ``K``) factors ``1/ℓ_k`` for eq. 4; ``None`` for eq. 3.
+        diag: return only ``d²(x1[i], x2[i])``, shape ``batch x n``.
+        normalise: divide by the reference constant ``c`` (module doc).
+
+    Returns:
+        ``batch x n x m`` (or ``batch x n`` with ``diag``), clamped at 0, and exactly 0 on
+        the diagonal when ``x1`` and ``x2`` are the same points.
+    """
+    terms = distance_terms(space, x1, x2, diag=diag)
+    log_norm = reference_log_norm(space) if normalise else 0.0
+    return distance_from_terms(terms, log_norm=log_norm, mean_scale=mean_scale)
+
+
+@dataclass(frozen=True)
+class SmoothedSide:
+    """GMMs as ``ppk-smooth``'s inner product reads them on its second side: with the
+    bandwidth added to every covariance (``Σ + Λ``, or ``σ² + Λ`` for diagonal ones).
+
+    Attributes:
+        log_weights: ``batch x K``.
+        means: ``batch x K x D``.
+        covariances: ``batch x K x D x D`` (full) or variances ``batch x K x D`` (diagonal).
+        diagonal: which of the two.
+    """
+
+    log_weights: Tensor
+    means: Tensor
+    covariances: Tensor
+    diagonal: bool
+
+
+def smoothed_side(b: GMMTensors, smoothing: Tensor) -> SmoothedSide:
+    """``b`` with diag(Λ) = ``smoothing`` (``D``) added to its covariances."""
+    if b.corr_cholesky is None:
+        return SmoothedSide(b.log_weights, b.means, b.stds**2 + smoothing, True)
+    D = b.means.shape[-1]
+    smoothed = b.covariances + torch.diag_embed(smoothing.expand(D))
+    return SmoothedSide(b.log_weights, b.means, smoothed, False)
+
+
+def smoothed_log_inner(a: GMMTensors, b: GMMTensors, smoothing: Tensor) -> Tensor:
+    """``log ⟨a, b⟩_Λ`` for GMMs whose batch shapes broadcast; ``smoothing`` is diag(Λ), ``D``.
+
+    Returns:
+        The broadcast batch shape.
+    """
+    return smoothed_log_inner_side(a, smoothed_side(b, smoothing))
+
+
+def smoothed_log_inner_side(a: GMMTensors, b: SmoothedSide) -> Tensor:
+    """``log ⟨a, b⟩_Λ`` with ``b``'s bandwidth already added (:func:`smoothed_side`)."""
+    mu_a = a.means.unsqueeze(-2)  # ... x K x 1 x D
+    mu_b = b.means.unsqueeze(-3)  # ... x 1 x K' x D
+    D = a.means.shape[-1]
+    if b.diagonal:
+        var = (a.stds**2).unsqueeze(-2) + b.covariances.unsqueeze(-3)
+        log_det = var.log().sum(-1)
+        maha = ((mu_a - mu_b) ** 2 / var).sum(-1)
+    else:
+        cov_a = a.covariances.unsqueeze(-3)  # ... x K x 1 x D x D
+        cov_b = b.covariances.unsqueeze(-4)
+        log_det, aa, bb, ab = solve_pair_covariances(cov_a, cov_b, mu_a, mu_b)
+        maha = (aa + bb - 2.0 * ab).clamp_min(0.0)
+    log_w = a.log_weights.unsqueeze(-1) + b.log_weights.unsqueeze(-2)
+    log_n = log_w - 0.5 * (D * LOG_2PI + log_det + maha)
+    return torch.logsumexp(log_n.flatten(-2), dim=-1)
+
+
+def concat_sides(b: SmoothedSide, a: SmoothedSide) -> SmoothedSide:
+    """``b``'s points (``m``, broadcast to ``a``'s batch) followed by ``a``'s (``... x n``):
+    ``... x (m + n)``."""
+    batch = a.means.shape[:-3]
+    tail = 2 if b.diagonal else 3
+
+    def cat(tb: Tensor, ta: Tensor, dims: int) -> Tensor:
+        tb = tb.expand(*batch, *tb.shape[-(dims + 1) :])
+        return torch.cat([tb, ta], dim=-(dims + 1))
+
+    return SmoothedSide(
+        cat(b.log_weights, a.log_weights, 1),
+        cat(b.means, a.means, 2),
+        cat(b.covariances, a.covariances, tail),
+        b.diagonal,
+    )
+
+
+def side_points(side: SmoothedSide, axis: int) -> SmoothedSide:
+    """:func:`expand_pairs` for a :class:`SmoothedSide`."""
+    tail = 2 if side.diagonal else 3
+
+    def expand(t: Tensor, dims: int) -> Tensor:
+        return t.unsqueeze(t.dim() - dims - (0 if axis == -1 else 1))
+
+    return SmoothedSide(
+        expand(side.log_weights, 1),
+        expand(side.means, 2),
+        expand(side.covariances, tail),
+        side.diagonal,
+    )
