@@ -275,15 +275,18 @@ class StudyOperations:
     # ------------------------------------------------------------------ caches and locks
 
     def _cache(self, study: StudyRecord) -> _StudyCache:
+        """The study's cache; with ``gp_cache_size = 0`` a new one for this request only
+        (nothing, no GP, is kept between requests)."""
         with self._caches_lock:
             cache = self._caches.get(study.id)
-            if cache is None:
-                space = PolicySpace.from_spec(study.spec_model().space)
-                cache = _StudyCache(space)
+            if cache is not None:
+                self._caches.move_to_end(study.id)
+                return cache
+            cache = _StudyCache(PolicySpace.from_spec(study.spec_model().space))
+            if self.settings.gp_cache_size > 0:
                 self._caches[study.id] = cache
-                while len(self._caches) > max(1, self.settings.gp_cache_size):
+                while len(self._caches) > self.settings.gp_cache_size:
                     self._caches.popitem(last=False)
-            self._caches.move_to_end(study.id)
             return cache
 
     @contextmanager
@@ -551,8 +554,8 @@ class StudyOperations:
         Only a study id is queued: the tell returns at once, and the background thread reads
         the data itself. Several tells in a row queue the study once.
         """
-        if self._executor is None:
-            return
+        if self._executor is None or self.settings.gp_cache_size == 0:
+            return  # without a cache the fit would be dropped: the next ask fits instead
         with self._caches_lock:
             if study_id in self._queued_fits:
                 return

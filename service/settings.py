@@ -56,7 +56,9 @@ class Settings(BaseSettings):
         idempotency_key_retention_seconds: How long a request's ``Idempotency-Key``
             answers its retries with the trial it wrote (default 24 h); older keys are
             pruned and count as new.
-        gp_cache_size: How many studies' fitted GPs are kept in memory (0: none).
+        gp_cache_size: How many studies' fitted GPs are kept in memory (0: none; every ask
+            then fits its study's GP, warm-started from the hyperparameters saved in the
+            database, and no background refits run, since nothing would keep them).
         torch_threads: Threads torch may use per process.
         gp_fit_mode: Where background GP fits run: ``"process"`` (a worker process, so a
             fit never competes with asks for the interpreter lock) or ``"thread"``.

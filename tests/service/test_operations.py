@@ -247,6 +247,35 @@ def test_a_kernel_comparison_that_finishes_late_still_sets_the_kernel(tmp_path: 
         operations.close()
 
 
+def test_a_gp_cache_size_of_zero_keeps_no_gp_between_requests(tmp_path: Path) -> None:
+    """``gp_cache_size = 0`` means none: each ask fits (warm-started from the database) and
+    nothing of the study stays in memory afterwards, not even the one GP."""
+    operations = make_operations(tmp_path, gp_cache_size=0)
+    try:
+        study = operations.create_study(SPEC)
+        space = operations._cache(study).space
+        for policy in space.to_policies(space.sample(5, seed=0)):
+            operations.attach(
+                study.id, AttachRequest(policy=policy, values={"cost": cost(policy.model_dump())})
+            )
+        for worker in ("a", "b"):
+            result = operations.ask(study.id, 1, worker)
+            assert result.created and result.source == "gp"
+            assert operations.cached_studies == 0 and not operations._caches
+            (trial,) = result.trials
+            operations.tell(
+                study.id, TellRequest(trial_id=trial.id, values={"cost": cost(dict(trial.policy))})
+            )
+        # The fits' hyperparameters are in the database, so a restart or the next ask
+        # warm-starts from them; the model is still readable.
+        assert operations.get_study(study.id).model_state is not None
+        assert operations.model_summary(study.id).n_observations == 7
+        assert operations.cached_studies == 0
+    finally:
+        operations.close()
+        operations.storage.close()
+
+
 def test_the_study_cache_extends_its_kernel_terms_as_trials_are_appended(tmp_path: Path) -> None:
     """The Gram terms are the study cache's: each ask's model extends the last ones by the
     new trials (the same object while nothing changed), and they equal terms built afresh."""
