@@ -46,7 +46,7 @@ def test_closed_form_inner_product_matches_monte_carlo(n_dims: int) -> None:
 
 
 def _one_dim_space() -> PolicySpace:
-    spec = SpaceSpec(n_components=2, n_dims=1, mean_bounds=[[-2, 2]], std_bounds=[0.5, 0.5])
+    spec = SpaceSpec(n_components=2, n_dims=1, mean_bounds=[[-2.0, 2.0]], std_bounds=[0.5, 0.5])
     return PolicySpace.from_spec(spec)
 
 
@@ -75,7 +75,9 @@ def test_the_distance_is_exactly_zero_on_the_diagonal_and_nonnegative() -> None:
 
 
 def test_the_normalisation_makes_a_reference_component_unit_norm() -> None:
-    spec = SpaceSpec(n_components=1, n_dims=3, mean_bounds=[[0, 1]] * 3, std_bounds=[0.04, 0.25])
+    spec = SpaceSpec(
+        n_components=1, n_dims=3, mean_bounds=[[0.0, 1.0]] * 3, std_bounds=[0.04, 0.25]
+    )
     space = PolicySpace.from_spec(spec)
     # σ = √(0.04 · 0.25) = 0.1, the reference width, in every dimension
     policy = GMMPolicy(
