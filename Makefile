@@ -10,6 +10,12 @@ STAMP := $(VENV)/.installed
 # constraints file (`pip freeze` of a fresh install of '.[all]'), so pyproject.toml stays the
 # list of what is needed and the lock only says which versions.
 LOCK := requirements/test.lock
+# Coverage of the gmmbo package, the servers the tests start included ([tool.coverage.run]);
+# the run fails below the floor: 86.6 % measured (2026-12-17) without tests/benchmarks and
+# part of tests/bo, client and simulator, so a lower bound. `make pytest COVERAGE=
+# PYTEST_ARGS=tests/bo` runs a slice without it.
+COVERAGE_FLOOR := 83
+COVERAGE ?= --cov --cov-report=term --cov-fail-under=$(COVERAGE_FLOOR)
 
 DIST ?= dist
 
@@ -32,10 +38,10 @@ imports: $(STAMP)
 	$(BIN)/lint-imports --no-cache
 
 typecheck: $(STAMP)
-	$(BIN)/mypy gmmbo benchmarks
+	$(BIN)/mypy gmmbo benchmarks tests
 
 pytest: $(STAMP)
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest $(COVERAGE) $(PYTEST_ARGS)
 
 test: lint imports typecheck pytest
 
@@ -64,4 +70,4 @@ dist: | $(BIN)/python
 	rm -rf build
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache build $(DIST)
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache build $(DIST) .coverage .coverage.*
