@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import threading
+import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Literal
@@ -25,8 +27,28 @@ from gmmbo.service.bo.space import DTYPE, PolicySpace
 logger = logging.getLogger("gmmbo.fitting")
 
 
-def _init_worker(torch_threads: int) -> None:
+#: Seconds between a worker's checks that the service that started it is still alive.
+PARENT_CHECK_INTERVAL_S = 1.0
+
+
+def _init_worker(torch_threads: int, parent_pid: int) -> None:
     torch.set_num_threads(torch_threads)
+    threading.Thread(
+        target=_exit_with_parent, args=(parent_pid,), name="gmmbo-parent-watch", daemon=True
+    ).start()
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    """End this worker once the service process that spawned it is gone.
+
+    A service killed with SIGKILL cannot shut its pool down, and a spawned worker holds both
+    ends of its call queue's pipe, so it never reads end-of-file: without this it would wait
+    for work for ever (and keep the database file, its memory and a core's share). An orphan
+    is re-parented, so its parent pid changes.
+    """
+    while os.getppid() == parent_pid:
+        time.sleep(PARENT_CHECK_INTERVAL_S)
+    os._exit(0)
 
 
 def fit_hyperparameters(
@@ -90,7 +112,7 @@ class FitRunner:
                     max_workers=2,
                     mp_context=multiprocessing.get_context("spawn"),
                     initializer=_init_worker,
-                    initargs=(self.torch_threads,),
+                    initargs=(self.torch_threads, os.getpid()),
                 )
             return self._pool
 
