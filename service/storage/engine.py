@@ -34,6 +34,7 @@ __all__ = [
     "DEFAULT_SQLITE_BUSY_TIMEOUT_MS",
     "WRITE_TRANSACTION_OPTION",
     "create_storage_engine",
+    "is_disk_full",
     "is_sqlite",
     "normalise_database_url",
     "unfixable_by_retrying",
@@ -168,6 +169,27 @@ def _switch_to_wal(cursor: sqlite3.Cursor, busy_timeout_ms: float) -> None:
             if "locked" not in str(exc) or time.monotonic() > deadline:
                 raise
             time.sleep(0.02)
+
+
+#: PostgreSQL's SQLSTATE for "disk_full" (class 53, insufficient resources).
+_POSTGRES_DISK_FULL: Final = "53100"
+
+
+def is_disk_full(error: BaseException) -> bool:
+    """Whether the driver's ``error`` says the database's disk is full.
+
+    SQLite: ``SQLITE_FULL`` ("database or disk is full"), e.g. when the WAL cannot grow;
+    the statement's transaction is rolled back. PostgreSQL: SQLSTATE 53100 (``DiskFull``).
+
+    Args:
+        error: The driver's exception (``DBAPIError.orig``).
+    """
+    if isinstance(error, sqlite3.Error):
+        code = getattr(error, "sqlite_errorcode", None)
+        return (code is not None and code & 0xFF == sqlite3.SQLITE_FULL) or (
+            "database or disk is full" in str(error)
+        )
+    return getattr(error, "sqlstate", None) == _POSTGRES_DISK_FULL
 
 
 #: libpq's words for a connection to a database the server does not have.

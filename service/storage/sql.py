@@ -72,6 +72,7 @@ from gmmbo.service.storage.engine import (
     DEFAULT_SQLITE_BUSY_TIMEOUT_MS,
     WRITE_TRANSACTION_OPTION,
     create_storage_engine,
+    is_disk_full,
     is_sqlite,
     unfixable_by_retrying,
 )
@@ -213,10 +214,19 @@ class SQLStorage(Storage):
 
     @contextmanager
     def _unavailable_on_operational_error(self) -> Iterator[None]:
+        """Database errors a retry may cure as ``UnavailableError`` (503), each with its
+        ``code``; a value the database cannot store as ``InvalidInputError``."""
         try:
             yield
         except OperationalError as exc:
-            unfixable = unfixable_by_retrying(exc.orig or exc, self._engine.url)
+            error = exc.orig or exc
+            if is_disk_full(error):
+                raise UnavailableError(
+                    "the database's disk is full: nothing was written, and writes fail until "
+                    "space is freed on it (reads go on); retry later",
+                    code="disk_full",
+                ) from exc
+            unfixable = unfixable_by_retrying(error, self._engine.url)
             if unfixable is not None:
                 raise UnavailableError(unfixable, code="database_missing") from exc
             reason = str(exc.orig).strip().splitlines()[0] if exc.orig else type(exc).__name__

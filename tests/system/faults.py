@@ -1,0 +1,327 @@
+"""Faults at the service's boundaries, for the system tests and ``benchmarks.stress``.
+
+* ``TcpProxy``: a TCP proxy in front of PostgreSQL that can be cut, a real network fault
+  between the service and its database. :meth:`TcpProxy.cut` is what the service sees when
+  its database server restarts: the listener closes (new connections are refused) and every
+  live connection is reset; :meth:`TcpProxy.restore` listens again on the same port. The
+  database server itself is never touched, so other users of a shared server are not
+  disturbed.
+* ``Recording``: an httpx transport (a real ``HTTPTransport`` underneath) that notes every
+  attempt's status, ``Retry-After`` and error code, so that the retries the SDK made are
+  counted where they happen.
+* ``fault_worker``: one worker's ask -> tell cycles with the SDK's default retries until told
+  to stop, writing the ledger ``tests.system.oracles.check_concurrency`` reads, plus every
+  attempt.
+* ``outage_summary``: what the attempts saw before, during and after a fault.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import socket
+import struct
+import threading
+import time
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from types import TracebackType
+from typing import Any, Protocol
+
+import httpx
+
+from gmmbo.client import Client
+from gmmbo.client.exceptions import GmmboClientError
+
+__all__ = ["METRIC", "Recording", "TcpProxy", "fault_worker", "outage_summary"]
+
+METRIC = "cost"
+
+#: SO_LINGER with a zero timeout: close() sends a RST, as a server that died would.
+_RESET = struct.pack("ii", 1, 0)
+
+
+class TcpProxy:
+    """Forwards ``127.0.0.1:port`` to ``upstream_host:upstream_port`` until cut.
+
+    Args:
+        upstream_port: Where connections go (e.g. 5432).
+        upstream_host: The upstream host.
+        port: The port to listen on (0: a free one, kept across :meth:`cut` and
+            :meth:`restore`).
+
+    Attributes:
+        accepted: Connections accepted so far.
+        reset: Live connections cut by :meth:`cut` so far.
+    """
+
+    def __init__(self, upstream_port: int, upstream_host: str = "127.0.0.1", port: int = 0):
+        self.upstream = (upstream_host, upstream_port)
+        self.port = port
+        self.accepted = 0
+        self.reset = 0
+        self._lock = threading.Lock()
+        self._sockets: set[socket.socket] = set()
+        self._listener: socket.socket | None = None
+        self._acceptor: threading.Thread | None = None
+
+    def __enter__(self) -> TcpProxy:
+        self.restore()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        self.cut()
+
+    @property
+    def listening(self) -> bool:
+        return self._listener is not None
+
+    def restore(self) -> None:
+        """Listen (again) and forward new connections."""
+        if self._listener is not None:
+            return
+        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind(("127.0.0.1", self.port))
+        listener.listen(64)
+        self.port = listener.getsockname()[1]
+        self._listener = listener
+        self._acceptor = threading.Thread(
+            target=self._accept, args=(listener,), name="proxy-accept", daemon=True
+        )
+        self._acceptor.start()
+
+    def cut(self) -> None:
+        """Stop listening (connections are refused) and reset every live connection."""
+        listener, self._listener = self._listener, None
+        if listener is not None:
+            with contextlib.suppress(OSError):
+                listener.shutdown(socket.SHUT_RDWR)  # wakes the blocked accept()
+            listener.close()
+        if self._acceptor is not None:
+            self._acceptor.join(timeout=5)
+            self._acceptor = None
+        with self._lock:
+            live, self._sockets = self._sockets, set()
+        for sock in live:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, _RESET)
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+            sock.close()
+        self.reset += len(live) // 2
+
+    def _accept(self, listener: socket.socket) -> None:
+        while True:
+            try:
+                client, _ = listener.accept()
+            except OSError:
+                return  # cut
+            try:
+                upstream = socket.create_connection(self.upstream, timeout=5)
+            except OSError:
+                client.close()
+                continue
+            upstream.settimeout(None)
+            with self._lock:
+                if self._listener is not listener:  # cut while connecting
+                    client.close()
+                    upstream.close()
+                    return
+                self._sockets |= {client, upstream}
+                self.accepted += 1
+            pumps = [2]  # pumps of this pair still running; the last one closes both
+            for source, sink in ((client, upstream), (upstream, client)):
+                threading.Thread(
+                    target=self._pump, args=(source, sink, pumps), name="proxy-pump", daemon=True
+                ).start()
+
+    def _pump(self, source: socket.socket, sink: socket.socket, pumps: list[int]) -> None:
+        try:
+            while data := source.recv(65536):
+                sink.sendall(data)
+            sink.shutdown(socket.SHUT_WR)  # pass the EOF on
+        except OSError:  # cut, or one side went away: wake the other pump too
+            for sock in (source, sink):
+                with contextlib.suppress(OSError):
+                    sock.shutdown(socket.SHUT_RDWR)
+        with self._lock:
+            pumps[0] -= 1
+            last = pumps[0] == 0
+            if last:
+                self._sockets -= {source, sink}
+        if last:
+            source.close()
+            sink.close()
+
+
+# --------------------------------------------------------------------------------------------
+# The SDK's attempts, as they happen
+# --------------------------------------------------------------------------------------------
+
+
+class Recording(httpx.BaseTransport):
+    """A real ``httpx.HTTPTransport`` that notes every attempt (the SDK's retries included).
+
+    Attributes:
+        attempts: One dict per attempt: ``start`` and ``end`` (``time.time()``),
+            ``method``, ``path``, ``status`` (``None`` for a transport error), ``error``
+            (the body's ``error`` code, or the transport error's class name) and
+            ``retry_after`` (the header, or ``None``).
+    """
+
+    def __init__(self) -> None:
+        self.inner = httpx.HTTPTransport()
+        self.attempts: list[dict[str, Any]] = []
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        entry: dict[str, Any] = {
+            "start": time.time(),
+            "method": request.method,
+            "path": request.url.path,
+            "status": None,
+            "error": None,
+            "retry_after": None,
+        }
+        self.attempts.append(entry)
+        try:
+            response = self.inner.handle_request(request)
+            response.read()
+        except httpx.TransportError as exc:
+            entry["error"] = type(exc).__name__
+            raise
+        finally:
+            entry["end"] = time.time()
+        entry["status"] = response.status_code
+        entry["retry_after"] = response.headers.get("Retry-After")
+        if response.status_code >= 400:
+            with contextlib.suppress(ValueError, AttributeError):
+                entry["error"] = response.json().get("error")
+        return response
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+class _Flag(Protocol):
+    def is_set(self) -> bool: ...
+
+
+def objective(policy: Mapping[str, Any]) -> float:
+    """A cheap synthetic cost of a policy: the sum of its first component's mean."""
+    return float(sum(policy["means"][0]))
+
+
+def fault_worker(index: int, url: str, study_id: str, stop: _Flag) -> dict[str, Any]:
+    """ask -> tell cycles on one study until ``stop`` is set, with the SDK's default retries.
+
+    Each cycle has its own ``worker_id`` (so a retried ask returns the trial of the first)
+    and each tell its ``Idempotency-Key`` (the SDK's), so every retry is safe.
+
+    Returns:
+        The ledger of ``check_concurrency`` (``asks``, ``tells``, ``errors``), with each
+        call's ``start``/``end`` and ``attempts`` (see ``Recording``).
+    """
+    recording = Recording()
+    ledger: dict[str, Any] = {"index": index, "asks": [], "tells": [], "errors": []}
+    with Client(url, transport=recording) as client:
+        cycle = 0
+        while not stop.is_set():
+            worker_id = f"w{index}-c{cycle}"
+            start = time.time()
+            try:
+                (trial,) = client.ask(study_id, worker_id=worker_id)
+            except GmmboClientError as exc:
+                ledger["errors"].append({"cycle": cycle, "call": "ask", "error": repr(exc)})
+                cycle += 1
+                continue
+            policy = trial.policy.model_dump(mode="json")
+            ledger["asks"].append(
+                {
+                    "cycle": cycle,
+                    "worker_id": worker_id,
+                    "trial_id": trial.id,
+                    "number": trial.number,
+                    "policy": policy,
+                    "abandoned": False,
+                    "seconds": time.time() - start,
+                    "start": start,
+                    "end": time.time(),
+                }
+            )
+            values = {METRIC: objective(policy), "cycle": float(cycle)}
+            start = time.time()
+            try:
+                told = client.tell(study_id, trial.id, values)
+            except GmmboClientError as exc:
+                ledger["errors"].append({"cycle": cycle, "call": "tell", "error": repr(exc)})
+            else:
+                ledger["tells"].append(
+                    {
+                        "trial_id": trial.id,
+                        "values": values,
+                        "responses": [{"id": told.id, "status": told.status}],
+                        "start": start,
+                        "end": time.time(),
+                    }
+                )
+            cycle += 1
+    ledger["attempts"] = recording.attempts
+    return ledger
+
+
+# --------------------------------------------------------------------------------------------
+# What the attempts saw
+# --------------------------------------------------------------------------------------------
+
+
+def _quantile(values: Sequence[float], q: float) -> float | None:
+    ordered = sorted(values)
+    if not ordered:
+        return None
+    return ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]
+
+
+def outage_summary(
+    ledgers: Sequence[Mapping[str, Any]], fault_start: float, fault_end: float
+) -> dict[str, Any]:
+    """The workers' attempts and calls around a fault from ``fault_start`` to ``fault_end``.
+
+    A call "spans the fault" when it started before the fault ended and ended after it
+    began; its seconds include its retries' waits.
+    """
+    attempts = [a for ledger in ledgers for a in ledger["attempts"]]
+    during = [a for a in attempts if fault_start <= a["start"] <= fault_end]
+    failed = [a for a in attempts if a["status"] is None or a["status"] >= 400]
+    calls = [c for ledger in ledgers for c in (*ledger["asks"], *ledger["tells"])]
+    spanning = [c["end"] - c["start"] for c in calls if c["start"] <= fault_end < c["end"]]
+    spanning += [
+        c["end"] - c["start"]
+        for c in calls
+        if fault_start < c["end"] <= fault_end  # began and ended inside
+    ]
+    after = [a["end"] for a in attempts if a["start"] >= fault_end and a["status"] in (200, 201)]
+    return {
+        "fault_seconds": round(fault_end - fault_start, 3),
+        "attempts": len(attempts),
+        "attempts_during_fault": len(during),
+        "statuses_during_fault": dict(Counter(str(a["status"]) for a in during)),
+        "failed_attempts": len(failed),
+        "failed_by_status": dict(Counter(f"{a['status']} {a['error']}" for a in failed)),
+        "503_without_retry_after": sum(a["status"] == 503 and not a["retry_after"] for a in failed),
+        "retries": len(failed) - sum(len(ledger["errors"]) for ledger in ledgers),
+        "calls_spanning_fault": len(spanning),
+        "call_seconds_spanning_fault": {
+            "p50": _quantile(spanning, 0.5),
+            "max": max(spanning, default=None),
+        },
+        "first_success_after_fault_s": round(min(after) - fault_end, 3) if after else None,
+        "asks_acknowledged": sum(len(ledger["asks"]) for ledger in ledgers),
+        "tells_acknowledged": sum(len(ledger["tells"]) for ledger in ledgers),
+        "calls_failed": sum(len(ledger["errors"]) for ledger in ledgers),
+    }
