@@ -3,7 +3,7 @@
 BoTorch's ``LogExpectedImprovement`` asks GPyTorch for the posterior at each candidate;
 GPyTorch forms the joint train/test kernel matrix and a predictive strategy on every call.
 For one candidate at a time against a fixed training set, the moments need only the cross
-kernel ``k(x, X)`` and the training solve, which we cache once per acquisition::
+kernel ``k(x, X)`` and the training solve, which :class:`PreparedGP` computes once per ask::
 
     mean(x) = m + k(x, X) α,        α = (K + σ²I)⁻¹ (y − m)
     var(x)  = s² − |L⁻¹ k(X, x)|²,   L Lᵀ = K + σ²I,  s² = k(x, x) (the output scale)
@@ -15,73 +15,168 @@ The hyperparameters do not change during an acquisition search either, so where 
 kernel offers ``prepared_cross(train_x)`` (every kernel of ``gmmbo.service.bo.kernels``
 but the Euclidean one), ``k(x, X)`` comes from it: the training side's share of the kernel
 (decoded policies, their self products, their features at the current lengthscales) is then
-computed once per acquisition instead of at every step.
+computed once per acquisition instead of at every step. And the training Gram ``K`` itself
+is computed once per ask: BoTorch's ``sample_around_best`` asks for the posterior at the
+training points, which :meth:`PreparedGP.posterior` answers from ``K`` and the solve
+(GPyTorch would compute the joint train/test matrix's three ``n x n`` blocks again: for
+``ppk-smooth``, whose Gram depends on its bandwidth, about 50 ms each at n = 200).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any, cast
 
 import torch
 from botorch.acquisition import LogExpectedImprovement
 from botorch.models import SingleTaskGP
+from botorch.models.model import Model
+from botorch.models.transforms.outcome import Standardize
+from botorch.posteriors import GPyTorchPosterior, TransformedPosterior
+from gpytorch.distributions import MultivariateNormal
 from gpytorch.kernels import ScaleKernel
+from linear_operator import to_linear_operator
 from torch import Tensor
 
 
-class CachedPosteriorLogEI(LogExpectedImprovement):
-    """``LogExpectedImprovement`` with moments from a cached training solve.
+class PreparedGP(Model):
+    """A fitted single-output ``SingleTaskGP`` at fixed hyperparameters (an ask's), with
+    its training solve computed once.
 
-    Only for a ``SingleTaskGP`` whose covariance is a ``ScaleKernel`` around a stationary
-    kernel (``k(x, x)`` equals the output scale): every kernel of ``gmmbo.service.bo`` is one.
+    Only for a ``SingleTaskGP`` with a ``Standardize`` outcome transform and a covariance
+    that is a ``ScaleKernel`` around a stationary kernel (``k(x, x)`` equals the output
+    scale): every kernel of ``gmmbo.service.bo`` is one. Nothing here follows later changes
+    to the GP's hyperparameters: build a new one for each ask.
+
+    Attributes (standardised units, all at the ask's hyperparameters):
+        gp: the wrapped model (in eval mode); transform: its ``Standardize``.
+        train_x: ``n x d`` training inputs.
+        gram: ``n x n`` ``K = k(X, X)``, the output scale included, without noise.
+        chol: ``n x n`` lower Cholesky factor of ``K + σ²I``.
+        alpha: ``n``, ``(K + σ²I)⁻¹ (y − m)``.
+        cross: ``x -> k(x, X)``, ``b x d`` -> ``b x n``.
+    """
+
+    gp: SingleTaskGP
+    transform: Standardize
+
+    def __init__(self, gp: SingleTaskGP) -> None:
+        super().__init__()
+        covar = gp.covar_module
+        if not isinstance(covar, ScaleKernel):
+            raise TypeError("PreparedGP needs a ScaleKernel covariance")
+        gp.eval()
+        self.gp = gp
+        self.transform = cast(Standardize, gp.outcome_transform)
+        with torch.no_grad():
+            train_x = gp.train_inputs[0]
+            train_y = gp.train_targets  # standardised
+            noise = gp.likelihood.noise.reshape(-1)[0]
+            gram = covar(train_x).to_dense()
+            chol = torch.linalg.cholesky(gram + noise * torch.eye(gram.shape[-1], dtype=gram.dtype))
+            constant = gp.mean_module.constant.reshape(())
+            alpha = torch.cholesky_solve((train_y - constant).unsqueeze(-1), chol).squeeze(-1)
+            outputscale = covar.outputscale.detach().clone().reshape(())
+        self.train_x = train_x
+        self.gram = gram
+        self.chol = chol
+        self.alpha = alpha
+        self.constant = constant
+        self.outputscale = outputscale
+        self.cross = _prepared_cross(covar, train_x)
+
+    @property
+    def num_outputs(self) -> int:
+        return 1
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return torch.Size()
+
+    def posterior(
+        self,
+        X: Tensor,
+        output_indices: list[int] | None = None,
+        observation_noise: bool | Tensor = False,
+        posterior_transform: Any = None,
+        **kwargs: Any,
+    ) -> GPyTorchPosterior | TransformedPosterior:
+        """The GP's posterior at ``X`` (``n x d``); at exactly the training inputs (what
+        ``sample_around_best`` asks for) from the Gram and the solve computed once."""
+        plain = output_indices is None and observation_noise is False and not kwargs
+        if not (plain and posterior_transform is None and self._is_training_set(X)):
+            return self.gp.posterior(
+                X,
+                output_indices=output_indices,
+                observation_noise=observation_noise,
+                posterior_transform=posterior_transform,
+                **kwargs,
+            )
+        with torch.no_grad():
+            gram = self.gram
+            mean = self.constant + gram @ self.alpha
+            solved = torch.linalg.solve_triangular(self.chol, gram, upper=False)  # L⁻¹ K
+            covariance = gram - solved.T @ solved
+            covariance = 0.5 * (covariance + covariance.T)
+        # A linear operator, as GPyTorch's own posterior has: no Cholesky of the covariance
+        # (only the mean is read, and K − K (K + σ²I)⁻¹ K is singular up to round-off).
+        posterior = GPyTorchPosterior(MultivariateNormal(mean, to_linear_operator(covariance)))
+        return self.transform.untransform_posterior(posterior, X=X)
+
+    def _is_training_set(self, X: Tensor) -> bool:
+        x = self.train_x
+        return X is x or (X.shape == x.shape and bool(torch.equal(X, x)))
+
+    def moments(
+        self, x: Tensor, compute_sigma: bool = True, min_var: float = 1e-12
+    ) -> tuple[Tensor, Tensor | None]:
+        """Standardised posterior mean and std at ``b x d`` new points: two ``b`` tensors
+        (no std unless ``compute_sigma``); differentiable in ``x``."""
+        cross = self.cross(x)  # b x n
+        mean = self.constant + cross @ self.alpha
+        if not compute_sigma:
+            return mean, None
+        solved = torch.linalg.solve_triangular(self.chol, cross.T, upper=False)  # n x b
+        variance = (self.outputscale - (solved**2).sum(0)).clamp_min(min_var)
+        return mean, variance.sqrt()
+
+
+class CachedPosteriorLogEI(LogExpectedImprovement):
+    """``LogExpectedImprovement`` with moments from a :class:`PreparedGP`.
 
     Args:
-        model: a fitted single-output ``SingleTaskGP`` with a ``Standardize`` transform.
+        model: a fitted single-output ``SingleTaskGP`` with a ``Standardize`` transform (see
+            :class:`PreparedGP`), or one already prepared.
         best_f: the best observed value, in the objective's units.
         maximize: whether larger is better.
     """
 
-    def __init__(self, model: SingleTaskGP, best_f: float | Tensor, maximize: bool = True):
-        super().__init__(model=model, best_f=best_f, maximize=maximize)
-        covar = model.covar_module
-        if not isinstance(covar, ScaleKernel):
-            raise TypeError("CachedPosteriorLogEI needs a ScaleKernel covariance")
-        model.eval()
-        with torch.no_grad():
-            train_x = model.train_inputs[0]
-            train_y = model.train_targets  # standardised
-            noise = model.likelihood.noise.reshape(-1)[0]
-            gram = covar(train_x).to_dense()
-            gram = gram + noise * torch.eye(gram.shape[-1], dtype=gram.dtype)
-            chol = torch.linalg.cholesky(gram)
-            constant = model.mean_module.constant.reshape(())
-            alpha = torch.cholesky_solve((train_y - constant).unsqueeze(-1), chol).squeeze(-1)
-        transform = model.outcome_transform
-        self._cross = _prepared_cross(covar, train_x)
-        self._train_x = train_x
-        self._chol = chol
-        self._alpha = alpha
-        self._constant = constant
-        self._y_mean = transform.means.reshape(())  # type: ignore[union-attr, operator]
-        self._y_std = transform.stdvs.reshape(())  # type: ignore[union-attr, operator]
+    prepared: PreparedGP
+
+    def __init__(
+        self, model: SingleTaskGP | PreparedGP, best_f: float | Tensor, maximize: bool = True
+    ):
+        prepared = model if isinstance(model, PreparedGP) else PreparedGP(model)
+        super().__init__(model=prepared, best_f=best_f, maximize=maximize)
+        self.prepared = prepared
+        #: What BoTorch's ``sample_around_best`` perturbs: the training inputs, whose
+        #: posterior ``PreparedGP.posterior`` has ready.
+        self.X_baseline = prepared.train_x
+        self._y_mean = prepared.transform.means.reshape(())  # type: ignore[union-attr, operator]
+        self._y_std = prepared.transform.stdvs.reshape(())  # type: ignore[union-attr, operator]
 
     def _mean_and_sigma(
         self, X: Tensor, compute_sigma: bool = True, min_var: float = 1e-12
     ) -> tuple[Tensor, Tensor | None]:
         """Moments at ``(b1 x ... bk) x 1 x d`` candidates: two ``(b1 x ... bk) x 1`` tensors."""
         batch = X.shape[:-2]
-        x = X.reshape(-1, X.shape[-1])
-        covar: ScaleKernel = self.model.covar_module  # type: ignore[assignment]
-        cross = self._cross(x)  # b x n
-        mean = (self._constant + cross @ self._alpha) * self._y_std + self._y_mean
-        mean = mean.reshape(*batch, 1)
-        if not compute_sigma:
+        mean, sigma = self.prepared.moments(
+            X.reshape(-1, X.shape[-1]), compute_sigma=compute_sigma, min_var=min_var
+        )
+        mean = (mean * self._y_std + self._y_mean).reshape(*batch, 1)
+        if sigma is None:
             return mean, None
-        solved = torch.linalg.solve_triangular(self._chol, cross.T, upper=False)  # n x b
-        prior = covar.outputscale.reshape(())
-        variance = (prior - (solved**2).sum(0)).clamp_min(min_var)
-        sigma = variance.sqrt() * self._y_std
-        return mean, sigma.reshape(*batch, 1)
+        return mean, (sigma * self._y_std).reshape(*batch, 1)
 
 
 def _prepared_cross(covar: ScaleKernel, train_x: Tensor) -> Callable[[Tensor], Tensor]:

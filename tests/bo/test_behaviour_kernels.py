@@ -11,6 +11,12 @@ from hypothesis import strategies as st
 from gmmbo.client.schema import GMMPolicy, GMRSpec, SpaceSpec
 from gmmbo.service.bo.gmr import GMRExecution, conditional_mean, conditional_moments
 from gmmbo.service.bo.kernels.ppk import squared_ppk_distance
+from gmmbo.service.bo.kernels.ppk_math import (
+    expand_pairs,
+    side_points,
+    smoothed_log_inner_side,
+    smoothed_side,
+)
 from gmmbo.service.bo.kernels.ppk_smooth import SmoothedProbabilityProductKernel
 from gmmbo.service.bo.kernels.trajectory import TrajectoryKernel
 from gmmbo.service.bo.space import DTYPE, PolicySpace
@@ -243,3 +249,30 @@ def test_smoothed_ppk_gram_from_half_the_pairs_equals_the_full_computation(varia
         full = kernel.squared_distance(x, x.clone())
     assert torch.allclose(half, full, rtol=1e-9, atol=1e-12)
     assert torch.equal(half, half.T) and (half.diagonal() == 0).all()
+
+
+@pytest.mark.parametrize("variant", SPACE_VARIANTS, ids=str)
+def test_smoothed_inner_product_equals_the_explicit_gaussian_sum(variant: dict) -> None:
+    """``⟨a, b⟩_Λ`` (the acquisition path: one solve of the means' difference) against
+    ``Σ_k Σ_k' π_k π'_k' N(μ_k | μ'_k', Σ_k + Σ'_k' + Λ)`` from torch's own densities."""
+    space = make_space(**variant)
+    u = space.sample(5, seed=8)
+    smoothing = torch.linspace(0.05, 0.3, space.n_dims, dtype=DTYPE) ** 2
+    a, b = space.decode(u[:2]), space.decode(u[2:])
+    log_inner = smoothed_log_inner_side(
+        expand_pairs(a, -1), side_points(smoothed_side(b, smoothing), -2)
+    )
+    cov_a, cov_b = a.covariances, b.covariances
+    for i in range(2):
+        for j in range(3):
+            terms = [
+                a.log_weights[i, k]
+                + b.log_weights[j, l]
+                + torch.distributions.MultivariateNormal(
+                    b.means[j, l], cov_a[i, k] + cov_b[j, l] + torch.diag(smoothing)
+                ).log_prob(a.means[i, k])
+                for k in range(space.n_components)
+                for l in range(space.n_components)
+            ]
+            expected = torch.logsumexp(torch.stack(terms), dim=0)
+            assert torch.allclose(log_inner[i, j], expected, rtol=0.0, atol=1e-10)

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import pytest
 import torch
 from botorch.acquisition import LogExpectedImprovement
 
-from gmmbo.service.bo.acquisition import CachedPosteriorLogEI
+from gmmbo.service.bo.acquisition import CachedPosteriorLogEI, PreparedGP
+from gmmbo.service.bo.kernels.ppk_smooth import SmoothedProbabilityProductKernel
 from gmmbo.service.bo.model import KERNEL_NAMES, fit_model
 from gmmbo.service.bo.space import PolicySpace
 from gmmbo.service.bo.suggest import AcquisitionSettings, StudyData, suggest
@@ -79,6 +82,49 @@ def test_the_acquisition_fast_path_has_botorchs_gradient(kernel: str) -> None:
         acquisition(point).sum().backward()
         grads.append(point.grad)
     assert torch.allclose(grads[1], grads[0], rtol=1e-8, atol=1e-10)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("kernel", KERNEL_NAMES)
+def test_the_prepared_posterior_at_the_training_points_is_the_gps(kernel: str) -> None:
+    """What ``sample_around_best`` reads (the posterior at the training inputs) comes from
+    the ask's Gram and solve: the GP's own posterior, to float noise."""
+    space = make_space(n_components=3, n_dims=3, covariance="full", weights="learned")
+    x = space.sample(20, seed=0)
+    y = objective(space, x).unsqueeze(-1)
+    model = fit_model(space, kernel, x, y, n_restarts=1).model  # type: ignore[arg-type]
+    prepared = PreparedGP(model)
+    with torch.no_grad():
+        expected = model.posterior(x)
+        actual = prepared.posterior(x.clone())  # equal values, not the same tensor
+        elsewhere = space.sample(4, seed=2)
+        other, other_expected = prepared.posterior(elsewhere), model.posterior(elsewhere)
+    assert torch.allclose(actual.mean, expected.mean, rtol=0.0, atol=1e-9)
+    assert torch.allclose(actual.variance, expected.variance, rtol=0.0, atol=1e-9)
+    assert torch.allclose(other.mean, other_expected.mean, rtol=0.0, atol=1e-12)
+
+
+def test_an_ask_computes_the_training_gram_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``ppk-smooth``'s Gram depends on its bandwidth, so it cannot come from the training
+    terms: one ask computes it once (the acquisition's solve), not once more for each
+    block of GPyTorch's joint posterior at the training points (four in all before)."""
+    space = make_space(n_components=2, n_dims=3, covariance="full", weights="learned")
+    data = study_data(space, 12, kernel="ppk-smooth")
+    model = fit_model(
+        space, "ppk-smooth", data.completed_x, data.completed_y.unsqueeze(-1), n_restarts=1
+    )
+    n = data.completed_x.shape[0]
+    grams = []
+    forward = SmoothedProbabilityProductKernel.forward
+
+    def counting(self: Any, x1: torch.Tensor, x2: torch.Tensor, *args: Any, **kw: Any) -> Any:
+        if x1.shape[-2] == n and x2.shape[-2] == n:
+            grams.append(x1.shape)
+        return forward(self, x1, x2, *args, **kw)
+
+    monkeypatch.setattr(SmoothedProbabilityProductKernel, "forward", counting)
+    suggestion = suggest(data, 1, model=model, settings=FAST)
+    assert suggestion.source == "gp"
+    assert len(grams) == 1
 
 
 def test_gp_suggestions_stay_in_the_box_and_avoid_known_points() -> None:

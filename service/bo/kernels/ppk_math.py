@@ -123,6 +123,21 @@ def solve_pair_covariances(
     return log_det, aa, bb, ab  # type: ignore[return-value]
 
 
+def _squared_solve(lower: list[list[Tensor]], rhs: Callable[[int], Tensor], D: int) -> Tensor:
+    """``|L⁻¹ r|²`` for the unrolled factor ``lower`` (:func:`unrolled_cholesky`) and the
+    right-hand side given coordinate by coordinate (``rhs(i)``, broadcastable)."""
+    total: Tensor | float = 0.0
+    z: list[Tensor] = []
+    for i in range(D):
+        y = rhs(i)
+        for m in range(i):
+            y = y - lower[i][m] * z[m]
+        y = y / lower[i][i]
+        z.append(y)
+        total = total + y**2
+    return torch.as_tensor(total)
+
+
 @dataclass(frozen=True)
 class PairSums:
     """What ``N(μ_k | μ'_k', Σ_k + Σ'_k' + Λ)`` needs of two components, before Λ: for the
@@ -170,17 +185,8 @@ def log_inner_from_sums(sums: PairSums, smoothing: Tensor) -> Tensor:
             value = sums.cov[i * (i + 1) // 2 + j]
             return value + smoothing[j] if i == j else value
 
-        lower, log_det_sum = unrolled_cholesky(entry, D)
-        maha_sum: Tensor | float = 0.0
-        z: list[Tensor] = []
-        for i in range(D):
-            y = sums.diff[..., i]
-            for m in range(i):
-                y = y - lower[i][m] * z[m]
-            y = y / lower[i][i]
-            z.append(y)
-            maha_sum = maha_sum + y**2
-        log_det, maha = torch.as_tensor(log_det_sum), torch.as_tensor(maha_sum)
+        lower, log_det = unrolled_cholesky(entry, D)
+        maha = _squared_solve(lower, lambda i: sums.diff[..., i], D)
     log_n = sums.log_weights - 0.5 * (D * LOG_2PI + log_det + maha)
     return torch.logsumexp(log_n.flatten(-2), dim=-1)
 
@@ -534,8 +540,12 @@ def smoothed_log_inner_side(a: GMMTensors, b: SmoothedSide) -> Tensor:
     else:
         cov_a = a.covariances.unsqueeze(-3)  # ... x K x 1 x D x D
         cov_b = b.covariances.unsqueeze(-4)
-        log_det, aa, bb, ab = solve_pair_covariances(cov_a, cov_b, mu_a, mu_b)
-        maha = (aa + bb - 2.0 * ab).clamp_min(0.0)
+        lower, log_det = unrolled_cholesky(lambda i, j: cov_a[..., i, j] + cov_b[..., i, j], D)
+        # One solve of the difference of the means, not ``aa + bb − 2 ab`` from two (what
+        # eq. 4's per-component lengthscales need, this kernel does not): about a third
+        # fewer operations on the m x n x K x K' tensors of an acquisition step, and no
+        # cancellation.
+        maha = _squared_solve(lower, lambda i: mu_a[..., i] - mu_b[..., i], D)
     log_w = a.log_weights.unsqueeze(-1) + b.log_weights.unsqueeze(-2)
     log_n = log_w - 0.5 * (D * LOG_2PI + log_det + maha)
     return torch.logsumexp(log_n.flatten(-2), dim=-1)
