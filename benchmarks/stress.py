@@ -3,6 +3,7 @@
     python -m benchmarks.stress --out DIR            # 8 processes x 25 cycles, 20 kills each
     python -m benchmarks.stress --out DIR --quick    # 3 x 4 cycles, 1 kill each (the tests)
     python -m benchmarks.stress --no-postgres        # SQLite only
+    python -m benchmarks.stress --postgres-outage    # part 3 only: 4 processes, 10 s outage
 
 Writes ``DIR/stress.json``, ``DIR/stress.md`` (the summary that is also printed), the
 workers' ledgers and the servers' logs.
@@ -32,6 +33,19 @@ every acknowledged write (of every round so far) is stored as acknowledged; an a
 in flight is all there or not at all; nothing is stored twice. The crash studies keep
 asks in the Sobol design (``n_initial`` 1000), so that requests are short and many are in
 flight when the kill lands.
+
+**PostgreSQL outage** (part 3, issue 12; ``--postgres-outage``, run on its own). One
+``gmmbo serve`` reaches a fresh PostgreSQL database through a TCP proxy
+(``tests.system.faults.TcpProxy``); 4 worker processes run ask -> tell cycles with the SDK's
+default retries; once they are going the proxy is cut for ``--outage-seconds`` (10): new
+connections refused, live ones reset, as a server restart looks from the service; the
+PostgreSQL server itself is not touched. Reported: the attempts during the outage and their
+statuses (503 ``unavailable`` with ``Retry-After`` expected, nothing else), the retries,
+calls that failed (none expected), the seconds of the calls that spanned the outage, the
+first success after it, acknowledged asks and tells against the stored rows (the
+concurrency oracle), that the service was not restarted and its processes (the GP-fit
+workers) are the same ones after, and that a GP ask works after it.
+``tests/system/test_faults_postgres.py`` is its quick version (3 s, threads).
 
 The checks are the system tests' oracles, in ``tests/system/oracles.py`` (this script runs
 from a checkout, like the tests); the servers are ``gmmbo.commands.local_service``'s
@@ -63,7 +77,7 @@ import httpx
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from sqlalchemy import create_engine, text
-from sqlalchemy.engine import URL
+from sqlalchemy.engine import URL, make_url
 from sqlalchemy.pool import NullPool
 
 from benchmarks.machine_info import describe, git_revision, load_average
@@ -72,6 +86,13 @@ from gmmbo.client import Client, RetryPolicy
 from gmmbo.client.exceptions import GmmboClientError
 from gmmbo.commands.local_service import LocalService, start_all
 from gmmbo.service.storage.engine import normalise_database_url
+from tests.system.faults import (
+    TcpProxy,
+    cut_while_working,
+    fault_worker,
+    outage_summary,
+    process_group,
+)
 from tests.system.oracles import (
     Write,
     check_concurrency,
@@ -599,6 +620,143 @@ def run_crash(
 
 
 # --------------------------------------------------------------------------------------------
+# Part 3: PostgreSQL goes away (--postgres-outage)
+# --------------------------------------------------------------------------------------------
+
+
+def outage_worker(index: int, url: str, study_id: str, stop: Any, ledger_path: str) -> None:
+    """One worker process of the outage: ``fault_worker``'s cycles, its ledger to a file."""
+    Path(ledger_path).write_text(json.dumps(fault_worker(index, url, study_id, stop)))
+
+
+def run_outage(
+    postgres: URL, out: Path, *, processes: int, outage_seconds: float, seed: int
+) -> dict[str, Any]:
+    """``processes`` workers ask and tell through a TCP proxy to a fresh PostgreSQL
+    database; the proxy is cut for ``outage_seconds`` (a server restart as the service
+    sees it), then restored. The workers use the SDK's default retries."""
+    logs = out / "logs"
+    ledger_dir = out / "ledgers"
+    ledger_dir.mkdir(parents=True, exist_ok=True)
+    with cleaned_up() as (databases, servers), TcpProxy(postgres.port or 5432) as proxy:
+        database = Database.postgres(postgres, "outage")
+        databases.append(database)
+        through = make_url(database.url).set(host="127.0.0.1", port=proxy.port)
+        server = new_server(through.render_as_string(False), logs / "outage.log", "process")
+        servers.append(server)
+        server.start()
+        with Client(server.url, timeout=REQUEST_TIMEOUT_SECONDS) as admin:
+            study = admin.create_study("outage", SPACE, metric=METRIC, seed=seed, n_initial=1000)
+            # A GP study whose first GP ask starts the fit worker processes before the cut.
+            gp_study = admin.create_study("outage-gp", SPACE, metric=METRIC, n_initial=2)
+            for trial in admin.ask(gp_study.id, 2, worker_id="gp-before"):
+                admin.tell(gp_study.id, trial.id, {METRIC: float(trial.number)})
+            (gp_trial,) = admin.ask(gp_study.id, 1, worker_id="gp-before-2")
+            admin.tell(gp_study.id, gp_trial.id, {METRIC: 2.0})
+            group_before = process_group(server.pid)
+
+            context = multiprocessing.get_context("spawn")
+            stop = context.Event()
+            paths = [ledger_dir / f"outage-p{i}.json" for i in range(processes)]
+            workers = [
+                context.Process(
+                    target=outage_worker,
+                    args=(i, server.url, study.id, stop, str(paths[i])),
+                    daemon=True,
+                )
+                for i in range(processes)
+            ]
+            for path in paths:
+                path.unlink(missing_ok=True)
+            for worker in workers:
+                worker.start()
+            cut_at, restored_at = cut_while_working(
+                proxy, outage_seconds, lambda: admin.get_study(study.id).n_completed, 3 * processes
+            )
+            stop.set()
+            for worker in workers:
+                worker.join(timeout=300)
+            gp_start = time.perf_counter()
+            (gp_after,) = admin.ask(gp_study.id, 1, worker_id="gp-after")
+            gp_ask_seconds = time.perf_counter() - gp_start
+            group_after = process_group(server.pid)
+            trials = [t.model_dump(mode="json") for t in admin.trials(study.id)]
+            stored = admin.get_study(study.id).model_dump(mode="json")
+            gp_asks = httpx.get(f"{server.url}/metrics", timeout=60).text
+        service_restarted = (
+            server.starts != 1 or server.process is None or (server.process.poll() is not None)
+        )
+        failed = [i for i, w in enumerate(workers) if w.exitcode != 0]
+        ledgers = [json.loads(p.read_text()) for i, p in enumerate(paths) if i not in failed]
+        result = check_concurrency(ledgers, trials, stored)
+        summary = outage_summary(ledgers, cut_at, restored_at)
+        integrity = integrity_problems(database.url, database.kind)
+        consistency = consistency_problems(dump_database(database.url))
+    gp_line = 'gmmbo_ask_seconds_count{source="gp"}'
+    gp_count = next(
+        (float(line.split()[-1]) for line in gp_asks.splitlines() if line.startswith(gp_line)), 0
+    )
+    tells_found = sum(t["status"] == "completed" for t in trials)
+    return summary | {
+        "processes": processes,
+        "outage_seconds_planned": outage_seconds,
+        "connections_reset": proxy.reset,
+        "service_restarted": service_restarted,
+        "service_processes_before": len(group_before),
+        "service_processes_same_after": group_before == group_after,
+        "gp_ask_after_outage": {"number": gp_after.number, "seconds": round(gp_ask_seconds, 2)},
+        "gp_asks_served": gp_count,
+        "trials_stored": len(trials),
+        "tells_found": tells_found,
+        "checks": result["checks"],
+        "lost": result["lost"],
+        "duplicated": result["duplicated"],
+        "mismatched": result["mismatched"],
+        "integrity": integrity,
+        "consistency": consistency,
+        "worker_processes_failed": failed,
+        "passed": result["passed"]
+        and not failed
+        and not integrity
+        and not consistency
+        and summary["calls_failed"] == 0
+        and summary["503_without_retry_after"] == 0
+        and set(summary["failed_by_status"]) <= {"503 unavailable"}
+        and not service_restarted
+        and group_before == group_after
+        and gp_count >= 2,
+    }
+
+
+def outage_markdown(result: Mapping[str, Any]) -> str:
+    spanning = result["call_seconds_spanning_fault"]
+    failed = [name for name, ok in result["checks"].items() if not ok]
+    checks = "all passed" if not failed else "FAILED: " + "; ".join(failed)
+    gp = result["gp_ask_after_outage"]
+    return (
+        "| outage | workers | attempts during it (statuses) | failed attempts | retries | "
+        "calls failed | calls spanning it: p50 / max s | first success after | "
+        "asks / tells acked | trials / completed stored | lost | duplicated | checks |\n"
+        "|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n"
+        f"| {result['fault_seconds']:.1f} s | {result['processes']} | "
+        f"{result['attempts_during_fault']} ({result['statuses_during_fault']}) | "
+        f"{result['failed_attempts']} ({result['failed_by_status']}) | {result['retries']} | "
+        f"{result['calls_failed']} | {spanning['p50'] or 0:.2f} / {spanning['max'] or 0:.2f} | "
+        f"{result['first_success_after_fault_s']} s | "
+        f"{result['asks_acknowledged']} / {result['tells_acknowledged']} | "
+        f"{result['trials_stored']} / {result['tells_found']} | {result['lost']} | "
+        f"{result['duplicated']} | {checks} |\n"
+        f"\nService restarted: {result['service_restarted']}; its processes "
+        f"({result['service_processes_before']}) the same after: "
+        f"{result['service_processes_same_after']}; GP ask after the outage: trial "
+        f"{gp['number']} in {gp['seconds']} s; "
+        f"connections reset by the cut: {result['connections_reset']}; integrity / consistency "
+        f"problems: {len(result['integrity'])} / {len(result['consistency'])}; "
+        f"{'passed' if result['passed'] else 'FAILED'}.\n"
+    )
+
+
+# --------------------------------------------------------------------------------------------
 # The run and its report
 # --------------------------------------------------------------------------------------------
 
@@ -757,7 +915,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--processes", type=int, help="worker processes (concurrency)")
     parser.add_argument("--cycles", type=int, help="ask -> tell cycles per worker")
     parser.add_argument("--rounds", type=int, help="kill -9 rounds per backend")
+    parser.add_argument(
+        "--postgres-outage",
+        action="store_true",
+        help="only part 3: PostgreSQL unreachable while workers ask and tell",
+    )
+    parser.add_argument(
+        "--outage-seconds", type=float, default=10.0, help="how long the outage lasts"
+    )
     args = parser.parse_args(argv)
+    if args.postgres_outage:
+        return outage_main(args)
     config = QUICK if args.quick else FULL
     overrides = {"processes": args.processes, "cycles": args.cycles, "crash_rounds": args.rounds}
     config = StressConfig(
@@ -781,6 +949,40 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown(report))
     print(f"wrote {args.out / 'stress.json'} and {args.out / 'stress.md'}")
     return 0 if report["totals"]["passed"] else 1
+
+
+def outage_main(args: argparse.Namespace) -> int:
+    """``--postgres-outage``: part 3 alone, into ``stress.json`` and ``stress.md``."""
+    postgres, why = postgres_server(args.postgres_url)
+    if postgres is None:
+        print(f"stress: PostgreSQL does not answer: {why}", file=sys.stderr)
+        return 2
+    started = dt.datetime.now(dt.UTC)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "logs").mkdir(exist_ok=True)
+    report: dict[str, Any] = {
+        "started_at": started.isoformat(timespec="seconds"),
+        "machine": machine(),
+        "seed": args.seed,
+        "postgres": postgres.render_as_string(hide_password=True),
+    }
+    result = run_outage(
+        postgres,
+        args.out,
+        processes=args.processes or 4,
+        outage_seconds=args.outage_seconds,
+        seed=args.seed,
+    )
+    report["postgres_outage"] = result
+    report["duration_s"] = round((dt.datetime.now(dt.UTC) - started).total_seconds(), 1)
+    report["machine"]["load_average_at_end"] = load_average()
+    report["totals"] = {"lost": result["lost"], "passed": result["passed"]}
+    text = outage_markdown(result)
+    write_json(args.out / "stress.json", report)
+    write_text(args.out / "stress.md", text)
+    print(text)
+    print(f"wrote {args.out / 'stress.json'} and {args.out / 'stress.md'}")
+    return 0 if result["passed"] else 1
 
 
 if __name__ == "__main__":

@@ -114,7 +114,9 @@ class RetryPolicy:
         jitter: Largest fraction (0 to 1) cut at random from each wait.
     """
 
-    max_attempts: int = 4
+    #: Eight: the waits of a 503 add up to 17-32 s (with the service's ``Retry-After: 1``
+    #: as the floor), longer than a database restart, so a call spans one.
+    max_attempts: int = 8
     backoff: float = 0.5
     max_backoff: float = 8.0
     jitter: float = 0.5
@@ -136,7 +138,8 @@ class RetryPolicy:
         return wait
 
 
-#: ``retries=None`` and no argument: three retries, 0.5 s, 1 s, 2 s (less jitter) apart.
+#: ``retries=None`` and no argument: seven retries, 0.5 s, 1 s, 2 s, 4 s, then 8 s (less
+#: jitter) apart.
 DEFAULT_RETRIES = RetryPolicy()
 
 Method = Literal["GET", "POST", "DELETE"]

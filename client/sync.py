@@ -51,7 +51,7 @@ class Client(BaseClient):
             ``None``: wait forever).
         retries: Retries after a failed attempt, when safe (see ``gmmbo.client._base``): an int
             (that many, with the default backoff) or a :class:`gmmbo.client.RetryPolicy`
-            (default: ``RetryPolicy()``, up to 3 retries); ``0`` never retries.
+            (default: ``RetryPolicy()``, up to 7 retries); ``0`` never retries.
         transport: The httpx transport (default: a fresh ``httpx.HTTPTransport``); tests
             inject one to drop responses or fake failures.
         headers: Extra headers sent with every request.

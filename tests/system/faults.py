@@ -13,6 +13,8 @@
   to stop, writing the ledger ``tests.system.oracles.check_concurrency`` reads, plus every
   attempt.
 * ``outage_summary``: what the attempts saw before, during and after a fault.
+* ``cut_while_working``: the outage itself, between two stretches of work.
+* ``process_group``: the service's processes (to see that none died in a fault).
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ import struct
 import threading
 import time
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from types import TracebackType
 from typing import Any, Protocol
 
@@ -33,7 +36,15 @@ import httpx
 from gmmbo.client import Client
 from gmmbo.client.exceptions import GmmboClientError
 
-__all__ = ["METRIC", "Recording", "TcpProxy", "fault_worker", "outage_summary"]
+__all__ = [
+    "METRIC",
+    "Recording",
+    "TcpProxy",
+    "cut_while_working",
+    "fault_worker",
+    "outage_summary",
+    "process_group",
+]
 
 METRIC = "cost"
 
@@ -325,3 +336,48 @@ def outage_summary(
         "tells_acknowledged": sum(len(ledger["tells"]) for ledger in ledgers),
         "calls_failed": sum(len(ledger["errors"]) for ledger in ledgers),
     }
+
+
+def process_group(pgid: int) -> set[int]:
+    """The ids of the live processes in process group ``pgid`` (Linux: from ``/proc``).
+
+    ``LocalService`` runs ``gmmbo serve`` as a group leader, so this is the service and its
+    GP-fit worker processes: the same set before and after a fault means none died.
+    """
+    members = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError):
+            # pid (comm) state ppid pgrp ...: comm may hold spaces, so split after ')'.
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[2]) == pgid and fields[0] != "Z":
+                members.add(int(stat.parent.name))
+    return members
+
+
+def cut_while_working(
+    proxy: TcpProxy, seconds: float, completed: Callable[[], int], cycles: int
+) -> tuple[float, float]:
+    """Wait for ``cycles`` completed trials, cut ``proxy`` for ``seconds``, restore it and
+    wait for ``cycles`` more (``completed()`` counts them; a client's call, which retries
+    through the outage too).
+
+    Returns:
+        When the cut began and when the proxy listened again (``time.time()``).
+    """
+    _wait_for(lambda: completed() >= cycles, "the workers to get going")
+    cut_at = time.time()
+    proxy.cut()
+    time.sleep(seconds)
+    proxy.restore()
+    restored_at = time.time()
+    after = completed()
+    _wait_for(lambda: completed() >= after + cycles, "the workers to recover")
+    return cut_at, restored_at
+
+
+def _wait_for(condition: Callable[[], bool], what: str, timeout: float = 300.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out waiting for {what}")
+        time.sleep(0.05)
