@@ -31,6 +31,7 @@ from sqlalchemy.pool import ConnectionPoolEntry
 from gmmbo.service.errors import InvalidInputError
 
 __all__ = [
+    "DEFAULT_POOL_TIMEOUT_SECONDS",
     "DEFAULT_SQLITE_BUSY_TIMEOUT_MS",
     "WRITE_TRANSACTION_OPTION",
     "create_storage_engine",
@@ -42,6 +43,10 @@ __all__ = [
 
 #: How long a SQLite writer waits for the write lock before giving up.
 DEFAULT_SQLITE_BUSY_TIMEOUT_MS: Final = 5000
+
+#: How long a request waits for a pooled connection when all are in use (SQLAlchemy's
+#: default); then it is a 503 ``database_busy``.
+DEFAULT_POOL_TIMEOUT_SECONDS: Final = 30.0
 
 #: Execution option that marks a connection's transactions as writes (SQLite: IMMEDIATE).
 WRITE_TRANSACTION_OPTION: Final = "gmmbo_write_transaction"
@@ -96,7 +101,10 @@ def is_sqlite(engine: Engine) -> bool:
 
 
 def create_storage_engine(
-    url: str | URL, *, sqlite_busy_timeout_ms: int = DEFAULT_SQLITE_BUSY_TIMEOUT_MS
+    url: str | URL,
+    *,
+    sqlite_busy_timeout_ms: int = DEFAULT_SQLITE_BUSY_TIMEOUT_MS,
+    pool_timeout: float = DEFAULT_POOL_TIMEOUT_SECONDS,
 ) -> Engine:
     """Create an engine for gmmbo's storage; the caller owns it and must ``dispose()`` it.
 
@@ -108,18 +116,21 @@ def create_storage_engine(
         url: The database URL (see ``normalise_database_url``).
         sqlite_busy_timeout_ms: How long a SQLite connection waits for a lock held by
             another connection or process before failing.
+        pool_timeout: Seconds to wait for a pooled connection when every one is in use.
 
     Returns:
         A new engine with its own connection pool.
     """
     parsed = normalise_database_url(url)
+    if not pool_timeout > 0:
+        raise InvalidInputError("pool_timeout: must be positive", field="pool_timeout")
     if parsed.get_backend_name() == "postgresql":
-        return create_engine(parsed, pool_pre_ping=True)
+        return create_engine(parsed, pool_pre_ping=True, pool_timeout=pool_timeout)
     if sqlite_busy_timeout_ms < 0:
         raise InvalidInputError(
             "sqlite_busy_timeout_ms: must be zero or positive", field="sqlite_busy_timeout_ms"
         )
-    engine = create_engine(parsed)
+    engine = create_engine(parsed, pool_timeout=pool_timeout)
     _install_sqlite_transaction_control(engine, sqlite_busy_timeout_ms)
     return engine
 

@@ -52,6 +52,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.engine import URL
 from sqlalchemy.exc import DataError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from sqlalchemy.orm import Session, sessionmaker
 
 from gmmbo.client.schema import FailureReason, StudyCreate, TrialStatus
@@ -69,6 +70,7 @@ from gmmbo.service.storage.base import (
     Storage,
 )
 from gmmbo.service.storage.engine import (
+    DEFAULT_POOL_TIMEOUT_SECONDS,
     DEFAULT_SQLITE_BUSY_TIMEOUT_MS,
     WRITE_TRANSACTION_OPTION,
     create_storage_engine,
@@ -140,6 +142,9 @@ class SQLStorage(Storage):
             (``None``: never).
         idempotency_key_retention_seconds: How long a stored ``Idempotency-Key`` response
             answers retries.
+        pool_timeout: Seconds a call waits for a pooled connection when every one is in use
+            (stuck on a database that stopped answering, say); then ``UnavailableError``
+            ``database_busy``.
 
     Example:
         >>> with SQLStorage("sqlite:///./gmmbo.db") as storage:  # doctest: +SKIP
@@ -154,6 +159,7 @@ class SQLStorage(Storage):
         sqlite_busy_timeout_ms: int = DEFAULT_SQLITE_BUSY_TIMEOUT_MS,
         trial_lease_seconds: float | None = None,
         idempotency_key_retention_seconds: float = DEFAULT_IDEMPOTENCY_KEY_RETENTION_SECONDS,
+        pool_timeout: float = DEFAULT_POOL_TIMEOUT_SECONDS,
     ) -> None:
         if trial_lease_seconds is not None and not trial_lease_seconds > 0:
             raise InvalidInputError(
@@ -165,7 +171,9 @@ class SQLStorage(Storage):
                 "idempotency_key_retention_seconds: must be positive",
                 field="idempotency_key_retention_seconds",
             )
-        self._engine = create_storage_engine(url, sqlite_busy_timeout_ms=sqlite_busy_timeout_ms)
+        self._engine = create_storage_engine(
+            url, sqlite_busy_timeout_ms=sqlite_busy_timeout_ms, pool_timeout=pool_timeout
+        )
         write_engine = self._engine.execution_options(**{WRITE_TRANSACTION_OPTION: True})
         if is_sqlite(self._engine):
             read_engine = self._engine
@@ -231,6 +239,11 @@ class SQLStorage(Storage):
                 raise UnavailableError(unfixable, code="database_missing") from exc
             reason = str(exc.orig).strip().splitlines()[0] if exc.orig else type(exc).__name__
             raise UnavailableError(f"the database is unavailable ({reason}); retry later") from exc
+        except PoolTimeoutError as exc:  # every pooled connection is in use (or stuck)
+            raise UnavailableError(
+                "all of the service's database connections are in use; retry later",
+                code="database_busy",
+            ) from exc
         except DataError as exc:  # a value the database cannot store (e.g. NUL on PostgreSQL)
             reason = str(exc.orig).strip().splitlines()[0] if exc.orig else type(exc).__name__
             raise InvalidInputError(f"a value cannot be stored: {reason}") from exc
