@@ -3,7 +3,7 @@
     python -m benchmarks.stress --out DIR            # 8 processes x 25 cycles, 20 kills each
     python -m benchmarks.stress --out DIR --quick    # 3 x 4 cycles, 1 kill each (the tests)
     python -m benchmarks.stress --no-postgres        # SQLite only
-    python -m benchmarks.stress --postgres-outage    # part 3 only: 4 processes, 10 s outage
+    python -m benchmarks.stress --postgres-outage    # part 3 only: 4 processes, 10 s outages
 
 Writes ``DIR/stress.json``, ``DIR/stress.md`` (the summary that is also printed), the
 workers' ledgers and the servers' logs.
@@ -35,17 +35,19 @@ asks in the Sobol design (``n_initial`` 1000), so that requests are short and ma
 flight when the kill lands.
 
 **PostgreSQL outage** (part 3, issue 12; ``--postgres-outage``, run on its own). One
-``gmmbo serve`` reaches a fresh PostgreSQL database through a TCP proxy
-(``tests.system.faults.TcpProxy``); 4 worker processes run ask -> tell cycles with the SDK's
-default retries; once they are going the proxy is cut for ``--outage-seconds`` (10): new
-connections refused, live ones reset, as a server restart looks from the service; the
-PostgreSQL server itself is not touched. Reported: the attempts during the outage and their
-statuses (503 ``unavailable`` with ``Retry-After`` expected, nothing else), the retries,
-calls that failed (none expected), the seconds of the calls that spanned the outage, the
-first success after it, acknowledged asks and tells against the stored rows (the
-concurrency oracle), that the service was not restarted and its processes (the GP-fit
-workers) are the same ones after, and that a GP ask works after it.
-``tests/system/test_faults_postgres.py`` is its quick version (3 s, threads).
+``gmmbo serve`` on a fresh PostgreSQL database; 4 worker processes run ask -> tell cycles
+with the SDK's default retries; once they are going the database goes away for
+``--outage-seconds`` (10), in two ways (``--outage-kind``, default both): ``restart``, a
+private cluster (``initdb`` in a temporary directory, ``tests.system.faults.PrivateCluster``)
+stopped with ``pg_ctl stop -m fast`` and started again; ``proxy``, a TCP proxy in front of
+the ``--postgres-url`` server (``tests.system.faults.TcpProxy``) cut (live connections
+reset, new ones refused) and restored. The shared server is never restarted. Reported: the
+attempts during the outage and their statuses (503 ``unavailable`` with ``Retry-After``
+expected, nothing else), the retries, calls that failed (none expected), the seconds of the
+calls that spanned the outage, the first success after it, acknowledged asks and tells
+against the stored rows (the concurrency oracle), that the service was not restarted and
+its processes (the GP-fit workers) are the same ones after, and that a GP ask works after
+it. ``tests/system/test_faults_postgres.py`` is its quick version (3 s, threads).
 
 The checks are the system tests' oracles, in ``tests/system/oracles.py`` (this script runs
 from a checkout, like the tests); the servers are ``gmmbo.commands.local_service``'s
@@ -63,8 +65,10 @@ import math
 import multiprocessing
 import os
 import random
+import shutil
 import signal
 import sys
+import tempfile
 import threading
 import time
 from collections import Counter
@@ -87,6 +91,7 @@ from gmmbo.client.exceptions import GmmboClientError
 from gmmbo.commands.local_service import LocalService, start_all
 from gmmbo.service.storage.engine import normalise_database_url
 from tests.system.faults import (
+    PrivateCluster,
     TcpProxy,
     cut_while_working,
     fault_worker,
@@ -630,19 +635,38 @@ def outage_worker(index: int, url: str, study_id: str, stop: Any, ledger_path: s
 
 
 def run_outage(
-    postgres: URL, out: Path, *, processes: int, outage_seconds: float, seed: int
+    postgres: URL, out: Path, *, kind: str, processes: int, outage_seconds: float, seed: int
 ) -> dict[str, Any]:
-    """``processes`` workers ask and tell through a TCP proxy to a fresh PostgreSQL
-    database; the proxy is cut for ``outage_seconds`` (a server restart as the service
-    sees it), then restored. The workers use the SDK's default retries."""
+    """``processes`` workers ask and tell on a fresh PostgreSQL database that goes away for
+    ``outage_seconds``, then comes back. The workers use the SDK's default retries.
+
+    Args:
+        kind: ``"restart"``: the database is on a private cluster (``PrivateCluster``),
+            stopped (``pg_ctl stop -m fast``) and started again, a real restart;
+            ``"proxy"``: the database is on ``postgres``, reached through a ``TcpProxy``
+            that is cut (connections reset, then refused) and restored.
+    """
     logs = out / "logs"
     ledger_dir = out / "ledgers"
     ledger_dir.mkdir(parents=True, exist_ok=True)
-    with cleaned_up() as (databases, servers), TcpProxy(postgres.port or 5432) as proxy:
-        database = Database.postgres(postgres, "outage")
+    with contextlib.ExitStack() as stack:
+        outage: TcpProxy | PrivateCluster
+        if kind == "restart":
+            directory = Path(tempfile.mkdtemp(prefix="gmmbo-stress-pg-"))
+            stack.callback(shutil.rmtree, directory, True)
+            outage = stack.enter_context(PrivateCluster(directory))
+            database_server = normalise_database_url(outage.url)
+        else:
+            outage = stack.enter_context(TcpProxy(postgres.port or 5432))
+            database_server = postgres
+        databases, servers = stack.enter_context(cleaned_up())
+        database = Database.postgres(database_server, f"outage_{kind}")
         databases.append(database)
-        through = make_url(database.url).set(host="127.0.0.1", port=proxy.port)
-        server = new_server(through.render_as_string(False), logs / "outage.log", "process")
+        served = make_url(database.url)
+        if isinstance(outage, TcpProxy):
+            served = served.set(host="127.0.0.1", port=outage.port)
+        log = logs / f"outage-{kind}.log"
+        server = new_server(served.render_as_string(False), log, "process")
         servers.append(server)
         server.start()
         with Client(server.url, timeout=REQUEST_TIMEOUT_SECONDS) as admin:
@@ -671,7 +695,7 @@ def run_outage(
             for worker in workers:
                 worker.start()
             cut_at, restored_at = cut_while_working(
-                proxy, outage_seconds, lambda: admin.get_study(study.id).n_completed, 3 * processes
+                outage, outage_seconds, lambda: admin.get_study(study.id).n_completed, 3 * processes
             )
             stop.set()
             for worker in workers:
@@ -698,9 +722,10 @@ def run_outage(
     )
     tells_found = sum(t["status"] == "completed" for t in trials)
     return summary | {
+        "kind": kind,
         "processes": processes,
         "outage_seconds_planned": outage_seconds,
-        "connections_reset": proxy.reset,
+        "connections_reset": outage.reset if isinstance(outage, TcpProxy) else None,
         "service_restarted": service_restarted,
         "service_processes_before": len(group_before),
         "service_processes_same_after": group_before == group_after,
@@ -728,32 +753,39 @@ def run_outage(
     }
 
 
-def outage_markdown(result: Mapping[str, Any]) -> str:
-    spanning = result["call_seconds_spanning_fault"]
-    failed = [name for name, ok in result["checks"].items() if not ok]
-    checks = "all passed" if not failed else "FAILED: " + "; ".join(failed)
-    gp = result["gp_ask_after_outage"]
-    return (
-        "| outage | workers | attempts during it (statuses) | failed attempts | retries | "
-        "calls failed | calls spanning it: p50 / max s | first success after | "
-        "asks / tells acked | trials / completed stored | lost | duplicated | checks |\n"
-        "|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n"
-        f"| {result['fault_seconds']:.1f} s | {result['processes']} | "
-        f"{result['attempts_during_fault']} ({result['statuses_during_fault']}) | "
-        f"{result['failed_attempts']} ({result['failed_by_status']}) | {result['retries']} | "
-        f"{result['calls_failed']} | {spanning['p50'] or 0:.2f} / {spanning['max'] or 0:.2f} | "
-        f"{result['first_success_after_fault_s']} s | "
-        f"{result['asks_acknowledged']} / {result['tells_acknowledged']} | "
-        f"{result['trials_stored']} / {result['tells_found']} | {result['lost']} | "
-        f"{result['duplicated']} | {checks} |\n"
-        f"\nService restarted: {result['service_restarted']}; its processes "
-        f"({result['service_processes_before']}) the same after: "
-        f"{result['service_processes_same_after']}; GP ask after the outage: trial "
-        f"{gp['number']} in {gp['seconds']} s; "
-        f"connections reset by the cut: {result['connections_reset']}; integrity / consistency "
-        f"problems: {len(result['integrity'])} / {len(result['consistency'])}; "
-        f"{'passed' if result['passed'] else 'FAILED'}.\n"
-    )
+def outage_markdown(results: Sequence[Mapping[str, Any]]) -> str:
+    lines = [
+        "| outage | seconds | workers | attempts during it (statuses) | failed attempts | "
+        "retries | calls failed | calls spanning it: p50 / max s | first success after | "
+        "asks / tells acked | trials / completed stored | lost | duplicated | checks |",
+        "|---|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    notes = [""]
+    for r in results:
+        spanning = r["call_seconds_spanning_fault"]
+        failed = [name for name, ok in r["checks"].items() if not ok]
+        checks = "all passed" if not failed else "FAILED: " + "; ".join(failed)
+        lines.append(
+            f"| {r['kind']} | {r['fault_seconds']:.1f} | {r['processes']} | "
+            f"{r['attempts_during_fault']} ({r['statuses_during_fault']}) | "
+            f"{r['failed_attempts']} ({r['failed_by_status']}) | {r['retries']} | "
+            f"{r['calls_failed']} | {spanning['p50'] or 0:.2f} / {spanning['max'] or 0:.2f} | "
+            f"{r['first_success_after_fault_s']} s | "
+            f"{r['asks_acknowledged']} / {r['tells_acknowledged']} | "
+            f"{r['trials_stored']} / {r['tells_found']} | {r['lost']} | {r['duplicated']} | "
+            f"{checks} |"
+        )
+        gp = r["gp_ask_after_outage"]
+        notes.append(
+            f"{r['kind']}: service restarted {r['service_restarted']}; its processes "
+            f"({r['service_processes_before']}) the same after: "
+            f"{r['service_processes_same_after']}; GP ask after the outage: trial "
+            f"{gp['number']} in {gp['seconds']} s; connections reset by the cut: "
+            f"{r['connections_reset']}; integrity / consistency problems: "
+            f"{len(r['integrity'])} / {len(r['consistency'])}; "
+            f"{'passed' if r['passed'] else 'FAILED'}."
+        )
+    return "\n".join(lines + notes) + "\n"
 
 
 # --------------------------------------------------------------------------------------------
@@ -923,6 +955,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--outage-seconds", type=float, default=10.0, help="how long the outage lasts"
     )
+    parser.add_argument(
+        "--outage-kind",
+        choices=("both", "restart", "proxy"),
+        default="both",
+        help="restart: a private cluster stopped and started (needs initdb, pg_ctl); "
+        "proxy: a TCP proxy in front of --postgres-url cut and restored",
+    )
     args = parser.parse_args(argv)
     if args.postgres_outage:
         return outage_main(args)
@@ -966,23 +1005,34 @@ def outage_main(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "postgres": postgres.render_as_string(hide_password=True),
     }
-    result = run_outage(
-        postgres,
-        args.out,
-        processes=args.processes or 4,
-        outage_seconds=args.outage_seconds,
-        seed=args.seed,
-    )
-    report["postgres_outage"] = result
+    kinds = ["restart", "proxy"] if args.outage_kind == "both" else [args.outage_kind]
+    if "restart" in kinds and (why := PrivateCluster.available()) is not None:
+        print(f"stress: no private PostgreSQL cluster to restart: {why}", file=sys.stderr)
+        return 2
+    results = [
+        run_outage(
+            postgres,
+            args.out,
+            kind=kind,
+            processes=args.processes or 4,
+            outage_seconds=args.outage_seconds,
+            seed=args.seed,
+        )
+        for kind in kinds
+    ]
+    report["postgres_outage"] = results
     report["duration_s"] = round((dt.datetime.now(dt.UTC) - started).total_seconds(), 1)
     report["machine"]["load_average_at_end"] = load_average()
-    report["totals"] = {"lost": result["lost"], "passed": result["passed"]}
-    text = outage_markdown(result)
+    report["totals"] = {
+        "lost": sum(r["lost"] for r in results),
+        "passed": all(r["passed"] for r in results),
+    }
+    text = outage_markdown(results)
     write_json(args.out / "stress.json", report)
     write_text(args.out / "stress.md", text)
     print(text)
     print(f"wrote {args.out / 'stress.json'} and {args.out / 'stress.md'}")
-    return 0 if result["passed"] else 1
+    return 0 if report["totals"]["passed"] else 1
 
 
 if __name__ == "__main__":

@@ -6,6 +6,8 @@
   live connection is reset; :meth:`TcpProxy.restore` listens again on the same port. The
   database server itself is never touched, so other users of a shared server are not
   disturbed.
+* ``PrivateCluster``: a PostgreSQL cluster of its own (``initdb`` in a temporary
+  directory), which can be stopped and started for real: a true server restart.
 * ``Recording``: an httpx transport (a real ``HTTPTransport`` underneath) that notes every
   attempt's status, ``Retry-After`` and error code, so that the retries the SDK made are
   counted where they happen.
@@ -21,8 +23,11 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
+import shutil
 import socket
 import struct
+import subprocess
 import threading
 import time
 from collections import Counter
@@ -35,9 +40,12 @@ import httpx
 
 from gmmbo.client import Client
 from gmmbo.client.exceptions import GmmboClientError
+from gmmbo.commands.local_service import free_port
 
 __all__ = [
     "METRIC",
+    "Outage",
+    "PrivateCluster",
     "Recording",
     "TcpProxy",
     "cut_while_working",
@@ -354,15 +362,23 @@ def process_group(pgid: int) -> set[int]:
     return members
 
 
+class Outage(Protocol):
+    """What ``cut_while_working`` cuts: a ``TcpProxy`` or a ``PrivateCluster``."""
+
+    def cut(self) -> None: ...
+
+    def restore(self) -> None: ...
+
+
 def cut_while_working(
-    proxy: TcpProxy, seconds: float, completed: Callable[[], int], cycles: int
+    proxy: Outage, seconds: float, completed: Callable[[], int], cycles: int
 ) -> tuple[float, float]:
     """Wait for ``cycles`` completed trials, cut ``proxy`` for ``seconds``, restore it and
     wait for ``cycles`` more (``completed()`` counts them; a client's call, which retries
     through the outage too).
 
     Returns:
-        When the cut began and when the proxy listened again (``time.time()``).
+        When the cut began and when the database could be reached again (``time.time()``).
     """
     _wait_for(lambda: completed() >= cycles, "the workers to get going")
     cut_at = time.time()
@@ -381,3 +397,68 @@ def _wait_for(condition: Callable[[], bool], what: str, timeout: float = 300.0) 
         if time.monotonic() > deadline:
             raise TimeoutError(f"timed out waiting for {what}")
         time.sleep(0.05)
+
+
+class PrivateCluster:
+    """A PostgreSQL cluster of its own (``initdb`` in ``directory``), to restart for real.
+
+    Needs PostgreSQL's server programs on ``PATH``; as root they run as the ``postgres``
+    user (the server refuses root). :meth:`cut` is ``pg_ctl stop -m fast`` (every session
+    is told the server is shutting down, then new connections are refused), :meth:`restore`
+    ``pg_ctl start``. No other user's server is touched.
+
+    Args:
+        directory: An empty directory for the cluster, its socket and its log.
+        port: The TCP port on 127.0.0.1 (0: a free one).
+    """
+
+    def __init__(self, directory: Path, port: int = 0) -> None:
+        self.directory = directory
+        self.data = directory / "data"
+        self.port = port or free_port()
+        self._as = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
+
+    @staticmethod
+    def available() -> str | None:
+        """Why a private cluster cannot run here, or ``None`` if it can."""
+        missing = [name for name in ("initdb", "pg_ctl") if shutil.which(name) is None]
+        if missing:
+            return f"{' and '.join(missing)} not on PATH"
+        if os.geteuid() == 0 and shutil.which("runuser") is None:
+            return "running as root without runuser (the server refuses root)"
+        return None
+
+    @property
+    def url(self) -> str:
+        """The cluster's maintenance database (``postgres``), over TCP."""
+        return f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/postgres"
+
+    def _run(self, *command: str) -> None:
+        subprocess.run([*self._as, *command], check=True, capture_output=True, timeout=120)
+
+    def __enter__(self) -> PrivateCluster:
+        if self._as:
+            shutil.chown(self.directory, "postgres")
+        self._run("initdb", "-D", str(self.data), "-U", "postgres", "-A", "trust", "--no-sync")
+        self.restore()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        with contextlib.suppress(subprocess.SubprocessError):
+            self.cut()
+        shutil.rmtree(self.data, ignore_errors=True)
+
+    def restore(self) -> None:
+        """``pg_ctl start`` (waits until the server accepts connections)."""
+        options = f"-p {self.port} -k {self.directory} -c listen_addresses=127.0.0.1 -c fsync=off"
+        log = str(self.directory / "postgres.log")
+        self._run("pg_ctl", "-D", str(self.data), "-o", options, "-l", log, "-w", "start")
+
+    def cut(self) -> None:
+        """``pg_ctl stop -m fast``: sessions are ended, the server exits."""
+        self._run("pg_ctl", "-D", str(self.data), "-m", "fast", "-w", "stop")

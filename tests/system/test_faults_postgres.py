@@ -1,16 +1,19 @@
 """PostgreSQL goes away while 4 workers ask and tell (issue 12, "faults not yet tried").
 
 A real ``gmmbo serve`` (``LocalService``) talks to a fresh PostgreSQL database through a
-TCP proxy (``tests.system.faults.TcpProxy``); the proxy is cut for a few seconds, as a
-server restart looks from the service (new connections refused, live ones reset), then
-restored. The PostgreSQL server itself is not touched. Four worker threads run ask -> tell
+TCP proxy (``tests.system.faults.TcpProxy``). For a few seconds the database is gone as a
+server restart looks from the service: its sessions are terminated by the server (the
+message a fast shutdown sends), the proxy resets what is left and refuses new connections;
+then the proxy is restored. The shared PostgreSQL server itself is not restarted, and no
+other database's session is touched. Four worker threads run ask -> tell
 cycles with the SDK's default retries all along.
 
 What must hold: every attempt that failed got 503 ``unavailable`` with ``Retry-After``
 (no 500, no hang), the SDK's retries carry every worker through (no call fails), the
 service recovers without a restart of its own, and every acknowledged ask and tell is
 stored as acknowledged (``tests.system.oracles``). The long version (10 s, 4 processes) is
-``python -m benchmarks.stress --postgres-outage``.
+``python -m benchmarks.stress --postgres-outage``, which also restarts a private cluster
+for real.
 """
 
 from __future__ import annotations
@@ -24,7 +27,9 @@ from typing import Any
 
 import httpx
 import pytest
+from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
+from sqlalchemy.pool import NullPool
 
 from benchmarks.stress import SPACE, Database, postgres_server
 from gmmbo.client import Client
@@ -68,6 +73,38 @@ def _through(proxy: TcpProxy, url: str) -> str:
     return make_url(url).set(host="127.0.0.1", port=proxy.port).render_as_string(False)
 
 
+class _Restart:
+    """A restart of the database's server as the service sees it, on a shared server: the
+    database's sessions are terminated (each told so by the server, as in a fast
+    shutdown), and the proxy resets what is left and refuses new connections until it is
+    restored. Other databases' sessions are not touched."""
+
+    def __init__(self, proxy: TcpProxy, database_url: str) -> None:
+        self.proxy = proxy
+        url = make_url(database_url)
+        self.name = url.database
+        self.maintenance = url.set(database="postgres")
+        self.terminated = 0
+
+    def cut(self) -> None:
+        engine = create_engine(self.maintenance, isolation_level="AUTOCOMMIT", poolclass=NullPool)
+        try:
+            with engine.connect() as connection:
+                self.terminated += connection.execute(
+                    text(
+                        "SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity "
+                        "WHERE datname = :name AND pid <> pg_backend_pid()"
+                    ),
+                    {"name": self.name},
+                ).scalar_one()
+        finally:
+            engine.dispose()
+        self.proxy.cut()
+
+    def restore(self) -> None:
+        self.proxy.restore()
+
+
 @pytest.mark.postgres
 def test_workers_ride_out_a_postgres_restart(database: Database, tmp_path: Path) -> None:
     with TcpProxy(make_url(database.url).port or 5432) as proxy:
@@ -95,8 +132,9 @@ def test_workers_ride_out_a_postgres_restart(database: Database, tmp_path: Path)
             threads = [threading.Thread(target=work, args=(i,)) for i in range(WORKERS)]
             for thread in threads:
                 thread.start()
+            restart = _Restart(proxy, database.url)
             cut_at, restored_at = cut_while_working(
-                proxy, OUTAGE_SECONDS, lambda: admin.get_study(study.id).n_completed, 2 * WORKERS
+                restart, OUTAGE_SECONDS, lambda: admin.get_study(study.id).n_completed, 2 * WORKERS
             )
             stop.set()
             for thread in threads:
@@ -111,7 +149,7 @@ def test_workers_ride_out_a_postgres_restart(database: Database, tmp_path: Path)
 
     assert not any(thread.is_alive() for thread in threads)
     summary = outage_summary(ledgers, cut_at, restored_at)
-    assert proxy.reset > 0, "the cut found no live connection to reset"
+    assert restart.terminated > 0, "the restart found no session of the service's to end"
     # Every attempt that failed was a 503 naming the database, with Retry-After.
     assert summary["failed_attempts"] > 0, summary
     assert set(summary["failed_by_status"]) == {"503 unavailable"}, summary
