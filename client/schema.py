@@ -569,6 +569,85 @@ class TrialList(WireModel):
 
 
 # --------------------------------------------------------------------------------------------
+# Progress: what a watcher (the dashboard) reads
+# --------------------------------------------------------------------------------------------
+
+TrialSource = Literal["ask", "attach"]
+#: Sort orders of ``GET /v1/studies/{id}/trial-page``: by number or by the objective's value.
+TrialOrder = Literal["number", "-number", "value", "-value"]
+
+
+class StudyProgress(WireModel):
+    """Where a study stands: counts, best value, the kernel in use, the last activity."""
+
+    id: str
+    name: str
+    created_at: datetime
+    kernel: KernelName = Field(description="The study's kernel setting")
+    model_kernel: FittedKernelName | None = Field(
+        description="The kernel of the model in use (the chosen one for `auto`); null "
+        "before the first fit"
+    )
+    metric: MetricName
+    goal: Goal
+    n_trials: WireInt
+    n_completed: WireInt
+    n_pending: WireInt
+    n_failed: WireInt
+    best_value: float | None = Field(description="Best completed value of the objective")
+    last_activity_at: datetime = Field(
+        description="The latest ask, attach or finish (the study's creation before any)"
+    )
+    version: WireInt = Field(
+        description="Changes whenever the study's trials change: poll it to know when to "
+        "reload the rest"
+    )
+
+
+class StudyProgressList(WireModel):
+    studies: list[StudyProgress]
+
+
+class TrialHistory(WireModel):
+    """Every trial of a study as columns (no policies), by number: what a progress curve
+    needs, small enough for 10,000 trials."""
+
+    metric: MetricName
+    goal: Goal
+    n_initial: WireInt = Field(description="The study's Sobol design size")
+    number: list[WireInt]
+    status: list[TrialStatus]
+    source: list[TrialSource] = Field(
+        description="`ask` (suggested by the service) or `attach` (evaluated elsewhere)"
+    )
+    value: list[float | None] = Field(
+        description="The objective's value of a completed trial, else null"
+    )
+    best: list[float | None] = Field(description="Best value so far, after each trial")
+    finished_at: list[datetime | None]
+
+
+class TrialPage(WireModel):
+    """One page of a study's trials."""
+
+    trials: list[TrialPublic]
+    total: WireInt = Field(description="Trials that match the filter, over all pages")
+    offset: WireInt
+    limit: WireInt
+
+
+class PolicyReference(WireModel):
+    """A policy's GMR reference: the conditional mean (and standard deviation) of its output
+    dimensions at the study's declared query points."""
+
+    inputs: list[WireInt]
+    outputs: list[WireInt]
+    points: list[list[float]] = Field(description="``P x I`` query points")
+    mean: list[list[float]] = Field(description="``P x O`` conditional means")
+    std: list[list[float]] = Field(description="``P x O`` conditional standard deviations")
+
+
+# --------------------------------------------------------------------------------------------
 # Model and predictions
 # --------------------------------------------------------------------------------------------
 

@@ -19,13 +19,14 @@ from gmmbo.service.api.errors import install_error_handlers
 from gmmbo.service.api.keys import ApiKeys
 from gmmbo.service.api.middleware import BodySizeLimit, record_latency, require_json_body
 from gmmbo.service.api.openapi import install_openapi, serve_swagger_ui
-from gmmbo.service.api.routes import health, studies, trials
+from gmmbo.service.api.routes import health, progress, studies, trials
 from gmmbo.service.bo.suggest import AcquisitionSettings
 from gmmbo.service.metrics import ServiceMetrics
 from gmmbo.service.operations import StudyOperations
 from gmmbo.service.settings import Settings
 from gmmbo.service.storage import SQLStorage
 from gmmbo.service.structured_logging import configure_logging
+from gmmbo.service.ui import install_ui
 
 logger = logging.getLogger("gmmbo.app")
 
@@ -90,10 +91,11 @@ def create_app(
     app.state.settings = settings
     app.state.metrics = ServiceMetrics()
     install_error_handlers(app)
-    for router in (studies.router, trials.router):
+    for router in (studies.router, trials.router, progress.router):
         app.include_router(router, dependencies=[Depends(require_json_body)])
     app.include_router(health.router)
     serve_swagger_ui(app)
+    install_ui(app)
 
     install_openapi(app, api_keys=settings.api_keys is not None)
     record_latency(app, app.state.metrics)

@@ -103,6 +103,15 @@ def run(args: argparse.Namespace) -> int:
         access_log=False,
     )
     server = uvicorn.Server(config)
+    if settings.port:  # port 0: the system picks one, uvicorn's own log line names it
+        shown = "localhost" if settings.host in ("0.0.0.0", "::") else settings.host
+        shown = f"[{shown}]" if ":" in shown else shown
+        print(
+            f"gmmbo serve: dashboard at http://{shown}:{settings.port}/ui/, "
+            f"API docs at http://{shown}:{settings.port}/docs",
+            file=sys.stderr,
+            flush=True,
+        )
     try:
         server.run()
     except KeyboardInterrupt:

@@ -107,3 +107,19 @@ def test_a_key_cannot_reach_another_keys_study(alice: httpx.Client, bob: httpx.C
     assert [s["id"] for s in alice.get("/v1/studies").json()["studies"]] == [study_id]
     assert alice.get(f"/v1/studies/{study_id}/trials").json() == before
     assert [t["id"] for t in ask(alice, study_id, count=1, worker_id="robot")] == [second["id"]]
+
+
+def test_one_keys_progress_is_invisible_to_another(
+    keyed_server: LiveServer, alice: httpx.Client, bob: httpx.Client
+) -> None:
+    alices = create_study(alice, name="alice")
+    added = alice.post(
+        f"/v1/studies/{alices}/trials", json={"policy": policy_body(), "values": {"cost": 0.5}}
+    )
+    assert added.status_code == 201, added.text
+    assert [s["id"] for s in alice.get("/v1/progress").json()["studies"]] == [alices]
+    assert bob.get("/v1/progress").json() == {"studies": []}
+    for path in ("progress", "history", "trial-page", f"trials/{added.json()['id']}/reference"):
+        assert_error(bob.get(f"/v1/studies/{alices}/{path}"), 404)
+    with keyed_server.client() as anonymous:
+        assert_error(anonymous.get("/v1/progress"), 401)

@@ -9,26 +9,13 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterator
-from pathlib import Path
-from urllib.parse import urlsplit
 
 import httpx
 import pytest
-from playwright.sync_api import Route, sync_playwright
 
 from gmmbo.service.api.openapi import SWAGGER_UI_ASSETS
+from tests.browser import OnlyLoopback, chromium
 from tests.service.api.live_server import LiveServer, live_server, service_settings
-
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
-LOOPBACK = frozenset({"127.0.0.1", "localhost", "[::1]", "::1"})
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +41,6 @@ def test_the_docs_page_loads_its_files_from_the_service(docs_server: LiveServer)
 
 
 def test_swagger_ui_renders_every_operation_with_no_network(docs_server: LiveServer) -> None:
-    assert Path(CHROMIUM).is_file(), f"{CHROMIUM} is missing: apt-get install -y chromium"
     with httpx.Client(base_url=docs_server.url) as client:
         document = client.get("/openapi.json").json()
     operations = {
@@ -63,32 +49,19 @@ def test_swagger_ui_renders_every_operation_with_no_network(docs_server: LiveSer
         for method in methods
         if method in {"get", "post", "delete", "put", "patch"}
     }
-    outside: list[str] = []
-
-    def only_loopback(route: Route) -> None:
-        host = urlsplit(route.request.url).hostname or ""
-        if route.request.url.startswith(("data:", "blob:")) or host in LOOPBACK:
-            route.continue_()
-        else:
-            outside.append(route.request.url)
-            route.abort()
-
-    with sync_playwright() as playwright:
-        browser = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page()
-            page.route("**/*", only_loopback)
-            page.goto(f"{docs_server.url}/docs")
-            page.wait_for_selector(".opblock-summary", timeout=60_000)
-            shown = set()
-            for block in page.query_selector_all(".opblock-summary"):
-                method = block.query_selector(".opblock-summary-method")
-                path = block.query_selector(".opblock-summary-path")
-                assert method is not None and path is not None
-                shown.add((method.inner_text().strip(), path.inner_text().strip()))
-            title = page.inner_text(".info .title")
-        finally:
-            browser.close()
-    assert outside == []
+    only_loopback = OnlyLoopback()
+    with chromium() as browser:
+        page = browser.new_page()
+        page.route("**/*", only_loopback)
+        page.goto(f"{docs_server.url}/docs")
+        page.wait_for_selector(".opblock-summary", timeout=60_000)
+        shown = set()
+        for block in page.query_selector_all(".opblock-summary"):
+            method = block.query_selector(".opblock-summary-method")
+            path = block.query_selector(".opblock-summary-path")
+            assert method is not None and path is not None
+            shown.add((method.inner_text().strip(), path.inner_text().strip()))
+        title = page.inner_text(".info .title")
+    assert only_loopback.outside == []
     assert shown == operations
     assert "gmmbo" in title

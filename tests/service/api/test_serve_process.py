@@ -93,7 +93,10 @@ def test_serve_round_trip_then_restart_keeps_the_study(database_url: str, tmp_pa
         "seed": 4,
     }
     with serve(database_url, tmp_path / "first.log") as first:
+        shown = f"dashboard at {first.url}/ui/"
+        assert shown in (tmp_path / "first.log").read_text(), "serve names the dashboard's URL"
         with httpx.Client(base_url=first.url, timeout=120.0) as client:
+            assert client.get("/", follow_redirects=True).url.path == "/ui/"
             created = client.post("/v1/studies", json=body)
             assert created.status_code == 201, created.text
             study_id = created.json()["id"]
