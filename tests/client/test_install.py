@@ -87,6 +87,10 @@ def test_make_dist_builds_a_wheel_of_the_gmmbo_package_only(robot: RobotVenv) ->
     assert listing.returncode == 0, listing.stderr
     for module in ("client/schema.py", "commands/cli.py", "service/app.py", "simulator/arm.py"):
         assert f"gmmbo/{module}" in listing.stdout
+    # The dashboard's files (package data) ship too, the vendored chart library's licence with it.
+    for asset in ("index.html", "app.js", "app.css", "vendor/uplot/uPlot.iife.min.js"):
+        assert f"gmmbo/service/ui/static/{asset}" in listing.stdout, asset
+    assert "gmmbo/service/ui/static/vendor/uplot/LICENSE" in listing.stdout
     # One top-level import name: nothing that another distribution could shadow.
     tops = {
         line.split()[0].split("/")[0]
