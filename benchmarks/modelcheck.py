@@ -48,7 +48,6 @@ import contextlib
 import importlib.util
 import json
 import math
-import os
 import sys
 import time
 import traceback
@@ -71,6 +70,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
+from benchmarks.results import write_json, write_text
 from benchmarks.search import (
     TASK_ALIASES,
     TASKS,
@@ -422,9 +422,7 @@ def save_file(
             r["n_train"],
         )
     )
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(strict_json(results), indent=1) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    write_json(path, strict_json(results), indent=1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -880,7 +878,7 @@ def report(results: dict[str, Any], out: Path) -> str:
     stats = summarise(results)
     text = markdown(results, stats)
     results["summary"] = stats
-    (out / "modelcheck.md").write_text(text, encoding="utf-8")
+    write_text(out / "modelcheck.md", text)
     plot(results, stats, out / "modelcheck.png")
     print(text, flush=True)
     return text

@@ -90,8 +90,6 @@ import json
 import logging
 import math
 import os
-import platform
-import signal
 import sys
 import time
 import traceback
@@ -101,7 +99,6 @@ from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from functools import cache
 from pathlib import Path
-from types import FrameType
 from typing import Any, Literal
 
 import numpy as np
@@ -116,13 +113,15 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from benchmarks.machine_info import cpu_model, git_revision, load_average
+from benchmarks.machine_info import describe, git_revision
 from benchmarks.processes import wait_idle
+from benchmarks.results import write_json, write_text
 from gmmbo.client.schema import GMMPolicy, Goal, KernelName, SpaceSpec
 from gmmbo.client.study import Progress as TrialProgress
 from gmmbo.client.study import Study
 from gmmbo.client.sync import Client
 from gmmbo.commands.local_service import LocalService
+from gmmbo.commands.signals import sigterm_as_interrupt
 from gmmbo.service.bo.space import DTYPE, PolicySpace
 from gmmbo.simulator.suite import SUITE, SuiteTask, suite_task
 
@@ -269,32 +268,30 @@ def greenlet_importable() -> bool:
     return True
 
 
+#: The libraries whose versions a search file records (``machine()``).
+RECORDED_PACKAGES = (
+    "botorch",
+    "gpytorch",
+    "optuna",
+    "cma",
+    "ax-platform",
+    "jax",
+    "numpyro",
+    "greenlet",
+)
+
+
 def machine() -> dict[str, Any]:
-    return {
-        "cpu_model": cpu_model(),
-        "cores": os.cpu_count(),
-        "load_average_at_start": load_average(),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "torch_threads": torch.get_num_threads(),
-        "xla_flags": os.environ.get("XLA_FLAGS"),
-        **{
-            name.replace("-", "_"): package_version(name)
-            for name in (
-                "botorch",
-                "gpytorch",
-                "optuna",
-                "cma",
-                "ax-platform",
-                "jax",
-                "numpyro",
-                "greenlet",
-            )
-        },
-        "greenlet_importable": greenlet_importable(),
-        "gmmbo_revision": git_revision(),
-    }
+    """The machine (``machine_info.describe``), torch and the peers' library versions."""
+    versions = {name.replace("-", "_"): package_version(name) for name in RECORDED_PACKAGES}
+    return describe(
+        torch=torch.__version__,
+        torch_threads=torch.get_num_threads(),
+        xla_flags=os.environ.get("XLA_FLAGS"),
+        **versions,
+        greenlet_importable=greenlet_importable(),
+        gmmbo_revision=git_revision(),
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -839,29 +836,12 @@ def save_results(
                     ]
                     results["invocations"].sort(key=lambda i: str(i.get("started")))
         results["runs"].sort(key=_order)
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        text = json.dumps(strict_json(results), indent=1, allow_nan=False)
-        tmp.write_text(text + "\n", encoding="utf-8")
-        os.replace(tmp, path)
+        write_json(path, strict_json(results), indent=1, allow_nan=False)
 
 
 # --------------------------------------------------------------------------------------------
 # Running them all
 # --------------------------------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def sigterm_as_interrupt() -> Iterator[None]:
-    """A terminated benchmark still stops its service and keeps its file."""
-
-    def interrupt(signum: int, frame: FrameType | None) -> None:
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def one_run(
@@ -1485,7 +1465,7 @@ def report(results: dict[str, Any], out: Path, console: Console) -> str:
     if skips:
         parts += ["", "Skipped runs (retried by the next invocation):", *skips]
     body = "\n".join(parts) + "\n"
-    (out / "search.md").write_text(body, encoding="utf-8")
+    write_text(out / "search.md", body)
     results["summary"] = stats
     plot_curves(results, out / "search.png")
     plot_finals(results, out / "search_final.png")

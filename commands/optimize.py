@@ -12,15 +12,12 @@ import argparse
 import contextlib
 import csv
 import json
-import signal
 import sys
-import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from types import FrameType, ModuleType
+from types import ModuleType
 from typing import Any, Literal, get_args
 
 from rich.console import Console
@@ -39,6 +36,7 @@ from gmmbo.client.study import Progress as TrialProgress
 from gmmbo.client.study import Study
 from gmmbo.client.sync import Client
 from gmmbo.commands.local_service import LocalService, LocalServiceError
+from gmmbo.commands.signals import sigterm_as_interrupt
 
 TaskName = Literal["f1", "f2"]
 
@@ -220,24 +218,6 @@ def check_options(options: SearchOptions) -> None:
         raise UsageError("--seed: between 0 and 2**31 - 1")
     if options.out.exists() and not options.out.is_dir():
         raise UsageError(f"--out: {options.out} exists and is not a directory")
-
-
-@contextlib.contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """Turn SIGTERM into KeyboardInterrupt while the search runs, so that a terminated
-    search still stops its local service (only in the main thread)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def interrupt(signum: int, frame: FrameType | None) -> None:
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def search(options: SearchOptions, console: Console) -> SearchOutcome:
@@ -460,7 +440,7 @@ def run_search(options: SearchOptions, prog: str) -> tuple[int, SearchOutcome | 
     """Run a search as a command: messages, exit status, Ctrl-C and SIGTERM."""
     console = Console(stderr=True)
     try:
-        with _sigterm_as_interrupt():
+        with sigterm_as_interrupt():
             outcome = search(options, console)
     except UsageError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
