@@ -40,6 +40,19 @@ VARIANTS = [
 ]
 
 
+@pytest.fixture(params=KERNELS)
+def kernel(request: pytest.FixtureRequest) -> FittedKernelName:
+    """Each kernel that has training terms."""
+    name: FittedKernelName = request.param
+    return name
+
+
+@pytest.fixture(params=VARIANTS, ids=lambda v: v["covariance"])
+def variant_space(request: pytest.FixtureRequest) -> PolicySpace:
+    """K = 3 components in D = 3 dimensions, in each variant of covariance and weights."""
+    return make_space(n_components=3, n_dims=3, **request.param)
+
+
 def _kernels(
     space: PolicySpace, kernel: FittedKernelName, x: torch.Tensor, seed: int = 0
 ) -> tuple[ScaleKernel, ScaleKernel]:
@@ -53,14 +66,11 @@ def _kernels(
     return with_terms, without  # type: ignore[return-value]
 
 
-@pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: v["covariance"])
-@pytest.mark.parametrize("kernel", KERNELS)
 def test_the_terms_path_equals_the_from_scratch_path(
-    kernel: FittedKernelName, variant: dict
+    kernel: FittedKernelName, variant_space: PolicySpace
 ) -> None:
-    space = make_space(n_components=3, n_dims=3, **variant)
-    x = space.sample(14, seed=1)
-    with_terms, without = _kernels(space, kernel, x)
+    x = variant_space.sample(14, seed=1)
+    with_terms, without = _kernels(variant_space, kernel, x)
     # The training Gram (every marginal-likelihood step), also as an equal copy of x.
     for train in (x, x.clone()):
         expected = without(train).to_dense()
@@ -68,7 +78,7 @@ def test_the_terms_path_equals_the_from_scratch_path(
     # New points against the training set: one pass (few points) and two (many), with the
     # gradient the acquisition search follows, and with a batch of training sets.
     for m in (3, 20):
-        new = space.sample(m, seed=2 + m)
+        new = variant_space.sample(m, seed=2 + m)
         grads = []
         for covar in (with_terms, without):
             point = new.clone().requires_grad_(True)
@@ -77,12 +87,11 @@ def test_the_terms_path_equals_the_from_scratch_path(
             grads.append((value.detach(), point.grad))
         assert close(grads[0][0], grads[1][0])
         assert close(grads[0][1], grads[1][1])  # type: ignore[arg-type]
-    batch = space.sample(6, seed=9).reshape(2, 3, -1)
+    batch = variant_space.sample(6, seed=9).reshape(2, 3, -1)
     expanded = x.expand(2, *x.shape)
     assert close(with_terms(batch, expanded).to_dense(), without(batch, expanded).to_dense())
 
 
-@pytest.mark.parametrize("kernel", KERNELS)
 def test_the_prepared_cross_covariance_equals_the_kernel(kernel: FittedKernelName) -> None:
     """The acquisition's fast path: the training side at fixed hyperparameters, computed once."""
     space = make_space(n_components=3, n_dims=3, covariance="full", weights="learned")
@@ -101,12 +110,10 @@ def test_the_prepared_cross_covariance_equals_the_kernel(kernel: FittedKernelNam
             assert close(a.grad, b.grad)  # type: ignore[arg-type]
 
 
-@pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: v["covariance"])
-@pytest.mark.parametrize("kernel", KERNELS)
 def test_appended_trials_extend_the_terms_to_those_built_afresh(
-    kernel: FittedKernelName, variant: dict
+    kernel: FittedKernelName, variant_space: PolicySpace
 ) -> None:
-    space = make_space(n_components=3, n_dims=3, **variant)
+    space = variant_space
     x = space.sample(13, seed=6)
     terms = training_terms(space, kernel, x[:1])
     for n in (2, 7, 8, 13):  # one trial, then several at once
@@ -161,7 +168,6 @@ def _assert_same_terms(a: TrainingTerms, b: TrainingTerms) -> None:
         raise AssertionError(type(a))
 
 
-@pytest.mark.parametrize("kernel", KERNELS)
 def test_forward_leaves_the_kernel_as_it_found_it(kernel: FittedKernelName) -> None:
     """Stateless: no call changes what the kernel holds, so the order of calls cannot matter."""
     space = make_space(n_components=2, n_dims=3)
