@@ -28,6 +28,8 @@ from tests.client.conftest import API_KEY
 
 ROOT = Path(__file__).resolve().parents[2]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+#: How long an interrupted ``gmmbo optimize`` may take to stop its service and write files.
+STOP_TIMEOUT_SECONDS = 300
 
 
 def gmmbo(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
@@ -164,7 +166,9 @@ def test_an_interrupted_search_stops_its_service_and_keeps_its_trials(
                     break
                 time.sleep(0.2)
         process.send_signal(sig)
-        _, stderr = process.communicate(timeout=120)
+        # Stopping the service and writing the files: seconds, but minutes on a loaded
+        # machine (120 s was once not enough on 2 busy cores).
+        _, stderr = process.communicate(timeout=STOP_TIMEOUT_SECONDS)
     finally:
         if process.poll() is None:
             process.kill()

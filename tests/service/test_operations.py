@@ -6,6 +6,7 @@ import itertools
 import threading
 from pathlib import Path
 
+import pytest
 import torch
 
 from gmmbo.client.schema import AttachRequest, GMMPolicy, StudyCreate, TellRequest
@@ -196,6 +197,10 @@ AUTO_SPEC = StudyCreate.model_validate(
 )
 
 
+# Ten GP fits: two comparisons of the four candidates (n = 12, 15) and two refits of the
+# kernel in use: about 80 s of CPU (each fit screens 33 starts, runs L-BFGS-B from 1-2),
+# which on 2 cores shared with other work once took 583 s, near the 600 s default timeout.
+@pytest.mark.timeout(1800)
 def test_a_kernel_comparison_that_finishes_late_still_sets_the_kernel(tmp_path: Path) -> None:
     """With fast rollouts, a background comparison of kernels finishes after newer data
     arrived; the model built on the newer data must still use its choice."""
