@@ -29,3 +29,25 @@ def test_kernel_benchmark_quick(tmp_path: Path) -> None:
     assert {"gmm-ard_fit_20_s", "gmm_gram_40_s", "euclidean_fit_20_s"} <= set(timings)
     assert all(v > 0 for v in timings.values())
     assert "gmm-ard_gram_40_s" in result.stdout
+
+
+def test_dashboard_benchmark_quick(tmp_path: Path) -> None:
+    result = run_benchmark(
+        "benchmarks.dashboard",
+        "--quick",
+        "--trials",
+        "40",
+        "--run-trials",
+        "3",
+        "--kernel",
+        "euclidean",
+        "--out",
+        str(tmp_path),
+    )
+    assert result.returncode == 0, result.stderr
+    report = json.loads((tmp_path / "dashboard.json").read_text())
+    assert report["settings"] == {"trials": 40, "run_trials": 3, "kernel": "euclidean", "loads": 1}
+    assert set(report["page_load_median_seconds"]) == {"studies", "study_10k", "study_run", "trial"}
+    assert all(seconds > 0 for seconds in report["page_load_median_seconds"].values())
+    assert report["api_seconds"]["history_bytes"] > 40 * 20  # 40 trials' columns
+    assert "| study_10k |" in (tmp_path / "dashboard.md").read_text()

@@ -134,6 +134,7 @@ async function studiesPage() {
   await every(POLL_MS * 2, async () => {
     studies = (await api("v1/progress")).studies;
     draw();
+    window.gmmboStudiesShownAt ??= performance.now();
   });
 }
 
@@ -177,7 +178,23 @@ function progressChart(container, history) {
 }
 
 async function studyPage(studyId) {
-  const study = await api(`v1/studies/${encodeURIComponent(studyId)}`);
+  const base = `v1/studies/${encodeURIComponent(studyId)}`;
+  // The first screen's requests go out together: one round trip's wait, not five in a row.
+  const first = {
+    study: api(base),
+    progress: api(`${base}/progress`),
+    history: api(`${base}/history`),
+    table: api(`${base}/trial-page?offset=0&limit=50&order=number`),
+    pending: api(`${base}/trial-page?status=pending&limit=100`),
+  };
+  Object.values(first).forEach((request) => request.catch(() => {}));  // awaited below
+  // A first request is used once: a refresh after it asks again.
+  const take = (name) => {
+    const request = first[name];
+    first[name] = null;
+    return request;
+  };
+  const study = await take("study");
   setCrumbs([["Studies", "#/"], [study.name]]);
   main.innerHTML = `
     <h1>${esc(study.name)}</h1>
@@ -201,7 +218,6 @@ async function studyPage(studyId) {
   let history = null;
   let chart = null;
   let modelAt = -1;
-  const base = `v1/studies/${encodeURIComponent(studyId)}`;
   const chartBox = document.getElementById("chart");
 
   const drawChart = () => {
@@ -212,8 +228,8 @@ async function studyPage(studyId) {
   };
   document.getElementById("log-y").addEventListener("change", drawChart);
 
-  const loadTable = async () => {
-    const page_ = await api(`${base}/trial-page?offset=${table.offset}&limit=${table.limit}&order=${table.order}`);
+  const loadTable = async (prefetched) => {
+    const page_ = await (prefetched ?? api(`${base}/trial-page?offset=${table.offset}&limit=${table.limit}&order=${table.order}`));
     table.total = page_.total;
     const arrow = (key) => (table.order === key ? " ↑" : table.order === `-${key}` ? " ↓" : "");
     document.querySelector("#trials thead").innerHTML = `<tr>
@@ -257,8 +273,8 @@ async function studyPage(studyId) {
     loadTable().catch(report);
   });
 
-  const loadPending = async () => {
-    const pending = await api(`${base}/trial-page?status=pending&limit=100`);
+  const loadPending = async (prefetched) => {
+    const pending = await (prefetched ?? api(`${base}/trial-page?status=pending&limit=100`));
     document.getElementById("pending").innerHTML = pending.total === 0
       ? '<p class="muted">None: no worker is evaluating a policy.</p>'
       : `<table><thead><tr><th class="num">#</th><th>Worker</th><th>Asked</th><th>Heartbeat</th><th>Lease expires</th></tr></thead><tbody>
@@ -294,7 +310,7 @@ async function studyPage(studyId) {
   };
 
   await every(POLL_MS, async () => {
-    const progress = await api(`${base}/progress`);
+    const progress = await (take("progress") ?? api(`${base}/progress`));
     document.getElementById("stats").innerHTML = [
       [progress.n_completed, "completed"], [progress.n_pending, "pending"], [progress.n_failed, "failed"],
       [fmt(progress.best_value), `best ${progress.metric} (${progress.goal})`],
@@ -303,9 +319,11 @@ async function studyPage(studyId) {
     ].map(([value, label]) => `<div class="stat"><b>${value}</b><span>${label}</span></div>`).join("");
     if (progress.version === version) return;
     version = progress.version;
-    history = await api(`${base}/history`);
+    history = await (take("history") ?? api(`${base}/history`));
     drawChart();
-    await Promise.all([loadTable(), loadPending()]);
+    await Promise.all([loadTable(take("table")), loadPending(take("pending"))]);
+    // When the page first showed its curve and table (ms since navigation; the benchmark's).
+    window.gmmboStudyShownAt ??= performance.now();
     if (progress.n_completed >= 2 && progress.n_completed !== modelAt) {
       if (modelAt < 0) document.getElementById("model").textContent = "Loading the model…";
       modelAt = progress.n_completed;
@@ -418,6 +436,7 @@ async function trialPage(studyId, trialId) {
     setCrumbs([["Studies", "#/"], [study.name, `#/study/${esc(studyId)}`], [`trial ${trial.number}`]]);
     if (space.gmr && !reference) reference = await api(`${base}/trials/${encodeURIComponent(trialId)}/reference`);
     draw();
+    window.gmmboTrialShownAt ??= performance.now();
   });
 }
 
