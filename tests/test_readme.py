@@ -76,6 +76,10 @@ def test_the_docs_the_readme_links_exist(path: str) -> None:
     assert (README.parent / path).is_file()
 
 
+# A dozen GP asks on a `gmmbo serve` at its full acquisition effort, and a python process
+# per `gmmbo rollout`: over 600 s on 2 busy cores (load 10-16), so the walk-through's own
+# limit (readme_shell.run, 900 s) applies rather than pytest's default.
+@pytest.mark.timeout(1200)
 def test_the_walkthrough_runs_as_written_and_prints_what_the_readme_shows(
     tmp_path: Path,
 ) -> None:
@@ -96,3 +100,20 @@ def test_the_walkthrough_runs_as_written_and_prints_what_the_readme_shows(
     log = (tmp_path / "serve.log").read_text()
     assert "Application shutdown complete" in log
     assert "Traceback" not in log
+
+
+def test_the_route_table_lists_every_operation_of_the_api(tmp_path: Path) -> None:
+    from gmmbo.service.app import create_app
+    from gmmbo.service.settings import Settings
+
+    app = create_app(Settings(database_url=f"sqlite:///{tmp_path / 'unused.db'}"))
+    document = app.openapi()
+    table = README.read_text().split("### Routes", 1)[1].split("###", 1)[0]
+    rows = set(re.findall(r"^\| `(\w+)` \| `([^`]+)`", table, re.M))
+    operations = {
+        (method.upper(), path.replace("{study_id}", "{id}"))  # the table's shorter name
+        for path, methods in document["paths"].items()
+        for method in methods
+        if method in {"get", "post", "put", "patch", "delete"}
+    }
+    assert operations - rows == set(), "routes missing from the README's table"
