@@ -572,7 +572,9 @@ class TrialList(WireModel):
 # Progress: what a watcher (the dashboard) reads
 # --------------------------------------------------------------------------------------------
 
-TrialSource = Literal["ask", "attach"]
+#: Where a trial came from: the Sobol design, the GP, attached (evaluated elsewhere), or
+#: ``ask`` (asked before the service recorded Sobol or GP).
+TrialOrigin = Literal["sobol", "gp", "attach", "ask"]
 #: Sort orders of ``GET /v1/studies/{id}/trial-page``: by number or by the objective's value.
 TrialOrder = Literal["number", "-number", "value", "-value"]
 
@@ -617,8 +619,9 @@ class TrialHistory(WireModel):
     n_initial: WireInt = Field(description="The study's Sobol design size")
     number: list[WireInt]
     status: list[TrialStatus]
-    source: list[TrialSource] = Field(
-        description="`ask` (suggested by the service) or `attach` (evaluated elsewhere)"
+    source: list[TrialOrigin] = Field(
+        description="`sobol` (the initial design), `gp` (the model's suggestion), `attach` "
+        "(evaluated elsewhere), or `ask` (asked before the service recorded which)"
     )
     value: list[float | None] = Field(
         description="The objective's value of a completed trial, else null"

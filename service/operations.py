@@ -641,6 +641,7 @@ class StudyOperations:
                         worker_id,
                         None,
                         expected_n_trials=snapshot.study.n_trials,
+                        suggested_by=suggestion.source,
                     )
                 except StaleStateError:
                     continue  # another ask or attach got in first: recompute with it pending

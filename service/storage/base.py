@@ -19,6 +19,7 @@ from gmmbo.service.storage.records import (
     StorageTotals,
     StudyRecord,
     StudySnapshot,
+    Suggester,
     TrialRecord,
     TrialWrite,
 )
@@ -192,8 +193,10 @@ class Storage(abc.ABC):
         expected_version: int | None,
         *,
         expected_n_trials: int | None = None,
+        suggested_by: Suggester | None = None,
     ) -> AskedTrials:
-        """Insert pending trials suggested by an ask, with consecutive numbers.
+        """Insert pending trials suggested by an ask, with consecutive numbers
+        (``suggested_by``: ``"sobol"`` or ``"gp"``, recorded on each).
 
         Under the study's write lock, in this order:
 

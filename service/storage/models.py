@@ -157,6 +157,9 @@ class TrialRow(Base):
     heartbeat_at: Mapped[datetime | None]
     #: Of a failed trial: ``"reported"`` (told) or ``"lease_expired"``; else ``None``.
     failure_reason: Mapped[str | None] = mapped_column(String(16))
+    #: Of an asked trial: what suggested it, ``"sobol"`` (the initial design) or ``"gp"``;
+    #: ``None`` for attached trials and for trials asked before migration 0005.
+    suggested_by: Mapped[str | None] = mapped_column(String(16))
 
 
 class IdempotencyKeyRow(Base):

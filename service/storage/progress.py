@@ -17,10 +17,10 @@ from typing import Any, get_args
 from sqlalchemy import ColumnElement, case, func, select
 from sqlalchemy.orm import Session
 
-from gmmbo.client.schema import TrialOrder
+from gmmbo.client.schema import TrialOrder, TrialOrigin
 from gmmbo.service.errors import InvalidInputError
 from gmmbo.service.storage.models import StudyRow, TrialRow
-from gmmbo.service.storage.records import TrialRecord, TrialSource, TrialStatus
+from gmmbo.service.storage.records import TrialRecord, TrialStatus
 from gmmbo.service.storage.sql import (
     SQLStorage,
     _find_study,
@@ -79,14 +79,16 @@ class TrialColumns:
     """Every trial of a study as columns (no policies), in trial-number order.
 
     Attributes:
-        number, status, source: Per trial.
+        number, status: Per trial.
+        source: ``"sobol"`` or ``"gp"`` (what suggested an asked trial), ``"attach"``, or
+            ``"ask"`` (asked before the service recorded what suggested it).
         value: The objective's value of a completed trial, else ``None``.
         finished_at: When the trial finished, else ``None``.
     """
 
     number: tuple[int, ...]
     status: tuple[TrialStatus, ...]
-    source: tuple[TrialSource, ...]
+    source: tuple[TrialOrigin, ...]
     value: tuple[float | None, ...]
     finished_at: tuple[datetime | None, ...]
 
@@ -180,6 +182,7 @@ def trial_columns(storage: SQLStorage, study_id: str, owner: str | None) -> Tria
                 TrialRow.number,
                 TrialRow.status,
                 TrialRow.source,
+                TrialRow.suggested_by,
                 _metric_value(metric),
                 TrialRow.finished_at,
             )
@@ -189,9 +192,9 @@ def trial_columns(storage: SQLStorage, study_id: str, owner: str | None) -> Tria
     return TrialColumns(
         number=tuple(int(row[0]) for row in rows),
         status=tuple(row[1] for row in rows),
-        source=tuple(row[2] for row in rows),
-        value=tuple(float(row[3]) if row[3] is not None else None for row in rows),
-        finished_at=tuple(_aware(row[4]) if row[4] is not None else None for row in rows),
+        source=tuple("attach" if row[2] == "attach" else (row[3] or "ask") for row in rows),
+        value=tuple(float(row[4]) if row[4] is not None else None for row in rows),
+        finished_at=tuple(_aware(row[5]) if row[5] is not None else None for row in rows),
     )
 
 

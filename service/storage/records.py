@@ -26,6 +26,7 @@ __all__ = [
     "StorageTotals",
     "StudyRecord",
     "StudySnapshot",
+    "Suggester",
     "TrialRecord",
     "TrialSource",
     "TrialWrite",
@@ -35,6 +36,8 @@ __all__ = [
 ]
 
 TrialSource = Literal["ask", "attach"]
+#: What suggested an asked trial: the initial Sobol design or the GP's acquisition.
+Suggester = Literal["sobol", "gp"]
 
 #: A read-only JSON object: nested mappings are ``MappingProxyType``, arrays are tuples.
 FrozenJSON = Mapping[str, Any]
@@ -148,6 +151,8 @@ class TrialRecord:
         failure_reason: Of a failed trial, ``"reported"`` (told) or ``"lease_expired"``.
         lease_expires_at: Of a pending trial when the service has a lease: when it expires
             unless renewed (``heartbeat_at`` + the lease); else ``None``.
+        suggested_by: Of an asked trial, ``"sobol"`` or ``"gp"``; ``None`` for attached ones
+            (and ones asked before the service recorded it).
     """
 
     id: str
@@ -163,6 +168,7 @@ class TrialRecord:
     heartbeat_at: datetime | None
     failure_reason: FailureReason | None = None
     lease_expires_at: datetime | None = None
+    suggested_by: Suggester | None = None
 
     @property
     def is_finished(self) -> bool:

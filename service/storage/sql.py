@@ -98,6 +98,7 @@ from gmmbo.service.storage.records import (
     StorageTotals,
     StudyRecord,
     StudySnapshot,
+    Suggester,
     TrialRecord,
     TrialSource,
     TrialWrite,
@@ -522,6 +523,7 @@ class SQLStorage(Storage):
         expected_version: int | None,
         *,
         expected_n_trials: int | None = None,
+        suggested_by: Suggester | None = None,
     ) -> AskedTrials:
         if not policies:
             raise InvalidInputError("policies: at least one policy is needed", field="policies")
@@ -570,6 +572,7 @@ class SQLStorage(Storage):
                     finished_at=None,
                     heartbeat_at=now,
                     failure_reason=None,
+                    suggested_by=suggested_by,
                 )
                 for offset, policy_json in enumerate(policy_jsons)
             ]
@@ -962,6 +965,7 @@ def _trial_record(row: TrialRow, lease: timedelta | None) -> TrialRecord:
         heartbeat_at=row.heartbeat_at,
         failure_reason=cast(FailureReason | None, row.failure_reason),
         lease_expires_at=expires,
+        suggested_by=cast(Suggester | None, row.suggested_by),
     )
 
 

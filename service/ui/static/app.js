@@ -4,7 +4,7 @@
 
 const KEY_STORE = "gmmbo-api-key";
 const POLL_MS = 2000;
-const COLORS = { sobol: "#8a94a8", gp: "#2f6fdf", attach: "#d97706", best: "#1d2330" };
+const COLORS = { sobol: "#8a94a8", gp: "#2f6fdf", attach: "#d97706", ask: "#7c3aed", best: "#1d2330" };
 const main = document.getElementById("main");
 const crumbs = document.getElementById("crumbs");
 const live = document.getElementById("live");
@@ -98,11 +98,10 @@ function showKeyForm(message) {
 }
 
 function sourceOf(history, i) {
-  if (history.source[i] === "attach") return "attach";
-  return history.number[i] < history.n_initial ? "sobol" : "gp";
+  return history.source[i];  // sobol, gp, attach, or ask (asked before 0005 recorded which)
 }
 
-const SOURCE_LABEL = { sobol: "Sobol", gp: "GP", attach: "attached" };
+const SOURCE_LABEL = { sobol: "Sobol", gp: "GP", attach: "attached", ask: "asked" };
 
 // ------------------------------------------------------------------------------ studies
 
@@ -142,7 +141,7 @@ async function studiesPage() {
 
 function progressChart(container, history) {
   const x = history.number;
-  const series = { sobol: [], gp: [], attach: [] };
+  const series = { sobol: [], gp: [], attach: [], ask: [] };
   let points = 0;
   for (let i = 0; i < x.length; i += 1) {
     const source = sourceOf(history, i);
@@ -165,13 +164,14 @@ function progressChart(container, history) {
       scatter("Sobol", COLORS.sobol),
       scatter("GP", COLORS.gp),
       scatter("attached", COLORS.attach),
+      scatter("asked", COLORS.ask),
       { label: "best so far", stroke: COLORS.best, width: 2, paths: uPlot.paths.stepped({ align: 1 }),
         points: { show: false }, spanGaps: true },
     ],
     legend: { show: true },
   };
   container.replaceChildren();
-  const chart = new uPlot(options, [x, series.sobol, series.gp, series.attach, history.best], container);
+  const chart = new uPlot(options, [x, series.sobol, series.gp, series.attach, series.ask, history.best], container);
   container.dataset.points = String(points);
   container.dataset.trials = String(x.length);
   return chart;

@@ -92,7 +92,7 @@ def test_history_has_one_column_entry_per_trial(
     history = client.get(f"/v1/studies/{study['id']}/history").json()
     assert history["number"] == list(range(9))
     assert history["status"] == ["completed"] * 7 + ["failed", "pending"]
-    assert history["source"] == ["attach"] * 6 + ["ask"] * 3
+    assert history["source"] == ["attach"] * 6 + ["sobol"] * 3  # n_initial 50
     assert history["value"] == [*COSTS, 0.25, None, None]
     assert history["best"] == list(np.minimum.accumulate([*COSTS, 0.25, 0.25, 0.25]))
     assert (history["metric"], history["goal"], history["n_initial"]) == ("cost", "minimize", 50)
@@ -184,3 +184,16 @@ def test_policy_tensors_keep_full_covariances() -> None:
     assert tensors.corr_cholesky is not None
     np.testing.assert_allclose(tensors.covariances[0].numpy(), covariances, rtol=1e-12)
     np.testing.assert_allclose(tensors.log_weights.exp()[0].numpy(), [0.4, 0.6], rtol=1e-12)
+
+
+def test_the_history_says_which_asks_came_from_the_design_and_which_from_the_gp(
+    client: httpx.Client,
+) -> None:
+    study_id = create_study(client, kernel="euclidean", n_initial=2)
+    design = ask(client, study_id, count=2)
+    for i, trial in enumerate(design):
+        tell(client, study_id, trial["id"], 0.3 + 0.1 * i)
+    _attach(client, study_id, 0.5, 0.2)
+    ask(client, study_id)  # 3 completed, past n_initial: the GP's suggestion
+    history = client.get(f"/v1/studies/{study_id}/history").json()
+    assert history["source"] == ["sobol", "sobol", "attach", "gp"]

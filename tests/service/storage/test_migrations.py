@@ -46,7 +46,7 @@ def test_upgrade_creates_the_schema_on_an_empty_database(empty_engine: Engine) -
 
     upgrade_database(empty_engine)
 
-    assert current_revision(empty_engine) == head_revision() == "0004"
+    assert current_revision(empty_engine) == head_revision() == "0005"
     tables = {"studies", "trials", "idempotency_keys", "api_keys", "alembic_version"}
     assert tables <= set(inspect(empty_engine).get_table_names())
 
@@ -323,3 +323,44 @@ def test_downgrading_0003_drops_the_keys_and_keeps_the_trials(empty_database_url
             idempotency_key=IdempotencyKey("tell-0002", None, "tell", "f" * 64),
         )
         assert not told.replayed
+
+
+def test_trials_asked_before_0005_have_no_recorded_suggester(empty_database_url: str) -> None:
+    engine = create_storage_engine(empty_database_url)
+    try:
+        upgrade_database(engine, "0004")
+    finally:
+        engine.dispose()
+    with SQLStorage(empty_database_url) as storage:  # the newest code on the 0004 schema...
+        study = storage.create_study(make_spec())
+    engine = create_storage_engine(empty_database_url)
+    try:
+        with engine.begin() as connection:  # ...and a trial as a 0004 service wrote it
+            connection.execute(
+                text(
+                    "INSERT INTO trials (id, study_id, number, status, worker_id, policy, "
+                    "source, created_at, heartbeat_at) VALUES "
+                    "(:id, :study, 0, 'pending', 'w', :policy, 'ask', :now, :now)"
+                ),
+                {
+                    "id": "b" * 32,
+                    "study": study.id,
+                    "policy": json.dumps(make_policy()),
+                    "now": "2026-12-01 00:00:00",
+                },
+            )
+            connection.execute(
+                text("UPDATE studies SET next_trial_number = 1 WHERE id = :id"), {"id": study.id}
+            )
+        upgrade_database(engine)
+        assert "suggested_by" in {c["name"] for c in inspect(engine).get_columns("trials")}
+    finally:
+        engine.dispose()
+    with SQLStorage(empty_database_url) as storage:
+        (old,) = storage.list_trials(study.id)
+        assert (old.source, old.suggested_by) == ("ask", None)
+        asked = storage.insert_asked_trials(
+            study.id, [make_policy()], "w2", None, suggested_by="gp"
+        )
+        assert [t.suggested_by for t in asked.trials] == ["gp"]
+        assert [t.suggested_by for t in storage.list_trials(study.id)] == [None, "gp"]
