@@ -4,6 +4,8 @@
 
 const KEY_STORE = "gmmbo-api-key";
 const POLL_MS = 2000;
+// Above this many completed trials the model panel waits to be asked (GET /model fits).
+const MODEL_AUTO_LOAD_MAX = 1000;
 const COLORS = { sobol: "#8a94a8", gp: "#2f6fdf", attach: "#d97706", ask: "#7c3aed", best: "#1d2330" };
 const main = document.getElementById("main");
 const crumbs = document.getElementById("crumbs");
@@ -154,6 +156,8 @@ function progressChart(container, history) {
     label, stroke: color, fill: color, paths: () => null,
     points: { show: true, size: 5, stroke: color, fill: color },
   });
+  // One point series per source that has trials (an empty one would only crowd the legend).
+  const sources = Object.keys(series).filter((name) => series[name].some((v) => v !== null));
   const options = {
     width: Math.max(320, container.clientWidth - 4),
     height: 300,
@@ -161,17 +165,15 @@ function progressChart(container, history) {
     axes: [{ label: "trial" }, { label: `${history.metric} (${history.goal})`, size: 70 }],
     series: [
       { label: "trial" },
-      scatter("Sobol", COLORS.sobol),
-      scatter("GP", COLORS.gp),
-      scatter("attached", COLORS.attach),
-      scatter("asked", COLORS.ask),
+      ...sources.map((name) => scatter(SOURCE_LABEL[name], COLORS[name])),
       { label: "best so far", stroke: COLORS.best, width: 2, paths: uPlot.paths.stepped({ align: 1 }),
         points: { show: false }, spanGaps: true },
     ],
     legend: { show: true },
   };
   container.replaceChildren();
-  const chart = new uPlot(options, [x, series.sobol, series.gp, series.attach, series.ask, history.best], container);
+  const data = [x, ...sources.map((name) => series[name]), history.best];
+  const chart = new uPlot(options, data, container);
   container.dataset.points = String(points);
   container.dataset.trials = String(x.length);
   return chart;
@@ -218,6 +220,7 @@ async function studyPage(studyId) {
   let history = null;
   let chart = null;
   let modelAt = -1;
+  let modelWanted = false;
   const chartBox = document.getElementById("chart");
 
   const drawChart = () => {
@@ -325,9 +328,22 @@ async function studyPage(studyId) {
     // When the page first showed its curve and table (ms since navigation; the benchmark's).
     window.gmmboStudyShownAt ??= performance.now();
     if (progress.n_completed >= 2 && progress.n_completed !== modelAt) {
-      if (modelAt < 0) document.getElementById("model").textContent = "Loading the model…";
-      modelAt = progress.n_completed;
-      await loadModel();
+      if (progress.n_completed > MODEL_AUTO_LOAD_MAX && modelAt < 0 && !modelWanted) {
+        // GET /model may fit an exact GP on every completed trial: at this size, on request.
+        const box = document.getElementById("model");
+        box.innerHTML = `<p>${progress.n_completed} completed trials: fitting the model may take long.</p>
+          <button type="button" id="load-model">Fit and show the model</button>`;
+        document.getElementById("load-model").addEventListener("click", () => {
+          modelWanted = true;
+          box.textContent = "Fitting the model…";
+          modelAt = progress.n_completed;
+          loadModel().catch(report);
+        });
+      } else if (progress.n_completed <= MODEL_AUTO_LOAD_MAX || modelWanted) {
+        if (modelAt < 0) document.getElementById("model").textContent = "Loading the model…";
+        modelAt = progress.n_completed;
+        await loadModel();
+      }
     }
   });
 }
