@@ -31,7 +31,8 @@ It is `gmmbo optimize --task f2` with fewer choices; see `gmmbo optimize --help`
 
 EPILOG = """\
 examples:
-  gmmbo demo                       # writes ./gmmbo-demo/
+  gmmbo demo                       # writes ./gmmbo-demo/; open the printed URL to watch
+  gmmbo demo --server http://127.0.0.1:8000   # on a running `gmmbo serve`, kept afterwards
   gmmbo demo --out /tmp/demo --budget 50 --seed 1"""
 
 PROG = "gmmbo demo"
@@ -50,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         kernel="auto",
         seed=args.seed,
+        server=args.server,
         out=args.out,
     )
     status, outcome = run_search(options, PROG)

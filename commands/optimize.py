@@ -111,12 +111,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="Sobol trials before the GP takes over (default: 8, at most the budget)",
     )
-    parser.add_argument(
-        "--server",
-        metavar="URL",
-        default=None,
-        help="a running gmmbo service (default: start a local one for this run)",
-    )
     parser.add_argument("--name", default=None, help="the study's name (default: task and time)")
 
 
@@ -147,6 +141,13 @@ def add_search_arguments(parser: argparse.ArgumentParser, *, budget: int, out: P
     )
     parser.add_argument(
         "--seed", type=int, default=0, help="seed of the study's Sobol design and fits (default 0)"
+    )
+    parser.add_argument(
+        "--server",
+        metavar="URL",
+        default=None,
+        help="a running gmmbo service, e.g. one `gmmbo serve` started, whose dashboard shows "
+        "the search live (default: start a local one for this run)",
     )
 
 
@@ -251,6 +252,8 @@ def search(options: SearchOptions, console: Console) -> SearchOutcome:
             n_initial=options.initial(),
             seed=options.seed,
         )
+        # soft_wrap: the address stays on one line, whatever the terminal's width.
+        console.print(f"watch it live: {url.rstrip('/')}/ui/#/study/{study.id}", soft_wrap=True)
 
         def evaluate(policy: Any) -> dict[str, float]:
             result = sim.task.rollout(policy)

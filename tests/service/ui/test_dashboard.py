@@ -6,6 +6,9 @@ page follows a tell without a reload, and one API key's UI cannot see another ke
 
 from __future__ import annotations
 
+import re
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -18,6 +21,7 @@ from gmmbo.commands.local_service import LocalService
 from tests.browser import OnlyLoopback, chromium
 from tests.service.api.bodies import policy_body, study_body
 
+ROOT = Path(__file__).resolve().parents[3]
 N_ATTACHED = 130
 KEY_A = "dashboard-key-a-0123456789"
 KEY_B = "dashboard-key-b-9876543210"
@@ -220,3 +224,24 @@ def test_with_keys_one_keys_ui_cannot_see_anothers_study(tmp_path: Path) -> None
         assert all("404" in problem for problem in console.problems), console.problems
         log = (tmp_path / "service.log").read_text()
         assert KEY_A not in log and KEY_B not in log
+
+
+def test_a_demo_on_a_running_service_says_where_to_watch_it_live(
+    service: LocalService, tmp_path: Path
+) -> None:
+    demo = subprocess.run(
+        [sys.executable, "-m", "gmmbo.commands.cli", "demo", "--budget", "3",
+         "--server", service.url, "--out", str(tmp_path / "demo")],
+        capture_output=True, text=True, timeout=600, cwd=ROOT,
+    )  # fmt: skip
+    assert demo.returncode == 0, demo.stderr
+    printed = re.search(r"watch it live: (\S+)/ui/#/study/([0-9a-f]{32})$", demo.stderr, re.M)
+    assert printed is not None, demo.stderr
+    assert printed.group(1) == service.url
+    with httpx.Client(base_url=service.url) as client:  # the study stays on the service
+        progress = client.get(f"/v1/studies/{printed.group(2)}/progress").json()
+    assert progress["n_completed"] == 3
+    with chromium() as browser:
+        page = browser.new_page()
+        page.goto(printed.group(0).removeprefix("watch it live: "))
+        _wait_for_points(page, 3)
