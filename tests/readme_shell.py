@@ -9,7 +9,8 @@ A ``...`` line stands for one or more lines left out.
 
 The commands run in one bash process, in a fresh directory (where ``.venv`` links to the
 virtualenv running the tests, so ``source .venv/bin/activate`` works as in a clone), with
-the README's port 8000 replaced by a free one. What each command printed must match the
+the README's port 8000 replaced by a free one and ``gmmbo wait`` given a longer
+``--timeout`` than its default (``WAIT_TIMEOUT_SECONDS``). What each command printed must match the
 README line by line, up to what changes from run to run: ids, times and numbers; JSON
 lines must have the same keys and value types, and the same strings except for ids, times
 and the name of the kernel ``auto`` chose.
@@ -21,9 +22,11 @@ and the name of the kernel ``auto`` chose.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -37,6 +40,9 @@ from gmmbo.client.schema import FittedKernelName
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 README_PORT = "8000"
+#: ``gmmbo wait``'s default of 60 s is for a person at a terminal; on a loaded test machine
+#: ``gmmbo serve`` can take longer than that to import torch and start answering.
+WAIT_TIMEOUT_SECONDS = 300
 MARKER = re.compile(
     r"<!-- readme-test: (?P<name>[\w-]+) \(shell\) -->\s*```console\n(.*?)```", re.S
 )
@@ -109,6 +115,14 @@ def free_port() -> int:
         return port
 
 
+def _as_run(text: str, port: str) -> str:
+    """A README command as the walk-through runs it: on ``port``, ``gmmbo wait`` patient."""
+    text = text.replace(README_PORT, port)
+    if text.startswith("gmmbo wait") and "--timeout" not in text:
+        text = text.replace("gmmbo wait", f"gmmbo wait --timeout {WAIT_TIMEOUT_SECONDS}", 1)
+    return text
+
+
 def run(found: list[Command], directory: Path, *, timeout: float = 900.0) -> Run:
     """Run ``found`` in one bash in ``directory``; the service it starts is stopped after."""
     port = str(free_port())
@@ -116,23 +130,32 @@ def run(found: list[Command], directory: Path, *, timeout: float = 900.0) -> Run
     script = ["cd " + _quote(str(directory))]
     for index, command in enumerate(found):
         script.append(f"printf '\\n{_BEGIN} {index}\\n'")
-        script.append(command.text.replace(README_PORT, port))
+        script.append(_as_run(command.text, port))
         script.append(f"printf '\\n{_END} {index} %s\\n' \"$?\"")
     # Whatever the walk-through left running (it stops its service itself) ends here.
     script.append("kill $(jobs -p) 2>/dev/null; wait")
     env = {k: v for k, v in os.environ.items() if not k.startswith(("GMMBO_", "VIRTUAL_ENV"))}
-    result = subprocess.run(
+    # Its own process group: if the run is cut short (its timeout, pytest's), the service it
+    # started in the background goes down with the bash rather than outliving the test.
+    process = subprocess.Popen(
         ["bash", "--noprofile", "--norc", "-c", "\n".join(script)],
-        capture_output=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
-        timeout=timeout,
         env=env,
         stdin=subprocess.DEVNULL,
+        start_new_session=True,
     )
+    try:
+        stdout, stderr = process.communicate(timeout=timeout)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
     outputs: list[list[str]] = [[] for _ in found]
     statuses = [-1] * len(found)
     current: int | None = None
-    for line in result.stdout.splitlines():
+    for line in stdout.splitlines():
         if line.startswith(_BEGIN):
             current = int(line.split()[1])
         elif line.startswith(_END):
@@ -144,7 +167,7 @@ def run(found: list[Command], directory: Path, *, timeout: float = 900.0) -> Run
     for output in outputs:  # the marker's own leading newline
         while output and not output[-1].strip():
             output.pop()
-    return Run(outputs, statuses, result.stderr, directory)
+    return Run(outputs, statuses, stderr, directory)
 
 
 def _quote(text: str) -> str:
