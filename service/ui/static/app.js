@@ -303,6 +303,8 @@ async function studyPage(studyId) {
         · ${m.n_observations} observations · outputscale ${fmt(m.outputscale)} · noise ${fmt(m.noise)}</p>
       <h2>Component relevance</h2><div class="bars" id="relevance">${relevance}</div>
       ${m.component_lengthscales ? `<p class="muted">component lengthscales: ${m.component_lengthscales.map(fmt).join(", ")}</p>` : ""}
+      ${m.lengthscales.length ? `<details><summary class="muted">${m.lengthscales.length} lengthscales, ${fmt(Math.min(...m.lengthscales))} to ${fmt(Math.max(...m.lengthscales))} (short: the objective varies fast along it)</summary>
+        <p id="lengthscales">${m.lengthscales.map((l, i) => `${i}: ${fmt(l)}`).join(" · ")}</p></details>` : ""}
       ${candidates}`;
     document.getElementById("model").classList.remove("muted");
   };

@@ -115,6 +115,10 @@ def test_every_page_loads_with_no_console_error_and_no_outside_request(
         page.wait_for_selector("#relevance .bar", timeout=TIMEOUT_MS)
         assert page.locator("#relevance .bar").count() == 3  # one bar per component
         assert page.inner_text("#model-kernel") == "euclidean"
+        with httpx.Client(base_url=service.url) as client:
+            model = client.get(f"/v1/studies/{studies['small']}/model").json()
+        page.click("#model summary")
+        assert page.inner_text("#lengthscales").count(":") == len(model["lengthscales"])
         pending = page.locator("#pending tbody tr")
         assert pending.count() == 1 and "arm-7" in pending.inner_text()
         assert "failed" in page.inner_text("#trials tbody")
