@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import threading
 import warnings
 from dataclasses import dataclass
 from typing import Literal
@@ -174,34 +175,21 @@ def _replace_duplicates(data: StudyData, candidates: Tensor) -> Tensor:
     return out
 
 
-def suggest(
-    data: StudyData,
-    count: int = 1,
-    *,
-    model: FittedModel | None = None,
-    warm_start: ModelState | None = None,
-    settings: AcquisitionSettings | None = None,
-) -> Suggestion:
-    """The next ``count`` policies of a study.
+#: Held while torch's global generator is seeded for one study's acquisition optimisation.
+_GLOBAL_RNG = threading.Lock()
 
-    Args:
-        data: the study's trials.
-        count: how many policies (a batch for parallel workers).
-        model: a GP already fitted on exactly ``data``'s completed trials (reused as is).
-        warm_start: hyperparameters to start a new fit from.
-        settings: the optimiser's effort.
+
+def _optimize_seeded(
+    data: StudyData, acquisition: AcquisitionFunction, count: int, settings: AcquisitionSettings
+) -> Tensor:
+    """``optimize_acqf`` with torch's global generator seeded from the study (reproducible
+    raw samples) and restored afterwards; the caller holds ``_GLOBAL_RNG``.
 
     Returns:
-        ``count x d`` unit-cube vectors, where they came from, and the model used.
+        The candidates, ``count x d`` (before reshaping).
     """
-    settings = settings or AcquisitionSettings()
-    if uses_sobol(data):
-        return Suggestion(sobol_points(data, count), "sobol")
-    if model is None:
-        model = fit_study_model(data, warm_start=warm_start, settings=settings)
-    acquisition = _acquisition(data, model, count, settings)
     torch_state = torch.random.get_rng_state()
-    torch.manual_seed(data.seed + data.n_trials)  # reproducible raw samples
+    torch.manual_seed(data.seed + data.n_trials)
     try:
         with warnings.catch_warnings():
             # Flat acquisition surfaces (e.g. a saturated kernel early on) are expected; the
@@ -228,6 +216,40 @@ def suggest(
             )
     finally:
         torch.random.set_rng_state(torch_state)
+    return candidates
+
+
+def suggest(
+    data: StudyData,
+    count: int = 1,
+    *,
+    model: FittedModel | None = None,
+    warm_start: ModelState | None = None,
+    settings: AcquisitionSettings | None = None,
+) -> Suggestion:
+    """The next ``count`` policies of a study.
+
+    Args:
+        data: the study's trials.
+        count: how many policies (a batch for parallel workers).
+        model: a GP already fitted on exactly ``data``'s completed trials (reused as is).
+        warm_start: hyperparameters to start a new fit from.
+        settings: the optimiser's effort.
+
+    Returns:
+        ``count x d`` unit-cube vectors, where they came from, and the model used.
+    """
+    settings = settings or AcquisitionSettings()
+    if uses_sobol(data):
+        return Suggestion(sobol_points(data, count), "sobol")
+    if model is None:
+        model = fit_study_model(data, warm_start=warm_start, settings=settings)
+    acquisition = _acquisition(data, model, count, settings)
+    # optimize_acqf draws its raw samples from torch's global generator (its API takes no
+    # generator): seed it, holding a lock, so that two studies asked at once on the
+    # service's threads cannot reseed or restore it under each other.
+    with _GLOBAL_RNG:
+        candidates = _optimize_seeded(data, acquisition, count, settings)
     candidates = candidates.detach().reshape(count, data.space.dim).clamp(0.0, 1.0)
     if not torch.isfinite(candidates).all():  # pragma: no cover - defensive
         candidates = sobol_points(data, count, skip=data.n_trials + 1000)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import pytest
@@ -159,3 +161,28 @@ def test_a_single_ask_with_pending_trials_avoids_them(strategy: str) -> None:
     settings = AcquisitionSettings(**{**FAST.__dict__, "pending_strategy": strategy})
     second = suggest(pending, 1, settings=settings)
     assert (second.x - first.x).abs().amax() > 1e-3
+
+
+def test_seeded_studies_asked_at_once_get_what_each_gets_alone() -> None:
+    """The acquisition's raw samples come from torch's global generator, seeded per study:
+    two studies optimising on two threads at once must not reseed it under each other."""
+    space = make_space(n_components=2, n_dims=2, covariance="diagonal", weights="equal")
+    studies = [study_data(space, 10, seed=3), study_data(space, 12, seed=8)]
+    alone = [suggest(data, 1, settings=FAST) for data in studies]
+    models = [suggestion.model for suggestion in alone]
+    outside = torch.random.get_rng_state()
+    barrier = threading.Barrier(len(studies))
+
+    def ask(i: int) -> list[torch.Tensor]:
+        xs = []
+        for _ in range(3):
+            barrier.wait()
+            xs.append(suggest(studies[i], 1, model=models[i], settings=FAST).x)
+        return xs
+
+    with ThreadPoolExecutor(len(studies)) as pool:
+        together = list(pool.map(ask, range(len(studies))))
+    for i, suggestion in enumerate(alone):
+        for x in together[i]:
+            assert torch.equal(x, suggestion.x), f"study {i} got another suggestion"
+    assert torch.equal(torch.random.get_rng_state(), outside)  # restored for everyone else
