@@ -138,7 +138,8 @@ def screenshot(browser: Any, url: str, marker: str, path: Path, full_page: bool)
     page = browser.new_page(viewport={"width": 1280, "height": 900}, device_scale_factor=1)
     page.goto(url)
     _shown_at(page, marker)
-    if page.locator("#model").inner_text().startswith("Loading"):  # GET /model's relevance
+    model = page.locator("#model")
+    if model.count() and model.inner_text().startswith("Loading"):  # GET /model's relevance
         page.wait_for_selector("#relevance .bar", timeout=PAGE_TIMEOUT_MS)
     page.screenshot(path=str(path), full_page=full_page)
     page.close()
