@@ -21,6 +21,7 @@ from gmmbo.service.api.middleware import BodySizeLimit, record_latency, require_
 from gmmbo.service.api.openapi import install_openapi, serve_swagger_ui
 from gmmbo.service.api.routes import health, progress, studies, trials
 from gmmbo.service.bo.suggest import AcquisitionSettings
+from gmmbo.service.maintenance import Maintenance
 from gmmbo.service.metrics import ServiceMetrics
 from gmmbo.service.operations import StudyOperations
 from gmmbo.service.settings import Settings
@@ -67,10 +68,13 @@ def create_app(
             storage, settings, acquisition=acquisition, background_fits=background_fits
         )
         app.state.operations.on_fit = app.state.metrics.fit_seconds.observe
+        app.state.maintenance = Maintenance(storage, settings)  # lease sweep, key pruning
+        app.state.maintenance.start()
         logger.info("service started", extra={"database": settings.database_url_for_logs})
         try:
             yield
         finally:
+            app.state.maintenance.close()
             app.state.operations.close()
             storage.close()
             logger.info("service stopped")

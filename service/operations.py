@@ -16,11 +16,11 @@ persists. This layer joins them:
 * **Leases**: with ``trial_lease_seconds``, a pending trial whose worker stops sending
   heartbeats is failed (``"lease_expired"``) by the storage, inside the study's next write
   transaction; an ask expires stale trials before it reads the study (so they stop counting
-  as pending), and a maintenance thread sweeps every study a few times per lease.
+  as pending), and ``gmmbo.service.maintenance`` sweeps every study a few times per lease.
 * **Idempotency keys**: ``tell`` and ``attach`` pass an ``Idempotency-Key`` and a
   fingerprint of the request to the storage, which stores them with the trial written, in
-  the transaction of the effect; a retry gets that trial back (``replayed``). The
-  maintenance thread prunes keys older than ``idempotency_key_retention_seconds``.
+  the transaction of the effect; a retry gets that trial back (``replayed``);
+  ``gmmbo.service.maintenance`` prunes keys older than ``idempotency_key_retention_seconds``.
 """
 
 from __future__ import annotations
@@ -72,7 +72,6 @@ from gmmbo.service.bo.suggest import (
 )
 from gmmbo.service.errors import (
     ConflictError,
-    GmmboError,
     InvalidInputError,
     NotFoundError,
     StaleStateError,
@@ -98,14 +97,6 @@ MAX_FIT_LAG = 0.1
 
 #: How often an ask recomputes after losing the race to another ask, before it gives up.
 MAX_ASK_ATTEMPTS = 8
-
-#: The maintenance thread sweeps for expired trials this many times per lease (so a trial
-#: is failed at most a quarter of a lease late when no request touches its study) ...
-SWEEPS_PER_LEASE = 4
-#: ... but at least this often and at most every 30 s; and prunes idempotency keys at most
-#: every 10 minutes.
-SWEEP_INTERVAL_BOUNDS = (0.05, 30.0)
-PRUNE_INTERVAL_SECONDS = 600.0
 
 #: The routes whose requests may carry an ``Idempotency-Key``.
 KeyedRoute = Literal["tell", "attach"]
@@ -163,10 +154,6 @@ class _StudyCache:
     terms: dict[str, AnyTerms] = field(default_factory=dict)
 
 
-#: How long a shutdown waits for the lease sweep to finish its transaction.
-MAINTENANCE_JOIN_SECONDS = 10.0
-
-
 class _StudyLock:
     """A study's ask lock; an object so that the registry can hold it weakly."""
 
@@ -186,7 +173,6 @@ class StudyOperations:
         acquisition: the optimiser's effort (tests turn it down).
         background_fits: refit after tells on a background thread (off for deterministic
             tests of the synchronous path).
-        maintenance: run the thread that expires stale trials and prunes idempotency keys.
     """
 
     def __init__(
@@ -196,7 +182,6 @@ class StudyOperations:
         *,
         acquisition: AcquisitionSettings | None = None,
         background_fits: bool = True,
-        maintenance: bool = True,
     ) -> None:
         self.storage = storage
         self.settings = settings
@@ -216,61 +201,11 @@ class StudyOperations:
         )
         self._fits = FitRunner(settings.gp_fit_mode, settings.torch_threads)
         self.on_fit: Callable[[float], None] | None = None  # metrics hook: seconds per fit
-        self._stopping = threading.Event()
-        self._maintenance = (
-            threading.Thread(target=self._maintain, name="gmmbo-maintenance", daemon=True)
-            if maintenance
-            else None
-        )
-        if self._maintenance is not None:
-            self._maintenance.start()
 
     def close(self) -> None:
-        self._stopping.set()
-        if self._maintenance is not None:
-            # A sweep stuck on an unreachable database must not hold up a shutdown; the
-            # thread is a daemon, and the next start's sweep redoes its work.
-            self._maintenance.join(timeout=MAINTENANCE_JOIN_SECONDS)
-            if self._maintenance.is_alive():
-                logger.warning("the lease sweep did not stop in time; leaving it behind")
         if self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
         self._fits.close()
-
-    # ------------------------------------------------------------------ maintenance
-
-    def _maintain(self) -> None:
-        """Expire stale trials of every study and prune old idempotency keys, until closed.
-
-        Every replica runs one; they coordinate through the database (an expiry is one
-        UPDATE under the study's lock, so two sweeps never both expire a trial).
-        """
-        lease = self.settings.trial_lease_seconds
-        prune_every = min(
-            self.settings.idempotency_key_retention_seconds / 4, PRUNE_INTERVAL_SECONDS
-        )
-        tick = prune_every
-        if lease is not None:
-            low, high = SWEEP_INTERVAL_BOUNDS
-            tick = min(prune_every, max(low, min(lease / SWEEPS_PER_LEASE, high)))
-        next_prune = time.monotonic()
-        while True:
-            try:
-                if lease is not None:
-                    for trial in self.storage.expire_trials():
-                        logger.info(
-                            "trial lease expired",
-                            extra={"study_id": trial.study_id, "trial": trial.number},
-                        )
-                if time.monotonic() >= next_prune:
-                    self.storage.prune_idempotency_keys()
-                    next_prune = time.monotonic() + prune_every
-            except GmmboError as exc:  # the database is unavailable: try on the next tick
-                logger.warning("maintenance failed: %s", exc)
-            except Exception:
-                logger.exception("maintenance failed")
-            if self._stopping.wait(tick):
-                return
 
     # ------------------------------------------------------------------ caches and locks
 
