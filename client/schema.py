@@ -627,7 +627,6 @@ class TrialHistory(WireModel):
         description="The objective's value of a completed trial, else null"
     )
     best: list[float | None] = Field(description="Best value so far, after each trial")
-    finished_at: list[datetime | None]
 
 
 class TrialPage(WireModel):

@@ -72,7 +72,6 @@ def history(operations: StudyOperations, study_id: str, owner: str | None) -> Tr
         source=list(columns.source),
         value=list(columns.value),
         best=best,
-        finished_at=list(columns.finished_at),
     )
 
 

@@ -83,14 +83,12 @@ class TrialColumns:
         source: ``"sobol"`` or ``"gp"`` (what suggested an asked trial), ``"attach"``, or
             ``"ask"`` (asked before the service recorded what suggested it).
         value: The objective's value of a completed trial, else ``None``.
-        finished_at: When the trial finished, else ``None``.
     """
 
     number: tuple[int, ...]
     status: tuple[TrialStatus, ...]
     source: tuple[TrialOrigin, ...]
     value: tuple[float | None, ...]
-    finished_at: tuple[datetime | None, ...]
 
 
 def _objective(row: StudyRow) -> tuple[str, str]:
@@ -184,7 +182,6 @@ def trial_columns(storage: SQLStorage, study_id: str, owner: str | None) -> Tria
                 TrialRow.source,
                 TrialRow.suggested_by,
                 _metric_value(metric),
-                TrialRow.finished_at,
             )
             .where(TrialRow.study_id == study_id)
             .order_by(TrialRow.number)
@@ -194,7 +191,6 @@ def trial_columns(storage: SQLStorage, study_id: str, owner: str | None) -> Tria
         status=tuple(row[1] for row in rows),
         source=tuple("attach" if row[2] == "attach" else (row[3] or "ask") for row in rows),
         value=tuple(float(row[4]) if row[4] is not None else None for row in rows),
-        finished_at=tuple(_aware(row[5]) if row[5] is not None else None for row in rows),
     )
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Response
 
 from gmmbo.client.schema import (
     ErrorBody,
@@ -50,9 +50,12 @@ def study_progress(study_id: str, operations: OperationsDep, owner: OwnerDep) ->
 
 
 @router.get("/v1/studies/{study_id}/history", response_model=TrialHistory, responses=NOT_FOUND)
-def history(study_id: str, operations: OperationsDep, owner: OwnerDep) -> TrialHistory:
+def history(study_id: str, operations: OperationsDep, owner: OwnerDep) -> Response:
     """Every trial as columns (number, status, source, value, best so far), no policies."""
-    return progress.history(operations, study_id, owner)
+    # Serialised once, by pydantic's own encoder: FastAPI would validate the 10,000-trial
+    # columns again against the response model before encoding them.
+    body = progress.history(operations, study_id, owner).model_dump_json()
+    return Response(body, media_type="application/json")
 
 
 @router.get("/v1/studies/{study_id}/trial-page", response_model=TrialPage, responses=NOT_FOUND)

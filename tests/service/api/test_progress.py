@@ -96,7 +96,16 @@ def test_history_has_one_column_entry_per_trial(
     assert history["value"] == [*COSTS, 0.25, None, None]
     assert history["best"] == list(np.minimum.accumulate([*COSTS, 0.25, 0.25, 0.25]))
     assert (history["metric"], history["goal"], history["n_initial"]) == ("cost", "minimize", 50)
-    assert history["finished_at"][-1] is None and all(history["finished_at"][:-1])
+    assert set(history) == {
+        "metric",
+        "goal",
+        "n_initial",
+        "number",
+        "status",
+        "source",
+        "value",
+        "best",
+    }
 
 
 def test_trial_pages_slice_filter_and_sort(client: httpx.Client, study: dict[str, Any]) -> None:
