@@ -11,10 +11,11 @@ STAMP := $(VENV)/.installed
 # list of what is needed and the lock only says which versions.
 LOCK := requirements/test.lock
 # Coverage of the gmmbo package, the servers the tests start included ([tool.coverage.run]);
-# the run fails below the floor: 86.6 % measured (2026-12-17) without tests/benchmarks and
-# part of tests/bo, client and simulator, so a lower bound. `make pytest COVERAGE=
-# PYTEST_ARGS=tests/bo` runs a slice without it.
-COVERAGE_FLOOR := 83
+# the run fails below the floor: 93.6 % measured (2026-12-17, issue 12) over the whole suite
+# run slice by slice with --cov-append and combined (all but ~45 of 1,005 tests: the tail of
+# tests/benchmarks and of the schemathesis cases, cut short for time, which can only add),
+# less about a point. `make pytest COVERAGE= PYTEST_ARGS=tests/bo` runs a slice without it.
+COVERAGE_FLOOR := 92.5
 COVERAGE ?= --cov --cov-report=term --cov-fail-under=$(COVERAGE_FLOOR)
 
 DIST ?= dist
