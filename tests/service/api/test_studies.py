@@ -116,6 +116,11 @@ ROUTES = {
     ("get", "/v1/studies/{study_id}/best"),
     ("get", "/v1/studies/{study_id}/model"),
     ("post", "/v1/studies/{study_id}/predict"),
+    ("get", "/v1/progress"),
+    ("get", "/v1/studies/{study_id}/progress"),
+    ("get", "/v1/studies/{study_id}/history"),
+    ("get", "/v1/studies/{study_id}/trial-page"),
+    ("get", "/v1/studies/{study_id}/trials/{trial_id}/reference"),
     ("get", "/healthz"),
     ("get", "/metrics"),
 }
