@@ -139,6 +139,10 @@ def test_demo_runs_on_a_local_service_and_stops_it(tmp_path: Path) -> None:
         httpx.get(f"{url.group(1)}/healthz", timeout=5.0)
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
 def test_an_interrupted_search_stops_its_service_and_keeps_its_trials(
     tmp_path: Path, sig: signal.Signals
@@ -148,6 +152,9 @@ def test_an_interrupted_search_stops_its_service_and_keeps_its_trials(
         [sys.executable, "-m", "gmmbo.commands.cli", "optimize", "--budget", "1000", "--n-initial",
          "1000", "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+        # As in a terminal: a suite started in the background by a non-interactive shell
+        # inherits SIGINT ignored, and Python then never raises KeyboardInterrupt.
+        preexec_fn=_default_sigint,
     )  # fmt: skip
     try:
         assert process.stderr is not None
