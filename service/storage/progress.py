@@ -117,15 +117,14 @@ def _progress(session: Session, row: StudyRow) -> StudyProgressRecord:
     counts: Counter[str] = _status_counts(session, row.id)
     value = _metric_value(metric)
     best_of = func.max(value) if goal == "maximize" else func.min(value)
+    # One pass over the study's trials: the best value counts completed trials only
+    # (``_metric_value`` is NULL for the others); the latest ask or finish counts them all.
     best, last_created, last_finished = session.execute(
         select(best_of, func.max(TrialRow.created_at), func.max(TrialRow.finished_at)).where(
-            TrialRow.study_id == row.id, TrialRow.status == "completed"
+            TrialRow.study_id == row.id
         )
     ).one()
-    last_asked = session.scalar(
-        select(func.max(TrialRow.created_at)).where(TrialRow.study_id == row.id)
-    )
-    moments = [m for m in (row.created_at, last_created, last_finished, last_asked) if m]
+    moments = [m for m in (row.created_at, last_created, last_finished) if m]
     return StudyProgressRecord(
         id=row.id,
         name=row.name,
