@@ -18,6 +18,9 @@ from tests.service.api.bodies import ask, assert_error, create_study
 from tests.service.api.live_server import LiveServer, live_server, service_settings
 
 LEASE_SECONDS = 1.0
+#: The lease of the heartbeat test: it renews every 50 ms, so only a stall longer than this
+#: (a loaded CI machine with coverage on has stalled > 1 s) could let the trial expire.
+RENEWED_LEASE_SECONDS = 3.0
 DEADLINE_SECONDS = 30.0
 
 
@@ -33,6 +36,13 @@ def leased_server(database_url: str) -> Iterator[LiveServer]:
 @pytest.fixture
 def client(leased_server: LiveServer) -> Iterator[httpx.Client]:
     with leased_server.client() as opened:
+        yield opened
+
+
+@pytest.fixture
+def renewing_client(database_url: str) -> Iterator[httpx.Client]:
+    settings = service_settings(database_url, trial_lease_seconds=RENEWED_LEASE_SECONDS)
+    with live_server(settings) as running, running.client() as opened:
         yield opened
 
 
@@ -78,21 +88,21 @@ def test_an_ask_tells_the_lease_and_a_heartbeat_renews_it(client: httpx.Client) 
     assert trial_of(client, study_id, trial["id"]) == renewed
 
 
-def test_heartbeats_keep_a_long_evaluation_alive(client: httpx.Client) -> None:
-    study_id = create_study(client)
-    (trial,) = ask(client, study_id, worker_id="robot-1")
+def test_heartbeats_keep_a_long_evaluation_alive(renewing_client: httpx.Client) -> None:
+    study_id = create_study(renewing_client)
+    (trial,) = ask(renewing_client, study_id, worker_id="robot-1")
     first_deadline = moment(trial["lease_expires_at"])
 
-    # Renew until the trial has outlived its first lease three times over.
+    # Renew until the trial has outlived its first lease twice over.
     def outlived() -> bool:
-        response = heartbeat(client, study_id, trial["id"])
+        response = heartbeat(renewing_client, study_id, trial["id"])
         assert response.status_code == 200, response.text
         return moment(response.json()["heartbeat_at"]) > first_deadline + timedelta(
-            seconds=2 * LEASE_SECONDS
+            seconds=RENEWED_LEASE_SECONDS
         )
 
-    wait_for(outlived, "three leases of heartbeats")
-    response = client.post(
+    wait_for(outlived, "two leases of heartbeats")
+    response = renewing_client.post(
         f"/v1/studies/{study_id}/tell", json={"trial_id": trial["id"], "values": {"cost": 0.5}}
     )
     assert response.status_code == 200, response.text
