@@ -534,6 +534,12 @@ class TrialPublic(WireModel):
         description="Failed trials: `reported` (told failed) or `lease_expired` (no "
         "heartbeat within the lease). Else null.",
     )
+    suggested_kernel: FittedKernelName | None = Field(
+        default=None,
+        description="Trials the GP suggested: the kernel of the model that suggested it (for "
+        "`auto`, the one chosen at the time). Else null (Sobol, attached, or asked before "
+        "the service recorded it).",
+    )
 
 
 class AskResponse(WireModel):
@@ -627,6 +633,11 @@ class TrialHistory(WireModel):
         description="The objective's value of a completed trial, else null"
     )
     best: list[float | None] = Field(description="Best value so far, after each trial")
+    kernel: list[FittedKernelName | None] = Field(
+        default_factory=list,
+        description="The kernel of the GP that suggested each trial (for `auto`, the one "
+        "chosen then); null for other trials",
+    )
 
 
 class TrialPage(WireModel):

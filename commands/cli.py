@@ -17,6 +17,10 @@ from typing import ClassVar
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("gmmbo.service.cli", "Run the ask/tell service (HTTP API, one GP per study)."),
     "rollout": ("gmmbo.simulator.cli", "Roll out a GMM policy on the planar arm and print f1, f2."),
+    "fit-demos": (
+        "gmmbo.simulator.fit_demos",
+        "Fit a GMM policy to demonstrated trajectories (EM) and print it as JSON.",
+    ),
     "optimize": ("gmmbo.commands.optimize", "Search the arm task for a policy with the service."),
     "demo": ("gmmbo.commands.demo", "A short f2 search on a local service, with pictures."),
     "studies": ("gmmbo.commands.study_commands", "List, show or delete the studies of a service."),

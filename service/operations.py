@@ -577,6 +577,7 @@ class StudyOperations:
                         None,
                         expected_n_trials=snapshot.study.n_trials,
                         suggested_by=suggestion.source,
+                        suggested_kernel=suggestion.model.kernel if suggestion.model else None,
                     )
                 except StaleStateError:
                     continue  # another ask or attach got in first: recompute with it pending

@@ -72,6 +72,7 @@ def history(operations: StudyOperations, study_id: str, owner: str | None) -> Tr
         source=list(columns.source),
         value=list(columns.value),
         best=best,
+        kernel=list(columns.kernel),
     )
 
 

@@ -21,6 +21,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Ellipse, Rectangle
 
 from gmmbo.client.schema import SpaceSpec
+from gmmbo.simulator.gmr import condition
 from gmmbo.simulator.kinematics import FloatArray, forward_kinematics, jacobian, joint_positions
 from gmmbo.simulator.policy import MixtureArrays, PolicyLike, policy_arrays
 from gmmbo.simulator.rollout import RolloutConfig, RolloutResult
@@ -234,6 +235,79 @@ def draw_rollout(
     )
     # Below the plane, where it hides nothing.
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncols=3, fontsize=7)
+    if path is not None:
+        fig.savefig(path)
+    return fig
+
+
+def draw_demonstrations(
+    demonstrations: Sequence[FloatArray],
+    policy: PolicyLike,
+    path: str | Path | None = None,
+    *,
+    n_grid: int = 200,
+    title: str | None = None,
+) -> Figure:
+    """Draw demonstrations, the GMM fitted to them and its GMR reference, and save a PNG.
+
+    Rows are ``(t, z_1, …, z_O)``. With ``O ≥ 2`` the left panel is the ``(z_1, z_2)``
+    plane: the demonstrations in gray, each component's marginal as a 2-sigma ellipse and the
+    reference (GMR's conditional mean over ``t``) in black. The right column has each output
+    over time: the demonstrations, the reference and its ±2σ band (the conditional mixture's
+    total covariance), and the component means as vertical lines.
+
+    Args:
+        demonstrations: each an ``n_i x (1 + O)`` array.
+        policy: the fitted mixture over the same ``1 + O`` dimensions.
+        path: where to write the PNG (``None``: only return the figure).
+        n_grid: how many times between the data's first and last the reference is drawn at.
+        title: the figure title (default: the number of demonstrations and components).
+    """
+    mixture = policy_arrays(policy)
+    n_out = mixture.n_dims - 1
+    t_all = np.concatenate([d[:, 0] for d in demonstrations])
+    grid = np.linspace(float(t_all.min()), float(t_all.max()), n_grid)
+    conditional = condition(mixture.weights, mixture.means, mixture.covariances, [0], grid[:, None])
+    reference, spread = conditional.mean(), conditional.covariance()
+    shown = min(n_out, 3)
+    plane = n_out >= 2
+    fig = _new_figure((10.5, 2.2 * shown + 1.8) if plane else (6.4, 2.2 * shown + 0.8))
+    layout = fig.add_gridspec(shown, 2 if plane else 1, width_ratios=(1.2, 1.0) if plane else None)
+    if plane:
+        ax = fig.add_subplot(layout[:, 0])
+        for d in demonstrations:
+            ax.plot(d[:, 1], d[:, 2], color="0.6", lw=0.8, alpha=0.8)
+        for k in range(mixture.n_components):
+            mean, cov = mixture.means[k, 1:3], mixture.covariances[k, 1:3, 1:3]
+            colour = component_colour(k)
+            ax.add_patch(_ellipse(mean, cov, 2.0, facecolor=colour, alpha=0.25, edgecolor=colour))
+            ax.plot(*mean, "o", color=colour, ms=4, label=f"component {k + 1}")
+        ax.plot(reference[:, 0], reference[:, 1], color="k", lw=1.8, label="GMR reference")
+        ax.set_xlabel("dimension 1")
+        ax.set_ylabel("dimension 2")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, lw=0.3, alpha=0.5)
+        ax.legend(loc="best", fontsize=7)
+    for o in range(shown):
+        ax_o = fig.add_subplot(layout[o, 1] if plane else layout[o, 0])
+        for d in demonstrations:
+            ax_o.plot(d[:, 0], d[:, o + 1], color="0.6", lw=0.8, alpha=0.8)
+        band = 2.0 * np.sqrt(np.maximum(spread[:, o, o], 0.0))
+        low, high = reference[:, o] - band, reference[:, o] + band
+        ax_o.fill_between(grid, low, high, color="k", alpha=0.12)
+        ax_o.plot(grid, reference[:, o], color="k", lw=1.5)
+        for k in range(mixture.n_components):
+            ax_o.axvline(mixture.means[k, 0], color=component_colour(k), lw=1.0, alpha=0.8)
+        ax_o.set_ylabel(f"dimension {o + 1}")
+        ax_o.grid(True, lw=0.3, alpha=0.5)
+        if o == shown - 1:
+            ax_o.set_xlabel("t (dimension 0)")
+    fig.suptitle(
+        title
+        if title is not None
+        else f"{len(demonstrations)} demonstrations, {mixture.n_components} components",
+        fontsize=10,
+    )
     if path is not None:
         fig.savefig(path)
     return fig

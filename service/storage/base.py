@@ -11,7 +11,7 @@ from collections.abc import Mapping, Sequence
 from types import TracebackType
 from typing import Any, Final, Literal, Self
 
-from gmmbo.client.schema import StudyCreate
+from gmmbo.client.schema import FittedKernelName, StudyCreate
 from gmmbo.service.storage.records import (
     ApiKeyRecord,
     AskedTrials,
@@ -194,9 +194,11 @@ class Storage(abc.ABC):
         *,
         expected_n_trials: int | None = None,
         suggested_by: Suggester | None = None,
+        suggested_kernel: FittedKernelName | None = None,
     ) -> AskedTrials:
         """Insert pending trials suggested by an ask, with consecutive numbers
-        (``suggested_by``: ``"sobol"`` or ``"gp"``, recorded on each).
+        (``suggested_by``: ``"sobol"`` or ``"gp"``, and ``suggested_kernel``: the kernel of
+        the GP that suggested them, recorded on each).
 
         Under the study's write lock, in this order:
 

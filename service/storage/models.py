@@ -160,6 +160,9 @@ class TrialRow(Base):
     #: Of an asked trial: what suggested it, ``"sobol"`` (the initial design) or ``"gp"``;
     #: ``None`` for attached trials and for trials asked before migration 0005.
     suggested_by: Mapped[str | None] = mapped_column(String(16))
+    #: Of a trial the GP suggested: the fitted kernel of the model the ask used (for
+    #: ``auto``, the one chosen then); ``None`` otherwise and before migration 0006.
+    suggested_kernel: Mapped[str | None] = mapped_column(String(16))
 
 
 class IdempotencyKeyRow(Base):

@@ -12,12 +12,12 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from typing import Any, get_args
+from typing import Any, cast, get_args
 
 from sqlalchemy import ColumnElement, case, func, select
 from sqlalchemy.orm import Session
 
-from gmmbo.client.schema import TrialOrder, TrialOrigin
+from gmmbo.client.schema import FittedKernelName, TrialOrder, TrialOrigin
 from gmmbo.service.errors import InvalidInputError
 from gmmbo.service.storage.models import StudyRow, TrialRow
 from gmmbo.service.storage.records import TrialRecord, TrialStatus
@@ -83,12 +83,14 @@ class TrialColumns:
         source: ``"sobol"`` or ``"gp"`` (what suggested an asked trial), ``"attach"``, or
             ``"ask"`` (asked before the service recorded what suggested it).
         value: The objective's value of a completed trial, else ``None``.
+        kernel: The kernel of the GP that suggested a trial, else ``None``.
     """
 
     number: tuple[int, ...]
     status: tuple[TrialStatus, ...]
     source: tuple[TrialOrigin, ...]
     value: tuple[float | None, ...]
+    kernel: tuple[FittedKernelName | None, ...]
 
 
 def _objective(row: StudyRow) -> tuple[str, str]:
@@ -181,6 +183,7 @@ def trial_columns(storage: SQLStorage, study_id: str, owner: str | None) -> Tria
                 TrialRow.source,
                 TrialRow.suggested_by,
                 _metric_value(metric),
+                TrialRow.suggested_kernel,
             )
             .where(TrialRow.study_id == study_id)
             .order_by(TrialRow.number)
@@ -190,6 +193,7 @@ def trial_columns(storage: SQLStorage, study_id: str, owner: str | None) -> Tria
         status=tuple(row[1] for row in rows),
         source=tuple("attach" if row[2] == "attach" else (row[3] or "ask") for row in rows),
         value=tuple(float(row[4]) if row[4] is not None else None for row in rows),
+        kernel=tuple(cast(FittedKernelName | None, row[5]) for row in rows),
     )
 
 

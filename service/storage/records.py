@@ -15,7 +15,14 @@ from datetime import datetime
 from types import MappingProxyType
 from typing import Any, Literal, NamedTuple
 
-from gmmbo.client.schema import FailureReason, StudyCreate, StudyPublic, TrialPublic, TrialStatus
+from gmmbo.client.schema import (
+    FailureReason,
+    FittedKernelName,
+    StudyCreate,
+    StudyPublic,
+    TrialPublic,
+    TrialStatus,
+)
 from gmmbo.service.errors import InvalidInputError
 
 __all__ = [
@@ -153,6 +160,8 @@ class TrialRecord:
             unless renewed (``heartbeat_at`` + the lease); else ``None``.
         suggested_by: Of an asked trial, ``"sobol"`` or ``"gp"``; ``None`` for attached ones
             (and ones asked before the service recorded it).
+        suggested_kernel: Of a trial the GP suggested, the fitted kernel of the model the
+            ask used (for ``auto``, the one chosen then); else ``None``.
     """
 
     id: str
@@ -169,6 +178,7 @@ class TrialRecord:
     failure_reason: FailureReason | None = None
     lease_expires_at: datetime | None = None
     suggested_by: Suggester | None = None
+    suggested_kernel: FittedKernelName | None = None
 
     @property
     def is_finished(self) -> bool:
@@ -190,6 +200,7 @@ class TrialRecord:
                 "heartbeat_at": self.heartbeat_at,
                 "lease_expires_at": self.lease_expires_at,
                 "failure_reason": self.failure_reason,
+                "suggested_kernel": self.suggested_kernel,
             }
         )
 

@@ -55,7 +55,7 @@ from sqlalchemy.exc import DataError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from sqlalchemy.orm import Session, sessionmaker
 
-from gmmbo.client.schema import FailureReason, StudyCreate, TrialStatus
+from gmmbo.client.schema import FailureReason, FittedKernelName, StudyCreate, TrialStatus
 from gmmbo.service.errors import (
     ConflictError,
     GmmboError,
@@ -524,6 +524,7 @@ class SQLStorage(Storage):
         *,
         expected_n_trials: int | None = None,
         suggested_by: Suggester | None = None,
+        suggested_kernel: FittedKernelName | None = None,
     ) -> AskedTrials:
         if not policies:
             raise InvalidInputError("policies: at least one policy is needed", field="policies")
@@ -573,6 +574,7 @@ class SQLStorage(Storage):
                     heartbeat_at=now,
                     failure_reason=None,
                     suggested_by=suggested_by,
+                    suggested_kernel=suggested_kernel,
                 )
                 for offset, policy_json in enumerate(policy_jsons)
             ]
@@ -966,6 +968,7 @@ def _trial_record(row: TrialRow, lease: timedelta | None) -> TrialRecord:
         failure_reason=cast(FailureReason | None, row.failure_reason),
         lease_expires_at=expires,
         suggested_by=cast(Suggester | None, row.suggested_by),
+        suggested_kernel=cast(FittedKernelName | None, row.suggested_kernel),
     )
 
 

@@ -122,13 +122,17 @@ def test_the_install_brings_no_torch_and_the_client_imports(robot: RobotVenv) ->
 def test_gmmbo_help_lists_every_command(robot: RobotVenv) -> None:
     result = robot.run("gmmbo", "--help")
     assert result.returncode == 0, result.stderr
-    for command in ("serve", "rollout", "optimize", "demo", "studies", "wait"):
+    for command in ("serve", "rollout", "fit-demos", "optimize", "demo", "studies", "wait"):
         assert command in result.stdout
 
 
 @pytest.mark.parametrize(
     ("args", "extra"),
-    [(["serve", "--port", "0"], "service"), (["rollout", "policy.json"], "sim")],
+    [
+        (["serve", "--port", "0"], "service"),
+        (["rollout", "policy.json"], "sim"),
+        (["fit-demos", "demo.csv", "-k", "2"], "sim"),
+    ],
 )
 def test_a_command_without_its_extra_says_which_in_one_line(
     robot: RobotVenv, args: list[str], extra: str

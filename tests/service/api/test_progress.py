@@ -95,6 +95,7 @@ def test_history_has_one_column_entry_per_trial(
     assert history["source"] == ["attach"] * 6 + ["sobol"] * 3  # n_initial 50
     assert history["value"] == [*COSTS, 0.25, None, None]
     assert history["best"] == list(np.minimum.accumulate([*COSTS, 0.25, 0.25, 0.25]))
+    assert history["kernel"] == [None] * 9  # no GP suggestion
     assert (history["metric"], history["goal"], history["n_initial"]) == ("cost", "minimize", 50)
     assert set(history) == {
         "metric",
@@ -105,6 +106,7 @@ def test_history_has_one_column_entry_per_trial(
         "source",
         "value",
         "best",
+        "kernel",
     }
 
 
@@ -198,11 +200,16 @@ def test_policy_tensors_keep_full_covariances() -> None:
 def test_the_history_says_which_asks_came_from_the_design_and_which_from_the_gp(
     client: httpx.Client,
 ) -> None:
-    study_id = create_study(client, kernel="euclidean", n_initial=2)
+    study_id = create_study(client, kernel="ppk-smooth", n_initial=2)
     design = ask(client, study_id, count=2)
     for i, trial in enumerate(design):
         tell(client, study_id, trial["id"], 0.3 + 0.1 * i)
     _attach(client, study_id, 0.5, 0.2)
-    ask(client, study_id)  # 3 completed, past n_initial: the GP's suggestion
+    (asked,) = ask(client, study_id)  # 3 completed, past n_initial: the GP's suggestion
     history = client.get(f"/v1/studies/{study_id}/history").json()
     assert history["source"] == ["sobol", "sobol", "attach", "gp"]
+    # ... and which kernel's model suggested it (the trial says so too, when read back).
+    assert history["kernel"] == [None, None, None, "ppk-smooth"]
+    assert asked["suggested_kernel"] == "ppk-smooth"
+    trials = client.get(f"/v1/studies/{study_id}/trials").json()["trials"]
+    assert [t["suggested_kernel"] for t in trials] == [None, None, None, "ppk-smooth"]

@@ -46,7 +46,7 @@ def test_upgrade_creates_the_schema_on_an_empty_database(empty_engine: Engine) -
 
     upgrade_database(empty_engine)
 
-    assert current_revision(empty_engine) == head_revision() == "0005"
+    assert current_revision(empty_engine) == head_revision() == "0006"
     tables = {"studies", "trials", "idempotency_keys", "api_keys", "alembic_version"}
     assert tables <= set(inspect(empty_engine).get_table_names())
 
@@ -364,3 +364,46 @@ def test_trials_asked_before_0005_have_no_recorded_suggester(empty_database_url:
         )
         assert [t.suggested_by for t in asked.trials] == ["gp"]
         assert [t.suggested_by for t in storage.list_trials(study.id)] == [None, "gp"]
+
+
+def test_trials_asked_before_0006_keep_their_suggester_and_have_no_kernel(
+    empty_database_url: str,
+) -> None:
+    engine = create_storage_engine(empty_database_url)
+    try:
+        upgrade_database(engine, "0005")
+    finally:
+        engine.dispose()
+    with SQLStorage(empty_database_url) as storage:
+        study = storage.create_study(make_spec())
+    engine = create_storage_engine(empty_database_url)
+    try:
+        with engine.begin() as connection:  # a GP trial as a 0005 service wrote it
+            connection.execute(
+                text(
+                    "INSERT INTO trials (id, study_id, number, status, worker_id, policy, "
+                    "source, created_at, heartbeat_at, suggested_by) VALUES "
+                    "(:id, :study, 0, 'pending', 'w', :policy, 'ask', :now, :now, 'gp')"
+                ),
+                {
+                    "id": "c" * 32,
+                    "study": study.id,
+                    "policy": json.dumps(make_policy()),
+                    "now": "2026-12-01 00:00:00",
+                },
+            )
+            connection.execute(
+                text("UPDATE studies SET next_trial_number = 1 WHERE id = :id"), {"id": study.id}
+            )
+        upgrade_database(engine)
+    finally:
+        engine.dispose()
+    with SQLStorage(empty_database_url) as storage:
+        storage.insert_asked_trials(
+            study.id, [make_policy()], "w2", None, suggested_by="gp", suggested_kernel="trajectory"
+        )
+        trials = storage.list_trials(study.id)
+        assert [(t.suggested_by, t.suggested_kernel) for t in trials] == [
+            ("gp", None),
+            ("gp", "trajectory"),
+        ]
