@@ -325,84 +325,65 @@ def test_downgrading_0003_drops_the_keys_and_keeps_the_trials(empty_database_url
         assert not told.replayed
 
 
-def test_trials_asked_before_0005_have_no_recorded_suggester(empty_database_url: str) -> None:
-    engine = create_storage_engine(empty_database_url)
+def _study_with_an_old_trial(url: str, revision: str, suggested_by: str | None) -> str:
+    """A study whose one trial a service at ``revision`` asked (``suggested_by`` only from
+    0005 on); the database is then upgraded to the head. The study's id."""
+    engine = create_storage_engine(url)
     try:
-        upgrade_database(engine, "0004")
+        upgrade_database(engine, revision)
     finally:
         engine.dispose()
-    with SQLStorage(empty_database_url) as storage:  # the newest code on the 0004 schema...
+    with SQLStorage(url) as storage:  # the newest code on the old schema...
         study = storage.create_study(make_spec())
-    engine = create_storage_engine(empty_database_url)
+    engine = create_storage_engine(url)
+    extra = ("", "") if suggested_by is None else (", suggested_by", ", :by")
     try:
-        with engine.begin() as connection:  # ...and a trial as a 0004 service wrote it
+        with engine.begin() as connection:  # ...and a trial as the old service wrote it
             connection.execute(
                 text(
                     "INSERT INTO trials (id, study_id, number, status, worker_id, policy, "
-                    "source, created_at, heartbeat_at) VALUES "
-                    "(:id, :study, 0, 'pending', 'w', :policy, 'ask', :now, :now)"
+                    f"source, created_at, heartbeat_at{extra[0]}) VALUES "
+                    f"(:id, :study, 0, 'pending', 'w', :policy, 'ask', :now, :now{extra[1]})"
                 ),
                 {
                     "id": "b" * 32,
                     "study": study.id,
                     "policy": json.dumps(make_policy()),
                     "now": "2026-12-01 00:00:00",
+                    "by": suggested_by,
                 },
             )
             connection.execute(
                 text("UPDATE studies SET next_trial_number = 1 WHERE id = :id"), {"id": study.id}
             )
         upgrade_database(engine)
-        assert "suggested_by" in {c["name"] for c in inspect(engine).get_columns("trials")}
+        assert "suggested_kernel" in {c["name"] for c in inspect(engine).get_columns("trials")}
     finally:
         engine.dispose()
+    return study.id
+
+
+def test_trials_asked_before_0005_have_no_recorded_suggester(empty_database_url: str) -> None:
+    study_id = _study_with_an_old_trial(empty_database_url, "0004", None)
     with SQLStorage(empty_database_url) as storage:
-        (old,) = storage.list_trials(study.id)
+        (old,) = storage.list_trials(study_id)
         assert (old.source, old.suggested_by) == ("ask", None)
         asked = storage.insert_asked_trials(
-            study.id, [make_policy()], "w2", None, suggested_by="gp"
+            study_id, [make_policy()], "w2", None, suggested_by="gp"
         )
         assert [t.suggested_by for t in asked.trials] == ["gp"]
-        assert [t.suggested_by for t in storage.list_trials(study.id)] == [None, "gp"]
+        assert [t.suggested_by for t in storage.list_trials(study_id)] == [None, "gp"]
 
 
 def test_trials_asked_before_0006_keep_their_suggester_and_have_no_kernel(
     empty_database_url: str,
 ) -> None:
-    engine = create_storage_engine(empty_database_url)
-    try:
-        upgrade_database(engine, "0005")
-    finally:
-        engine.dispose()
-    with SQLStorage(empty_database_url) as storage:
-        study = storage.create_study(make_spec())
-    engine = create_storage_engine(empty_database_url)
-    try:
-        with engine.begin() as connection:  # a GP trial as a 0005 service wrote it
-            connection.execute(
-                text(
-                    "INSERT INTO trials (id, study_id, number, status, worker_id, policy, "
-                    "source, created_at, heartbeat_at, suggested_by) VALUES "
-                    "(:id, :study, 0, 'pending', 'w', :policy, 'ask', :now, :now, 'gp')"
-                ),
-                {
-                    "id": "c" * 32,
-                    "study": study.id,
-                    "policy": json.dumps(make_policy()),
-                    "now": "2026-12-01 00:00:00",
-                },
-            )
-            connection.execute(
-                text("UPDATE studies SET next_trial_number = 1 WHERE id = :id"), {"id": study.id}
-            )
-        upgrade_database(engine)
-    finally:
-        engine.dispose()
+    study_id = _study_with_an_old_trial(empty_database_url, "0005", "gp")
     with SQLStorage(empty_database_url) as storage:
         storage.insert_asked_trials(
-            study.id, [make_policy()], "w2", None, suggested_by="gp", suggested_kernel="trajectory"
+            study_id, [make_policy()], "w2", None, suggested_by="gp", suggested_kernel="trajectory"
         )
-        trials = storage.list_trials(study.id)
+        trials = storage.list_trials(study_id)
         assert [(t.suggested_by, t.suggested_kernel) for t in trials] == [
             ("gp", None),
             ("gp", "trajectory"),
