@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from gmmbo.simulator.demonstrator import simulate_demonstrations
 from gmmbo.simulator.errors import InvalidConfigError, InvalidPolicyError, SimulatorError
 from gmmbo.simulator.policy import parse_policy
 from gmmbo.simulator.suite import SUITE, SuiteTask, suite_task
@@ -46,6 +47,7 @@ examples:
   gmmbo rollout --example --seed 1 > policy.json  # a random policy of that space
   gmmbo rollout policy.json                       # deterministic rollout: f1, f2, ...
   gmmbo rollout policy.json --stochastic --seed 7 --picture rollout.png --gif rollout.gif
+  gmmbo rollout --demonstrations 8 > demos.json   # demonstrations for gmmbo fit-demos
   gmmbo rollout --list-tasks                      # the task suite
   gmmbo rollout --task T1 --policy-space > t1.json
   gmmbo rollout --task T1 policy.json             # ... plus "metrics": {"cost": ...}
@@ -94,6 +96,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--policy-space",
         action="store_true",
         help="print the default task's policy space (a SpaceSpec) and exit",
+    )
+    parser.add_argument(
+        "--demonstrations",
+        type=int,
+        metavar="N",
+        help="print N simulated demonstrations of the default reach as JSON "
+        '{"demonstrations": [[[t, x, y], ...], ...]} (seeded by --seed) and exit',
     )
     parser.add_argument(
         "--task",
@@ -166,6 +175,16 @@ def _print_line(text: str) -> None:
 def _run(args: argparse.Namespace, task: ReachingTask, suite: SuiteTask | None) -> int:
     if args.policy_space:
         _print_json(task.space().model_dump(mode="json"))
+        return 0
+    if args.demonstrations is not None:
+        if args.joint_space or suite is not None:
+            raise _UsageError("--demonstrations: only for the default task in task space")
+        if args.demonstrations < 1:
+            raise _UsageError("--demonstrations must be at least 1")
+        demos = simulate_demonstrations(
+            task.config.rollout, args.demonstrations, seed=0 if args.seed is None else args.seed
+        )
+        _print_json({"demonstrations": [np.round(d, 6).tolist() for d in demos]})
         return 0
     if args.example:
         rng = np.random.default_rng(0 if args.seed is None else args.seed)

@@ -261,21 +261,44 @@ def rollout(
         raise InvalidPolicyError(
             f"means: this task takes 3-dimensional policies {names}, got {mixture.n_dims}"
         )
-    arm_config, controller = config.arm, config.controller
-    lengths = arm_config.lengths
-    n_steps, substeps = config.n_steps, controller.substeps
-    h = controller.physics_dt
-    servo_times = np.arange(n_steps * substeps + 1, dtype=np.float64) * h
     if stochastic and seed is None:
         seed = secrets.randbits(32)
     rng = np.random.default_rng(seed) if stochastic else None
     output = reference_from_policy(
         mixture,
-        servo_times,
+        servo_times(config),
         stochastic=stochastic,
         rng=rng,
         noise_timescale=config.noise_timescale,
     )
+    result = follow_reference(output, config)
+    return dataclasses.replace(result, stochastic=stochastic, seed=seed if stochastic else None)
+
+
+def servo_times(config: RolloutConfig) -> FloatArray:
+    """The times of the servo's reference samples: ``n_steps · substeps + 1`` from 0 to T."""
+    n = config.n_steps * config.controller.substeps
+    return np.arange(n + 1, dtype=np.float64) * config.controller.physics_dt
+
+
+def follow_reference(output: FloatArray, config: RolloutConfig) -> RolloutResult:
+    """Track a reference with the arm's servo and score the motion (a deterministic rollout).
+
+    Args:
+        output: the reference at :func:`servo_times` (``n x 2``): hand positions for a
+            task-space ``config``, joint angles for a joint-space one.
+        config: arm, controller, horizon, start pose, target and policy space.
+
+    Raises:
+        SimulationError: if the physics diverged.
+    """
+    arm_config, controller = config.arm, config.controller
+    lengths = arm_config.lengths
+    substeps = controller.substeps
+    h = controller.physics_dt
+    times = servo_times(config)
+    if output.shape != (times.size, 2):
+        raise ValueError(f"the reference must be {times.size} x 2, got {output.shape}")
 
     limits = arm_config.joint_limits
     if config.policy_space == "task":
@@ -300,7 +323,7 @@ def rollout(
     trace = track(arm, q_ref, qd_ref, controller)
 
     every = slice(None, None, substeps)
-    t = servo_times[every]
+    t = times[every]
     q = trace.q
     hand = forward_kinematics(q, lengths, arm_config.base)
     w = manipulability(q, lengths)
@@ -331,6 +354,6 @@ def rollout(
         torques=trace.torques,
         manipulability=w,
         target=target,
-        stochastic=stochastic,
-        seed=seed if stochastic else None,
+        stochastic=False,
+        seed=None,
     )

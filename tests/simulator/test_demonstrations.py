@@ -18,7 +18,10 @@ from gmmbo.simulator.demonstrations import (
     load_demonstrations,
     n_mixture_parameters,
 )
+from gmmbo.simulator.demonstrator import simulate_demonstrations
 from gmmbo.simulator.gmr import regress
+from gmmbo.simulator.kinematics import forward_kinematics
+from gmmbo.simulator.task import default_task
 
 TIMES = np.linspace(0.0, 2.0, 60)
 
@@ -138,3 +141,46 @@ def test_bad_demonstrations_exit_2_with_one_line(
 def test_demonstrations_of_different_widths_are_refused() -> None:
     with pytest.raises(InvalidDemonstrationError, match="demonstration 1 has 2 columns"):
         fit_policy([noisy_demos(n=1)[0], np.c_[TIMES, TIMES]], 2)
+
+
+def test_simulated_demonstrations_reach_the_target_and_vary() -> None:
+    config = default_task().config.rollout
+    demos = simulate_demonstrations(config, 4, seed=3)
+
+    assert [d.shape for d in demos] == [(50, 3)] * 4
+    start = forward_kinematics(np.asarray(config.start), config.arm.lengths)
+    for demo in demos:
+        assert demo[0, 0] == 0.0 and demo[-1, 0] == config.horizon
+        assert np.linalg.norm(demo[0, 1:] - start) < 0.01
+        assert np.linalg.norm(demo[-1, 1:] - np.asarray(config.target)) < 0.01
+    # The person varies: the reaches differ mid-way by centimetres, not by the sensor noise.
+    assert np.ptp([d[25, 1] for d in demos]) > 0.02
+    again = simulate_demonstrations(config, 4, seed=3)
+    assert all(np.array_equal(a, b) for a, b in zip(demos, again, strict=True))
+
+
+def test_the_policy_fitted_to_demonstrations_reaches_the_target_when_rolled_out() -> None:
+    task = default_task()
+    demos = simulate_demonstrations(task.config.rollout, 8, seed=0)
+
+    result = task.rollout(fit_policy(demos, 4).policy)
+
+    # The demonstrations end within ~2 mm of x_hat; so does their policy's rollout.
+    assert result.f2 < 0.01
+    assert result.diagnostics.unreachable_fraction == 0.0
+
+
+def test_rollout_prints_demonstrations_that_fit_demos_reads(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    assert cli.main(["rollout", "--demonstrations", "3", "--seed", "5"]) == 0
+    out, _ = capsys.readouterr()
+    (tmp_path / "demos.json").write_text(out)
+
+    loaded = load_demonstrations([tmp_path / "demos.json"])
+
+    expected = simulate_demonstrations(default_task().config.rollout, 3, seed=5)
+    assert len(loaded) == 3
+    np.testing.assert_allclose(np.stack(loaded), np.stack(expected), atol=1e-6)
+    assert cli.main(["rollout", "--demonstrations", "0"]) == 2
+    assert "--demonstrations must be at least 1" in capsys.readouterr().err
