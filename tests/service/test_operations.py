@@ -9,12 +9,14 @@ from pathlib import Path
 import pytest
 import torch
 
-from gmmbo.client.schema import AttachRequest, GMMPolicy, StudyCreate, TellRequest
+from gmmbo.client.schema import AttachRequest, GMMPolicy, ModelSummary, StudyCreate, TellRequest
 from gmmbo.service.bo.suggest import AcquisitionSettings
-from gmmbo.service.operations import MAX_FIT_LAG, StudyOperations, _data_key, request_fingerprint
+from gmmbo.service.model_cache import MAX_FIT_LAG, data_key
+from gmmbo.service.operations import AskResult, StudyOperations, request_fingerprint
 from gmmbo.service.settings import Settings
 from gmmbo.service.storage import SQLStorage
 from gmmbo.service.storage.records import thaw_json
+from tests.service.gated_fits import GatedFits, wait_until
 
 FAST = AcquisitionSettings(num_restarts=2, raw_samples=32, max_iterations=15, fit_restarts=1)
 
@@ -52,20 +54,21 @@ def cost(policy: dict) -> float:
 def test_an_ask_never_uses_hyperparameters_fitted_on_much_less_data(tmp_path: Path) -> None:
     operations = make_operations(tmp_path)
     try:
-        study = operations.create_study(SPEC)
+        # Unseeded: a seeded study's only worker always gets an exact fit.
+        study = operations.create_study(SPEC.model_copy(update={"seed": None}))
         for _ in range(4):  # Sobol trials, then a first GP ask (which fits)
             (trial,) = operations.ask(study.id, 1, "w").trials
             operations.tell(
                 study.id, TellRequest(trial_id=trial.id, values={"cost": cost(dict(trial.policy))})
             )
         # Many observations arrive at once (warm start from elsewhere): the last fit saw 4.
-        space = operations._cache(operations.get_study(study.id)).space
+        space = operations.models.entry(operations.get_study(study.id)).space
         for policy in space.to_policies(space.sample(16, seed=5)):
             operations.attach(
                 study.id, AttachRequest(policy=policy, values={"cost": cost(policy.model_dump())})
             )
         (trial,) = operations.ask(study.id, 1, "w").trials
-        cache = operations._cache(operations.get_study(study.id))
+        cache = operations.models.entry(operations.get_study(study.id))
         assert cache.model is not None
         assert cache.model.n_observations == 20
         # The model the ask used was fitted on (nearly) all 20 observations, not carried
@@ -105,11 +108,64 @@ def test_concurrent_identical_asks_return_one_set_of_trials_with_their_own_polic
         ids = [sorted(t.id for t in result.trials) for result in results]
         assert ids[0] == ids[1] and len(ids[0]) == 2
         assert operations.get_study(study.id).n_trials == 6
-        cache = operations._cache(operations.get_study(study.id))
+        cache = operations.models.entry(operations.get_study(study.id))
         for trial in results[0].trials:
             stored = GMMPolicy.model_validate(thaw_json(trial.policy))
             assert torch.allclose(cache.encoded[trial.id], cache.space.encode(stored), atol=1e-9)
     finally:
+        operations.close()
+        operations.storage.close()
+
+
+def test_an_ask_and_a_model_read_wait_for_the_background_fit_of_their_data(
+    tmp_path: Path,
+) -> None:
+    """Single-flight: the fit on 5 trials runs once (held open until both others wait for
+    it); the ask and the model read get its result instead of fitting again."""
+    operations = make_operations(tmp_path)
+    fits = GatedFits(held_n=5)
+    operations.models._fits.close()
+    operations.models._fits = fits
+    models = operations.models
+    try:
+        study = operations.create_study(SPEC)
+        space = models.entry(study).space
+        policies = space.to_policies(space.sample(5, seed=2))
+        for policy in policies[:4]:
+            operations.attach(
+                study.id, AttachRequest(policy=policy, values={"cost": cost(policy.model_dump())})
+            )
+        assert models._executor is not None
+        models._executor.submit(lambda: None).result()  # the refits on 2-4 trials are done
+        before = models.stats.run
+        operations.attach(
+            study.id,
+            AttachRequest(policy=policies[4], values={"cost": cost(policies[4].model_dump())}),
+        )
+        wait_until(lambda: models.stats.run == before + 1)  # the background fit on 5 is held
+        results: dict[str, object] = {}
+        asker = threading.Thread(
+            target=lambda: results.update(ask=operations.ask(study.id, 1, "w"))
+        )
+        asker.start()
+        wait_until(lambda: models.stats.joined == 1)
+        reader = threading.Thread(
+            target=lambda: results.update(summary=operations.model_summary(study.id))
+        )
+        reader.start()
+        wait_until(lambda: models.stats.joined == 2)
+        fits.gate.set()
+        asker.join()
+        reader.join()
+        assert fits.held_calls == 1 and models.stats.run == before + 1
+        ask = results["ask"]
+        assert isinstance(ask, AskResult) and ask.created and ask.source == "gp"
+        summary = results["summary"]
+        assert isinstance(summary, ModelSummary) and summary.n_observations == 5
+        entry = models.entry(operations.get_study(study.id))
+        assert entry.model is not None and entry.model.fitted and entry.model.n_observations == 5
+    finally:
+        fits.gate.set()
         operations.close()
         operations.storage.close()
 
@@ -130,7 +186,7 @@ def test_a_keyed_attach_replayed_by_operations_attaches_once(tmp_path: Path) -> 
     operations = make_operations(tmp_path)
     try:
         study = operations.create_study(SPEC)
-        space = operations._cache(operations.get_study(study.id)).space
+        space = operations.models.entry(operations.get_study(study.id)).space
         (policy,) = space.to_policies(space.sample(1, seed=3))
         request = AttachRequest(policy=policy, values={"cost": 1.0})
 
@@ -157,7 +213,7 @@ def test_the_gp_cache_is_bounded_and_evicted_studies_still_ask(tmp_path: Path) -
         studies = []
         for index in range(7):
             study = operations.create_study(SPEC.model_copy(update={"seed": index}))
-            space = operations._cache(study).space
+            space = operations.models.entry(study).space
             for policy in space.to_policies(space.sample(5, seed=index)):
                 operations.attach(
                     study.id,
@@ -167,7 +223,7 @@ def test_the_gp_cache_is_bounded_and_evicted_studies_still_ask(tmp_path: Path) -
             assert result.source == "gp"
             studies.append(study)
             assert operations.cached_studies == min(index + 1, 3)
-        assert not operations._study_locks  # no ask runs: no lock is kept
+        assert not operations._ask_queues  # no ask runs: no queue is kept
         # The first study's GP was evicted: its next ask refits from the database and works.
         (pending,) = operations.ask(studies[0].id, 1, "w").trials
         operations.tell(studies[0].id, TellRequest(trial_id=pending.id, values={"cost": 0.5}))
@@ -192,7 +248,7 @@ AUTO_SPEC = StudyCreate.model_validate(
         "objective": {"metric": "cost"},
         "kernel": "auto",
         "n_initial": 3,
-        "seed": 0,
+        "seed": None,  # a seeded study's fits start from its last ask's model, not the newest
     }
 )
 
@@ -211,7 +267,7 @@ def test_a_kernel_comparison_that_finishes_late_still_sets_the_kernel(tmp_path: 
     operations = StudyOperations(storage, settings, acquisition=FAST, background_fits=False)
     try:
         study = operations.create_study(AUTO_SPEC)
-        cache = operations._cache(operations.get_study(study.id))
+        cache = operations.models.entry(operations.get_study(study.id))
         policies = cache.space.to_policies(cache.space.sample(17, seed=3))
 
         def attach(count: int) -> None:
@@ -224,8 +280,8 @@ def test_a_kernel_comparison_that_finishes_late_still_sets_the_kernel(tmp_path: 
 
         def data_and_key() -> tuple:
             snapshot = operations.storage.snapshot(study.id)
-            data = operations._study_data(snapshot, cache)
-            key = _data_key(snapshot.trials, "cost")
+            data = operations.models.study_data(snapshot, cache)
+            key = data_key(snapshot.trials, "cost")
             return snapshot.study, data, key
 
         attach(12)
@@ -236,11 +292,12 @@ def test_a_kernel_comparison_that_finishes_late_still_sets_the_kernel(tmp_path: 
         late = data_and_key()  # 15 observations: a comparison is due (ceil(12 * 1.2))
         attach(1)
         record, data, key = data_and_key()
-        operations._fit(record, data, key, cache, compare=False)  # an ask's quick refit, n = 16
+        # An ask's quick refit, n = 16.
+        operations.models.fit(record, data, key, cache, compare=False)
         assert cache.model.n_observations == 16 and cache.model.selection.chosen_at == 12
         late_record, late_data, late_key = late
         # The comparison finishes late.
-        operations._fit(late_record, late_data, late_key, cache, compare=True)
+        operations.models.fit(late_record, late_data, late_key, cache, compare=True)
         assert cache.model.n_observations == 16  # the newer model keeps its slot ...
         attach(1)
         operations.model_summary(study.id)  # the model on 17 observations
@@ -258,7 +315,7 @@ def test_a_gp_cache_size_of_zero_keeps_no_gp_between_requests(tmp_path: Path) ->
     operations = make_operations(tmp_path, gp_cache_size=0)
     try:
         study = operations.create_study(SPEC)
-        space = operations._cache(study).space
+        space = operations.models.entry(study).space
         for policy in space.to_policies(space.sample(5, seed=0)):
             operations.attach(
                 study.id, AttachRequest(policy=policy, values={"cost": cost(policy.model_dump())})
@@ -266,7 +323,7 @@ def test_a_gp_cache_size_of_zero_keeps_no_gp_between_requests(tmp_path: Path) ->
         for worker in ("a", "b"):
             result = operations.ask(study.id, 1, worker)
             assert result.created and result.source == "gp"
-            assert operations.cached_studies == 0 and not operations._caches
+            assert operations.cached_studies == 0 and not operations.models._entries
             (trial,) = result.trials
             operations.tell(
                 study.id, TellRequest(trial_id=trial.id, values={"cost": cost(dict(trial.policy))})
@@ -289,7 +346,7 @@ def test_the_study_cache_extends_its_kernel_terms_as_trials_are_appended(tmp_pat
     operations = make_operations(tmp_path, background_fits=False)
     try:
         study = operations.create_study(SPEC.model_copy(update={"kernel": "gmm-ard"}))
-        space = operations._cache(study).space
+        space = operations.models.entry(study).space
         for policy in space.to_policies(space.sample(4, seed=1)):
             operations.attach(
                 study.id, AttachRequest(policy=policy, values={"cost": cost(policy.model_dump())})
@@ -297,7 +354,7 @@ def test_the_study_cache_extends_its_kernel_terms_as_trials_are_appended(tmp_pat
         seen: list[PPKTerms] = []
         for _ in range(3):
             (trial,) = operations.ask(study.id, 1, "w").trials
-            cache = operations._cache(operations.get_study(study.id))
+            cache = operations.models.entry(operations.get_study(study.id))
             terms = cache.terms["gmm-ard"]
             assert isinstance(terms, PPKTerms)
             assert cache.model is not None and cache.model.terms is terms
@@ -310,7 +367,7 @@ def test_the_study_cache_extends_its_kernel_terms_as_trials_are_appended(tmp_pat
         for old, new in itertools.pairwise(seen):
             pairs = old.gram.cross.aa.shape[0]
             assert torch.equal(new.gram.cross.aa[:pairs], old.gram.cross.aa)
-        x = operations._study_data(operations.storage.snapshot(study.id), cache).completed_x
+        x = operations.models.study_data(operations.storage.snapshot(study.id), cache).completed_x
         fresh = training_terms(space, "gmm-ard", x[:6])
         assert isinstance(fresh, PPKTerms)
         assert torch.allclose(seen[-1].gram.cross.ab, fresh.gram.cross.ab, rtol=1e-10, atol=1e-10)
