@@ -13,6 +13,7 @@ service's ``PolicySpace``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
@@ -49,6 +50,8 @@ MAX_COMPONENTS = 32
 MAX_DIMS = 12
 #: Most points a GMR grid may have (the trajectory kernel's features grow with it).
 MAX_GMR_POINTS = 512
+#: The largest |log(w_k / w_0)| a space may allow (e^20: a weight ratio of 5e8).
+MAX_WEIGHT_LOGIT = 20.0
 #: Tolerance of the checks that a covariance is symmetric and weights sum to one.
 SYMMETRY_TOLERANCE = 1e-8
 SIMPLEX_TOLERANCE = 1e-6
@@ -204,10 +207,15 @@ class SpaceSpec(WireModel):
     ``mean_bounds`` is either D ``[low, high]`` pairs shared by every component or K lists of
     D pairs (one box per component). A dimension whose low equals its high is fixed, e.g. each
     component's time coordinate in a time-indexed policy. ``std_bounds`` is one pair for every
-    dimension or D pairs. Full covariances are parameterised by partial correlations in
-    ``[-correlation_bound, correlation_bound]``, so every point of the box is positive
-    definite. Learned weights are a softmax of logits in ``[-weight_logit_bound,
-    weight_logit_bound]`` with component 0's logit held at 0.
+    dimension, D pairs, or K lists of D pairs (one per component). Full covariances are
+    parameterised by partial correlations in ``[-correlation_bound, correlation_bound]`` (or
+    per component and pair in ``correlation_bounds``), so every point of the box is positive
+    definite. Learned weights are a softmax of logits ``log(w_k / w_0)`` in
+    ``[-weight_logit_bound, weight_logit_bound]`` (or per component in
+    ``weight_logit_bounds``) with component 0's logit held at 0.
+
+    :meth:`around` builds a space around a policy (a demonstration): boxes centred on its
+    parameters, and ``centre`` records the policy, which must lie in the space.
     """
 
     n_components: WireInt = Field(ge=1, le=MAX_COMPONENTS, examples=[4])
@@ -217,11 +225,40 @@ class SpaceSpec(WireModel):
         min_length=1,
         max_length=MAX_COMPONENTS,
     )
-    std_bounds: Bound | Annotated[list[Bound], Field(min_length=1)] = Field(examples=[[0.05, 0.3]])
+    std_bounds: (
+        Bound
+        | Annotated[list[Bound], Field(min_length=1)]
+        | Annotated[
+            list[Annotated[list[Bound], Field(min_length=1)]],
+            Field(min_length=1, max_length=MAX_COMPONENTS),
+        ]
+    ) = Field(examples=[[0.05, 0.3]])
     covariance: CovarianceKind = "diagonal"
     weights: WeightsKind = "equal"
     correlation_bound: float = Field(default=0.9, gt=0.0, lt=1.0)
     weight_logit_bound: float = Field(default=3.0, gt=0.0, le=20.0)
+    weight_logit_bounds: Annotated[list[Bound], Field(max_length=MAX_COMPONENTS)] | None = Field(
+        default=None,
+        description="K − 1 [low, high] pairs of log(w_k / w_0), k = 1 … K − 1, in [-20, 20] "
+        "(learned weights only; instead of weight_logit_bound)",
+    )
+    correlation_bounds: (
+        Annotated[
+            list[Annotated[list[Bound], Field(max_length=MAX_DIMS * (MAX_DIMS - 1) // 2)]],
+            Field(min_length=1, max_length=MAX_COMPONENTS),
+        ]
+        | None
+    ) = Field(
+        default=None,
+        description="K lists of D(D − 1)/2 [low, high] pairs of partial correlations in "
+        "(-1, 1), row by row of the strict lower triangle (full covariances only; instead of "
+        "correlation_bound)",
+    )
+    centre: GMMPolicy | None = Field(
+        default=None,
+        description="The policy the space was built around (e.g. a demonstration, see "
+        "SpaceSpec.around in the SDK); it must lie in the space",
+    )
     gmr: GMRSpec | None = Field(
         default=None,
         description="How policies are executed (GMR inputs and query points); the "
@@ -241,13 +278,21 @@ class SpaceSpec(WireModel):
         for k, box in enumerate(boxes):
             for d, pair in enumerate(box):
                 _check_bound(pair, f"mean_bounds[{k}][{d}]")
-        for d, pair in enumerate(self.std_bounds_per_dim_or_none() or []):
-            _check_bound(pair, f"std_bounds[{d}]", positive=True)
-        if self.std_bounds_per_dim_or_none() is None:
+        std_boxes = self.std_bounds_per_component_or_none()
+        if std_boxes is None:
             raise ValueError(
-                f"std_bounds: expected one [low, high] pair or {D} pairs, "
-                f"got {len(self.std_bounds)} entries"
+                f"std_bounds: expected one [low, high] pair, {D} pairs or {K} lists of {D} "
+                f"pairs, got {len(self.std_bounds)} entries"
             )
+        nested = self._nested(self.std_bounds)
+        for k, box in enumerate(std_boxes if nested else std_boxes[:1]):
+            for d, pair in enumerate(box):
+                where = f"std_bounds[{k}][{d}]" if nested else f"std_bounds[{d}]"
+                _check_bound(pair, where, positive=True)
+        self._check_weight_logit_bounds()
+        self._check_correlation_bounds()
+        if self.centre is not None:
+            _check_centre(self, self.centre)
         if self.gmr is not None:
             for j, d in enumerate(self.gmr.inputs):
                 if not 0 <= d < D:
@@ -278,19 +323,212 @@ class SpaceSpec(WireModel):
             return None
         return [[list(p) for p in flat] for _ in range(K)]
 
-    def std_bounds_per_dim_or_none(self) -> list[list[float]] | None:
+    @staticmethod
+    def _nested(bounds: Any) -> bool:
+        return (
+            bool(bounds)
+            and isinstance(bounds[0], list)
+            and bool(bounds[0])
+            and isinstance(bounds[0][0], list)
+        )
+
+    def std_bounds_per_component_or_none(self) -> list[list[list[float]]] | None:
+        K, D = self.n_components, self.n_dims
         sb = self.std_bounds
+        if self._nested(sb):
+            nested: list[list[list[float]]] = sb  # type: ignore[assignment]
+            if len(nested) != K or any(len(box) != D for box in nested):
+                return None
+            return [[list(p) for p in box] for box in nested]
         if sb and isinstance(sb[0], list):
             pairs: list[list[float]] = sb  # type: ignore[assignment]
-            return [list(p) for p in pairs] if len(pairs) == self.n_dims else None
+            if len(pairs) != D:
+                return None
+            return [[list(p) for p in pairs] for _ in range(K)]
         single: list[float] = sb  # type: ignore[assignment]
-        return [list(single) for _ in range(self.n_dims)]
+        return [[list(single) for _ in range(D)] for _ in range(K)]
 
-    def std_bounds_per_dim(self) -> list[list[float]]:
-        """The standard-deviation bounds of every dimension, ``D x 2``."""
-        pairs = self.std_bounds_per_dim_or_none()
-        assert pairs is not None  # checked by the model validator
-        return pairs
+    def std_bounds_per_component(self) -> list[list[list[float]]]:
+        """The standard-deviation bounds of every component and dimension, ``K x D x 2``."""
+        boxes = self.std_bounds_per_component_or_none()
+        assert boxes is not None  # checked by the model validator
+        return boxes
+
+    def weight_logit_bounds_per_component(self) -> list[list[float]]:
+        """``(K − 1) x 2``: the bounds of ``log(w_k / w_0)`` for k = 1 … K − 1."""
+        if self.weight_logit_bounds is not None:
+            return [list(p) for p in self.weight_logit_bounds]
+        b = self.weight_logit_bound
+        return [[-b, b] for _ in range(self.n_components - 1)]
+
+    def correlation_bounds_per_component(self) -> list[list[list[float]]]:
+        """``K x P x 2`` (P = D(D − 1)/2): the bounds of each component's partial correlations."""
+        if self.correlation_bounds is not None:
+            return [[list(p) for p in pairs] for pairs in self.correlation_bounds]
+        r, P = self.correlation_bound, self.n_dims * (self.n_dims - 1) // 2
+        return [[[-r, r] for _ in range(P)] for _ in range(self.n_components)]
+
+    def _check_weight_logit_bounds(self) -> None:
+        if self.weight_logit_bounds is None:
+            return
+        if self.weights != "learned":
+            raise ValueError("weight_logit_bounds: only for a space with learned weights")
+        K = self.n_components
+        if len(self.weight_logit_bounds) != K - 1:
+            raise ValueError(
+                f"weight_logit_bounds: expected {K - 1} pairs (components 1 … {K - 1}), "
+                f"got {len(self.weight_logit_bounds)}"
+            )
+        for j, pair in enumerate(self.weight_logit_bounds):
+            _check_bound(pair, f"weight_logit_bounds[{j}]")
+            if max(abs(pair[0]), abs(pair[1])) > MAX_WEIGHT_LOGIT:
+                raise ValueError(
+                    f"weight_logit_bounds[{j}]: must lie in [-{MAX_WEIGHT_LOGIT:g}, "
+                    f"{MAX_WEIGHT_LOGIT:g}], got {pair}"
+                )
+
+    def _check_correlation_bounds(self) -> None:
+        if self.correlation_bounds is None:
+            return
+        if self.covariance != "full":
+            raise ValueError("correlation_bounds: only for a space with full covariances")
+        K, P = self.n_components, self.n_dims * (self.n_dims - 1) // 2
+        if len(self.correlation_bounds) != K or any(
+            len(pairs) != P for pairs in self.correlation_bounds
+        ):
+            raise ValueError(
+                f"correlation_bounds: expected {K} lists of {P} [low, high] pairs (one per "
+                "pair of dimensions)"
+            )
+        for k, pairs in enumerate(self.correlation_bounds):
+            for p, pair in enumerate(pairs):
+                _check_bound(pair, f"correlation_bounds[{k}][{p}]")
+                if not -1.0 < pair[0] <= pair[1] < 1.0:
+                    raise ValueError(
+                        f"correlation_bounds[{k}][{p}]: partial correlations lie in (-1, 1), "
+                        f"got {pair}"
+                    )
+
+    @classmethod
+    def around(
+        cls,
+        policy: GMMPolicy,
+        *,
+        mean_radius: float | Sequence[float] = 0.0,
+        mean_radius_stds: float = 1.0,
+        fixed_mean_dims: Sequence[int] = (),
+        std_factor: float = 1.5,
+        weight_logit_radius: float | None = 0.5,
+        correlation_radius: float | None = 0.3,
+        gmr: GMRSpec | None = None,
+    ) -> SpaceSpec:
+        """A space of policies near ``policy`` (e.g. one fitted to demonstrations).
+
+        Args:
+            policy: the centre (``K`` components in ``D`` dimensions).
+            mean_radius: each component's mean box is its mean ± this (one value, or one per
+                dimension), plus ``mean_radius_stds`` times the component's own standard
+                deviation in that dimension. BOpt-GMM's ±10 % of a demonstration's means is
+                ``mean_radius=[0.1 * range_d ...]``.
+            mean_radius_stds: the radius in units of each component's standard deviation.
+            fixed_mean_dims: dimensions whose means stay at the centre's (e.g. ``[0]``, the
+                components' times, for a time-indexed policy).
+            std_factor: each standard deviation lies within ``[σ / f, σ · f]`` (``f ≥ 1``;
+                1 keeps it fixed).
+            weight_logit_radius: ``log(w_k / w_0)`` within ± this of the centre's (learned
+                weights); ``None``: the weights stay those of the centre if they are equal,
+                otherwise this is an error.
+            correlation_radius: partial correlations within ± this of the centre's (full
+                covariances); ``None``: diagonal covariances (the centre's must be diagonal).
+            gmr: how the policies are executed (see :class:`GMRSpec`).
+
+        Returns:
+            A space whose ``centre`` is ``policy``: covariance ``full`` when
+            ``correlation_radius`` is given and the centre is not diagonal, weights
+            ``learned`` unless they are equal and ``weight_logit_radius`` is ``None``.
+
+        Raises:
+            ValueError: for radii out of range, or a centre the choices cannot hold.
+        """
+        K, D = policy.n_components, policy.n_dims
+        radii = (
+            [float(mean_radius)] * D
+            if isinstance(mean_radius, int | float)
+            else list(map(float, mean_radius))
+        )
+        if len(radii) != D or any(not (math.isfinite(r) and r >= 0) for r in radii):
+            raise ValueError(f"mean_radius: one value >= 0 or {D}, got {mean_radius!r}")
+        if not (math.isfinite(mean_radius_stds) and mean_radius_stds >= 0):
+            raise ValueError(f"mean_radius_stds: must be >= 0, got {mean_radius_stds!r}")
+        if not (math.isfinite(std_factor) and std_factor >= 1):
+            raise ValueError(f"std_factor: must be >= 1, got {std_factor!r}")
+        if any(not 0 <= d < D for d in fixed_mean_dims):
+            raise ValueError(f"fixed_mean_dims: dimensions lie in 0..{D - 1}")
+        stds = [[math.sqrt(policy.covariances[k][d][d]) for d in range(D)] for k in range(K)]
+        mean_bounds = [
+            [
+                [m, m]
+                if d in fixed_mean_dims
+                else [
+                    m - radii[d] - mean_radius_stds * stds[k][d],
+                    m + radii[d] + mean_radius_stds * stds[k][d],
+                ]
+                for d, m in enumerate(policy.means[k])
+            ]
+            for k in range(K)
+        ]
+        std_bounds = [[[s / std_factor, s * std_factor] for s in row] for row in stds]
+        diagonal = all(
+            policy.covariances[k][i][j] == 0.0
+            for k in range(K)
+            for i in range(D)
+            for j in range(D)
+            if i != j
+        )
+        fields: dict[str, Any] = {}
+        if correlation_radius is not None and not diagonal:
+            if not 0 < correlation_radius < 2:
+                raise ValueError(f"correlation_radius: in (0, 2), got {correlation_radius!r}")
+            limit = 1.0 - 1e-6
+            fields["covariance"] = "full"
+            fields["correlation_bounds"] = [
+                [
+                    [max(-limit, z - correlation_radius), min(limit, z + correlation_radius)]
+                    for z in partial_correlations(cov)
+                ]
+                for cov in policy.covariances
+            ]
+        elif not diagonal:
+            raise ValueError(
+                "correlation_radius: the centre has correlated dimensions; give a radius "
+                "(a diagonal space cannot hold it)"
+            )
+        equal = all(abs(w - 1.0 / K) <= SIMPLEX_TOLERANCE for w in policy.weights)
+        if weight_logit_radius is not None and K > 1:
+            if not (math.isfinite(weight_logit_radius) and weight_logit_radius > 0):
+                raise ValueError(f"weight_logit_radius: must be > 0, got {weight_logit_radius!r}")
+            logits = [math.log(w / policy.weights[0]) for w in policy.weights[1:]]
+            fields["weights"] = "learned"
+            fields["weight_logit_bounds"] = [
+                [
+                    max(-MAX_WEIGHT_LOGIT, z - weight_logit_radius),
+                    min(MAX_WEIGHT_LOGIT, z + weight_logit_radius),
+                ]
+                for z in logits
+            ]
+        elif not equal:
+            raise ValueError(
+                "weight_logit_radius: the centre's weights are not equal; give a radius"
+            )
+        return cls(
+            n_components=K,
+            n_dims=D,
+            mean_bounds=mean_bounds,
+            std_bounds=std_bounds,
+            gmr=gmr,
+            centre=policy,
+            **fields,
+        )
 
 
 def _cholesky_failure(matrix: list[list[float]]) -> int | None:
@@ -339,6 +577,87 @@ def _check_covariances(covariances: list[list[list[float]]]) -> list[list[list[f
                 f"covariances[{k}]: not positive definite (Cholesky fails at pivot {pivot})"
             )
     return covariances
+
+
+def partial_correlations(covariance: list[list[float]]) -> list[float]:
+    """The C-vine partial correlations of a covariance matrix (pure Python, ``D ≤ 12``).
+
+    The inverse of the map the service decodes full covariances with: with ``L`` the Cholesky
+    factor of the correlation matrix, ``z[i, j] = L[i, j] / √(1 − Σ_{m<j} L[i, m]²)``, row by
+    row of the strict lower triangle.
+    """
+    D = len(covariance)
+    stds = [math.sqrt(covariance[i][i]) for i in range(D)]
+    corr = [[covariance[i][j] / (stds[i] * stds[j]) for j in range(D)] for i in range(D)]
+    lower = [[0.0] * D for _ in range(D)]
+    out: list[float] = []
+    for i in range(D):
+        for j in range(i + 1):
+            s = corr[i][j] - sum(lower[i][m] * lower[j][m] for m in range(j))
+            lower[i][j] = math.sqrt(max(s, 0.0)) if i == j else s / lower[j][j]
+    for i in range(1, D):
+        remaining = 1.0
+        for j in range(i):
+            out.append(lower[i][j] / math.sqrt(max(remaining, 1e-300)))
+            remaining -= lower[i][j] ** 2
+    return out
+
+
+def _outside(value: float, pair: list[float], tolerance: float = 1e-9) -> bool:
+    low, high = pair
+    slack = tolerance * max(1.0, abs(low), abs(high))
+    return value < low - slack or value > high + slack
+
+
+def _check_centre(space: SpaceSpec, policy: GMMPolicy) -> None:
+    """Raise ``ValueError`` naming ``centre.<field>`` if ``policy`` is not in ``space``."""
+    try:
+        policy.check_fits(space)
+    except ValueError as exc:
+        raise ValueError(f"centre.{exc}") from None
+    K, D = space.n_components, space.n_dims
+    boxes = space.mean_bounds_per_component() or []
+    std_boxes = space.std_bounds_per_component()
+    for k in range(K):
+        for d in range(D):
+            if _outside(policy.means[k][d], boxes[k][d]):
+                raise ValueError(
+                    f"centre.means[{k}][{d}]: {policy.means[k][d]:.6g} is outside the space's "
+                    f"mean_bounds {boxes[k][d]}"
+                )
+            std = math.sqrt(policy.covariances[k][d][d])
+            if _outside(std, std_boxes[k][d]):
+                raise ValueError(
+                    f"centre.covariances[{k}][{d}][{d}]: standard deviation {std:.6g} is outside "
+                    f"the space's std_bounds {std_boxes[k][d]}"
+                )
+        if space.covariance == "diagonal":
+            if any(
+                policy.covariances[k][i][j] != 0.0 for i in range(D) for j in range(D) if i != j
+            ):
+                raise ValueError(f"centre.covariances[{k}]: the space has diagonal covariances")
+        else:
+            bounds = space.correlation_bounds_per_component()[k]
+            for p, z in enumerate(partial_correlations(policy.covariances[k])):
+                if _outside(z, bounds[p]):
+                    raise ValueError(
+                        f"centre.covariances[{k}]: partial correlation {z:.4g} (pair {p}) is "
+                        f"outside the space's bounds {bounds[p]}"
+                    )
+    if space.weights == "equal":
+        if any(abs(w - 1.0 / K) > SIMPLEX_TOLERANCE for w in policy.weights):
+            raise ValueError(f"centre.weights: the space has equal weights 1/{K}")
+        return
+    logit_bounds = space.weight_logit_bounds_per_component()
+    for k in range(1, K):
+        if policy.weights[k] <= 0 or policy.weights[0] <= 0:
+            raise ValueError(f"centre.weights[{k}]: learned weights must be positive")
+        logit = math.log(policy.weights[k] / policy.weights[0])
+        if _outside(logit, logit_bounds[k - 1]):
+            raise ValueError(
+                f"centre.weights[{k}]: log(w_{k} / w_0) = {logit:.4g} is outside the space's "
+                f"bounds {logit_bounds[k - 1]}"
+            )
 
 
 class GMMPolicy(WireModel):
@@ -412,6 +731,10 @@ class GMMPolicy(WireModel):
             raise ValueError(
                 f"means: the space has {space.n_dims} dimensions, the policy has {self.n_dims}"
             )
+
+
+# SpaceSpec.centre is a GMMPolicy, defined after SpaceSpec (whose check_fits it takes).
+SpaceSpec.model_rebuild()
 
 
 # --------------------------------------------------------------------------------------------

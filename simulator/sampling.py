@@ -5,14 +5,15 @@ laid out component by component, so a sensitivity analysis can swap one componen
 
 * ``D`` means, uniform in the component's box (a fixed dimension, low == high, ignores its
   coordinate);
-* ``D`` standard deviations, log-uniform within their bounds;
+* ``D`` standard deviations, log-uniform within the component's bounds;
 * with ``covariance="full"``: ``D (D - 1) / 2`` canonical partial correlations, uniform in
-  ``[-correlation_bound, correlation_bound]`` and mapped to a correlation matrix through its
-  Cholesky factor (Stan's ``corr_cholesky`` construction), so every point of the cube is
-  positive definite;
-* with ``weights="learned"``: one logit, uniform in ``[-weight_logit_bound,
-  weight_logit_bound]``, for every component but the first (whose logit is 0); the weights
-  are their softmax. With ``weights="equal"`` every weight is ``1 / K``.
+  their bounds (``[-correlation_bound, correlation_bound]`` unless the space gives
+  ``correlation_bounds``) and mapped to a correlation matrix through its Cholesky factor
+  (Stan's ``corr_cholesky`` construction), so every point of the cube is positive definite;
+* with ``weights="learned"``: one logit, uniform in its bounds (``[-weight_logit_bound,
+  weight_logit_bound]`` unless the space gives ``weight_logit_bounds``), for every component
+  but the first (whose logit is 0); the weights are their softmax. With ``weights="equal"``
+  every weight is ``1 / K``.
 
 The maps are those of the service's ``PolicySpace`` (the same partial-correlation map, the
 same log-uniform stds and logits), so a uniform point gives the same distribution of random
@@ -102,23 +103,28 @@ class SpaceSampler:
         space = self.space
         K, D = space.n_components, space.n_dims
         boxes = np.array(space.mean_bounds_per_component(), dtype=np.float64)  # K x D x 2
-        std_bounds = np.log(np.array(space.std_bounds_per_dim(), dtype=np.float64))  # D x 2
+        std_bounds = np.log(np.array(space.std_bounds_per_component(), dtype=np.float64))  # KxDx2
+        partial_bounds = np.array(space.correlation_bounds_per_component(), dtype=np.float64)
+        logit_bounds = np.array(space.weight_logit_bounds_per_component(), dtype=np.float64)
         means = np.empty((K, D))
         covariances = np.empty((K, D, D))
         logits = np.zeros(K)
         for k, block in enumerate(self.component_slices()):
             v = u[block]
             means[k] = boxes[k, :, 0] + v[:D] * (boxes[k, :, 1] - boxes[k, :, 0])
-            stds = np.exp(std_bounds[:, 0] + v[D : 2 * D] * (std_bounds[:, 1] - std_bounds[:, 0]))
+            log_low, log_high = std_bounds[k, :, 0], std_bounds[k, :, 1]
+            stds = np.exp(log_low + v[D : 2 * D] * (log_high - log_low))
             chol = np.eye(D)
             n_corr = self._n_correlations
             if n_corr:
-                partials = space.correlation_bound * (2 * v[2 * D : 2 * D + n_corr] - 1)
+                low, high = partial_bounds[k, :, 0], partial_bounds[k, :, 1]
+                partials = low + v[2 * D : 2 * D + n_corr] * (high - low)
                 chol = correlation_cholesky(partials, D)
             scaled = stds[:, None] * chol
             covariances[k] = scaled @ scaled.T
             if space.weights == "learned" and k > 0:
-                logits[k] = space.weight_logit_bound * (2 * v[-1] - 1)
+                low, high = logit_bounds[k - 1]
+                logits[k] = low + v[-1] * (high - low)
         weights = np.exp(logits - logits.max())
         weights /= weights.sum()
         return MixtureArrays(weights=weights, means=means, covariances=covariances)

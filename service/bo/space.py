@@ -7,13 +7,15 @@ the Euclidean baseline kernel all work on a flat vector ``u`` in ``[0, 1]^d`` th
 ==============  =============  ==========================================================
 segment         length         decodes to
 ==============  =============  ==========================================================
-weight logits   K − 1          softmax of ``[0, b(2u − 1), …]`` (``learned`` weights only;
-                               component 0's logit is held at 0 so the map is one-to-one)
+weight logits   free entries   softmax of ``[0, low + u (high − low), …]`` (``learned``
+                               weights only; component 0's logit is held at 0 so the map is
+                               one-to-one; by default ``[−b, b]``)
 means           free entries   ``low + u (high − low)``; a dimension with low == high is
                                fixed and takes no coordinate
-log stds        K × free dims  ``exp(log low + u (log high − log low))`` (log-uniform)
-partial corrs   K × D(D−1)/2   ``r(2u − 1)``, canonical partial correlations of a C-vine
-                               (``full`` covariance only)
+log stds        free entries   ``exp(log low + u (log high − log low))`` (log-uniform; the
+                               bounds are per component and dimension, ``K x D``)
+partial corrs   free entries   ``low + u (high − low)``, canonical partial correlations of a
+                               C-vine (``full`` covariance only; by default ``[−r, r]``)
 ==============  =============  ==========================================================
 
 Partial correlations in ``(−1, 1)`` map one-to-one onto correlation matrices (Lewandowski,
@@ -74,7 +76,10 @@ class PolicySpace:
 
     Attributes:
         mean_low, mean_high: ``K x D`` bounds of the component means.
-        std_low, std_high: ``D`` bounds of the standard deviations.
+        std_low, std_high: ``K x D`` bounds of the standard deviations.
+        logit_low, logit_high: ``K − 1`` bounds of ``log(w_k / w_0)`` (learned weights).
+        partial_low, partial_high: ``K x D(D−1)/2`` bounds of the partial correlations
+            (full covariances).
     """
 
     n_components: int
@@ -83,10 +88,12 @@ class PolicySpace:
     mean_high: Tensor
     std_low: Tensor
     std_high: Tensor
+    logit_low: Tensor
+    logit_high: Tensor
+    partial_low: Tensor
+    partial_high: Tensor
     covariance: CovarianceKind = "diagonal"
     weights: WeightsKind = "equal"
-    correlation_bound: float = 0.9
-    weight_logit_bound: float = 3.0
     #: How policies are executed (GMR inputs and query points), if the study declared it.
     gmr: GMRSpec | None = None
 
@@ -98,29 +105,43 @@ class PolicySpace:
         boxes = spec.mean_bounds_per_component()
         if boxes is None:  # pragma: no cover - SpaceSpec's validator refuses this first
             raise InvalidSpaceError("mean_bounds: wrong layout", field="space.mean_bounds")
+        K, P = spec.n_components, spec.n_dims * (spec.n_dims - 1) // 2
         means = torch.tensor(boxes, dtype=DTYPE)
-        stds = torch.tensor(spec.std_bounds_per_dim(), dtype=DTYPE)
+        stds = torch.tensor(spec.std_bounds_per_component(), dtype=DTYPE)
+        logits = torch.tensor(spec.weight_logit_bounds_per_component(), dtype=DTYPE).reshape(
+            K - 1, 2
+        )
+        partials = torch.tensor(spec.correlation_bounds_per_component(), dtype=DTYPE).reshape(
+            K, P, 2
+        )
         return cls(
-            n_components=spec.n_components,
+            n_components=K,
             n_dims=spec.n_dims,
             mean_low=means[..., 0],
             mean_high=means[..., 1],
-            std_low=stds[:, 0],
-            std_high=stds[:, 1],
+            std_low=stds[..., 0],
+            std_high=stds[..., 1],
+            logit_low=logits[:, 0],
+            logit_high=logits[:, 1],
+            partial_low=partials[..., 0],
+            partial_high=partials[..., 1],
             covariance=spec.covariance,
             weights=spec.weights,
-            correlation_bound=spec.correlation_bound,
-            weight_logit_bound=spec.weight_logit_bound,
             gmr=spec.gmr,
         )
 
     def __post_init__(self) -> None:
         K, D = self.n_components, self.n_dims
+        P = D * (D - 1) // 2
         for name, shape in (
             ("mean_low", (K, D)),
             ("mean_high", (K, D)),
-            ("std_low", (D,)),
-            ("std_high", (D,)),
+            ("std_low", (K, D)),
+            ("std_high", (K, D)),
+            ("logit_low", (K - 1,)),
+            ("logit_high", (K - 1,)),
+            ("partial_low", (K, P)),
+            ("partial_high", (K, P)),
         ):
             tensor = getattr(self, name)
             if tuple(tensor.shape) != shape:
@@ -133,6 +154,14 @@ class PolicySpace:
             raise InvalidSpaceError("mean_bounds: low greater than high", field="mean_bounds")
         if (self.std_low <= 0).any() or (self.std_low > self.std_high).any():
             raise InvalidSpaceError("std_bounds: need 0 < low <= high", field="std_bounds")
+        if (self.logit_low > self.logit_high).any():
+            raise InvalidSpaceError("weight_logit_bounds: low greater than high")
+        if (
+            (self.partial_low > self.partial_high).any()
+            or (self.partial_low <= -1).any()
+            or (self.partial_high >= 1).any()
+        ):
+            raise InvalidSpaceError("correlation_bounds: need -1 < low <= high < 1")
 
     # ---------------------------------------------------------------- layout
 
@@ -143,12 +172,27 @@ class PolicySpace:
 
     @property
     def free_std_mask(self) -> Tensor:
-        """``D`` booleans: the dimensions whose standard deviation is optimised."""
+        """``K x D`` booleans: the standard deviations that are optimised."""
         return self.std_high > self.std_low
 
     @property
+    def reference_log_std(self) -> Tensor:
+        """``D``: the mean over components of the log geometric mean of each std's bounds."""
+        return (0.5 * (self.std_low.log() + self.std_high.log())).mean(0)
+
+    @property
+    def free_logit_mask(self) -> Tensor:
+        """``K − 1`` booleans: the weight logits that are optimised (learned weights)."""
+        return self.logit_high > self.logit_low
+
+    @property
+    def free_partial_mask(self) -> Tensor:
+        """``K x D(D−1)/2`` booleans: the partial correlations that are optimised (full)."""
+        return self.partial_high > self.partial_low
+
+    @property
     def n_weight_params(self) -> int:
-        return self.n_components - 1 if self.weights == "learned" else 0
+        return int(self.free_logit_mask.sum()) if self.weights == "learned" else 0
 
     @property
     def n_mean_params(self) -> int:
@@ -156,13 +200,13 @@ class PolicySpace:
 
     @property
     def n_std_params(self) -> int:
-        return self.n_components * int(self.free_std_mask.sum())
+        return int(self.free_std_mask.sum())
 
     @property
     def n_corr_params(self) -> int:
         if self.covariance != "full":
             return 0
-        return self.n_components * self.n_dims * (self.n_dims - 1) // 2
+        return int(self.free_partial_mask.sum())
 
     @property
     def dim(self) -> int:
@@ -183,28 +227,30 @@ class PolicySpace:
     def coordinate_components(self) -> Tensor:
         """``d`` long tensor: the mixture component each coordinate belongs to."""
         K, D = self.n_components, self.n_dims
-        weight = torch.arange(1, K)[: self.n_weight_params]
+        weight = torch.arange(1, K)[self.free_logit_mask][: self.n_weight_params]
         mean = torch.arange(K).unsqueeze(-1).expand(K, D)[self.free_mean_mask]
-        n_free_std = int(self.free_std_mask.sum())
-        std = torch.arange(K).repeat_interleave(n_free_std)
-        corr = torch.arange(K).repeat_interleave(D * (D - 1) // 2)[: self.n_corr_params]
+        std = torch.arange(K).unsqueeze(-1).expand(K, D)[self.free_std_mask]
+        P = D * (D - 1) // 2
+        corr = torch.arange(K).unsqueeze(-1).expand(K, P)[self.free_partial_mask]
+        corr = corr[: self.n_corr_params]
         return torch.cat([weight, mean, std, corr])
 
     def coordinate_names(self) -> list[str]:
         """A readable name for each of the ``d`` coordinates, e.g. ``means[2][1]``."""
         K, D = self.n_components, self.n_dims
-        names = [f"weights[{k}]" for k in range(1, K)][: self.n_weight_params]
+        names = [f"weights[{k}]" for k in range(1, K) if self.free_logit_mask[k - 1]]
+        names = names[: self.n_weight_params]
         names += [
             f"means[{k}][{j}]" for k in range(K) for j in range(D) if self.free_mean_mask[k, j]
         ]
-        free = [j for j in range(D) if self.free_std_mask[j]]
-        names += [f"stds[{k}][{j}]" for k in range(K) for j in free]
+        names += [f"stds[{k}][{j}]" for k in range(K) for j in range(D) if self.free_std_mask[k, j]]
         if self.covariance == "full":
             rows, cols = torch.tril_indices(D, D, offset=-1).tolist()
             names += [
                 f"correlations[{k}][{i},{j}]"
                 for k in range(K)
-                for i, j in zip(rows, cols, strict=True)
+                for p, (i, j) in enumerate(zip(rows, cols, strict=True))
+                if self.free_partial_mask[k, p]
             ]
         return names
 
@@ -227,7 +273,13 @@ class PolicySpace:
         dtype, device = u.dtype, u.device
 
         if self.weights == "learned":
-            logits = self.weight_logit_bound * (2.0 * u[..., s_weight] - 1.0)
+            logit_low = self.logit_low.to(u)
+            logit_mask = self.free_logit_mask.to(device)
+            logits = logit_low.expand(*batch, K - 1).clone()
+            logit_span = self.logit_high.to(u) - logit_low
+            logits[..., logit_mask] = (
+                logit_low[logit_mask] + u[..., s_weight] * logit_span[logit_mask]
+            )
             logits = torch.cat([torch.zeros(*batch, 1, dtype=dtype, device=device), logits], -1)
             log_weights = torch.log_softmax(logits, dim=-1)
         else:
@@ -243,15 +295,18 @@ class PolicySpace:
         log_std_span = self.std_high.to(u).log() - log_std_low
         log_stds = log_std_low.expand(*batch, K, D).clone()
         std_mask = self.free_std_mask.to(device)
-        n_free_std = int(std_mask.sum())
-        u_std = u[..., s_std].reshape(*batch, K, n_free_std)
-        log_stds[..., std_mask] = log_std_low[std_mask] + u_std * log_std_span[std_mask]
+        log_stds[..., std_mask] = log_std_low[std_mask] + u[..., s_std] * log_std_span[std_mask]
         stds = log_stds.exp()
 
         corr_cholesky = None
         if self.covariance == "full":
-            partial = self.correlation_bound * (2.0 * u[..., s_corr] - 1.0)
-            partial = partial.reshape(*batch, K, D * (D - 1) // 2)
+            partial_low = self.partial_low.to(u)
+            partial_span = self.partial_high.to(u) - partial_low
+            partial_mask = self.free_partial_mask.to(device)
+            partial = partial_low.expand(*batch, *partial_low.shape).clone()
+            partial[..., partial_mask] = (
+                partial_low[partial_mask] + u[..., s_corr] * partial_span[partial_mask]
+            )
             corr_cholesky = partial_correlations_to_cholesky(partial, D)
         return GMMTensors(log_weights, means, stds, corr_cholesky)
 
@@ -331,8 +386,10 @@ class PolicySpace:
                 f"weights[{k}]: learned weights must be positive", field=f"weights[{k}]"
             )
         logits = (weights[1:] / weights[0]).log()
-        b = self.weight_logit_bound
-        return self._to_unit(logits, -b, b, "weights", offset=1, what="log(w_k / w_0)")
+        unit = self._to_unit(
+            logits, self.logit_low, self.logit_high, "weights", offset=1, what="log(w_k / w_0)"
+        )
+        return unit[self.free_logit_mask]
 
     def _encode_means(self, means: Tensor) -> Tensor:
         low, high = self.mean_low, self.mean_high
@@ -375,7 +432,7 @@ class PolicySpace:
         return stds, chol
 
     def _encode_stds(self, stds: Tensor) -> Tensor:
-        low, high = self.std_low.expand_as(stds), self.std_high.expand_as(stds)
+        low, high = self.std_low, self.std_high
         slack = BOUND_TOLERANCE * high
         bad = (stds < low - slack) | (stds > high + slack)
         if bad.any():
@@ -387,37 +444,42 @@ class PolicySpace:
             )
         mask = self.free_std_mask
         log_low, log_high = self.std_low[mask].log(), self.std_high[mask].log()
-        u = (stds[:, mask].clamp_min(1e-300).log() - log_low) / (log_high - log_low)
-        return u.reshape(-1).clamp(0.0, 1.0)
+        u = (stds[mask].clamp_min(1e-300).log() - log_low) / (log_high - log_low)
+        return u.clamp(0.0, 1.0)
 
     def _encode_correlations(self, corr_cholesky: Tensor) -> Tensor:
         D = self.n_dims
         partial = cholesky_to_partial_correlations(corr_cholesky)  # K x P
-        r = self.correlation_bound
-        bad = partial.abs() > r + 1e-9
+        low, high = self.partial_low, self.partial_high
+        bad = (partial < low - 1e-9) | (partial > high + 1e-9)
         if bad.any():
             k, p = (int(i) for i in bad.nonzero()[0])
             i, j = (int(x) for x in torch.tril_indices(D, D, offset=-1)[:, p])
+            lo, hi = float(low[k, p]), float(high[k, p])
             raise InvalidPolicyError(
                 f"covariances[{k}]: partial correlation {float(partial[k, p]):.4g} of dimensions "
-                f"{i} and {j} is outside [-{r}, {r}] (the space's correlation_bound)",
+                f"{i} and {j} is outside [{lo:.4g}, {hi:.4g}] "
+                f"(the space's correlation_bounds[{k}][{p}])",
                 field=f"covariances[{k}]",
             )
-        return ((partial / r + 1.0) / 2.0).reshape(-1).clamp(0.0, 1.0)
+        mask = self.free_partial_mask
+        return ((partial - low)[mask] / (high - low)[mask]).clamp(0.0, 1.0)
 
     @staticmethod
     def _to_unit(
-        values: Tensor, low: float, high: float, field: str, *, offset: int, what: str
+        values: Tensor, low: Tensor, high: Tensor, field: str, *, offset: int, what: str
     ) -> Tensor:
         bad = (values < low - 1e-9) | (values > high + 1e-9)
         if bad.any():
-            k = int(bad.nonzero()[0]) + offset
+            i = int(bad.nonzero()[0])
+            k = i + offset
             raise InvalidPolicyError(
-                f"{field}[{k}]: {what} = {float(values[k - offset]):.4g} is outside "
-                f"[{low:.4g}, {high:.4g}] (the space's weight_logit_bound)",
+                f"{field}[{k}]: {what} = {float(values[i]):.4g} is outside "
+                f"[{float(low[i]):.4g}, {float(high[i]):.4g}] "
+                f"(the space's weight_logit_bounds[{i}])",
                 field=f"{field}[{k}]",
             )
-        return ((values - low) / (high - low)).clamp(0.0, 1.0)
+        return ((values - low) / (high - low).clamp_min(1e-300)).clamp(0.0, 1.0)
 
     # ---------------------------------------------------------------- sampling
 

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from gmmbo.client.schema import GMMPolicy, SpaceSpec
+from gmmbo.client.schema import GMMPolicy, SpaceSpec, partial_correlations
 from gmmbo.service.bo.errors import InvalidPolicyError
 from gmmbo.service.bo.space import (
     DTYPE,
@@ -206,11 +206,9 @@ def _simulator_point(space: PolicySpace, sampler: SpaceSampler, u: torch.Tensor)
     means = iter(u[s_mean].tolist())
     for k, d in space.free_mean_mask.nonzero().tolist():
         point[blocks[k].start + d] = next(means)
-    free_stds = space.free_std_mask.nonzero().squeeze(-1).tolist()
-    stds = u[s_std].reshape(K, len(free_stds))
-    for k in range(K):
-        for j, d in enumerate(free_stds):
-            point[blocks[k].start + D + d] = float(stds[k, j])
+    stds = iter(u[s_std].tolist())
+    for k, d in space.free_std_mask.nonzero().tolist():
+        point[blocks[k].start + D + d] = next(stds)
     if space.covariance == "full":
         corr = u[s_corr].reshape(K, D * (D - 1) // 2)
         for k in range(K):
@@ -224,6 +222,15 @@ def test_the_simulators_sampler_decodes_as_the_service_does(variant: dict) -> No
     """The same maps (means, log-uniform stds, C-vine, logits) on both sides: the policy at
     a point of the service's cube is the simulator's at the same values laid out its way."""
     space = make_space(**variant)
+    bounds: dict[str, object] = {}
+    if space.weights == "learned":
+        bounds["weight_logit_bounds"] = torch.stack(
+            [space.logit_low, space.logit_high], -1
+        ).tolist()
+    if space.covariance == "full":
+        bounds["correlation_bounds"] = torch.stack(
+            [space.partial_low, space.partial_high], -1
+        ).tolist()
     spec = SpaceSpec(
         n_components=space.n_components,
         n_dims=space.n_dims,
@@ -231,13 +238,112 @@ def test_the_simulators_sampler_decodes_as_the_service_does(variant: dict) -> No
         std_bounds=torch.stack([space.std_low, space.std_high], -1).tolist(),
         covariance=space.covariance,
         weights=space.weights,
-        correlation_bound=space.correlation_bound,
-        weight_logit_bound=space.weight_logit_bound,
+        **bounds,  # type: ignore[arg-type]
     )
-    sampler = SpaceSampler(spec)
-    for u in space.sample(20, seed=5):
+    assert_the_sampler_agrees(space, SpaceSampler(spec), space.sample(20, seed=5))
+
+
+def assert_the_sampler_agrees(
+    space: PolicySpace, sampler: SpaceSampler, points: torch.Tensor
+) -> None:
+    """The simulator's sampler decodes each of ``points`` (``n x d``) as ``space`` does."""
+    for u in points:
         gmm = space.decode(u.unsqueeze(0))
         arrays_ = sampler.decode_arrays(_simulator_point(space, sampler, u))
         np.testing.assert_allclose(arrays_.weights, gmm.log_weights.exp()[0].numpy(), atol=1e-12)
         np.testing.assert_allclose(arrays_.means, gmm.means[0].numpy(), atol=1e-12)
         np.testing.assert_allclose(arrays_.covariances, gmm.covariances[0].numpy(), atol=1e-12)
+
+
+def demonstration_policy() -> GMMPolicy:
+    """Three components over (t, x, y), full covariances, unequal weights."""
+    return GMMPolicy(
+        weights=[0.2, 0.5, 0.3],
+        means=[[0.2, 0.4, -0.5], [1.0, 0.3, 0.1], [1.8, -0.1, 0.65]],
+        covariances=[
+            [[0.02, 0.001, 0.0], [0.001, 0.004, 0.002], [0.0, 0.002, 0.003]],
+            [[0.05, 0.0, 0.004], [0.0, 0.01, -0.003], [0.004, -0.003, 0.02]],
+            [[0.03, -0.002, 0.0], [-0.002, 0.002, 0.0], [0.0, 0.0, 0.001]],
+        ],
+    )
+
+
+def test_a_space_around_a_policy_holds_it_and_stays_near_it() -> None:
+    centre = demonstration_policy()
+    spec = SpaceSpec.around(
+        centre,
+        mean_radius_stds=1.0,
+        fixed_mean_dims=[0],
+        std_factor=1.5,
+        weight_logit_radius=0.5,
+        correlation_radius=0.3,
+    )
+    space = PolicySpace.from_spec(spec)
+    assert (spec.covariance, spec.weights, spec.centre) == ("full", "learned", centre)
+
+    (back,) = space.to_policies(space.encode(centre).unsqueeze(0))
+    np.testing.assert_allclose(back.weights, centre.weights, atol=1e-12)
+    np.testing.assert_allclose(back.means, centre.means, atol=1e-12)
+    np.testing.assert_allclose(back.covariances, centre.covariances, atol=1e-12)
+
+    means, covs = np.array(centre.means), np.array(centre.covariances)
+    stds = np.sqrt(np.diagonal(covs, axis1=1, axis2=2))
+    logits = np.log(np.array(centre.weights[1:]) / centre.weights[0])
+    partials = np.array([partial_correlations(c.tolist()) for c in covs])
+    for policy in space.to_policies(space.sample(64, seed=2)):
+        m, c = np.array(policy.means), np.array(policy.covariances)
+        s = np.sqrt(np.diagonal(c, axis1=1, axis2=2))
+        np.testing.assert_array_equal(m[:, 0], means[:, 0])  # times fixed
+        assert (np.abs(m[:, 1:] - means[:, 1:]) <= stds[:, 1:] * (1 + 1e-9)).all()
+        assert (np.abs(np.log(s / stds)) <= np.log(1.5) + 1e-9).all()
+        w = np.array(policy.weights)
+        assert (np.abs(np.log(w[1:] / w[0]) - logits) <= 0.5 + 1e-9).all()
+        z = np.array([partial_correlations(x.tolist()) for x in c])
+        assert (np.abs(z - partials) <= 0.3 + 1e-9).all()
+
+
+def test_the_simulators_sampler_decodes_a_space_around_a_policy_as_the_service_does() -> None:
+    spec = SpaceSpec.around(demonstration_policy(), fixed_mean_dims=[0])
+    space = PolicySpace.from_spec(spec)
+    assert_the_sampler_agrees(space, SpaceSampler(spec), space.sample(10, seed=7))
+
+
+def test_a_diagonal_equal_weight_centre_gives_a_diagonal_equal_weight_space() -> None:
+    centre = GMMPolicy(
+        weights=[0.5, 0.5],
+        means=[[0.0, 1.0], [1.0, 2.0]],
+        covariances=[[[0.01, 0.0], [0.0, 0.04]], [[0.01, 0.0], [0.0, 0.09]]],
+    )
+    spec = SpaceSpec.around(centre, mean_radius=[0.0, 0.1], weight_logit_radius=None)
+    assert (spec.covariance, spec.weights) == ("diagonal", "equal")
+    assert (spec.mean_bounds_per_component() or [])[1][1] == pytest.approx([1.6, 2.4])
+    assert PolicySpace.from_spec(spec).encode(centre).shape == (8,)  # 4 means, 4 stds
+    with pytest.raises(ValueError, match="std_factor"):
+        SpaceSpec.around(centre, std_factor=0.5)
+    with pytest.raises(ValueError, match="weight_logit_radius"):
+        SpaceSpec.around(demonstration_policy(), weight_logit_radius=None)
+    with pytest.raises(ValueError, match="correlation_radius"):
+        SpaceSpec.around(demonstration_policy(), correlation_radius=None)
+
+
+def test_fixed_weights_and_correlations_take_no_coordinate() -> None:
+    centre = demonstration_policy()
+    spec = SpaceSpec.around(centre, fixed_mean_dims=[0], std_factor=1.0)
+    fixed = spec.model_copy(
+        update={
+            "weight_logit_bounds": [[(a + b) / 2] * 2 for a, b in spec.weight_logit_bounds or []],
+            "correlation_bounds": [
+                [[(a + b) / 2] * 2 for a, b in pairs] for pairs in spec.correlation_bounds or []
+            ],
+        }
+    )
+    space = PolicySpace.from_spec(fixed)
+
+    # Only the six (x, y) means are searched; the decoded weights and covariances are the centre's.
+    assert space.dim == 6 and space.coordinate_names() == [
+        f"means[{k}][{d}]" for k in range(3) for d in (1, 2)
+    ]
+    for policy in space.to_policies(space.sample(8, seed=1)):
+        np.testing.assert_allclose(policy.weights, centre.weights, atol=1e-12)
+        np.testing.assert_allclose(policy.covariances, centre.covariances, atol=1e-12)
+    np.testing.assert_allclose(space.to_policies(space.encode(centre)[None])[0].means, centre.means)

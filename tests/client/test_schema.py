@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import inspect
+import re
 from collections.abc import Iterator
 
 import pytest
@@ -66,7 +67,7 @@ def test_space_layouts() -> None:
         n_components=3, n_dims=2, mean_bounds=[[0.0, 1.0], [-1.0, 1.0]], std_bounds=[0.1, 0.5]
     )
     assert shared.mean_bounds_per_component() == [[[0, 1], [-1, 1]]] * 3
-    assert shared.std_bounds_per_dim() == [[0.1, 0.5], [0.1, 0.5]]
+    assert shared.std_bounds_per_component() == [[[0.1, 0.5], [0.1, 0.5]]] * shared.n_components
     per_component = SpaceSpec(
         n_components=2,
         n_dims=1,
@@ -143,3 +144,30 @@ def test_integers_take_integral_numbers_only() -> None:
     for bad in ("5.5", "true", '"5"', "1e300"):
         with pytest.raises(ValidationError, match="count"):
             AskRequest.model_validate_json(f'{{"count": {bad}}}')
+
+
+def test_per_component_bounds_and_their_refusals_name_the_field() -> None:
+    spec = SpaceSpec(
+        n_components=2,
+        n_dims=2,
+        mean_bounds=[[0.0, 1.0], [0.0, 1.0]],
+        std_bounds=[[[0.1, 0.2], [0.3, 0.4]], [[0.5, 0.6], [0.7, 0.8]]],
+        covariance="full",
+        weights="learned",
+        weight_logit_bounds=[[-0.5, 1.0]],
+        correlation_bounds=[[[-0.2, 0.1]], [[0.3, 0.6]]],
+    )
+    assert spec.std_bounds_per_component()[1] == [[0.5, 0.6], [0.7, 0.8]]
+    assert spec.weight_logit_bounds_per_component() == [[-0.5, 1.0]]
+    assert spec.correlation_bounds_per_component()[1] == [[0.3, 0.6]]
+    body = spec.model_dump()
+    for update, field in [
+        ({"std_bounds": [[[0.1, 0.2], [0.3, 0.4]]]}, "std_bounds"),
+        ({"std_bounds": [[[0.1, 0.2], [0.0, 0.4]]] * 2}, "std_bounds[0][1]"),
+        ({"weight_logit_bounds": [[-0.5, 1.0]] * 2}, "weight_logit_bounds"),
+        ({"weight_logit_bounds": [[-30.0, 1.0]]}, "weight_logit_bounds[0]"),
+        ({"correlation_bounds": [[[-0.2, 0.1]], [[0.3, 1.0]]]}, "correlation_bounds[1][0]"),
+        ({"correlation_bounds": [[[-0.2, 0.1]]]}, "correlation_bounds"),
+    ]:
+        with pytest.raises(ValidationError, match=re.escape(field)):
+            SpaceSpec.model_validate({**body, **update})

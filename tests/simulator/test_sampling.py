@@ -31,7 +31,7 @@ def test_samples_lie_in_the_space(covariance: str, weights: str):
     space = make_space(covariance, weights)
     rng = np.random.default_rng(1)
     boxes = np.array(space.mean_bounds_per_component())
-    std_bounds = np.array(space.std_bounds_per_dim())
+    std_bounds = np.array(space.std_bounds_per_component())[0]
     for _ in range(30):
         policy = sample_policy(space, rng)
         policy.check_fits(space)

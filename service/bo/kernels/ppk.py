@@ -222,5 +222,5 @@ def component_lengthscale_reference(space: PolicySpace) -> float:
     free = span[span > 0]
     if free.numel() == 0:
         return 1.0
-    sigma_ref = torch.exp(0.5 * (space.std_low.log() + space.std_high.log())).mean()
+    sigma_ref = space.reference_log_std.exp().mean()
     return max(float(free.median() / (2.0 * math.sqrt(2.0) * sigma_ref)), 1e-2)

@@ -270,7 +270,7 @@ def log_inner_product(
 
 def reference_log_norm(space: PolicySpace) -> float:
     """``log N(0 | 0, 2 Σ_ref)``, the log of the constant d² is divided by (see module doc)."""
-    log_sigma_ref = 0.5 * (space.std_low.log() + space.std_high.log())
+    log_sigma_ref = space.reference_log_std
     return float(-0.5 * space.n_dims * math.log(4.0 * math.pi) - log_sigma_ref.sum())
 
 

@@ -226,8 +226,8 @@ def _mirror(
 
 
 def reference_std(space: PolicySpace) -> Tensor:
-    """``D``: the geometric mean of each dimension's std bounds (σ_ref)."""
-    return torch.exp(0.5 * (space.std_low.log() + space.std_high.log()))
+    """``D``: the geometric mean of each dimension's std bounds (σ_ref), over components."""
+    return space.reference_log_std.exp()
 
 
 def bandwidth_reference(space: PolicySpace) -> Tensor:

@@ -82,15 +82,22 @@ def reference_statistics(space: PolicySpace, execution: GMRExecution) -> tuple[T
 
 def space_key(space: PolicySpace) -> str:
     """Everything the feature statistics depend on: the space's layout, bounds and GMR."""
-    tensors = (space.mean_low, space.mean_high, space.std_low, space.std_high)
+    tensors = (
+        space.mean_low,
+        space.mean_high,
+        space.std_low,
+        space.std_high,
+        space.logit_low,
+        space.logit_high,
+        space.partial_low,
+        space.partial_high,
+    )
     return repr(
         (
             space.n_components,
             space.n_dims,
             space.covariance,
             space.weights,
-            space.correlation_bound,
-            space.weight_logit_bound,
             tuple(tuple(t.reshape(-1).tolist()) for t in tensors),
             None if space.gmr is None else space.gmr.model_dump_json(),
         )

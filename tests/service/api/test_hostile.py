@@ -310,6 +310,37 @@ def create_cases() -> list[Bad]:
             422,
             "space.correlation_bound",
         ),
+        Bad(
+            "create: correlation bounds for diagonal covariances",
+            CREATE,
+            with_(["space", "correlation_bounds"], [[[-0.1, 0.1]]] * 3),
+            422,
+            "space.correlation_bounds",
+        ),
+        Bad(
+            "create: weight-logit bounds for equal weights",
+            CREATE,
+            with_(["space", "weight_logit_bounds"], [[-1.0, 1.0]] * 2),
+            422,
+            "space.weight_logit_bounds",
+        ),
+        Bad(
+            "create: a centre outside the space",
+            CREATE,
+            with_(["space", "centre"], with_path(policy_body(), ["means", 1, 0], 5.0)),
+            422,
+            "space.centre.means[1][0]",
+        ),
+        Bad(
+            "create: a centre of the wrong shape",
+            CREATE,
+            with_(
+                ["space", "centre"],
+                {"weights": [1.0], "means": [[0.5, 0.0]], "covariances": [[[0.01, 0], [0, 0.02]]]},
+            ),
+            422,
+            "space.centre.weights",
+        ),
         Bad("create: unknown kernel", CREATE, with_(["kernel"], "rbf"), 422, "kernel"),
         Bad(
             "create: unknown goal",
