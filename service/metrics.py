@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Gauge, Histogram
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from gmmbo.service.storage import StorageTotals
 
@@ -34,6 +34,19 @@ class ServiceMetrics:
             buckets=LATENCY_BUCKETS,
             registry=self.registry,
         )
+        self.suggestions = Counter(
+            "gmmbo_suggestions",
+            "Suggestions computed (one acquisition optimisation each for source gp), by "
+            "source; asks that waited for one computation share the next",
+            ["source"],
+            registry=self.registry,
+        )
+        self.suggested_asks = Counter(
+            "gmmbo_suggested_asks",
+            "Asks answered by those suggestions, by source",
+            ["source"],
+            registry=self.registry,
+        )
         self.studies = Gauge("gmmbo_studies", "Studies in the database", registry=self.registry)
         self.cached_studies = Gauge(
             "gmmbo_gp_cached_studies",
@@ -43,6 +56,11 @@ class ServiceMetrics:
         self.trials = Gauge(
             "gmmbo_trials", "Trials in the database by status", ["status"], registry=self.registry
         )
+
+    def count_suggestion(self, source: str, trials: int, asks: int) -> None:
+        """One suggestion of ``trials`` trials computed for ``asks`` asks."""
+        self.suggestions.labels(source).inc()
+        self.suggested_asks.labels(source).inc(asks)
 
     def set_totals(self, totals: StorageTotals) -> None:
         """The studies and trials gauges from the storage's aggregate counts."""

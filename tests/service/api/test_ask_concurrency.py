@@ -1,0 +1,133 @@
+"""Asks over HTTP when background fits and other asks run at the same time: a seeded study
+is reproducible whatever finished first, and asks that wait are served together."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import httpx
+import torch
+
+from gmmbo.client.schema import GMMPolicy, SpaceSpec
+from gmmbo.service.bo.space import PolicySpace
+from tests.service.api.bodies import (
+    ask,
+    create_study,
+    metric_samples,
+    policy_body,
+    policy_distance,
+    study_body,
+    tell,
+)
+from tests.service.api.live_server import live_server, service_settings
+from tests.service.gated_fits import GatedFits, wait_until
+
+SPACE = PolicySpace.from_spec(SpaceSpec.model_validate(study_body()["space"]))
+TARGET = policy_body(0.5)
+
+
+def cost(policy: dict[str, Any]) -> float:
+    return policy_distance(policy, TARGET)
+
+
+def run_study(
+    client: httpx.Client, n_trials: int, rollout_seconds: float, settle: Callable[[], None]
+) -> list[Any]:
+    """One worker's ask/tell loop on a new seeded study: its trials as unit-cube points.
+
+    A rollout takes ``rollout_seconds``; after each tell, ``settle()`` runs before the next
+    ask (e.g. waits for the background refit).
+    """
+    study_id = create_study(
+        client, name=f"repro-{rollout_seconds}", kernel="euclidean", n_initial=9, seed=7
+    )
+    trials = []
+    for _ in range(n_trials):
+        (trial,) = ask(client, study_id, worker_id="robot")
+        time.sleep(rollout_seconds)
+        tell(client, study_id, trial["id"], cost(trial["policy"]))
+        settle()
+        trials.append(trial)
+    # The initial design, then the GP (which names its kernel).
+    assert [t["suggested_kernel"] for t in trials] == [None] * 9 + ["euclidean"] * (n_trials - 9)
+    return [SPACE.encode(GMMPolicy.model_validate(t["policy"])) for t in trials]
+
+
+def test_a_seeded_study_gives_the_same_trials_whether_or_not_refits_finished_first(
+    tmp_path: Path,
+) -> None:
+    """The same seeded study twice on a server with background refits: with instant
+    rollouts (each ask arrives while the refit after the last tell runs), and with slow
+    rollouts while another process loads the CPU, each ask waiting until that refit is done.
+    The trials are the same. 12 trials, 9 of them the initial design: from 10 observations
+    on, an ask could carry hyperparameters over while a refit runs (``MAX_FIT_LAG``), which
+    a seeded study's only worker must never do (before the model cache, trial 10
+    differed)."""
+    settings = service_settings(f"sqlite:///{tmp_path / 'repro.db'}")
+    with live_server(settings, background_fits=True) as server, server.client() as client:
+        refits = server.app.state.operations.models._executor
+
+        def refitted() -> None:
+            refits.submit(lambda: None).result()  # the refits queued before it are done
+
+        instant = run_study(client, 12, 0.0, lambda: None)
+        burner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        try:
+            slow = run_study(client, 12, 0.3, refitted)
+        finally:
+            burner.kill()
+            burner.wait()
+    for number, (a, b) in enumerate(zip(instant, slow, strict=True)):
+        assert torch.allclose(a, b, rtol=0.0, atol=1e-6), f"trial {number} differs"
+
+
+def waiting(operations: Any, study_id: str) -> int:
+    """How many asks are queued on the study (the computing one's included until it takes
+    the batch)."""
+    queue = operations._ask_queues.get(study_id)
+    return 0 if queue is None else len(queue.waiting)
+
+
+def test_asks_that_arrive_while_the_study_computes_are_served_by_one_suggestion(
+    tmp_path: Path,
+) -> None:
+    """Four workers ask while the study's model is being fitted: one acquisition
+    optimisation (q = 4) answers all four, with four distinct trials."""
+    settings = service_settings(f"sqlite:///{tmp_path / 'batch.db'}")
+    with live_server(settings, background_fits=True) as server, server.client() as client:
+        operations = server.app.state.operations
+        fits = GatedFits(held_n=3)  # the background fit after the third tell waits
+        operations.models._fits = fits
+        try:
+            study_id = create_study(client, n_initial=3)
+            for _ in range(3):
+                (trial,) = ask(client, study_id, worker_id="first")
+                tell(client, study_id, trial["id"], cost(trial["policy"]))
+            before = metric_samples(client, "gmmbo_suggestions_total")
+            workers = [f"robot-{i}" for i in range(4)]
+            with ThreadPoolExecutor(max_workers=4) as pool:
+                asked = [pool.submit(ask, client, study_id, 1, worker) for worker in workers]
+                # Every ask has arrived: one computes (it waits for the fit), three wait.
+                wait_until(lambda: waiting(operations, study_id) == 4)
+                fits.gate.set()
+                results = [future.result()[0] for future in asked]
+        finally:
+            fits.gate.set()
+        after = metric_samples(client, "gmmbo_suggestions_total")
+        gp = (("source", "gp"),)
+        assert after[gp] - before.get(gp, 0.0) == 1  # four asks, one optimisation
+        answered = metric_samples(client, "gmmbo_suggested_asks_total")
+        assert answered[gp] == 4
+        trials = client.get(f"/v1/studies/{study_id}/trials").json()["trials"]
+    assert [t["number"] for t in trials] == list(range(7))
+    assert sorted(t["worker_id"] for t in trials[3:]) == workers
+    assert {t["id"] for t in trials[3:]} == {r["id"] for r in results}
+    points = torch.stack([SPACE.encode(GMMPolicy.model_validate(t["policy"])) for t in trials])
+    distances = torch.cdist(points, points, p=float("inf"))
+    assert distances[~torch.eye(7, dtype=torch.bool)].min() > 1e-6  # no two alike
