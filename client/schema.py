@@ -436,10 +436,10 @@ class SpaceSpec(WireModel):
             std_factor: each standard deviation lies within ``[σ / f, σ · f]`` (``f ≥ 1``;
                 1 keeps it fixed).
             weight_logit_radius: ``log(w_k / w_0)`` within ± this of the centre's (learned
-                weights); ``None``: the weights stay those of the centre if they are equal,
-                otherwise this is an error.
+                weights; 0 keeps them fixed); ``None``: equal weights (the centre's must be).
             correlation_radius: partial correlations within ± this of the centre's (full
-                covariances); ``None``: diagonal covariances (the centre's must be diagonal).
+                covariances; 0 keeps them fixed); ``None``: diagonal covariances (the
+                centre's must be diagonal).
             gmr: how the policies are executed (see :class:`GMRSpec`).
 
         Returns:
@@ -487,8 +487,8 @@ class SpaceSpec(WireModel):
         )
         fields: dict[str, Any] = {}
         if correlation_radius is not None and not diagonal:
-            if not 0 < correlation_radius < 2:
-                raise ValueError(f"correlation_radius: in (0, 2), got {correlation_radius!r}")
+            if not 0 <= correlation_radius < 2:
+                raise ValueError(f"correlation_radius: in [0, 2), got {correlation_radius!r}")
             limit = 1.0 - 1e-6
             fields["covariance"] = "full"
             fields["correlation_bounds"] = [
@@ -505,8 +505,8 @@ class SpaceSpec(WireModel):
             )
         equal = all(abs(w - 1.0 / K) <= SIMPLEX_TOLERANCE for w in policy.weights)
         if weight_logit_radius is not None and K > 1:
-            if not (math.isfinite(weight_logit_radius) and weight_logit_radius > 0):
-                raise ValueError(f"weight_logit_radius: must be > 0, got {weight_logit_radius!r}")
+            if not (math.isfinite(weight_logit_radius) and weight_logit_radius >= 0):
+                raise ValueError(f"weight_logit_radius: must be >= 0, got {weight_logit_radius!r}")
             logits = [math.log(w / policy.weights[0]) for w in policy.weights[1:]]
             fields["weights"] = "learned"
             fields["weight_logit_bounds"] = [

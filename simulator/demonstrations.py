@@ -245,7 +245,9 @@ def fit_policy(
         InvalidDemonstrationError: bad demonstrations, ``K < 1``, or fewer rows in total than
             the mixture has parameters.
     """
-    from sklearn.mixture import GaussianMixture  # imported here: only this needs scikit-learn
+    # Imported here: only this needs scikit-learn (and its threadpoolctl).
+    from sklearn.mixture import GaussianMixture
+    from threadpoolctl import threadpool_limits
 
     if isinstance(n_components, bool) or not isinstance(n_components, int) or n_components < 1:
         raise InvalidDemonstrationError(
@@ -274,14 +276,16 @@ def fit_policy(
         raise InvalidDemonstrationError(
             f"demonstrations: only {distinct} distinct rows for {n_components} components"
         )
-    mixture = GaussianMixture(
-        n_components=n_components,
-        covariance_type="full" if covariance == "full" else "diag",
-        reg_covar=regularisation,
-        n_init=starts,
-        random_state=seed,
-        max_iter=500,
-    ).fit(data)
+    # D x D matrices: BLAS threads only add overhead (and contend on a loaded machine).
+    with threadpool_limits(limits=1):
+        mixture = GaussianMixture(
+            n_components=n_components,
+            covariance_type="full" if covariance == "full" else "diag",
+            reg_covar=regularisation,
+            n_init=starts,
+            random_state=seed,
+            max_iter=500,
+        ).fit(data)
     order = np.argsort(mixture.means_[:, 0], kind="stable")
     weights = mixture.weights_[order]
     means = mixture.means_[order]
