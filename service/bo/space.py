@@ -96,6 +96,8 @@ class PolicySpace:
     weights: WeightsKind = "equal"
     #: How policies are executed (GMR inputs and query points), if the study declared it.
     gmr: GMRSpec | None = None
+    #: The policy the space was built around (``SpaceSpec.centre``): the study's first trial.
+    centre: GMMPolicy | None = None
 
     # ---------------------------------------------------------------- construction
 
@@ -128,6 +130,7 @@ class PolicySpace:
             covariance=spec.covariance,
             weights=spec.weights,
             gmr=spec.gmr,
+            centre=spec.centre,
         )
 
     def __post_init__(self) -> None:

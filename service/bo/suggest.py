@@ -3,6 +3,7 @@
 * The first ``n_initial`` trials are points of a scrambled Sobol sequence over the space,
   numbered by trial: trial ``i`` gets point ``i``, so a study's design is reproducible from
   its seed whatever the order of asks.
+  A space with a ``centre`` (``SpaceSpec.around``) gets the centre as trial 0 instead.
 * Then a GP is fitted (``gmmbo.service.bo.selection.fit_gp``: the study's kernel, or
   for ``auto`` the best of the candidates) and an acquisition function is
   optimised over the unit cube: LogEI for a single trial with nothing pending, qLogNEI
@@ -102,6 +103,17 @@ def sobol_points(data: StudyData, count: int, *, skip: int | None = None) -> Ten
     """Trials ``skip .. skip + count − 1`` of the study's Sobol sequence (``count x d``)."""
     start = data.n_trials if skip is None else skip
     return data.space.sobol(count, seed=data.seed, skip=start)
+
+
+def initial_points(data: StudyData, count: int) -> Tensor:
+    """The next ``count`` trials of the initial design (``count x d``): the study's Sobol
+    points, except that a space built around a policy (``SpaceSpec.centre``, e.g. a
+    demonstration) has that policy as its very first trial, so the study measures where it
+    starts before it searches around it."""
+    points = sobol_points(data, count)
+    if data.n_trials == 0 and data.space.centre is not None:
+        points[0] = data.space.encode(data.space.centre)
+    return points
 
 
 def fit_study_model(
@@ -241,7 +253,7 @@ def suggest(
     """
     settings = settings or AcquisitionSettings()
     if uses_sobol(data):
-        return Suggestion(sobol_points(data, count), "sobol")
+        return Suggestion(initial_points(data, count), "sobol")
     if model is None:
         model = fit_study_model(data, warm_start=warm_start, settings=settings)
     acquisition = _acquisition(data, model, count, settings)
