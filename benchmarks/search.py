@@ -65,9 +65,11 @@ service as it runs.
 
 Written to DIR: ``search.json`` (settings, machine, invocations and every run: its
 best-so-far curve, per-rollout metrics, unit-cube points, wall and rollout time, method
-details, or why it failed or was skipped), rewritten after every run; ``search.md`` (one
-table per task: median and IQR of the final best per method; and the issue's "Done when"
-check per task); ``search.png`` (median and interquartile band of the best so far against
+details, or why it failed or was skipped; a service run's ``extra.suggested_kernels``: the
+kernel of the GP that suggested each rollout, ``None`` for the Sobol design), rewritten after
+every run; ``search.md`` (one table per task: median and IQR of the final best per method;
+the issue's "Done when" check per task; one line per ``auto`` run: its kernels, rollout by
+rollout); ``search.png`` (median and interquartile band of the best so far against
 rollouts, one panel per task); ``search_final.png`` (every seed's final best).
 
 Resume: runs are keyed by (task, method, seed) within one set of settings (budget and the
@@ -520,7 +522,11 @@ def run_service(
     study.optimize(evaluate, settings.budget, n_workers=1, progress=settle)
     extra["pace"] = settings.service_pace
     extra["idle_wait_s"] = round(sum(waited), 3)
-    told = [study.objective_of(t) for t in study.trials()]
+    trials = study.trials()
+    # Which model suggested each rollout: the kernel of the GP (for auto, the one chosen
+    # then), None for the Sobol design (issue 11: where auto lost, it used another kernel).
+    extra["suggested_kernels"] = [t.suggested_kernel for t in trials]
+    told = [study.objective_of(t) for t in trials]
     if told != log.values:  # the service's record must be what we evaluated
         raise RuntimeError(f"the study's trials {told} differ from the rollouts")
 
@@ -1421,6 +1427,31 @@ def plot_finals(results: dict[str, Any], path: Path) -> None:
     fig.savefig(path)
 
 
+def kernel_runs(kernels: Sequence[str | None]) -> str:
+    """``sobol×8, euclidean×2, trajectory×50``: a run's kernels, rollout by rollout."""
+    out: list[str] = []
+    previous, count = "", 0
+    for kernel in [k or "sobol" for k in kernels]:
+        if kernel != previous and count:
+            out.append(f"{previous}×{count}")
+            count = 0
+        previous, count = kernel, count + 1
+    if count:
+        out.append(f"{previous}×{count}")
+    return ", ".join(out)
+
+
+def kernel_use_lines(results: dict[str, Any]) -> list[str]:
+    """One line per finished ``auto`` run that recorded its suggesting kernels."""
+    return [
+        f"- {run['task']} seed {run['seed']}: {kernel_runs(run['extra']['suggested_kernels'])}"
+        for run in sorted(results["runs"], key=_order)
+        if run["method"] == "auto"
+        and run["status"] == "ok"
+        and run["extra"].get("suggested_kernels") is not None
+    ]
+
+
 def report(results: dict[str, Any], out: Path, console: Console) -> str:
     """Write search.md, search.png and search_final.png from every finished run."""
     stats = summary(results)
@@ -1448,6 +1479,15 @@ def report(results: dict[str, Any], out: Path, console: Console) -> str:
         "get there within the budget. Wall time: median per run, the service's including HTTP "
         "and its background fits; SAASBO's NUTS seconds in brackets."
     )
+    kernels = kernel_use_lines(results)
+    if kernels:
+        parts += [
+            "",
+            "auto's kernel, rollout by rollout (the kernel of the GP that suggested each "
+            "rollout, in runs; `sobol`: the initial design):",
+            "",
+            *kernels,
+        ]
     failures = [
         f"- {task} {method} seed {f['seed']}: {f['error']}"
         for task, block in stats.items()

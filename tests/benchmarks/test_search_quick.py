@@ -115,6 +115,10 @@ def test_service_runs_went_through_the_service(quick_run: tuple[Path, str]) -> N
             assert model["kernel"] in search.SINGLE_KERNELS
         else:
             assert model["kernel"] == run["method"]
+        # Which kernel suggested each rollout: none for the 3 Sobol ones, then the GP's
+        # (auto: euclidean, below its 10 observations to choose from).
+        fitted = "euclidean" if run["method"] == "auto" else run["method"]
+        assert run["extra"]["suggested_kernels"] == [None] * 3 + [fitted] * (BUDGET - 3)
         # Settled pace (the default): the benchmark waited for the refit after each tell.
         assert run["extra"]["pace"] == "settled"
         assert run["extra"]["idle_wait_s"] > 0.0
@@ -158,6 +162,7 @@ def test_tables_and_pictures_are_written(quick_run: tuple[Path, str]) -> None:
         rows = [row for row in lines if row.startswith((f"| {label} |", f"| {label} ("))]
         assert len(rows) == 1, method
     assert "(NUTS " in table  # SAASBO's cost per run
+    assert f"- {HEAVY_TASK} seed 0: sobol×3, euclidean×2" in lines  # auto's kernel per rollout
     done_row = next(line for line in table.splitlines() if line.startswith(f"| {HEAVY_TASK} |"))
     assert done_row.count("yes") + done_row.count("no") == 4  # all four checks computed
     assert "Done when" in stdout
