@@ -17,8 +17,14 @@ Rules that keep the choice stable and cheap:
 
 * Below ``min_observations`` completed trials there is too little data to tell kernels
   apart: ``euclidean``, the kernel with the most robust priors.
-* Switching needs a margin: the challenger must beat the kernel in use by ``margin`` nats per
-  observation (hysteresis), so the model does not flip between near-ties.
+* Switching needs a clear gain (hysteresis), so the model does not flip between near-ties:
+  the challenger must beat the kernel in use by ``margin`` nats per observation and, by LOO,
+  by ``significance`` (2) standard errors of the mean of the paired per-observation
+  differences of their LOO log densities (how Vehtari, Gelman & Gabry 2017 compare two
+  models' LOO scores: both predict the same left-out points, so a gain smaller than its
+  standard error is noise). At the first comparison the kernel in use is
+  the early default, ``euclidean``. Without the test, ``auto`` on T1 (issue 11) switched to
+  ``trajectory`` at n = 10 on a gain of 0.02 ± 0.07 nats and back at n = 12 on 0.08 ± 0.07.
 * All candidates are compared again only once the data grew by ``regrowth`` since the last
   comparison (10, 12, 15, 18, 22, … observations); in between only the chosen kernel is
   refitted. Each candidate's hyperparameters are kept for its next warm start.
@@ -61,6 +67,7 @@ class SelectionSettings:
     criterion: Criterion = "loo"
     min_observations: int = 10
     margin: float = 0.05
+    significance: float = 2.0
     regrowth: float = 0.2
 
 
@@ -195,6 +202,16 @@ def loo_log_density(model: SingleTaskGP) -> float:
     Computed on the model's (standardised) training targets with its fitted noise, so every
     candidate on the same data is scored on the same scale.
     """
+    densities = loo_log_densities(model)
+    if densities is None:
+        return -math.inf
+    value = float(densities.mean())
+    return value if math.isfinite(value) else -math.inf
+
+
+def loo_log_densities(model: SingleTaskGP) -> Tensor | None:
+    """Each training target's closed-form leave-one-out log predictive density (``n``);
+    ``None`` if the Gram matrix cannot be factorised."""
     x = model.train_inputs[0]
     y = model.train_targets.reshape(-1)
     n = y.numel()
@@ -208,16 +225,12 @@ def loo_log_density(model: SingleTaskGP) -> float:
             jitter = 1e-8 * matrix.diagonal().mean()
             chol, info = torch.linalg.cholesky_ex(matrix + jitter * torch.eye(n, dtype=DTYPE))
             if int(info) != 0:
-                return -math.inf
+                return None
         eye = torch.eye(n, dtype=covar.dtype)
         inverse = torch.cholesky_solve(eye, chol)
         alpha = torch.cholesky_solve(residual, chol).reshape(-1)
         precision = inverse.diagonal().clamp_min(1e-300)
-        log_density = (
-            -0.5 * math.log(2 * math.pi) + 0.5 * precision.log() - 0.5 * alpha**2 / precision
-        )
-    value = float(log_density.mean())
-    return value if math.isfinite(value) else -math.inf
+        return -0.5 * math.log(2 * math.pi) + 0.5 * precision.log() - 0.5 * alpha**2 / precision
 
 
 def fit_gp(
@@ -255,6 +268,8 @@ def fit_gp(
     n = int(train_x.shape[0])
     previous = warm_start.selection if warm_start is not None else None
 
+    pointwise: dict[FittedKernelName, Tensor | None] = {}
+
     def fit_scored(kernel: FittedKernelName) -> tuple[FittedModel, CandidateScore]:
         fitted = fit_model(
             space,
@@ -265,9 +280,9 @@ def fit_gp(
             n_restarts=n_restarts,
             seed=seed,
         )
-        score = CandidateScore(
-            kernel, n, loo_log_density(fitted.model), fitted.log_marginal_likelihood, fitted.state
-        )
+        densities = pointwise[kernel] = loo_log_densities(fitted.model)
+        loo = float(densities.mean()) if densities is not None else -math.inf
+        score = CandidateScore(kernel, n, loo, fitted.log_marginal_likelihood, fitted.state)
         return fitted, score
 
     if n < settings.min_observations:
@@ -294,18 +309,39 @@ def fit_gp(
         raise ModelFittingError("no candidate kernel could be fitted")
     criterion = settings.criterion
     best = max(results, key=lambda k: results[k][1].score(criterion))
-    current = previous.chosen if previous is not None else None
-    if (
-        previous is not None
-        and previous.chosen_at >= settings.min_observations
-        and current in results
-        and best != current
-    ):
-        held = cast(FittedKernelName, current)
-        if results[best][1].score(criterion) < results[held][1].score(criterion) + settings.margin:
+    # The kernel in use: the last choice, or before any the early default (euclidean).
+    held = previous.chosen if previous is not None and usable else "euclidean"
+    if held in results and best != held:
+        gain = results[best][1].score(criterion) - results[held][1].score(criterion)
+        if not clear_gain(gain, pointwise.get(best), pointwise.get(held), criterion, settings):
             best = held  # hysteresis: a near-tie does not switch the model
     selection = KernelSelection(criterion, best, n, tuple(score for _, score in results.values()))
     return replace(results[best][0], selection=selection)
+
+
+def clear_gain(
+    gain: float,
+    challenger: Tensor | None,
+    held: Tensor | None,
+    criterion: Criterion,
+    settings: SelectionSettings,
+) -> bool:
+    """Whether a challenger's score ``gain`` over the kernel in use is worth a switch.
+
+    It must exceed ``settings.margin``; by LOO also ``settings.significance`` standard errors
+    of the mean of the paired per-observation differences (the two kernels predict the same
+    left-out points, so their differences, not their two means, carry the noise).
+    """
+    if not gain > settings.margin:
+        return False
+    if criterion != "loo" or challenger is None or held is None or settings.significance <= 0:
+        return True
+    differences = challenger - held
+    n = differences.numel()
+    if n < 2 or not bool(torch.isfinite(differences).all()):
+        return True  # the held kernel predicts some point with density 0: nothing to weigh
+    standard_error = float(differences.std()) / math.sqrt(n)
+    return gain > settings.significance * standard_error
 
 
 def comparison_due(

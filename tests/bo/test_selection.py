@@ -12,6 +12,7 @@ from gmmbo.service.bo.selection import (
     ModelState,
     SelectionSettings,
     candidate_kernels,
+    clear_gain,
     comparison_due,
     fit_gp,
     loo_log_density,
@@ -79,16 +80,37 @@ def test_auto_uses_euclidean_until_there_are_enough_observations() -> None:
     assert [c.kernel for c in fitted.selection.candidates] == ["euclidean"]
 
 
+NO_HYSTERESIS = SelectionSettings(margin=0.0, significance=0.0)
+
+
 def test_auto_compares_every_candidate_and_keeps_the_best_loo() -> None:
     space = _time_indexed_space()
     x = space.sample(16, seed=2)
-    fitted = fit_gp(space, "auto", x, _end_point(space, x), n_restarts=1)
+    y = _end_point(space, x)
+    fitted = fit_gp(space, "auto", x, y, n_restarts=1, settings=NO_HYSTERESIS)
     selection = fitted.selection
     assert selection is not None
     assert {c.kernel for c in selection.candidates} == set(candidate_kernels(space))
     best = max(selection.candidates, key=lambda c: c.loo_log_density)
-    assert fitted.kernel == best.kernel == selection.chosen
+    assert fitted.kernel == best.kernel == selection.chosen != "euclidean"
     assert all(c.n_observations == 16 for c in selection.candidates)
+    # The first choice has euclidean (the early default) in use: a challenger must beat it
+    # by the margin and by ``significance`` standard errors; one that cannot keeps it.
+    strict = SelectionSettings(significance=1e6)
+    kept = fit_gp(space, "auto", x, y, n_restarts=1, settings=strict)
+    assert kept.kernel == "euclidean" and kept.selection is not None
+    assert kept.selection.candidates == selection.candidates  # same fits, other choice
+
+
+def test_a_gain_within_its_standard_error_does_not_switch() -> None:
+    settings = SelectionSettings(margin=0.05, significance=2.0)
+    held = torch.zeros(16, dtype=DTYPE)
+    noisy = held + 0.1 + torch.tensor([1.0, -1.0] * 8, dtype=DTYPE)  # gain 0.1, SE 0.26
+    steady = held + 0.1 + torch.tensor([0.01, -0.01] * 8, dtype=DTYPE)  # gain 0.1, SE 0.003
+    assert not clear_gain(0.1, noisy, held, "loo", settings)
+    assert clear_gain(0.1, steady, held, "loo", settings)
+    assert not clear_gain(0.04, steady - 0.06, held, "loo", settings)  # below the margin
+    assert clear_gain(0.1, noisy, held, "evidence", settings)  # no pointwise test there
 
 
 def test_evidence_criterion_picks_by_log_evidence() -> None:
@@ -139,7 +161,7 @@ def test_a_challenger_must_win_by_the_margin_to_switch() -> None:
         y,
         warm_start=previous,
         n_restarts=1,
-        settings=SelectionSettings(margin=0.0, regrowth=0.2),
+        settings=NO_HYSTERESIS,
     )
     assert switched.kernel != worst.kernel
 
