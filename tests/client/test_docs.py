@@ -8,6 +8,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
+from gmmbo.client import Client, GMMPolicy
 from gmmbo.commands.local_service import LocalService
 from tests.client.conftest import API_KEY
 
@@ -37,3 +40,45 @@ def test_the_sdk_example_runs(service: LocalService, tmp_path: Path) -> None:
     relevance = re.search(r"component relevance: \[(.*)\]", result.stdout)
     assert relevance is not None, result.stdout
     assert len(relevance.group(1).split(",")) == 3
+
+
+def test_the_demonstration_example_runs_from_the_commands_to_the_study(
+    service: LocalService, tmp_path: Path
+) -> None:
+    """`gmmbo rollout --demonstrations` → `gmmbo fit-demos` → SpaceSpec.around → optimize."""
+    examples = {m["name"]: m["code"] for m in EXAMPLE.finditer(DOC.read_text())}
+    gmmbo = [sys.executable, "-m", "gmmbo.commands.cli"]
+    with (tmp_path / "demos.json").open("w") as out:
+        subprocess.run([*gmmbo, "rollout", "--demonstrations", "8"], stdout=out, check=True)
+    with (tmp_path / "policy.json").open("w") as out:
+        subprocess.run(
+            [*gmmbo, "fit-demos", "demos.json", "--components", "4"],
+            stdout=out,
+            check=True,
+            cwd=tmp_path,
+        )
+    (tmp_path / "adapt.py").write_text(examples["demonstration-example"])
+    env = {**os.environ, "GMMBO_URL": service.url, "GMMBO_API_KEY": API_KEY}
+
+    result = subprocess.run(
+        [sys.executable, "-W", "error", "adapt.py"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
+        env=env,
+    )
+
+    assert result.returncode == 0, result.stderr
+    demo = re.search(r"^demonstration: cost ([0-9.]+), contact 1$", result.stdout, re.M)
+    best = re.search(r"^best: cost ([0-9.]+), contact \d, [0-9.]+ cm", result.stdout, re.M)
+    assert demo is not None and best is not None, result.stdout
+    # The demonstration hits the obstacle (a cost above the 0.5 penalty); the search is no worse.
+    assert float(demo.group(1)) > 0.5 and float(best.group(1)) <= float(demo.group(1))
+    demonstration = GMMPolicy.model_validate_json((tmp_path / "policy.json").read_text())
+    with Client(service.url, api_key=API_KEY) as client:
+        (study,) = client.list_studies(name="adapt")
+        trials = sorted(client.trials(study.id), key=lambda t: t.number)
+    assert [t.status for t in trials] == ["completed"] * 10
+    np.testing.assert_allclose(trials[0].policy.means, demonstration.means, atol=1e-9)
+    np.testing.assert_allclose(trials[0].policy.weights, demonstration.weights, atol=1e-9)
