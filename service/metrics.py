@@ -36,14 +36,14 @@ class ServiceMetrics:
         )
         self.suggestions = Counter(
             "gmmbo_suggestions",
-            "Suggestions computed (one acquisition optimisation each for source gp), by "
-            "source; asks that waited for one computation share the next",
+            "Suggestion computations, by source: the asks that waited while a study computed "
+            "are served by its next one",
             ["source"],
             registry=self.registry,
         )
         self.suggested_asks = Counter(
             "gmmbo_suggested_asks",
-            "Asks answered by those suggestions, by source",
+            "Asks answered by those computations, by source",
             ["source"],
             registry=self.registry,
         )

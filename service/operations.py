@@ -9,9 +9,9 @@ persists. This layer joins them:
   (``expected_n_trials``); if one was, it recomputes. Within a process one thread
   computes a study's suggestions at a time; across replicas that check keeps them apart.
 * **Asks served together**: asks on one study that arrive while it computes a suggestion
-  wait for it; the next computation serves all of them from one batch (``q`` = their
-  trials: qLogNEI with the pending trials, or the believer for one), stored one insert per
-  ask, each with the check above.
+  wait for it; the next computation serves all of them at once (one snapshot, one model;
+  each ask's trials suggested with the earlier ones' pending, ``bo.batch``), stored one
+  insert per ask, each with the check above.
 * **GP fits** are the model cache's (``gmmbo.service.model_cache``): single-flight fits,
   background refits after tells, hyperparameters carried over while a refit runs, and the
   rules that make a seeded study reproducible.
@@ -27,6 +27,7 @@ persists. This layer joins them:
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -48,6 +49,7 @@ from gmmbo.client.schema import (
     StudyCreate,
     TellRequest,
 )
+from gmmbo.service.bo.batch import suggest_in_turn
 from gmmbo.service.bo.errors import BOError, InvalidPolicyError
 from gmmbo.service.bo.model import FittedModel
 from gmmbo.service.bo.relevance import component_relevance
@@ -56,7 +58,6 @@ from gmmbo.service.bo.space import PolicySpace
 from gmmbo.service.bo.suggest import (
     AcquisitionSettings,
     StudyData,
-    suggest,
     uses_sobol,
 )
 from gmmbo.service.errors import (
@@ -320,12 +321,13 @@ class StudyOperations:
             queue.waiting[:] = kept
 
     def _lead(self, study_id: str, metric: str, queue: _AskQueue, own: _AskTicket) -> None:
-        """Serve ``own`` and every ask waiting on the study from one suggestion.
+        """Serve ``own`` and every ask waiting on the study in one computation.
 
         The model is got first (the slow part: a fit may be waited for); then the asks
-        waiting by then are taken, and one suggestion of ``q`` = their trials is computed
-        (qLogNEI with the pending trials, or the believer for a single trial) and stored,
-        one insert per ask, each checking that no trial was created in between.
+        waiting by then are taken, and their trials are suggested together
+        (``bo.batch.suggest_in_turn``: each ask as if asked alone after the earlier ones,
+        their trials pending) and stored, one insert per ask, each checking that no trial
+        was created in between.
         """
         unserved: list[_AskTicket] = []
         try:
@@ -399,18 +401,24 @@ class StudyOperations:
         if not served:
             tickets.clear()
             return True
-        total = sum(t.count for t in served)
-        suggestion = suggest(data, total, model=model, settings=self.acquisition)
+        # A model for every ask past the initial design, even if the first ask is not.
+        last = dataclasses.replace(data, n_trials=data.n_trials + sum(t.count for t in served) - 1)
+        if model is None and not uses_sobol(last):
+            key = data_key(snapshot.trials, snapshot.study.spec_model().objective.metric)
+            model = self.models.for_ask(snapshot.study, data, key, entry, exact=False)
+        suggestions = suggest_in_turn(
+            data, [t.count for t in served], model=model, settings=self.acquisition
+        )
         if self.on_suggestion is not None:
-            self.on_suggestion(suggestion.source, total, len(served))
-        policies = entry.space.to_policies(suggestion.x)
-        start = created_so_far = 0
-        for ticket in served:
-            stop = start + ticket.count
+            total = sum(t.count for t in served)
+            self.on_suggestion(suggestions[-1].source, total, len(served))
+        created_so_far = 0
+        for ticket, suggestion in zip(served, suggestions, strict=True):
+            policies = entry.space.to_policies(suggestion.x)
             try:
                 trials, created = self.storage.insert_asked_trials(
                     study_id,
-                    [p.model_dump() for p in policies[start:stop]],
+                    [p.model_dump() for p in policies],
                     ticket.worker_id,
                     None,
                     expected_n_trials=snapshot.study.n_trials + created_so_far,
@@ -420,10 +428,9 @@ class StudyOperations:
             except StaleStateError:
                 return False  # the unanswered tickets are computed again
             if created:  # else: the worker's trials from a concurrent identical ask
-                for trial, x in zip(trials, suggestion.x[start:stop], strict=True):
+                for trial, x in zip(trials, suggestion.x, strict=True):
                     entry.encoded[trial.id] = x.clone()
                 created_so_far += len(trials)
-            start = stop
             result = AskResult(trials, created, suggestion.source if created else None)
             ticket.finish(result)
             tickets.remove(ticket)

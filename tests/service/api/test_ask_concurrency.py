@@ -94,11 +94,12 @@ def waiting(operations: Any, study_id: str) -> int:
     return 0 if queue is None else len(queue.waiting)
 
 
-def test_asks_that_arrive_while_the_study_computes_are_served_by_one_suggestion(
+def test_asks_that_arrive_while_the_study_computes_are_served_by_one_computation(
     tmp_path: Path,
 ) -> None:
-    """Four workers ask while the study's model is being fitted: one acquisition
-    optimisation (q = 4) answers all four, with four distinct trials."""
+    """Four workers ask while the study's model is being fitted: one computation (one
+    snapshot, one model, the trials suggested in turn) answers all four, with four distinct
+    trials."""
     settings = service_settings(f"sqlite:///{tmp_path / 'batch.db'}")
     with live_server(settings, background_fits=True) as server, server.client() as client:
         operations = server.app.state.operations
@@ -121,7 +122,7 @@ def test_asks_that_arrive_while_the_study_computes_are_served_by_one_suggestion(
             fits.gate.set()
         after = metric_samples(client, "gmmbo_suggestions_total")
         gp = (("source", "gp"),)
-        assert after[gp] - before.get(gp, 0.0) == 1  # four asks, one optimisation
+        assert after[gp] - before.get(gp, 0.0) == 1  # four asks, one computation
         answered = metric_samples(client, "gmmbo_suggested_asks_total")
         assert answered[gp] == 4
         trials = client.get(f"/v1/studies/{study_id}/trials").json()["trials"]
