@@ -20,7 +20,7 @@ from gmmbo.service.api.keys import ApiKeys
 from gmmbo.service.api.middleware import BodySizeLimit, record_latency, require_json_body
 from gmmbo.service.api.openapi import install_openapi, serve_swagger_ui
 from gmmbo.service.api.routes import health, progress, studies, trials
-from gmmbo.service.bo.suggest import AcquisitionSettings
+from gmmbo.service.bo.suggest import AcquisitionSettings, acquisition_for_effort
 from gmmbo.service.maintenance import Maintenance
 from gmmbo.service.metrics import ServiceMetrics
 from gmmbo.service.operations import StudyOperations
@@ -51,12 +51,14 @@ def create_app(
 
     Args:
         settings: configuration (default: from ``GMMBO_*`` environment variables).
-        acquisition: the acquisition optimiser's effort (tests turn it down).
+        acquisition: the acquisition optimiser's effort (default: that of
+            ``settings.acquisition_effort``).
         background_fits: refit GPs after tells on a background thread.
     """
     settings = settings or Settings()
     configure_logging(settings.log_level)
     _set_torch_threads(settings.torch_threads)
+    acquisition = acquisition or acquisition_for_effort(settings.acquisition_effort)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

@@ -69,6 +69,10 @@ class Settings(BaseSettings):
             environment either a JSON list or a comma-separated string.
         sqlite_busy_timeout_ms: How long a SQLite writer waits for the write lock held by
             another connection or process before the request fails as unavailable.
+        acquisition_effort: How hard each ask optimises the acquisition function and each
+            fit the GP's hyperparameters: ``"default"``, or ``"fast"`` (2 restarts, 32 raw
+            samples, 15 iterations, 1 fit restart: for test and ``--quick`` benchmark
+            servers, where the suggestions' quality is not what is measured).
     """
 
     model_config = SettingsConfigDict(
@@ -95,6 +99,7 @@ class Settings(BaseSettings):
     gp_fit_mode: Literal["process", "thread"] = "process"
     api_keys: Annotated[list[SecretStr] | None, NoDecode] = None
     sqlite_busy_timeout_ms: int = Field(default=DEFAULT_SQLITE_BUSY_TIMEOUT_MS, ge=0)
+    acquisition_effort: Literal["default", "fast"] = "default"
 
     @field_validator("database_url")
     @classmethod

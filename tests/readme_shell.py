@@ -123,8 +123,16 @@ def _as_run(text: str, port: str) -> str:
     return text
 
 
-def run(found: list[Command], directory: Path, *, timeout: float = 900.0) -> Run:
-    """Run ``found`` in one bash in ``directory``; the service it starts is stopped after."""
+def run(
+    found: list[Command],
+    directory: Path,
+    *,
+    timeout: float = 900.0,
+    settings: dict[str, str] | None = None,
+) -> Run:
+    """Run ``found`` in one bash in ``directory``; the service it starts is stopped after.
+
+    The bash gets none of the caller's ``GMMBO_*`` variables, only ``settings``'."""
     port = str(free_port())
     (directory / ".venv").symlink_to(Path(sys.prefix), target_is_directory=True)
     script = ["cd " + _quote(str(directory))]
@@ -135,6 +143,7 @@ def run(found: list[Command], directory: Path, *, timeout: float = 900.0) -> Run
     # Whatever the walk-through left running (it stops its service itself) ends here.
     script.append("kill $(jobs -p) 2>/dev/null; wait")
     env = {k: v for k, v in os.environ.items() if not k.startswith(("GMMBO_", "VIRTUAL_ENV"))}
+    env |= settings or {}
     # Its own process group: if the run is cut short (its timeout, pytest's), the service it
     # started in the background goes down with the bash rather than outliving the test.
     process = subprocess.Popen(

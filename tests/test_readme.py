@@ -12,6 +12,7 @@ import pytest
 
 from gmmbo.commands.local_service import LocalService
 from tests import readme_shell
+from tests.conftest import SERVE_EFFORT
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 EXAMPLE = re.compile(
@@ -92,7 +93,7 @@ def test_the_walkthrough_runs_as_written_and_prints_what_the_readme_shows(
     assert any(t.startswith("gmmbo serve") and " > serve.log 2>&1 &" in t for t in texts)
     assert any(t.startswith("gmmbo wait") for t in texts)
     assert texts[-1].startswith("kill %1")
-    ran = readme_shell.run(found, tmp_path)
+    ran = readme_shell.run(found, tmp_path, settings=SERVE_EFFORT)
     failed = [(t, s) for t, s in zip(texts, ran.statuses, strict=True) if s != 0]
     assert failed == [], ran.stderr
     problems = readme_shell.mismatches(found, ran)

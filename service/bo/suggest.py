@@ -58,6 +58,19 @@ class AcquisitionSettings:
     fit_restarts: int = 2
 
 
+#: ``GMMBO_ACQUISITION_EFFORT=fast``: a few restarts, samples and iterations, for servers
+#: whose suggestions' quality is not what is measured (the tests', the ``--quick``
+#: benchmarks'); the service's default is ``AcquisitionSettings()``.
+FAST_ACQUISITION = AcquisitionSettings(
+    num_restarts=2, raw_samples=32, max_iterations=15, mc_samples=32, fit_restarts=1
+)
+
+
+def acquisition_for_effort(effort: Literal["default", "fast"]) -> AcquisitionSettings:
+    """The optimiser's settings for ``Settings.acquisition_effort``."""
+    return FAST_ACQUISITION if effort == "fast" else AcquisitionSettings()
+
+
 @dataclass(frozen=True)
 class StudyData:
     """What the policy reads about a study.
@@ -269,9 +282,11 @@ def suggest(
 
 
 __all__ = [
+    "FAST_ACQUISITION",
     "AcquisitionSettings",
     "StudyData",
     "Suggestion",
+    "acquisition_for_effort",
     "fit_study_model",
     "suggest",
     "uses_sobol",

@@ -14,12 +14,9 @@ from gmmbo.service.bo.acquisition import CachedPosteriorLogEI, PreparedGP
 from gmmbo.service.bo.kernels.ppk_smooth import SmoothedProbabilityProductKernel
 from gmmbo.service.bo.model import KERNEL_NAMES, fit_model
 from gmmbo.service.bo.space import PolicySpace
+from gmmbo.service.bo.suggest import FAST_ACQUISITION as FAST
 from gmmbo.service.bo.suggest import AcquisitionSettings, StudyData, suggest
 from tests.bo.conftest import make_space
-
-FAST = AcquisitionSettings(
-    num_restarts=2, raw_samples=32, max_iterations=15, mc_samples=32, fit_restarts=1
-)
 
 
 def objective(space: PolicySpace, x: torch.Tensor) -> torch.Tensor:

@@ -34,6 +34,7 @@ from sqlalchemy.pool import NullPool
 from benchmarks.stress import SPACE, Database, postgres_server
 from gmmbo.client import Client
 from gmmbo.commands.local_service import LocalService
+from tests.conftest import SERVE_EFFORT
 from tests.system.faults import (
     METRIC,
     TcpProxy,
@@ -111,7 +112,7 @@ def test_workers_ride_out_a_postgres_restart(database: Database, tmp_path: Path)
         service = LocalService(
             tmp_path,
             database_url=_through(proxy, database.url),
-            env={"GMMBO_GP_FIT_MODE": "thread", "GMMBO_TORCH_THREADS": "1"},
+            env={"GMMBO_GP_FIT_MODE": "thread", "GMMBO_TORCH_THREADS": "1", **SERVE_EFFORT},
             inherit_settings=False,
         )
         with service, Client(service.url) as admin:

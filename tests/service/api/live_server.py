@@ -19,13 +19,9 @@ import httpx
 import uvicorn
 
 from gmmbo.service.app import create_app
-from gmmbo.service.bo.suggest import AcquisitionSettings
+from gmmbo.service.bo.suggest import FAST_ACQUISITION, AcquisitionSettings
 from gmmbo.service.settings import Settings
 
-#: The acquisition effort of every API test: a few restarts, a few iterations.
-FAST_ACQUISITION = AcquisitionSettings(
-    num_restarts=2, raw_samples=32, max_iterations=15, mc_samples=32, fit_restarts=1
-)
 STARTUP_TIMEOUT_SECONDS = 30.0
 
 
@@ -36,7 +32,8 @@ class LiveServer:
         self,
         settings: Settings,
         *,
-        acquisition: AcquisitionSettings = FAST_ACQUISITION,
+        # Every API test's effort; None: that of settings.acquisition_effort.
+        acquisition: AcquisitionSettings | None = FAST_ACQUISITION,
         background_fits: bool = False,
     ) -> None:
         self.settings = settings

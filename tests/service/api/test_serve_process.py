@@ -16,6 +16,7 @@ import httpx
 import pytest
 
 from gmmbo.commands.local_service import LocalService
+from tests.conftest import SERVE_EFFORT
 from tests.service.api.bodies import asks_by_source, assert_inside_space, policy_distance
 
 STARTUP_TIMEOUT_SECONDS = 90.0
@@ -36,7 +37,7 @@ def serve(database_url: str, log_path: Path, **settings: str) -> Iterator[LocalS
     service = LocalService(
         log_path.parent,
         database_url=database_url,
-        env=settings,
+        env={**SERVE_EFFORT, **settings},
         inherit_settings=False,
         log_level="info",
         log_path=log_path,

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from pydantic import SecretStr, ValidationError
 
+from gmmbo.service.bo.suggest import FAST_ACQUISITION, AcquisitionSettings
 from gmmbo.service.settings import Settings, get_settings
+from tests.service.api.live_server import live_server, service_settings
 
 GOOD_KEY = "k" * 24
 
@@ -28,6 +32,7 @@ def test_defaults() -> None:
     assert (settings.gp_cache_size, settings.torch_threads) == (64, 1)
     assert settings.api_keys is None
     assert settings.sqlite_busy_timeout_ms == 5000
+    assert settings.acquisition_effort == "default"
     assert settings.is_sqlite
 
 
@@ -91,6 +96,7 @@ def test_settings_are_read_anew_on_every_call(monkeypatch: pytest.MonkeyPatch) -
         ({"log_level": "loud"}, "log_level", "'debug'"),
         ({"sqlite_busy_timeout_ms": -1}, "sqlite_busy_timeout_ms", "greater than or equal"),
         ({"database_urll": "sqlite:///x.db"}, "database_urll", "Extra inputs"),
+        ({"acquisition_effort": "quick"}, "acquisition_effort", "'default' or 'fast'"),
     ],
 )
 def test_invalid_settings_are_refused_naming_the_field(
@@ -102,6 +108,22 @@ def test_invalid_settings_are_refused_naming_the_field(
     (error,) = caught.value.errors()
     assert error["loc"] == (field,)
     assert needle in error["msg"]
+
+
+def test_the_acquisition_effort_reaches_the_asks(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``GMMBO_ACQUISITION_EFFORT`` sets the optimiser of an app given none; an override wins."""
+    monkeypatch.setenv("GMMBO_ACQUISITION_EFFORT", "fast")
+    url = f"sqlite:///{tmp_path / 'effort.db'}"
+    cases: list[tuple[dict[str, str], AcquisitionSettings]] = [
+        ({}, FAST_ACQUISITION),
+        ({"acquisition_effort": "default"}, AcquisitionSettings()),
+    ]
+    for overrides, expected in cases:
+        with live_server(service_settings(url, **overrides), acquisition=None) as server:
+            assert server.app.state.operations.acquisition == expected
+    assert AcquisitionSettings() != FAST_ACQUISITION
 
 
 def test_production_refuses_to_run_without_api_keys() -> None:
