@@ -242,6 +242,13 @@ class ModelCache:
             entry.asked_state = model_state(model)
         return model
 
+    def current(
+        self, study: StudyRecord, data: StudyData, key: str, entry: StudyModels
+    ) -> FittedModel:
+        """The GP on ``data`` as an unseeded ask would get it, for reads (``predict``): not
+        recorded as an ask's, so a read never changes a seeded study's next warm start."""
+        return self._for_ask(study, data, key, entry, exact=False)
+
     def _for_ask(
         self, study: StudyRecord, data: StudyData, key: str, entry: StudyModels, *, exact: bool
     ) -> FittedModel:

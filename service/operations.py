@@ -559,7 +559,7 @@ class StudyOperations:
         key = data_key(snapshot.trials, study.spec_model().objective.metric)
         if fitted:
             return self.models.fitted(snapshot.study, data, key, entry), entry
-        return self.models.for_ask(snapshot.study, data, key, entry, exact=False), entry
+        return self.models.current(snapshot.study, data, key, entry), entry
 
     def model_summary(self, study_id: str, owner: str | None = None) -> ModelSummary:
         # What a user reads off the model (relevance, lengthscales) must describe a fit to
