@@ -125,13 +125,17 @@ from gmmbo.client.sync import Client
 from gmmbo.commands.local_service import LocalService
 from gmmbo.commands.signals import sigterm_as_interrupt
 from gmmbo.service.bo.space import DTYPE, PolicySpace
+from gmmbo.simulator.adaptation import ADAPTATION_TASKS, AdaptationTask, adaptation_task
 from gmmbo.simulator.suite import SUITE, SuiteTask, suite_task
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "benchmarks" / "out" / "search"
 SCHEMA_VERSION = 2
 
-TASKS: tuple[str, ...] = SUITE
+#: The tasks a run may name: the suite (the default) and the adaptation task A1 (issue 15:
+#: its space is built around a demonstration, which Optuna enqueues first and from which
+#: CMA-ES starts, and its table adds rollouts to success).
+TASKS: tuple[str, ...] = SUITE + ADAPTATION_TASKS
 #: The names of the first version of this benchmark (one default task, two objectives).
 TASK_ALIASES = {"f1": "T0-f1", "f2": "T0-f2"}
 SERVICE_KERNELS: tuple[KernelName, ...] = (
@@ -302,9 +306,9 @@ def machine() -> dict[str, Any]:
 
 
 @cache
-def get_task(name: str) -> SuiteTask:
-    """The suite task ``name`` (built once per process)."""
-    return suite_task(name)
+def get_task(name: str) -> SuiteTask | AdaptationTask:
+    """The suite or adaptation task ``name`` (built once per process)."""
+    return adaptation_task() if name in ADAPTATION_TASKS else suite_task(name)
 
 
 @cache
@@ -358,7 +362,7 @@ class Rollouts:
 
     def __init__(
         self,
-        task: SuiteTask,
+        task: SuiteTask | AdaptationTask,
         space: PolicySpace,
         log: RunLog,
         evaluation_seed: int = 0,
@@ -550,6 +554,10 @@ def run_optuna(
     extra["n_startup_trials"] = kwargs.get("n_startup_trials", 10)
     study = optuna.create_study(direction=rollouts.log.goal, sampler=sampler)
     d = rollouts.space.dim
+    if rollouts.space.centre is not None:  # a space around a demonstration: try it first
+        centre = rollouts.space.encode(rollouts.space.centre).tolist()
+        study.enqueue_trial({f"u{i:02d}": float(v) for i, v in enumerate(centre)})
+        extra["enqueued"] = "the space's centre"
     for _ in range(settings.budget):
         trial = study.ask()
         u = [trial.suggest_float(f"u{i:02d}", 0.0, 1.0) for i in range(d)]
@@ -709,8 +717,13 @@ def run_cma(seed: int, rollouts: Rollouts, settings: SearchSettings, extra: dict
     }
     if settings.cma_popsize is not None:
         options["popsize"] = settings.cma_popsize
-    es = cma.CMAEvolutionStrategy(np.full(d, 0.5), settings.cma_sigma0, options)
-    extra.update(popsize=int(es.popsize), sigma0=settings.cma_sigma0, x0="box centre")
+    space = rollouts.space
+    if space.centre is not None:  # a space around a demonstration: start from it
+        x0, where = space.encode(space.centre).numpy(), "the space's centre"
+    else:
+        x0, where = np.full(d, 0.5), "box centre"
+    es = cma.CMAEvolutionStrategy(x0, settings.cma_sigma0, options)
+    extra.update(popsize=int(es.popsize), sigma0=settings.cma_sigma0, x0=where)
     sign = -rollouts.sign  # cma minimises
     worst: float | None = None
     while len(rollouts.log.values) < settings.budget:
@@ -1104,6 +1117,7 @@ def summary(results: dict[str, Any]) -> dict[str, Any]:
         ]
         random_curves = curves_of(results, task, "random")
         target = float(np.median(random_curves[:, -1])) if random_curves.size else math.nan
+        success: float | None = getattr(get_task(task), "success_cost", None)
         rows = {}
         for method in present:
             runs = [r for r in results["runs"] if r["task"] == task and r["method"] == method]
@@ -1131,6 +1145,9 @@ def summary(results: dict[str, Any]) -> dict[str, Any]:
                 "final_q1": q1,
                 "final_q3": q3,
                 "to_random_median": rollouts_to_reach(curves, target, goal),
+                "to_success": rollouts_to_reach(curves, success, goal)
+                if success is not None
+                else None,
                 "wall_time_s_median": float(np.median([r["wall_time_s"] for r in ok]))
                 if ok
                 else math.nan,
@@ -1259,15 +1276,7 @@ def task_table(task: str, block: dict[str, Any]) -> str:
         "|---|---:|---:|---|---:|---:|---:|",
     ]
     for method, row in block["rows"].items():
-        reach = row["to_random_median"]
-        if not reach["n_seeds"]:
-            reach_text = "—"
-        elif reach["median_curve"] is None:
-            reach_text = f">{block['budget']}"
-        else:
-            reach_text = f"{reach['median_curve']}"
-        if reach["n_seeds"]:
-            reach_text += f" ({reach['n_reached']}/{reach['n_seeds']})"
+        reach_text = _reach_text(row["to_random_median"], block["budget"])
         runs = f"{row['n_runs']}"
         if row["n_failed_runs"]:
             runs += f" (+{row['n_failed_runs']} failed)"
@@ -1284,7 +1293,22 @@ def task_table(task: str, block: dict[str, Any]) -> str:
             f"{_number(row['final_q1'])}–{_number(row['final_q3'])} | {reach_text} | "
             f"{wall} | {_number(row['rollout_time_s_median'], 2)} |"
         )
+    successes = [
+        f"{LABELS[m]} {_reach_text(row['to_success'], block['budget'])}"
+        for m, row in block["rows"].items()
+        if row.get("to_success")
+    ]
+    if successes:
+        lines += ["", "Rollouts to success (no contact, within 1 cm): " + "; ".join(successes)]
     return "\n".join(lines)
+
+
+def _reach_text(reach: dict[str, Any], budget: int) -> str:
+    """``12 (7/10)``: when the median run got there, and how many seeds did."""
+    if not reach["n_seeds"]:
+        return "—"
+    first = f">{budget}" if reach["median_curve"] is None else str(reach["median_curve"])
+    return f"{first} ({reach['n_reached']}/{reach['n_seeds']})"
 
 
 def done_table(stats: dict[str, Any]) -> str:
@@ -1566,10 +1590,18 @@ def main(argv: list[str] | None = None) -> int:
         "--tasks",
         type=lambda s: parse_list(s, TASKS, "--tasks", TASK_ALIASES),
         default=None,
-        help=f"comma-separated, default all: {','.join(TASKS)} (f1, f2: T0-f1, T0-f2)",
+        help=f"comma-separated, default the suite: {','.join(SUITE)} (f1, f2: T0-f1, T0-f2); "
+        f"also {','.join(ADAPTATION_TASKS)}",
     )
     parser.add_argument("--seeds", type=parse_seeds, default=None, help="e.g. 0-9 or 0,3,5")
     parser.add_argument("--budget", type=int, default=None, help="rollouts per run")
+    parser.add_argument(
+        "--cma-sigma0",
+        type=float,
+        default=None,
+        help=f"CMA-ES's initial step in units of the unit box (default {CMA_SIGMA0}; "
+        "smaller to adapt a demonstration, e.g. 0.1 on A1)",
+    )
     parser.add_argument(
         "--pace",
         choices=["settled", "back-to-back"],
@@ -1599,8 +1631,12 @@ def main(argv: list[str] | None = None) -> int:
             parser.error("--budget: at least 1")
         settings = SearchSettings(**{**asdict(settings), "budget": args.budget})
     settings = SearchSettings(**{**asdict(settings), "service_pace": args.pace})
+    if args.cma_sigma0 is not None:
+        if not 0 < args.cma_sigma0 <= 1:
+            parser.error("--cma-sigma0: in (0, 1]")
+        settings = SearchSettings(**{**asdict(settings), "cma_sigma0": args.cma_sigma0})
     seeds = args.seeds or list(QUICK_SEEDS if args.quick else FULL_SEEDS)
-    tasks = args.tasks or list(TASKS)
+    tasks = args.tasks or list(SUITE)
     methods = args.methods or list(METHODS)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)

@@ -41,6 +41,8 @@ from gmmbo.simulator.task import ReachingTask, default_task
 CONTACT_PENALTY = 0.5
 #: A rollout succeeds without contact and within this distance of the new target (metres).
 SUCCESS_DISTANCE = 0.01
+#: The adaptation tasks by name (benchmarks.search runs them with ``--tasks A1``).
+ADAPTATION_TASKS: tuple[str, ...] = ("A1",)
 
 
 @dataclass(frozen=True)
@@ -79,6 +81,8 @@ class AdaptationTask:
     around: dict[str, Any]
     metric: str = "cost"
     goal: Goal = "minimize"
+    #: A cost below this is a success (contact costs at least CONTACT_PENALTY).
+    success_cost: float = SUCCESS_DISTANCE
 
     @property
     def target(self) -> Pair:

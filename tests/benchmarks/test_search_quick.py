@@ -342,3 +342,23 @@ def test_each_evaluation_of_a_run_draws_its_own_noise(tmp_path: Path) -> None:
     assert first is not None and second is not None and first != second
     assert first == task.evaluate(policy, seed=0)[task.metric]
     assert second == task.evaluate(policy, seed=1)[task.metric]
+
+
+def test_the_adaptation_task_starts_the_peers_at_the_demonstration(tmp_path: Path) -> None:
+    result = run_search(
+        tmp_path, "--tasks", "A1", "--methods", "optuna-tpe,cma-es,random", "--cma-sigma0", "0.1"
+    )
+
+    assert result.returncode == 0, result.stderr[-4000:] + result.stdout[-4000:]
+    results = load(tmp_path)
+    runs = {r["method"]: r for r in results["runs"]}
+    assert {r["task"] for r in runs.values()} == {"A1"} and results["settings"]["cma_sigma0"] == 0.1
+    # The space's centre is the demonstration: Optuna tries it first, CMA-ES starts there.
+    assert runs["optuna-tpe"]["u"][0] == pytest.approx([0.5] * 11, abs=1e-6)
+    assert runs["optuna-tpe"]["metrics"][0]["contact"] == 1.0  # the demonstration collides
+    assert runs["cma-es"]["extra"]["x0"] == "the space's centre"
+    to_success = results["summary"]["A1"]["rows"]["random"]["to_success"]
+    assert to_success["n_seeds"] == 1
+    assert "Rollouts to success (no contact, within 1 cm)" in (tmp_path / "search.md").read_text()
+    # The suite's tasks stay the default; A1 runs only when named.
+    assert "A1" in search.TASKS and "A1" not in search.SUITE

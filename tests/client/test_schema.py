@@ -5,6 +5,7 @@ from __future__ import annotations
 import inspect
 import re
 from collections.abc import Iterator
+from typing import Any
 
 import pytest
 from pydantic import ValidationError
@@ -161,13 +162,14 @@ def test_per_component_bounds_and_their_refusals_name_the_field() -> None:
     assert spec.weight_logit_bounds_per_component() == [[-0.5, 1.0]]
     assert spec.correlation_bounds_per_component()[1] == [[0.3, 0.6]]
     body = spec.model_dump()
-    for update, field in [
+    cases: list[tuple[dict[str, Any], str]] = [
         ({"std_bounds": [[[0.1, 0.2], [0.3, 0.4]]]}, "std_bounds"),
         ({"std_bounds": [[[0.1, 0.2], [0.0, 0.4]]] * 2}, "std_bounds[0][1]"),
         ({"weight_logit_bounds": [[-0.5, 1.0]] * 2}, "weight_logit_bounds"),
         ({"weight_logit_bounds": [[-30.0, 1.0]]}, "weight_logit_bounds[0]"),
         ({"correlation_bounds": [[[-0.2, 0.1]], [[0.3, 1.0]]]}, "correlation_bounds[1][0]"),
         ({"correlation_bounds": [[[-0.2, 0.1]]]}, "correlation_bounds"),
-    ]:
+    ]
+    for update, field in cases:
         with pytest.raises(ValidationError, match=re.escape(field)):
             SpaceSpec.model_validate({**body, **update})
