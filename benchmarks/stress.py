@@ -145,6 +145,9 @@ class StressConfig:
     #: Where the servers fit GPs: ``"process"`` (the default, a worker process per server)
     #: or ``"thread"`` (no worker to start: quicker to a first GP ask).
     gp_fit_mode: str = "process"
+    #: The servers' ``GMMBO_ACQUISITION_EFFORT``: ``"fast"`` where no suggestion's quality
+    #: is looked at, only that the service stays consistent.
+    acquisition_effort: str = "default"
 
 
 FULL = StressConfig(8, 25, 0.1, 0.1, crash_rounds=20, crash_threads=4, kill_window=(0.3, 3.0))
@@ -159,6 +162,7 @@ QUICK = StressConfig(
     kill_window=(0.3, 1.0),
     n_initial=10,
     gp_fit_mode="thread",
+    acquisition_effort="fast",
 )
 
 
@@ -248,7 +252,9 @@ def postgres_server(raw_url: str) -> tuple[URL | None, str | None]:
     return url, None
 
 
-def new_server(database_url: str, log_path: Path, gp_fit_mode: str) -> LocalService:
+def new_server(
+    database_url: str, log_path: Path, gp_fit_mode: str, acquisition_effort: str = "default"
+) -> LocalService:
     """One ``gmmbo serve`` on ``database_url`` with only these settings (no ``GMMBO_*`` of the
     caller's). ``LocalService`` runs it in its own process group, so that ``kill()`` takes
     its GP-fit worker along, as a crashed container would, and restarts it on the same
@@ -256,7 +262,11 @@ def new_server(database_url: str, log_path: Path, gp_fit_mode: str) -> LocalServ
     return LocalService(
         log_path.parent,
         database_url=database_url,
-        env={"GMMBO_TORCH_THREADS": "1", "GMMBO_GP_FIT_MODE": gp_fit_mode},
+        env={
+            "GMMBO_TORCH_THREADS": "1",
+            "GMMBO_GP_FIT_MODE": gp_fit_mode,
+            "GMMBO_ACQUISITION_EFFORT": acquisition_effort,
+        },
         inherit_settings=False,
         log_path=log_path,
         startup_timeout=STARTUP_TIMEOUT_SECONDS,
@@ -847,7 +857,12 @@ def run(
         for name, database, replicas in plans:
             databases.append(database)
             group = [
-                new_server(database.url, logs / f"{name}-replica{i}.log", config.gp_fit_mode)
+                new_server(
+                    database.url,
+                    logs / f"{name}-replica{i}.log",
+                    config.gp_fit_mode,
+                    config.acquisition_effort,
+                )
                 for i in range(replicas)
             ]
             servers.extend(group)
