@@ -54,7 +54,6 @@ def run(args: argparse.Namespace) -> int:
     try:
         import uvicorn
 
-        from gmmbo.service.app import create_app
         from gmmbo.service.errors import GmmboError
         from gmmbo.service.settings import Settings
         from gmmbo.service.storage import SQLStorage
@@ -93,6 +92,11 @@ def run(args: argparse.Namespace) -> int:
     except GmmboError as exc:
         print(f"gmmbo serve: {settings.database_url_for_logs}: {exc}", file=sys.stderr)
         return 1
+    try:  # torch and BoTorch take seconds to import: only once the checks above have passed
+        from gmmbo.service.app import create_app
+    except ImportError as exc:
+        print(f"gmmbo serve: {missing_extra('service', exc)}", file=sys.stderr)
+        return 2
     app = create_app(settings)
     config = uvicorn.Config(
         app,
