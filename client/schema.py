@@ -531,8 +531,9 @@ class SpaceSpec(WireModel):
         )
 
 
-def _cholesky_failure(matrix: list[list[float]]) -> int | None:
-    """The 0-based index of the first non-positive pivot of ``matrix``, or ``None`` if PD."""
+def _cholesky(matrix: list[list[float]]) -> list[list[float]] | int:
+    """The lower Cholesky factor of ``matrix`` (pure Python), or the 0-based index of its
+    first non-positive pivot if it is not positive definite."""
     n = len(matrix)
     lower = [[0.0] * n for _ in range(n)]
     for i in range(n):
@@ -544,7 +545,13 @@ def _cholesky_failure(matrix: list[list[float]]) -> int | None:
                 lower[i][i] = math.sqrt(s)
             else:
                 lower[i][j] = s / lower[j][j]
-    return None
+    return lower
+
+
+def _cholesky_failure(matrix: list[list[float]]) -> int | None:
+    """The 0-based index of the first non-positive pivot of ``matrix``, or ``None`` if PD."""
+    factor = _cholesky(matrix)
+    return factor if isinstance(factor, int) else None
 
 
 def _check_weights(weights: list[float]) -> list[float]:
@@ -589,12 +596,10 @@ def partial_correlations(covariance: list[list[float]]) -> list[float]:
     D = len(covariance)
     stds = [math.sqrt(covariance[i][i]) for i in range(D)]
     corr = [[covariance[i][j] / (stds[i] * stds[j]) for j in range(D)] for i in range(D)]
-    lower = [[0.0] * D for _ in range(D)]
+    lower = _cholesky(corr)
+    if isinstance(lower, int):  # a GMMPolicy's covariances are positive definite
+        raise ValueError(f"not positive definite (Cholesky fails at pivot {lower})")
     out: list[float] = []
-    for i in range(D):
-        for j in range(i + 1):
-            s = corr[i][j] - sum(lower[i][m] * lower[j][m] for m in range(j))
-            lower[i][j] = math.sqrt(max(s, 0.0)) if i == j else s / lower[j][j]
     for i in range(1, D):
         remaining = 1.0
         for j in range(i):

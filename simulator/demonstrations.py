@@ -155,11 +155,11 @@ def _read_file(path: Path) -> list[FloatArray]:
                 return [_as_demonstration(a, f"{path}[{i}]") for i, a in enumerate(array)]
             return [_as_demonstration(array, str(path))]
         data = json.loads(path.read_text())
+    except InvalidDemonstrationError:
+        raise
     except OSError as exc:
         raise InvalidDemonstrationError(f"{path}: cannot read: {exc.strerror or exc}") from None
     except (ValueError, UnicodeDecodeError) as exc:
-        if isinstance(exc, InvalidDemonstrationError):
-            raise
         raise InvalidDemonstrationError(f"{path}: not valid {suffix[1:]}: {exc}") from None
     if isinstance(data, dict):
         if "demonstrations" not in data:

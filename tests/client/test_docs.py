@@ -20,19 +20,24 @@ EXAMPLE = re.compile(
 )
 
 
-def test_the_sdk_example_runs(service: LocalService, tmp_path: Path) -> None:
+def run_example(
+    name: str, service: LocalService, directory: Path, timeout: float
+) -> subprocess.CompletedProcess[str]:
+    """Run docs/client.md's example ``name`` as ``directory/example.py`` against ``service``."""
     examples = {m["name"]: m["code"] for m in EXAMPLE.finditer(DOC.read_text())}
-    script = tmp_path / "example.py"
-    script.write_text(examples["sdk-example"])
-    env = {**os.environ, "GMMBO_URL": service.url, "GMMBO_API_KEY": API_KEY}
-    result = subprocess.run(
-        [sys.executable, "-W", "error", str(script)],
+    (directory / "example.py").write_text(examples[name])
+    return subprocess.run(
+        [sys.executable, "-W", "error", "example.py"],
         capture_output=True,
         text=True,
-        timeout=300,
-        cwd=tmp_path,
-        env=env,
+        timeout=timeout,
+        cwd=directory,
+        env={**os.environ, "GMMBO_URL": service.url, "GMMBO_API_KEY": API_KEY},
     )
+
+
+def test_the_sdk_example_runs(service: LocalService, tmp_path: Path) -> None:
+    result = run_example("sdk-example", service, tmp_path, timeout=300)
     assert result.returncode == 0, result.stderr
     trial_lines = re.findall(r"^trial +(\d+) by \S+: cost [0-9.e-]+$", result.stdout, re.M)
     assert sorted(int(n) for n in trial_lines) == list(range(16))
@@ -46,7 +51,6 @@ def test_the_demonstration_example_runs_from_the_commands_to_the_study(
     service: LocalService, tmp_path: Path
 ) -> None:
     """`gmmbo rollout --demonstrations` → `gmmbo fit-demos` → SpaceSpec.around → optimize."""
-    examples = {m["name"]: m["code"] for m in EXAMPLE.finditer(DOC.read_text())}
     gmmbo = [sys.executable, "-m", "gmmbo.commands.cli"]
     with (tmp_path / "demos.json").open("w") as out:
         subprocess.run([*gmmbo, "rollout", "--demonstrations", "8"], stdout=out, check=True)
@@ -57,17 +61,8 @@ def test_the_demonstration_example_runs_from_the_commands_to_the_study(
             check=True,
             cwd=tmp_path,
         )
-    (tmp_path / "adapt.py").write_text(examples["demonstration-example"])
-    env = {**os.environ, "GMMBO_URL": service.url, "GMMBO_API_KEY": API_KEY}
 
-    result = subprocess.run(
-        [sys.executable, "-W", "error", "adapt.py"],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        cwd=tmp_path,
-        env=env,
-    )
+    result = run_example("demonstration-example", service, tmp_path, timeout=600)
 
     assert result.returncode == 0, result.stderr
     demo = re.search(r"^demonstration: cost ([0-9.]+), contact 1$", result.stdout, re.M)
