@@ -1009,6 +1009,17 @@ class KernelCandidate(WireModel):
     )
 
 
+class FailureModelSummary(WireModel):
+    """The study's failure model: a GP on the success indicator of its completed (1) and
+    told-failed (0) trials, whose probability of success weighs the acquisition."""
+
+    n_failures: WireInt = Field(description="Trials told failed (expired leases not counted)")
+    n_successes: WireInt = Field(description="Completed trials")
+    lengthscales: list[float] = Field(
+        description="Fitted ARD lengthscales over the unit cube, one per coordinate"
+    )
+
+
 class ModelSummary(WireModel):
     """The study's fitted GP, as ``GET /v1/studies/{id}/model`` reports it."""
 
@@ -1034,6 +1045,11 @@ class ModelSummary(WireModel):
     lengthscales: list[float]
     outputscale: float
     noise: float
+    failures: FailureModelSummary | None = Field(
+        default=None,
+        description="The failure model, once the study has a trial told failed and a "
+        "completed one; else null",
+    )
 
 
 class PredictRequest(WireModel):

@@ -42,6 +42,7 @@ import torch
 
 from gmmbo.client.schema import FittedKernelName, GMMPolicy, ModelSummary
 from gmmbo.service.bo.errors import ModelFittingError
+from gmmbo.service.bo.failures import FailureModel, fit_failure_model, has_failure_data
 from gmmbo.service.bo.kernels.terms import AnyTerms, updated_terms
 from gmmbo.service.bo.model import FittedModel
 from gmmbo.service.bo.selection import (
@@ -77,6 +78,11 @@ def data_key(trials: Sequence[TrialRecord], metric: str) -> str:
     return digest.hexdigest()
 
 
+def is_reported_failure(trial: TrialRecord) -> bool:
+    """Whether ``trial`` was told failed (an observation of failure of its policy)."""
+    return trial.status == "failed" and trial.failure_reason == "reported"
+
+
 def seed_from_id(study_id: str) -> int:
     """The seed of a study created without one."""
     return int(hashlib.blake2b(study_id.encode(), digest_size=4).hexdigest(), 16) % (2**31 - 1)
@@ -102,6 +108,8 @@ class StudyModels:
     terms: dict[str, AnyTerms] = field(default_factory=dict)
     #: The state of the model the study's last GP ask used: a seeded study's warm start.
     asked_state: ModelState | None = None
+    #: The failure model and the digest of the completed and failed trials it was fitted on.
+    failures: tuple[str, FailureModel] | None = None
 
 
 @dataclass
@@ -190,6 +198,8 @@ class ModelCache:
         metric = spec.objective.metric
         completed = [t for t in snapshot.trials if t.status == "completed" and t.values]
         pending = [t for t in snapshot.trials if t.status == "pending"]
+        # Only a reported failure is the policy's: an expired lease is the worker's.
+        failed = [t for t in snapshot.trials if is_reported_failure(t)]
         seed = spec.seed if spec.seed is not None else seed_from_id(snapshot.study.id)
         return StudyData(
             space=entry.space,
@@ -204,7 +214,36 @@ class ModelCache:
             ),
             pending_x=self._encode(pending, entry),
             n_trials=snapshot.study.n_trials,
+            failed_x=self._encode(failed, entry) if failed else None,
         )
+
+    def failure_model(
+        self, snapshot: StudySnapshot, data: StudyData, entry: StudyModels
+    ) -> FailureModel | None:
+        """The failure model of ``data`` (``None`` without a reported failure and a
+        success): the entry's if it was fitted on the same trials, else a new fit (tens of
+        milliseconds: on the ask's thread)."""
+        n_failed = 0 if data.failed_x is None else int(data.failed_x.shape[0])
+        if data.failed_x is None or not has_failure_data(n_failed, data.completed_x.shape[0]):
+            return None
+        digest = hashlib.blake2b(digest_size=16)
+        for trial in snapshot.trials:
+            if (trial.status == "completed" and trial.values) or is_reported_failure(trial):
+                digest.update(f"{trial.id}:{trial.status};".encode())
+        key = digest.hexdigest()
+        with self._lock:
+            known = entry.failures
+        if known is not None and known[0] == key:
+            return known[1]
+        try:
+            model = fit_failure_model(data.space, data.completed_x, data.failed_x, seed=data.seed)
+        except ModelFittingError:  # the study's asks go on without it, as before failures
+            logger.warning("failure model fit failed", extra={"study_id": snapshot.study.id})
+            return None
+        if model is not None:
+            with self._lock:
+                entry.failures = (key, model)
+        return model
 
     @staticmethod
     def _encode(trials: Sequence[TrialRecord], entry: StudyModels) -> torch.Tensor:

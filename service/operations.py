@@ -42,6 +42,7 @@ from pydantic import BaseModel
 
 from gmmbo.client.schema import (
     AttachRequest,
+    FailureModelSummary,
     GMMPolicy,
     KernelCandidate,
     ModelSummary,
@@ -407,7 +408,11 @@ class StudyOperations:
             key = data_key(snapshot.trials, snapshot.study.spec_model().objective.metric)
             model = self.models.for_ask(snapshot.study, data, key, entry, exact=False)
         suggestions = suggest_in_turn(
-            data, [t.count for t in served], model=model, settings=self.acquisition
+            data,
+            [t.count for t in served],
+            model=model,
+            settings=self.acquisition,
+            failures=None if uses_sobol(last) else self.models.failure_model(snapshot, data, entry),
         )
         if self.on_suggestion is not None:
             total = sum(t.count for t in served)
@@ -567,7 +572,7 @@ class StudyOperations:
         model, entry = self._current_model(study_id, owner, fitted=True)
         known = self.models.cached_summary(entry, model)
         if known is not None:
-            return known
+            return self._with_failures(study_id, known, entry)
         relevance = component_relevance(model.predict_mean, entry.space)
         hyper = model.hyperparameters()
         selection = model.selection
@@ -592,7 +597,25 @@ class StudyOperations:
             noise=hyper["noise"],
         )
         self.models.keep_summary(entry, model, summary)
-        return summary
+        return self._with_failures(study_id, summary, entry)
+
+    def _with_failures(
+        self, study_id: str, summary: ModelSummary, entry: StudyModels
+    ) -> ModelSummary:
+        """``summary`` with the failure model of the study's current trials (not cached with
+        the GP's summary: a failed tell changes it, not the GP)."""
+        snapshot = self.storage.snapshot(study_id)
+        failures = self.models.failure_model(
+            snapshot, self.models.study_data(snapshot, entry), entry
+        )
+        if failures is None:
+            return summary
+        part = FailureModelSummary(
+            n_failures=failures.n_failures,
+            n_successes=failures.n_successes,
+            lengthscales=failures.lengthscales(),
+        )
+        return summary.model_copy(update={"failures": part})
 
     def predict(
         self, study_id: str, policies: Sequence[GMMPolicy], owner: str | None = None

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 
 import torch
 
+from gmmbo.service.bo.failures import FailureModel
 from gmmbo.service.bo.model import FittedModel
 from gmmbo.service.bo.suggest import AcquisitionSettings, StudyData, Suggestion, suggest
 
@@ -27,6 +28,7 @@ def suggest_in_turn(
     *,
     model: FittedModel | None = None,
     settings: AcquisitionSettings | None = None,
+    failures: FailureModel | None = None,
 ) -> list[Suggestion]:
     """One suggestion per ask, ``counts[i] x d`` each, in the order of ``counts``.
 
@@ -35,6 +37,7 @@ def suggest_in_turn(
         counts: each ask's number of trials.
         model: a GP fitted on ``data``'s completed trials (needed once any ask is past the
             initial design; ``suggest`` fits one otherwise).
+        failures: the failure model of ``data`` (see ``suggest``).
     """
     out: list[Suggestion] = []
     pending = data.pending_x
@@ -42,7 +45,7 @@ def suggest_in_turn(
         step = dataclasses.replace(
             data, pending_x=pending, n_trials=data.n_trials + sum(s.x.shape[0] for s in out)
         )
-        suggestion = suggest(step, count, model=model, settings=settings)
+        suggestion = suggest(step, count, model=model, settings=settings, failures=failures)
         out.append(suggestion)
         pending = torch.cat([pending, suggestion.x])
     return out

@@ -11,8 +11,11 @@
   the same or a near-same policy. Batches are built greedily (sequential optimisation).
   A single ask while other trials are pending uses a Kriging believer by default (see
   ``AcquisitionSettings.pending_strategy``): as safe against duplicates, and 5x cheaper.
-* A candidate that lands on an existing or pending point (within ``DUPLICATE_TOLERANCE`` in
-  the unit cube) is replaced by a fresh Sobol point: a duplicate rollout teaches nothing.
+* A candidate that lands on an existing, pending or failed point (within
+  ``DUPLICATE_TOLERANCE`` in the unit cube) is replaced by a fresh Sobol point: a duplicate
+  rollout teaches nothing, and a policy whose rollout failed is never suggested again.
+* A study with reported failures and successes weighs whichever acquisition its path builds
+  by the probability of success (``gmmbo.service.bo.failures``): ``log a(X) + log P(s | X)``.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from torch import Tensor
 
 from gmmbo.client.schema import Goal, KernelName
 from gmmbo.service.bo.acquisition import CachedPosteriorLogEI
+from gmmbo.service.bo.failures import FailureModel, fit_failure_model, weigh_by_success
 from gmmbo.service.bo.kernels.terms import updated_terms
 from gmmbo.service.bo.model import FittedModel, posterior_mean
 from gmmbo.service.bo.selection import ModelState, fit_gp, model_from_state, model_state
@@ -80,6 +84,8 @@ class StudyData:
         completed_y: ``n`` objective values, in the objective's units.
         pending_x: ``p x d`` vectors of pending trials.
         n_trials: trials created so far, any status: the next Sobol index.
+        failed_x: ``m x d`` vectors of trials told failed (reason ``reported``), or
+            ``None`` if there are none.
     """
 
     space: PolicySpace
@@ -91,6 +97,7 @@ class StudyData:
     completed_y: Tensor
     pending_x: Tensor
     n_trials: int
+    failed_x: Tensor | None = None
 
     @property
     def sign(self) -> float:
@@ -188,7 +195,8 @@ def _acquisition(
 
 def _replace_duplicates(data: StudyData, candidates: Tensor) -> Tensor:
     """Swap candidates that repeat a known or an earlier candidate for fresh Sobol points."""
-    known = torch.cat([data.completed_x, data.pending_x])
+    failed = [] if data.failed_x is None else [data.failed_x]
+    known = torch.cat([data.completed_x, data.pending_x, *failed])
     out = candidates.clone()
     spare = 0
     for i in range(out.shape[0]):
@@ -251,6 +259,7 @@ def suggest(
     model: FittedModel | None = None,
     warm_start: ModelState | None = None,
     settings: AcquisitionSettings | None = None,
+    failures: FailureModel | None = None,
 ) -> Suggestion:
     """The next ``count`` policies of a study.
 
@@ -260,6 +269,8 @@ def suggest(
         model: a GP already fitted on exactly ``data``'s completed trials (reused as is).
         warm_start: hyperparameters to start a new fit from.
         settings: the optimiser's effort.
+        failures: the failure model of exactly ``data``'s completed and failed trials
+            (fitted here if ``None`` and ``data`` has failed trials).
 
     Returns:
         ``count x d`` unit-cube vectors, where they came from, and the model used.
@@ -270,6 +281,12 @@ def suggest(
     if model is None:
         model = fit_study_model(data, warm_start=warm_start, settings=settings)
     acquisition = _acquisition(data, model, count, settings)
+    if failures is None and data.failed_x is not None:
+        failures = fit_failure_model(
+            data.space, data.completed_x, data.failed_x, seed=data.seed, n_restarts=1
+        )
+    if failures is not None:
+        acquisition = weigh_by_success(acquisition, failures)
     # optimize_acqf draws its raw samples from torch's global generator (its API takes no
     # generator): seed it, holding a lock, so that two studies asked at once on the
     # service's threads cannot reseed or restore it under each other.
