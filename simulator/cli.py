@@ -20,9 +20,14 @@ from typing import Any
 import numpy as np
 
 from gmmbo.simulator.demonstrator import simulate_demonstrations
-from gmmbo.simulator.errors import InvalidConfigError, InvalidPolicyError, SimulatorError
+from gmmbo.simulator.errors import (
+    InvalidConfigError,
+    InvalidPolicyError,
+    RolloutAbortedError,
+    SimulatorError,
+)
 from gmmbo.simulator.policy import parse_policy
-from gmmbo.simulator.suite import SUITE, SuiteTask, suite_task
+from gmmbo.simulator.suite import FAILING_TASKS, SUITE, SuiteTask, suite_task
 from gmmbo.simulator.task import ReachingTask, default_task
 
 DESCRIPTION = """\
@@ -36,10 +41,12 @@ POLICY is a JSON file {"weights": [K], "means": [K][3], "covariances": [K][3][3]
 (t, q1, q2) in radians), or an object with such a "policy" field (e.g. a trial); "-" reads
 stdin.
 
---task NAME rolls out on a task of the suite instead (T0-f1, T0-f2, T1, ..., T5; see
---list-tasks) and adds "task", "metric", "goal" and "metrics" (every metric of the task's
-evaluation, with --seed as the evaluation seed, default 0) to the JSON, and the task's
-metric itself (e.g. "cost") if it is not f1 or f2."""
+--task NAME rolls out on a task of the suite instead (T0-f1, T0-f2, T1, ..., T5, and F1
+whose rollouts can fail; see --list-tasks) and adds "task", "metric", "goal" and "metrics"
+(every metric of the task's evaluation, with --seed as the evaluation seed, default 0) to
+the JSON, and the task's metric itself (e.g. "cost") if it is not f1 or f2. A rollout that
+the task aborts (F1: the elbow's joint limit) adds "failed": true and "failure" (why)
+instead of "metrics", and exits 1: a failed trial."""
 
 EPILOG = """\
 examples:
@@ -53,7 +60,7 @@ examples:
   gmmbo rollout --task T1 policy.json             # ... plus "metrics": {"cost": ...}
 
 exit status: 0 on success, 2 for an unreadable or invalid policy or an unknown task (one
-line on stderr), 1 if the simulation failed."""
+line on stderr), 1 if the simulation failed or the task aborted the rollout."""
 
 PROG = "gmmbo rollout"
 
@@ -156,7 +163,7 @@ def _print_json(body: object) -> None:
 
 
 def _list_tasks() -> int:
-    for name in SUITE:
+    for name in SUITE + FAILING_TASKS:
         task = suite_task(name)
         _print_line(
             f"{name:6} {task.goal:8} {task.metric:4} K={task.n_components:<2} "
@@ -225,8 +232,17 @@ def _run(args: argparse.Namespace, task: ReachingTask, suite: SuiteTask | None) 
     body = result.to_json_dict(arrays=args.trajectory)
     body["policy_space"] = task.policy_space
     if suite is not None:
-        metrics = suite.evaluate(policy, seed=0 if args.seed is None else args.seed)
-        body.update(task=suite.name, metric=suite.metric, goal=suite.goal, metrics=metrics)
+        body.update(task=suite.name, metric=suite.metric, goal=suite.goal)
+        try:
+            metrics = suite.evaluate(policy, seed=0 if args.seed is None else args.seed)
+        except RolloutAbortedError as exc:
+            # A failed trial, not a broken command: say so on stdout too, for a script
+            # that tells the service `failed` (the exit status is 1, as for a diverged one).
+            body.update(failed=True, failure=str(exc))
+            _print_json(body)
+            print(f"{PROG}: rollout failed: {exc}", file=sys.stderr)
+            return 1
+        body.update(metrics=metrics)
         body.setdefault(suite.metric, metrics[suite.metric])
     _print_json(body)
     return 0

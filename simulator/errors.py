@@ -23,3 +23,8 @@ class InvalidConfigError(SimulatorError, ValueError):
 
 class SimulationError(SimulatorError, RuntimeError):
     """The physics produced non-finite states (a diverged simulation)."""
+
+
+class RolloutAbortedError(SimulatorError, RuntimeError):
+    """A task's safety limit stopped the rollout (task F1: the elbow reached its joint
+    limit): the policy failed, and the evaluation has no metrics. The message is one line."""

@@ -53,7 +53,7 @@ import numpy as np
 import numpy.typing as npt
 
 from gmmbo.client.schema import GMMPolicy, Goal, SpaceSpec
-from gmmbo.simulator.errors import InvalidConfigError
+from gmmbo.simulator.errors import InvalidConfigError, RolloutAbortedError
 from gmmbo.simulator.kinematics import FloatArray, Pair
 from gmmbo.simulator.policy import PolicyLike, parse_policy
 from gmmbo.simulator.rollout import RolloutConfig, RolloutResult
@@ -76,6 +76,13 @@ if TYPE_CHECKING:
 
 #: The names of the suite, in order.
 SUITE: tuple[str, ...] = ("T0-f1", "T0-f2", "T1", "T2", "T3", "T4", "T5")
+#: Variants whose rollouts can fail (``RolloutAbortedError``): not in the suite's
+#: measurements, but named like its tasks (``suite_task``, ``gmmbo rollout --task``).
+FAILING_TASKS: tuple[str, ...] = ("F1",)
+#: F1's elbow limit (radians): a rollout whose elbow straightens to ``|q2|`` below it
+#: aborts. About a third of random policies of the default space hit it (36 % of 150),
+#: and 43 % of the best fifth by f2: the limit lies across good policies.
+F1_MIN_ELBOW = 0.3
 
 
 # --------------------------------------------------------------------------------------------
@@ -201,6 +208,25 @@ class CurveTracking:
 Objective = DefaultCosts | ViaPointCost | StochasticEndPoint | CurveTracking
 
 
+@dataclass(frozen=True)
+class ElbowLimit:
+    """A joint limit that aborts a rollout: the elbow must stay bent, ``|q2| >= min_elbow``
+    (radians) at every recorded step (a straight elbow is also the arm's singular pose)."""
+
+    min_elbow: float
+
+    def check(self, result: RolloutResult) -> None:
+        """Raise ``RolloutAbortedError`` if ``result`` crossed the limit (at its first step)."""
+        below = np.flatnonzero(np.abs(result.q[:, 1]) < self.min_elbow)
+        if below.size:
+            step = int(below[0])
+            raise RolloutAbortedError(
+                f"the elbow reached its joint limit at t = {float(result.t[step]):.2f} s "
+                f"(|q2| = {abs(float(result.q[step, 1])):.3f} rad < {self.min_elbow} rad): "
+                "rollout aborted"
+            )
+
+
 def rollout_seeds(seed: int, n: int) -> list[int]:
     """``n`` noise seeds derived deterministically from an evaluation seed (any int)."""
     state = np.random.SeedSequence(seed % 2**64).generate_state(n, dtype=np.uint32)
@@ -227,6 +253,7 @@ class SuiteTask:
         n_rollouts: rollouts per evaluation.
         stochastic: whether the rollouts draw their reference from the GMR conditional
             (their seeds derive from the evaluation seed, see :func:`rollout_seeds`).
+        limit: a joint limit that aborts rollouts (``RolloutAbortedError``), or ``None``.
     """
 
     name: str
@@ -238,6 +265,7 @@ class SuiteTask:
     matters: str
     n_rollouts: int = 1
     stochastic: bool = False
+    limit: ElbowLimit | None = None
 
     @property
     def n_components(self) -> int:
@@ -267,11 +295,16 @@ class SuiteTask:
         policy = parse_policy(policy)
         task = self.reaching_task
         if not self.stochastic:
-            return [task.rollout(policy) for _ in range(self.n_rollouts)]
-        return [
-            task.rollout(policy, seed=s, stochastic=True)
-            for s in rollout_seeds(seed, self.n_rollouts)
-        ]
+            results = [task.rollout(policy) for _ in range(self.n_rollouts)]
+        else:
+            results = [
+                task.rollout(policy, seed=s, stochastic=True)
+                for s in rollout_seeds(seed, self.n_rollouts)
+            ]
+        for result in results:
+            if self.limit is not None:
+                self.limit.check(result)
+        return results
 
     def evaluate(self, policy: PolicyLike, *, seed: int = 0) -> dict[str, float]:
         """All metrics of one evaluation of ``policy``, ``task.metric`` among them.
@@ -281,6 +314,7 @@ class SuiteTask:
         Raises:
             InvalidPolicyError: for a malformed policy (not for any policy of the space).
             SimulationError: if the physics diverged (a failed rollout).
+            RolloutAbortedError: if the task's ``limit`` stopped a rollout (a failed trial).
         """
         return self.objective.metrics(self.rollouts(policy, seed=seed))
 
@@ -481,6 +515,22 @@ def _t5() -> SuiteTask:
     )
 
 
+def _f1() -> SuiteTask:
+    return SuiteTask(
+        name="F1",
+        description=(
+            "T0-f2 with an elbow joint limit: a rollout whose elbow straightens to "
+            f"|q2| < {F1_MIN_ELBOW} rad is aborted (a failed trial, no metrics)."
+        ),
+        metric="f2",
+        goal="minimize",
+        reaching_task=default_task(),
+        objective=DefaultCosts(),
+        matters="component 4's mean, and every component's reach (the elbow limit)",
+        limit=ElbowLimit(F1_MIN_ELBOW),
+    )
+
+
 _BUILDERS: dict[str, Callable[[], SuiteTask]] = {
     "T0-f1": lambda: _t0("f1"),
     "T0-f2": lambda: _t0("f2"),
@@ -491,17 +541,21 @@ _BUILDERS: dict[str, Callable[[], SuiteTask]] = {
     "T5": _t5,
 }
 assert tuple(_BUILDERS) == SUITE
+_BUILDERS["F1"] = _f1
+assert tuple(_BUILDERS) == SUITE + FAILING_TASKS
 
 
 def suite_task(name: str) -> SuiteTask:
-    """The suite task called ``name`` (one of :data:`SUITE`), freshly built.
+    """The task called ``name`` (one of :data:`SUITE` or :data:`FAILING_TASKS`), freshly
+    built.
 
     Raises:
         InvalidConfigError: for an unknown name (the message lists the names).
     """
     builder = _BUILDERS.get(name)
     if builder is None:
-        raise InvalidConfigError(f"unknown task {name!r}; the tasks are {', '.join(SUITE)}")
+        names = ", ".join(SUITE + FAILING_TASKS)
+        raise InvalidConfigError(f"unknown task {name!r}; the tasks are {names}")
     return builder()
 
 

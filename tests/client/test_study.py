@@ -135,3 +135,24 @@ def test_optimize_refuses_bad_arguments(client: Client, study: Any) -> None:
         handle.optimize(cost_of, n_trials=-1)
     assert handle.optimize(cost_of, n_trials=0) is None
     assert handle.trials() == []
+
+
+def test_optimize_on_the_failing_task_tells_its_aborted_rollouts_failed(client: Client) -> None:
+    from gmmbo.simulator.errors import RolloutAbortedError
+    from gmmbo.simulator.suite import suite_task
+
+    task = suite_task("F1")
+    study = Study.create(client, "elbow-limit", task.space(), metric="f2", n_initial=6, seed=0)
+
+    study.optimize(lambda policy: task.evaluate(policy), n_trials=6)
+
+    trials = study.trials()
+    failed = {t.number for t in trials if t.status == "failed"}
+    aborted = set()
+    for trial in trials:
+        try:
+            task.evaluate(trial.policy)
+        except RolloutAbortedError:
+            aborted.add(trial.number)
+    assert failed == aborted and 0 < len(failed) < 6
+    assert {t.failure_reason for t in trials if t.status == "failed"} == {"reported"}

@@ -174,11 +174,11 @@ def test_console_command_runs_in_a_fresh_process(tmp_path: Path):
 
 
 def test_list_tasks_names_every_suite_task(capsys: pytest.CaptureFixture[str]):
-    from gmmbo.simulator.suite import SUITE
+    from gmmbo.simulator.suite import FAILING_TASKS, SUITE
 
     status, out, _ = run_cli(capsys, "--list-tasks")
     assert status == 0
-    assert [line.split()[0] for line in out.splitlines()] == list(SUITE)
+    assert [line.split()[0] for line in out.splitlines()] == [*SUITE, *FAILING_TASKS]
 
 
 def test_task_adds_its_metrics(capsys: pytest.CaptureFixture[str], tmp_path: Path):
@@ -244,3 +244,17 @@ def test_task_picture_writes_a_png(capsys: pytest.CaptureFixture[str], tmp_path:
     status, _, err = run_cli(capsys, "--task", "T1", str(path), "--picture", str(picture))
     assert status == 0, err
     assert picture.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_rollout_the_task_aborts_is_reported_failed(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+):
+    status, out, _ = run_cli(capsys, "--task", "F1", "--example", "--seed", "0")
+    assert status == 0
+    path = tmp_path / "policy.json"
+    path.write_text(out)  # seed 0's random policy straightens the elbow
+    status, out, err = run_cli(capsys, "--task", "F1", str(path))
+    assert status == 1 and "rollout failed" in err and "joint limit" in err
+    body = json.loads(out)
+    assert (body["task"], body["failed"]) == ("F1", True) and "metrics" not in body
+    assert "joint limit" in body["failure"]

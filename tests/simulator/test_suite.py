@@ -10,8 +10,10 @@ import pytest
 from PIL import Image
 
 from gmmbo.client.schema import GMMPolicy, SpaceSpec
-from gmmbo.simulator.errors import InvalidConfigError
+from gmmbo.simulator.errors import InvalidConfigError, RolloutAbortedError
 from gmmbo.simulator.suite import (
+    F1_MIN_ELBOW,
+    FAILING_TASKS,
     SUITE,
     T1_VIA,
     T2_VIAS,
@@ -226,3 +228,21 @@ def test_time_bounds_are_checked():
         TaskConfig(boxes=(box,), time_bounds=((0.1, 2.5),))
     free = ReachingTask(TaskConfig(boxes=(box,), time_bounds=((0.2, 0.8),)))
     assert free.space().mean_bounds_per_component() == [[[0.2, 0.8], [0.4, 0.5], [-0.4, -0.3]]]
+
+
+def test_the_failing_task_aborts_at_the_elbow_limit_and_is_t0_f2_otherwise():
+    f1, t0 = suite_task("F1"), suite_task("T0-f2")
+    assert "F1" in FAILING_TASKS and "F1" not in SUITE
+    assert f1.space() == t0.space() and (f1.metric, f1.goal) == ("f2", "minimize")
+    outcomes = []
+    for seed in range(8):
+        policy = f1.sample_policy(np.random.default_rng(seed))
+        (result,) = t0.rollouts(policy)
+        straightened = bool((np.abs(result.q[:, 1]) < F1_MIN_ELBOW).any())
+        if straightened:
+            with pytest.raises(RolloutAbortedError, match="joint limit"):
+                f1.evaluate(policy)
+        else:
+            assert f1.evaluate(policy) == t0.evaluate(policy)
+        outcomes.append(straightened)
+    assert any(outcomes) and not all(outcomes)
