@@ -148,6 +148,9 @@ class StressConfig:
     #: The servers' ``GMMBO_ACQUISITION_EFFORT``: ``"fast"`` where no suggestion's quality
     #: is looked at, only that the service stays consistent.
     acquisition_effort: str = "default"
+    #: The concurrency servers' ``GMMBO_PREPARED_MAX_LAG`` (``None``: the service's default;
+    #: ``0``: no prepared suggestions, every ask computes its own).
+    prepared_max_lag: int | None = None
 
 
 FULL = StressConfig(8, 25, 0.1, 0.1, crash_rounds=20, crash_threads=4, kill_window=(0.3, 3.0))
@@ -253,7 +256,11 @@ def postgres_server(raw_url: str) -> tuple[URL | None, str | None]:
 
 
 def new_server(
-    database_url: str, log_path: Path, gp_fit_mode: str, acquisition_effort: str = "default"
+    database_url: str,
+    log_path: Path,
+    gp_fit_mode: str,
+    acquisition_effort: str = "default",
+    prepared_max_lag: int | None = None,
 ) -> LocalService:
     """One ``gmmbo serve`` on ``database_url`` with only these settings (no ``GMMBO_*`` of the
     caller's). ``LocalService`` runs it in its own process group, so that ``kill()`` takes
@@ -266,7 +273,8 @@ def new_server(
             "GMMBO_TORCH_THREADS": "1",
             "GMMBO_GP_FIT_MODE": gp_fit_mode,
             "GMMBO_ACQUISITION_EFFORT": acquisition_effort,
-        },
+        }
+        | ({} if prepared_max_lag is None else {"GMMBO_PREPARED_MAX_LAG": str(prepared_max_lag)}),
         inherit_settings=False,
         log_path=log_path,
         startup_timeout=STARTUP_TIMEOUT_SECONDS,
@@ -862,6 +870,7 @@ def run(
                     logs / f"{name}-replica{i}.log",
                     config.gp_fit_mode,
                     config.acquisition_effort,
+                    config.prepared_max_lag,
                 )
                 for i in range(replicas)
             ]
@@ -963,6 +972,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cycles", type=int, help="ask -> tell cycles per worker")
     parser.add_argument("--rounds", type=int, help="kill -9 rounds per backend")
     parser.add_argument(
+        "--prepared-max-lag",
+        type=int,
+        help="the concurrency servers' GMMBO_PREPARED_MAX_LAG (0: no prepared suggestions)",
+    )
+    parser.add_argument(
         "--postgres-outage",
         action="store_true",
         help="only part 3: PostgreSQL unreachable while workers ask and tell",
@@ -981,7 +995,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.postgres_outage:
         return outage_main(args)
     config = QUICK if args.quick else FULL
-    overrides = {"processes": args.processes, "cycles": args.cycles, "crash_rounds": args.rounds}
+    overrides = {
+        "processes": args.processes,
+        "cycles": args.cycles,
+        "crash_rounds": args.rounds,
+        "prepared_max_lag": args.prepared_max_lag,
+    }
     config = StressConfig(
         **(asdict(config) | {k: v for k, v in overrides.items() if v is not None})
     )

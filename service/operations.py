@@ -12,6 +12,10 @@ persists. This layer joins them:
   wait for it; the next computation serves all of them at once (one snapshot, one model;
   each ask's trials suggested with the earlier ones' pending, ``bo.batch``), stored one
   insert per ask, each with the check above.
+* **Prepared suggestions** (``gmmbo.service.prepared``): after an ask that leaves several
+  trials pending, the next asks are computed in the background, so that the workers'
+  next asks are served from them without a fit or an acquisition optimisation (within
+  ``Settings.prepared_max_lag`` trials finished since they were computed).
 * **GP fits** are the model cache's (``gmmbo.service.model_cache``): single-flight fits,
   background refits after tells, hyperparameters carried over while a refit runs, and the
   rules that make a seeded study reproducible.
@@ -34,6 +38,7 @@ import logging
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -43,6 +48,7 @@ from pydantic import BaseModel
 from gmmbo.client.schema import (
     AttachRequest,
     FailureModelSummary,
+    FittedKernelName,
     GMMPolicy,
     KernelCandidate,
     ModelSummary,
@@ -69,6 +75,7 @@ from gmmbo.service.errors import (
     UnavailableError,
 )
 from gmmbo.service.model_cache import ModelCache, StudyModels, data_key
+from gmmbo.service.prepared import PreparedStock
 from gmmbo.service.settings import Settings
 from gmmbo.service.storage import (
     IdempotencyKey,
@@ -109,7 +116,7 @@ class AskResult:
 
     trials: tuple[TrialRecord, ...]
     created: bool
-    source: str | None  # "sobol" or "gp" when created
+    source: str | None  # "sobol", "gp" or "prepared" (``_serve_prepared``) when created
 
 
 @dataclass
@@ -172,10 +179,23 @@ class StudyOperations:
         # Held only while some thread asks: a million studies do not leave a million queues.
         self._ask_queues: dict[str, _AskQueue] = {}
         self._specs: OrderedDict[str, tuple[str | None, StudyCreate]] = OrderedDict()
+        #: Each study's prepared suggestions (``gmmbo.service.prepared``), least recent first.
+        self._prepared: OrderedDict[str, PreparedStock] = OrderedDict()
+        #: Studies with a preparation queued or running: set when it is done.
+        self._preparing: dict[str, threading.Event] = {}
+        self._prepare_executor = (
+            ThreadPoolExecutor(max_workers=1, thread_name_prefix="gmmbo-prepare")
+            if background_fits and settings.prepared_max_lag > 0
+            else None
+        )
+        #: Counters of the prepared suggestions: computed (asks' worth) and served.
+        self.prepared_stats = {"prepared": 0, "served": 0}
         #: Metrics hook: one suggestion computed for ``count`` trials of ``asks`` asks.
         self.on_suggestion: Callable[[str, int, int], None] | None = None
 
     def close(self) -> None:
+        if self._prepare_executor is not None:
+            self._prepare_executor.shutdown(wait=True, cancel_futures=True)
         self.models.close()
 
     @property
@@ -218,6 +238,7 @@ class StudyOperations:
         self.models.forget(study_id)
         with self._lock:
             self._specs.pop(study_id, None)
+            self._prepared.pop(study_id, None)
 
     # ------------------------------------------------------------------ studies
 
@@ -335,9 +356,15 @@ class StudyOperations:
             if self.settings.trial_lease_seconds is not None:
                 # Expired trials must not count as pending, nor be X_pending.
                 self.storage.expire_trials(study_id)
+            waited = False  # for a preparation in flight: once per ask
             for _ in range(MAX_ASK_ATTEMPTS):
+                waited = waited or self._awaited_preparation(study_id)
                 snapshot = self.storage.snapshot(study_id)
                 entry = self.models.entry(snapshot.study)
+                if self._serve_prepared(snapshot, entry, queue, own, unserved):
+                    if not unserved:
+                        return
+                    continue  # the rest on a snapshot with the trials just stored
                 data = self.models.study_data(snapshot, entry)
                 model = None
                 if not uses_sobol(data):
@@ -351,6 +378,8 @@ class StudyOperations:
                     model = self.models.for_ask(snapshot.study, data, key, entry, exact=exact)
                 self._take(queue, own, unserved)
                 if self._serve(snapshot, data, model, entry, unserved):
+                    if model is not None:
+                        self._schedule_preparation(study_id)
                     return
         except BaseException as exc:
             self._take(queue, own, unserved)
@@ -419,22 +448,19 @@ class StudyOperations:
             self.on_suggestion(suggestions[-1].source, total, len(served))
         created_so_far = 0
         for ticket, suggestion in zip(served, suggestions, strict=True):
-            policies = entry.space.to_policies(suggestion.x)
             try:
-                trials, created = self.storage.insert_asked_trials(
+                trials, created = self._insert_asked(
+                    entry,
                     study_id,
-                    [p.model_dump() for p in policies],
                     ticket.worker_id,
-                    None,
-                    expected_n_trials=snapshot.study.n_trials + created_so_far,
-                    suggested_by=suggestion.source,
-                    suggested_kernel=suggestion.model.kernel if suggestion.model else None,
+                    suggestion.x,
+                    snapshot.study.n_trials + created_so_far,
+                    suggestion.source,
+                    suggestion.model.kernel if suggestion.model else None,
                 )
             except StaleStateError:
                 return False  # the unanswered tickets are computed again
             if created:  # else: the worker's trials from a concurrent identical ask
-                for trial, x in zip(trials, suggestion.x, strict=True):
-                    entry.encoded[trial.id] = x.clone()
                 created_so_far += len(trials)
             result = AskResult(trials, created, suggestion.source if created else None)
             ticket.finish(result)
@@ -443,6 +469,187 @@ class StudyOperations:
                 follower.finish(AskResult(trials, created=False, source=None))
                 tickets.remove(follower)
         return True
+
+    def _insert_asked(
+        self,
+        entry: StudyModels,
+        study_id: str,
+        worker_id: str | None,
+        x: torch.Tensor,
+        expected_n_trials: int,
+        source: Literal["sobol", "gp"],
+        kernel: FittedKernelName | None,
+    ) -> tuple[tuple[TrialRecord, ...], bool]:
+        """Store one ask's trials (``x``: ``count x d``) if the study still has
+        ``expected_n_trials`` trials, keeping their encodings; the trials, and whether they
+        were created (else: the worker's trials from a concurrent identical ask).
+
+        Raises:
+            StaleStateError: another ask or attach created trials in between.
+        """
+        trials, created = self.storage.insert_asked_trials(
+            study_id,
+            [p.model_dump() for p in entry.space.to_policies(x)],
+            worker_id,
+            None,
+            expected_n_trials=expected_n_trials,
+            suggested_by=source,
+            suggested_kernel=kernel,
+        )
+        if created:
+            for trial, row in zip(trials, x, strict=True):
+                entry.encoded[trial.id] = row.clone()
+        return trials, created
+
+    # ------------------------------------------------------------------ prepared asks
+
+    def _serve_prepared(
+        self,
+        snapshot: StudySnapshot,
+        entry: StudyModels,
+        queue: _AskQueue,
+        own: _AskTicket,
+        tickets: list[_AskTicket],
+    ) -> bool:
+        """Answer what the study's prepared suggestions can of the waiting asks, in order,
+        each stored with the check that no trial was created in between; answered tickets
+        leave ``tickets``.
+
+        Returns:
+            Whether any ask was answered (the caller re-reads the study for the rest).
+        """
+        study_id = snapshot.study.id
+        max_lag = self.settings.prepared_max_lag
+        with self._lock:
+            stock = self._prepared.get(study_id)
+        if stock is None or not stock.servable(snapshot, own.count, max_lag):
+            return False
+        self._take(queue, own, tickets)
+        room = self.settings.max_pending_per_study - snapshot.study.n_pending
+        created_so_far = 0
+        answered: dict[str, tuple[TrialRecord, ...]] = {}  # by worker, this pass
+        for ticket in list(tickets):
+            if ticket.worker_id is not None and ticket.worker_id in answered:
+                ticket.finish(AskResult(answered[ticket.worker_id], created=False, source=None))
+                tickets.remove(ticket)
+                continue
+            with self._lock:
+                usable = self._prepared.get(study_id) is stock and stock.servable(
+                    snapshot, ticket.count, max_lag
+                )
+            if not usable or ticket.count > room - created_so_far:
+                break  # the ordinary path answers this ask and the ones after it
+            item = stock.items[0]
+            try:
+                trials, created = self._insert_asked(
+                    entry,
+                    study_id,
+                    ticket.worker_id,
+                    item.x,
+                    snapshot.study.n_trials + created_so_far,
+                    item.source,
+                    item.kernel,
+                )
+            except StaleStateError:
+                with self._lock:  # created elsewhere: the stock ignores those trials
+                    if self._prepared.get(study_id) is stock:
+                        del self._prepared[study_id]
+                break
+            if created:
+                with self._lock:
+                    stock.take()
+                    stock.stored([t.id for t in trials])
+                    self.prepared_stats["served"] += 1
+                created_so_far += len(trials)
+                if self.on_suggestion is not None:
+                    self.on_suggestion("prepared", len(trials), 1)
+            ticket.finish(AskResult(trials, created, "prepared" if created else None))
+            tickets.remove(ticket)
+            if ticket.worker_id is not None:
+                answered[ticket.worker_id] = trials
+        if created_so_far and not stock.items:
+            # The next stock, prepared with every trial of this one pending. Not before it is
+            # used up: one prepared beside it would not know the trials it still serves.
+            self._schedule_preparation(study_id)
+        return created_so_far > 0 or len(answered) > 0
+
+    def _schedule_preparation(self, study_id: str) -> None:
+        """Prepare the study's next asks in the background (queued once per study)."""
+        if self._prepare_executor is None:
+            return
+        with self._lock:
+            if study_id in self._preparing:
+                return
+            done = self._preparing[study_id] = threading.Event()
+        try:
+            self._prepare_executor.submit(self._prepare_then_signal, study_id, done)
+        except RuntimeError:  # shut down: the service is closing
+            with self._lock:
+                self._preparing.pop(study_id, None)
+            done.set()
+
+    def _awaited_preparation(self, study_id: str) -> bool:
+        """Wait for the study's preparation in flight, if there is one (whether it was).
+
+        An ask must not compute beside it: the two would share the CPU, and the trial the
+        ask stores would make the stock stale on arrival (it never saw that trial)."""
+        with self._lock:
+            done = self._preparing.get(study_id)
+        if done is None:
+            return False
+        done.wait()
+        return True
+
+    def _prepare_then_signal(self, study_id: str, done: threading.Event) -> None:
+        try:
+            self._prepare(study_id)
+        finally:
+            with self._lock:
+                if self._preparing.get(study_id) is done:
+                    del self._preparing[study_id]
+            done.set()
+
+    def _prepare(self, study_id: str) -> None:
+        """Suggestions for the asks the study's pending trials' workers will make: as many
+        as there are pending trials, at most ``prepared_max_lag``, each with the pending
+        trials and the earlier prepared ones pending (``suggest_in_turn``)."""
+        try:
+            snapshot = self.storage.snapshot(study_id)
+            n_pending = sum(1 for t in snapshot.trials if t.status == "pending")
+            if n_pending < 2:
+                return  # a single worker asks on exactly its data (rule 3): nothing to serve
+            with self._lock:
+                current = self._prepared.get(study_id)
+            if current is not None and current.version >= snapshot.study.version:
+                return  # prepared on these data already
+            entry = self.models.entry(snapshot.study)
+            data = self.models.study_data(snapshot, entry)
+            if uses_sobol(data):
+                return  # the initial design costs nothing to compute on the ask
+            metric = snapshot.study.spec_model().objective.metric
+            model = self.models.current(
+                snapshot.study, data, data_key(snapshot.trials, metric), entry
+            )
+            count = min(n_pending, self.settings.prepared_max_lag)
+            suggestions = suggest_in_turn(data, [1] * count, model=model, settings=self.acquisition)
+        except NotFoundError:
+            return  # deleted meanwhile
+        except Exception:  # the asks compute on their own path instead
+            logger.exception("preparing suggestions failed", extra={"study_id": study_id})
+            return
+        stock = PreparedStock.from_suggestions(snapshot, suggestions)
+        with self._lock:
+            current = self._prepared.get(study_id)
+            if current is None or current.version < stock.version:
+                self._prepared[study_id] = stock
+                self._prepared.move_to_end(study_id)
+                while len(self._prepared) > max(1, self.settings.gp_cache_size):
+                    self._prepared.popitem(last=False)
+            self.prepared_stats["prepared"] += count
+        logger.info(
+            "prepared suggestions",
+            extra={"study_id": study_id, "count": count, "version": stock.version},
+        )
 
     def tell(
         self,

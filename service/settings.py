@@ -73,6 +73,11 @@ class Settings(BaseSettings):
             fit the GP's hyperparameters: ``"default"``, or ``"fast"`` (2 restarts, 32 raw
             samples, 15 iterations, 1 fit restart: for test and ``--quick`` benchmark
             servers, where the suggestions' quality is not what is measured).
+        prepared_max_lag: Prepared suggestions (``gmmbo.service.prepared``): while several
+            trials are pending, the next asks are computed in the background and served
+            as long as at most this many of the trials they treated as pending have
+            finished since (their real values then replace the GP's belief at the next
+            computation). ``0``: nothing is prepared; every ask computes its own.
     """
 
     model_config = SettingsConfigDict(
@@ -100,6 +105,7 @@ class Settings(BaseSettings):
     api_keys: Annotated[list[SecretStr] | None, NoDecode] = None
     sqlite_busy_timeout_ms: int = Field(default=DEFAULT_SQLITE_BUSY_TIMEOUT_MS, ge=0)
     acquisition_effort: Literal["default", "fast"] = "default"
+    prepared_max_lag: int = Field(default=4, ge=0, le=64)
 
     @field_validator("database_url")
     @classmethod
