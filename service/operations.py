@@ -631,7 +631,13 @@ class StudyOperations:
                 snapshot.study, data, data_key(snapshot.trials, metric), entry
             )
             count = min(n_pending, self.settings.prepared_max_lag)
-            suggestions = suggest_in_turn(data, [1] * count, model=model, settings=self.acquisition)
+            suggestions = suggest_in_turn(
+                data,
+                [1] * count,
+                model=model,
+                settings=self.acquisition,
+                failures=self.models.failure_model(snapshot, data, entry),
+            )
         except NotFoundError:
             return  # deleted meanwhile
         except Exception:  # the asks compute on their own path instead
