@@ -125,16 +125,17 @@ from gmmbo.client.sync import Client
 from gmmbo.commands.local_service import LocalService
 from gmmbo.commands.signals import sigterm_as_interrupt
 from gmmbo.service.bo.space import DTYPE, PolicySpace
-from gmmbo.simulator.adaptation import ADAPTATION_TASKS, AdaptationTask, adaptation_task
+from gmmbo.simulator.adaptation import ADAPTATION_TASKS, AdaptationTask, adaptation_task_named
 from gmmbo.simulator.suite import SUITE, SuiteTask, suite_task
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "benchmarks" / "out" / "search"
 SCHEMA_VERSION = 2
 
-#: The tasks a run may name: the suite (the default) and the adaptation task A1 (issue 15:
-#: its space is built around a demonstration, which Optuna enqueues first and from which
-#: CMA-ES starts, and its table adds rollouts to success).
+#: The tasks a run may name: the suite (the default) and the adaptation tasks A1 and A1F
+#: (issue 15: the space is built around a demonstration, which Optuna enqueues first and
+#: from which CMA-ES starts, and the table adds rollouts to success; in A1F contact fails
+#: the rollout).
 TASKS: tuple[str, ...] = SUITE + ADAPTATION_TASKS
 #: The names of the first version of this benchmark (one default task, two objectives).
 TASK_ALIASES = {"f1": "T0-f1", "f2": "T0-f2"}
@@ -308,7 +309,7 @@ def machine() -> dict[str, Any]:
 @cache
 def get_task(name: str) -> SuiteTask | AdaptationTask:
     """The suite or adaptation task ``name`` (built once per process)."""
-    return adaptation_task() if name in ADAPTATION_TASKS else suite_task(name)
+    return adaptation_task_named(name) if name in ADAPTATION_TASKS else suite_task(name)
 
 
 @cache

@@ -17,6 +17,12 @@ contact-free policy that ends within 0.5 m beats every colliding one, and among 
 ones shallower is better (a gradient out of the obstacle). A rollout **succeeds** when it
 has no contact and ends within ``SUCCESS_DISTANCE`` of x̂'. Only the hand is checked (the
 links may sweep the disc): the obstacle stands for a region the tool must not enter.
+
+**A1F** is the same task where contact is what it is on a robot with a safety stop: the
+rollout is aborted (``RolloutAbortedError``, a failed trial with no metrics) instead of
+penalised; its cost is ``||x_T − x̂'||`` of the contact-free rollouts. A study learns where
+rollouts fail from the failed trials (the service's failure model, issue 14); the penalty
+of A1 is a 0.5 m jump that a stationary GP of the cost has to smooth over instead.
 """
 
 from __future__ import annotations
@@ -24,13 +30,14 @@ from __future__ import annotations
 import dataclasses
 import functools
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from gmmbo.client.schema import GMMPolicy, Goal, SpaceSpec
 from gmmbo.simulator.demonstrations import fit_policy
 from gmmbo.simulator.demonstrator import simulate_demonstrations
+from gmmbo.simulator.errors import RolloutAbortedError
 from gmmbo.simulator.kinematics import Pair
 from gmmbo.simulator.policy import PolicyLike, parse_policy
 from gmmbo.simulator.rollout import RolloutResult
@@ -41,8 +48,8 @@ from gmmbo.simulator.task import ReachingTask, default_task
 CONTACT_PENALTY = 0.5
 #: A rollout succeeds without contact and within this distance of the new target (metres).
 SUCCESS_DISTANCE = 0.01
-#: The adaptation tasks by name (benchmarks.search runs them with ``--tasks A1``).
-ADAPTATION_TASKS: tuple[str, ...] = ("A1",)
+#: The adaptation tasks by name (benchmarks.search runs them with ``--tasks A1,A1F``).
+ADAPTATION_TASKS: tuple[str, ...] = ("A1", "A1F")
 
 
 @dataclass(frozen=True)
@@ -70,6 +77,8 @@ class AdaptationTask:
         obstacle: the disc on the demonstrated path.
         reaching_task: the arm and rollout, with ``x̂'`` as the target.
         around: the keyword arguments of ``SpaceSpec.around`` that make :meth:`space`.
+        contact: what touching the obstacle does: ``"penalty"`` (A1: the cost above) or
+            ``"abort"`` (A1F: the rollout fails).
     """
 
     name: str
@@ -81,8 +90,9 @@ class AdaptationTask:
     around: dict[str, Any]
     metric: str = "cost"
     goal: Goal = "minimize"
-    #: A cost below this is a success (contact costs at least CONTACT_PENALTY).
+    #: A cost below this is a success (contact costs at least CONTACT_PENALTY, or fails).
     success_cost: float = SUCCESS_DISTANCE
+    contact: Literal["penalty", "abort"] = "penalty"
 
     @property
     def target(self) -> Pair:
@@ -114,13 +124,43 @@ class AdaptationTask:
         }
 
     def evaluate(self, policy: PolicyLike, *, seed: int = 0) -> dict[str, float]:
-        """The metrics of one deterministic rollout of ``policy`` (``seed`` is unused)."""
-        return self.metrics_of(self.rollout(policy))
+        """The metrics of one deterministic rollout of ``policy`` (``seed`` is unused).
+
+        Raises:
+            RolloutAbortedError: with ``contact="abort"``, if the hand entered the obstacle.
+        """
+        metrics = self.metrics_of(self.rollout(policy))
+        if self.contact == "abort" and metrics["contact"]:
+            raise RolloutAbortedError(
+                f"contact: the hand entered the obstacle ({-metrics['clearance'] * 1000:.1f} mm "
+                "deep); the rollout was stopped"
+            )
+        return metrics
 
     @staticmethod
     def succeeded(metrics: dict[str, float]) -> bool:
         """No contact, and the hand ends within ``SUCCESS_DISTANCE`` of the new target."""
         return metrics["contact"] == 0.0 and metrics["end_distance"] < SUCCESS_DISTANCE
+
+
+def adaptation_task_named(name: str) -> AdaptationTask:
+    """The adaptation task ``name`` of :data:`ADAPTATION_TASKS` (built once per process)."""
+    task = adaptation_task()
+    if name == "A1":
+        return task
+    if name == "A1F":
+        return _aborting(task)
+    raise ValueError(f"no adaptation task {name!r}; choose from {', '.join(ADAPTATION_TASKS)}")
+
+
+@functools.lru_cache(maxsize=8)
+def _aborting(task: AdaptationTask) -> AdaptationTask:
+    return dataclasses.replace(
+        task,
+        name=f"{task.name}F",
+        description=task.description.removesuffix(".") + "; contact stops the rollout (failed).",
+        contact="abort",
+    )
 
 
 @functools.lru_cache(maxsize=8)  # building it fits a GMM by EM: a second or two

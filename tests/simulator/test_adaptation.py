@@ -11,7 +11,9 @@ from gmmbo.simulator.adaptation import (
     AdaptationTask,
     Obstacle,
     adaptation_task,
+    adaptation_task_named,
 )
+from gmmbo.simulator.errors import RolloutAbortedError
 from gmmbo.simulator.sampling import SpaceSampler
 
 
@@ -65,3 +67,27 @@ def test_the_task_is_the_same_for_the_same_seed_and_differs_for_another(
     other = adaptation_task(seed=1)
     assert other.obstacle != task.obstacle
     assert other.demonstration != task.demonstration
+
+
+def test_in_a1f_contact_aborts_the_rollout_and_other_rollouts_cost_what_they_cost_in_a1(
+    task: AdaptationTask,
+) -> None:
+    aborting = adaptation_task_named("A1F")
+    assert adaptation_task_named("A1") is task and adaptation_task_named("A1F") is aborting
+    assert aborting.name == "A1F" and aborting.space() == task.space()
+    with pytest.raises(RolloutAbortedError, match="contact"):
+        aborting.evaluate(task.demonstration)  # it crosses the obstacle
+    rng = np.random.default_rng(3)
+    free = 0
+    for _ in range(40):
+        policy = task.sample_policy(rng)
+        metrics = task.evaluate(policy)
+        if metrics["contact"]:
+            with pytest.raises(RolloutAbortedError):
+                aborting.evaluate(policy)
+        else:
+            free += 1
+            assert aborting.evaluate(policy) == metrics
+    assert 0 < free < 40  # both kinds among random policies of the space
+    with pytest.raises(ValueError, match="A1F"):
+        adaptation_task_named("A2")
