@@ -23,6 +23,9 @@ Methods, each with its own documented defaults (no tuning for this benchmark):
   fits. ``auto`` (the service's default) chooses among the others at its refits. A kernel
   this service cannot fit yet (not in ``gmmbo.service.bo.model.KERNEL_NAMES``), or ``trajectory``
   on a space without ``gmr``, is recorded as *skipped*, and retried by the next invocation.
+* ``auto-tr``: ``auto`` in a study with a trust region (``trust_region: {}``, TuRBO-1's
+  defaults: the acquisition is optimised in a box around the best trial that grows on
+  improvements and shrinks on failures; ``gmmbo.service.bo.trust_region``).
 * ``optuna-gp``, ``optuna-tpe``: Optuna's ``GPSampler`` and ``TPESampler`` with their defaults
   (10 random startup trials), ask/tell in-process. GPSampler optimises its acquisition with
   batched L-BFGS-B when ``greenlet`` is importable (Optuna's recommendation; it is in the
@@ -101,7 +104,7 @@ from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from functools import cache
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import torch
@@ -147,16 +150,23 @@ SERVICE_KERNELS: tuple[KernelName, ...] = (
     "gmm-ard",
     "gmm",
 )
+#: Service methods that are a kernel with study options: ``auto-tr`` is ``auto`` with a
+#: trust region at TuRBO-1's defaults (issue 15 part 3).
+SERVICE_VARIANTS: dict[str, tuple[KernelName, dict[str, Any]]] = {
+    "auto-tr": ("auto", {"trust_region": {}}),
+}
+SERVICE_METHODS: tuple[str, ...] = (*SERVICE_KERNELS, *SERVICE_VARIANTS)
 #: The single kernels ``auto`` is compared with in the "Done when" check.
 SINGLE_KERNELS: tuple[KernelName, ...] = tuple(k for k in SERVICE_KERNELS if k != "auto")
 PEERS: tuple[str, ...] = ("optuna-gp", "ax", "saasbo", "optuna-tpe", "cma-es", "random")
-METHODS: tuple[str, ...] = (*SERVICE_KERNELS, *PEERS)
+METHODS: tuple[str, ...] = (*SERVICE_METHODS, *PEERS)
 #: The peers of the "Done when" check: auto at least as good as the best of these ...
 DONE_PEERS: tuple[str, ...] = ("optuna-gp", "ax", "optuna-tpe", "cma-es")
 #: ... and strictly better than these.
 DONE_STRICT: tuple[str, ...] = ("optuna-gp", "ax")
 LABELS = {
     "auto": "gmmbo auto",
+    "auto-tr": "gmmbo auto, trust region",
     "trajectory": "gmmbo trajectory",
     "ppk-smooth": "gmmbo ppk-smooth",
     "euclidean": "gmmbo euclidean",
@@ -171,6 +181,7 @@ LABELS = {
 }
 COLOURS = {
     "auto": "#000000",
+    "auto-tr": "#7f8c8d",
     "trajectory": "#27ae60",
     "ppk-smooth": "#d4ac0d",
     "euclidean": "#8e44ad",
@@ -491,6 +502,7 @@ def run_service(
     settings: SearchSettings,
     runner: ServiceRunner,
     extra: dict[str, Any],
+    trust_region: dict[str, Any] | None = None,
 ) -> None:
     client = runner.ensure()
     log = rollouts.log
@@ -499,12 +511,13 @@ def run_service(
         kwargs["n_initial"] = settings.service_n_initial
     study = Study.create(
         client,
-        f"search-{log.task}-{kernel}-seed{seed}",
+        f"search-{log.task}-{kernel}{'-tr' if trust_region is not None else ''}-seed{seed}",
         rollouts.task.space(),
         metric=log.metric,
         goal=log.goal,
         kernel=kernel,
         seed=seed,
+        trust_region=trust_region,
         **kwargs,
     )
     extra["study_id"] = study.id
@@ -882,13 +895,14 @@ def one_run(
     skipped: str | None = None
     start = time.perf_counter()
     try:
-        if method in SERVICE_KERNELS:
-            reason = service_skip_reason(method, task.space())
+        if method in SERVICE_METHODS:
+            kernel, options = SERVICE_VARIANTS.get(method, (cast(KernelName, method), {}))
+            reason = service_skip_reason(kernel, task.space())
             if reason is not None:
                 raise SkipRun(reason)
             runner.ensure()  # a (re)start of the service is not the run's time
             start = time.perf_counter()
-            run_service(method, seed, rollouts, settings, runner, extra)  # type: ignore[arg-type]
+            run_service(kernel, seed, rollouts, settings, runner, extra, **options)
         elif method.startswith("optuna-"):
             run_optuna(method, seed, rollouts, settings, extra)
         elif method == "ax":
@@ -909,10 +923,10 @@ def one_run(
         skipped = str(exc)
     except Exception as exc:
         error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=6)}"
-        if method in SERVICE_KERNELS:
+        if method in SERVICE_METHODS:
             error += f"\nservice log:\n{runner.log_tail()}"
     wall = time.perf_counter() - start
-    if method in SERVICE_KERNELS and error is None and "study_id" in extra:
+    if method in SERVICE_METHODS and error is None and "study_id" in extra:
         # After the clock: what the final GP says (its kernel, which component matters).
         with contextlib.suppress(Exception):
             assert runner.client is not None
@@ -1370,7 +1384,8 @@ def plot_curves(results: dict[str, Any], path: Path) -> None:
     for ax, task in zip(axes, tasks, strict=False):
         info = task_info(results, task)
         n_seeds = 0
-        positive = True
+        # A log axis needs a positive value: not one for a task whose rollouts all failed.
+        positive, plotted_any = True, False
         for method in METHODS:
             curves = curves_of(results, task, method)
             if not curves.size:
@@ -1381,8 +1396,10 @@ def plot_curves(results: dict[str, Any], path: Path) -> None:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN: no value yet
                 q1, med, q3 = np.nanpercentile(curves, [25, 50, 75], axis=0)
-            positive = positive and bool(np.all(curves[np.isfinite(curves)] > 0))
-            service = method in SERVICE_KERNELS
+            finite = curves[np.isfinite(curves)]
+            plotted_any = plotted_any or finite.size > 0
+            positive = positive and bool(np.all(finite > 0))
+            service = method in SERVICE_METHODS
             (line,) = ax.plot(
                 x,
                 med,
@@ -1394,7 +1411,7 @@ def plot_curves(results: dict[str, Any], path: Path) -> None:
             handles[method] = line
             ax.fill_between(x, q1, q3, color=COLOURS[method], alpha=0.10, lw=0)
             ax.set_ylabel(ylabel, fontsize=8)
-        if positive:
+        if positive and plotted_any:
             ax.set_yscale("log")
         ax.set_xlabel("rollouts")
         direction = "max" if info["goal"] == "maximize" else "min"
@@ -1428,7 +1445,7 @@ def plot_finals(results: dict[str, Any], path: Path) -> None:
     budget = results["settings"]["budget"]
     for ax, task in zip(axes, tasks, strict=False):
         info = task_info(results, task)
-        positive = True
+        positive, plotted_any = True, False
         ylabel = ""
         for i, method in enumerate(METHODS):
             curves = curves_of(results, task, method)
@@ -1439,12 +1456,12 @@ def plot_finals(results: dict[str, Any], path: Path) -> None:
             final = final[np.isfinite(final)]
             if not final.size:
                 continue
-            positive = positive and bool(np.all(final > 0))
+            positive, plotted_any = positive and bool(np.all(final > 0)), True
             jitter = np.linspace(-0.15, 0.15, final.size) if final.size > 1 else np.zeros(1)
             ax.scatter(i + jitter, final, s=12, color=COLOURS[method], alpha=0.8)
             ax.hlines(np.median(final), i - 0.3, i + 0.3, color="black", lw=1.4)
         ax.set_xticks(range(len(METHODS)), [LABELS[m] for m in METHODS], fontsize=6, rotation=60)
-        if positive:
+        if positive and plotted_any:
             ax.set_yscale("log")
         ax.grid(True, axis="y", which="both", alpha=0.25)
         ax.set_ylabel(ylabel.replace("so far", f"after {budget}"), fontsize=8)

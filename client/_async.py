@@ -33,6 +33,7 @@ from gmmbo.client.schema import (
     SpaceSpec,
     StudyPublic,
     TrialPublic,
+    TrustRegionSpec,
 )
 
 __all__ = ["AsyncClient"]
@@ -128,6 +129,7 @@ class AsyncClient(BaseClient):
         n_initial: int = 8,
         seed: int | None = None,
         load_if_exists: bool = False,
+        trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
     ) -> StudyPublic:
         """Create a study (``POST /v1/studies``).
 
@@ -145,12 +147,17 @@ class AsyncClient(BaseClient):
                 one; it must have the same space, objective and kernel (else
                 ``ConflictError`` with code ``"study_exists"``) and keeps its own
                 ``n_initial`` and seed. Workers that start together get the same study.
+            trust_region: Optimise the acquisition in a TuRBO-style box around the best
+                trial (``{}`` for TuRBO-1's defaults; see ``TrustRegionSpec``); ``None``:
+                over the whole space.
 
         Not retried after a timeout or a dropped response (it would create a second study),
         except with ``load_if_exists``, which finds the first one again.
         """
         return await self._send(
-            self._create_study(name, space, metric, goal, kernel, n_initial, seed, load_if_exists)
+            self._create_study(
+                name, space, metric, goal, kernel, n_initial, seed, load_if_exists, trust_region
+            )
         )
 
     async def get_study(self, study_id: str) -> StudyPublic:

@@ -67,6 +67,7 @@ from gmmbo.client.schema import (
     TellRequest,
     TrialList,
     TrialPublic,
+    TrustRegionSpec,
 )
 
 __all__ = [
@@ -315,6 +316,7 @@ class BaseClient:
         n_initial: int,
         seed: int | None,
         load_if_exists: bool = False,
+        trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
     ) -> Call[StudyPublic]:
         body = StudyCreate(
             name=name,
@@ -323,6 +325,11 @@ class BaseClient:
             kernel=kernel,
             n_initial=n_initial,
             seed=seed,
+            trust_region=(
+                trust_region
+                if trust_region is None or isinstance(trust_region, TrustRegionSpec)
+                else TrustRegionSpec.model_validate(trust_region)
+            ),
         )
         if load_if_exists:  # the service finds the study again: safe to repeat
             return Call(

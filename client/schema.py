@@ -758,6 +758,39 @@ class ObjectiveSpec(WireModel):
     goal: Goal = "minimize"
 
 
+class TrustRegionSpec(WireModel):
+    """A TuRBO-style trust region: the acquisition is optimised in a box around the best
+    trial, which doubles after ``success_tolerance`` improving GP trials in a row, halves
+    after ``failure_tolerance`` non-improving ones and restarts at ``initial_length`` when it
+    falls below ``min_length`` (lengths in units of the unit cube; see
+    ``gmmbo.service.bo.trust_region``). The defaults are TuRBO-1's."""
+
+    initial_length: float = Field(default=0.8, gt=0.0, le=2.0)
+    min_length: float = Field(default=0.5**7, gt=0.0, le=2.0)
+    max_length: float = Field(default=1.6, gt=0.0, le=2.0)
+    success_tolerance: WireInt = Field(default=3, ge=1, le=1000)
+    failure_tolerance: WireInt | None = Field(
+        default=None,
+        ge=1,
+        le=1000,
+        description="Non-improving GP trials in a row before the box halves; null: max(4, d)",
+    )
+
+    @model_validator(mode="after")
+    def _check_lengths(self) -> TrustRegionSpec:
+        if not self.min_length < self.initial_length:
+            raise ValueError(
+                f"min_length: must be below initial_length ({self.initial_length}), "
+                f"got {self.min_length}"
+            )
+        if not self.initial_length <= self.max_length:
+            raise ValueError(
+                f"max_length: must be at least initial_length ({self.initial_length}), "
+                f"got {self.max_length}"
+            )
+        return self
+
+
 class StudyCreate(WireModel):
     """Body of ``POST /v1/studies``."""
 
@@ -767,6 +800,11 @@ class StudyCreate(WireModel):
     kernel: KernelName = "auto"
     n_initial: WireInt = Field(default=8, ge=1, le=1000, description="Sobol trials before the GP")
     seed: WireInt | None = Field(default=None, ge=0, le=2**31 - 1)
+    trust_region: TrustRegionSpec | None = Field(
+        default=None,
+        description="Optimise the acquisition in a TuRBO-style box around the best trial "
+        "(`{}` for the defaults); null: over the whole space",
+    )
 
     @model_validator(mode="after")
     def _check_kernel(self) -> StudyCreate:
@@ -788,6 +826,7 @@ class StudyPublic(WireModel):
     kernel: KernelName
     n_initial: WireInt
     seed: WireInt | None
+    trust_region: TrustRegionSpec | None = None
     created_at: datetime
     n_trials: WireInt = 0
     n_completed: WireInt = 0
@@ -1020,6 +1059,18 @@ class FailureModelSummary(WireModel):
     )
 
 
+class TrustRegionSummary(WireModel):
+    """The trust region the next GP ask optimises in (``GET /model``)."""
+
+    length: float = Field(description="Side of the box in units of the unit cube")
+    lower: list[float] = Field(description="The box's lower corner in the unit cube (d)")
+    upper: list[float] = Field(description="The box's upper corner in the unit cube (d)")
+    centre_trial: WireInt = Field(description="Number of the best trial, the box's centre")
+    successes: WireInt = Field(description="Improving GP trials in a row")
+    failures: WireInt = Field(description="Non-improving GP trials in a row")
+    restarts: WireInt = Field(description="Times the box fell below min_length and restarted")
+
+
 class ModelSummary(WireModel):
     """The study's fitted GP, as ``GET /v1/studies/{id}/model`` reports it."""
 
@@ -1049,6 +1100,10 @@ class ModelSummary(WireModel):
         default=None,
         description="The failure model, once the study has a trial told failed and a "
         "completed one; else null",
+    )
+    trust_region: TrustRegionSummary | None = Field(
+        default=None,
+        description="A study with a trust region: the box its next GP ask optimises in",
     )
 
 

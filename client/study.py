@@ -54,6 +54,7 @@ from gmmbo.client.schema import (
     StudyPublic,
     TellRequest,
     TrialPublic,
+    TrustRegionSpec,
 )
 from gmmbo.client.sync import Client
 
@@ -129,6 +130,7 @@ class Study:
         n_initial: int = 8,
         seed: int | None = None,
         load_if_exists: bool = False,
+        trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
     ) -> Study:
         """Create a study on the service (see :meth:`client.Client.create_study`).
 
@@ -146,6 +148,7 @@ class Study:
             n_initial=n_initial,
             seed=seed,
             load_if_exists=load_if_exists,
+            trust_region=trust_region,
         )
         return cls(client, info)
 

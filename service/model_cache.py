@@ -206,6 +206,7 @@ class ModelCache:
             kernel=spec.kernel,
             goal=spec.objective.goal,
             n_initial=spec.n_initial,
+            trust_region=spec.trust_region,
             seed=seed,
             completed_x=self._encode(completed, entry),
             completed_y=torch.tensor(

@@ -55,6 +55,7 @@ from gmmbo.client.schema import (
     PredictResponse,
     StudyCreate,
     TellRequest,
+    TrustRegionSummary,
 )
 from gmmbo.service.bo.batch import suggest_in_turn
 from gmmbo.service.bo.errors import BOError, InvalidPolicyError
@@ -65,6 +66,7 @@ from gmmbo.service.bo.space import PolicySpace
 from gmmbo.service.bo.suggest import (
     AcquisitionSettings,
     StudyData,
+    region_of,
     uses_sobol,
 )
 from gmmbo.service.errors import (
@@ -808,9 +810,30 @@ class StudyOperations:
             lengthscales=hyper["lengthscales"],
             outputscale=hyper["outputscale"],
             noise=hyper["noise"],
+            trust_region=self._trust_region_summary(study_id, entry, model),
         )
         self.models.keep_summary(entry, model, summary)
         return self._with_failures(study_id, summary, entry)
+
+    def _trust_region_summary(
+        self, study_id: str, entry: StudyModels, model: FittedModel
+    ) -> TrustRegionSummary | None:
+        """The box the study's next GP ask optimises in (``None`` without a trust region)."""
+        snapshot = self.storage.snapshot(study_id)
+        data = self.models.study_data(snapshot, entry)
+        region = region_of(data, model)
+        if region is None:
+            return None
+        completed = [t for t in snapshot.trials if t.status == "completed" and t.values]
+        return TrustRegionSummary(
+            length=region.length,
+            lower=region.bounds[0].tolist(),
+            upper=region.bounds[1].tolist(),
+            centre_trial=completed[region.centre_index].number,
+            successes=region.successes,
+            failures=region.failures,
+            restarts=region.restarts,
+        )
 
     def _with_failures(
         self, study_id: str, summary: ModelSummary, entry: StudyModels

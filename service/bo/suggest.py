@@ -33,13 +33,14 @@ from botorch.optim import optimize_acqf
 from botorch.sampling import SobolQMCNormalSampler
 from torch import Tensor
 
-from gmmbo.client.schema import Goal, KernelName
+from gmmbo.client.schema import Goal, KernelName, TrustRegionSpec
 from gmmbo.service.bo.acquisition import CachedPosteriorLogEI
 from gmmbo.service.bo.failures import FailureModel, fit_failure_model, weigh_by_success
 from gmmbo.service.bo.kernels.terms import updated_terms
 from gmmbo.service.bo.model import FittedModel, posterior_mean
 from gmmbo.service.bo.selection import ModelState, fit_gp, model_from_state, model_state
 from gmmbo.service.bo.space import DTYPE, PolicySpace
+from gmmbo.service.bo.trust_region import TrustRegion, trust_region
 
 #: Two unit-cube points closer than this (max-norm) are the same policy.
 DUPLICATE_TOLERANCE = 1e-6
@@ -86,6 +87,8 @@ class StudyData:
         n_trials: trials created so far, any status: the next Sobol index.
         failed_x: ``m x d`` vectors of trials told failed (reason ``reported``), or
             ``None`` if there are none.
+        trust_region: the study's ``trust_region`` (``gmmbo.service.bo.trust_region``), or
+            ``None``: the acquisition is optimised over the whole cube.
     """
 
     space: PolicySpace
@@ -98,6 +101,7 @@ class StudyData:
     pending_x: Tensor
     n_trials: int
     failed_x: Tensor | None = None
+    trust_region: TrustRegionSpec | None = None
 
     @property
     def sign(self) -> float:
@@ -212,11 +216,34 @@ def _replace_duplicates(data: StudyData, candidates: Tensor) -> Tensor:
 _GLOBAL_RNG = threading.Lock()
 
 
+def region_of(data: StudyData, model: FittedModel) -> TrustRegion | None:
+    """The study's trust region after its completed trials (``None`` without one); a
+    ``euclidean`` model's lengthscales stretch it."""
+    if data.trust_region is None or data.completed_y.numel() == 0:
+        return None
+    lengthscales = None
+    if model.kernel == "euclidean":
+        lengthscales = torch.tensor(model.hyperparameters()["lengthscales"], dtype=DTYPE)
+    return trust_region(
+        data.trust_region,
+        data.completed_x,
+        data.completed_y,
+        sign=data.sign,
+        n_initial=data.n_initial,
+        lengthscales=lengthscales,
+    )
+
+
 def _optimize_seeded(
-    data: StudyData, acquisition: AcquisitionFunction, count: int, settings: AcquisitionSettings
+    data: StudyData,
+    acquisition: AcquisitionFunction,
+    count: int,
+    settings: AcquisitionSettings,
+    bounds: Tensor,
 ) -> Tensor:
-    """``optimize_acqf`` with torch's global generator seeded from the study (reproducible
-    raw samples) and restored afterwards; the caller holds ``_GLOBAL_RNG``.
+    """``optimize_acqf`` over ``bounds`` (``2 x d``) with torch's global generator seeded
+    from the study (reproducible raw samples) and restored afterwards; the caller holds
+    ``_GLOBAL_RNG``.
 
     Returns:
         The candidates, ``count x d`` (before reshaping).
@@ -232,7 +259,7 @@ def _optimize_seeded(
             warnings.simplefilter("ignore", RuntimeWarning)
             candidates, _ = optimize_acqf(
                 acquisition,
-                bounds=data.space.bounds,
+                bounds=bounds,
                 q=count,
                 num_restarts=settings.num_restarts,
                 raw_samples=settings.raw_samples,
@@ -290,8 +317,10 @@ def suggest(
     # optimize_acqf draws its raw samples from torch's global generator (its API takes no
     # generator): seed it, holding a lock, so that two studies asked at once on the
     # service's threads cannot reseed or restore it under each other.
+    region = region_of(data, model)
+    bounds = data.space.bounds if region is None else region.bounds
     with _GLOBAL_RNG:
-        candidates = _optimize_seeded(data, acquisition, count, settings)
+        candidates = _optimize_seeded(data, acquisition, count, settings, bounds)
     candidates = candidates.detach().reshape(count, data.space.dim).clamp(0.0, 1.0)
     if not torch.isfinite(candidates).all():  # pragma: no cover - defensive
         candidates = sobol_points(data, count, skip=data.n_trials + 1000)
@@ -305,6 +334,7 @@ __all__ = [
     "Suggestion",
     "acquisition_for_effort",
     "fit_study_model",
+    "region_of",
     "suggest",
     "uses_sobol",
 ]

@@ -362,3 +362,21 @@ def test_the_adaptation_task_starts_the_peers_at_the_demonstration(tmp_path: Pat
     assert "Rollouts to success (no contact, within 1 cm)" in (tmp_path / "search.md").read_text()
     # The suite's tasks stay the default; A1 runs only when named.
     assert "A1" in search.TASKS and "A1" not in search.SUITE
+
+
+def test_auto_with_a_trust_region_runs_on_a1f_where_contact_fails_the_rollout(
+    tmp_path: Path,
+) -> None:
+    """``auto-tr``: the service's default kernel in a study with ``trust_region: {}``; on A1F
+    the demonstration (trial 0) is a failed rollout, told as failed and counted."""
+    # Seed 1: its first Sobol points clear the obstacle (seed 0's first 7 all touch it).
+    result = run_search(tmp_path, "--tasks", "A1F", "--methods", "auto-tr", "--seeds", "1")
+
+    assert result.returncode == 0, result.stderr[-4000:] + result.stdout[-4000:]
+    (run,) = load(tmp_path)["runs"]
+    assert run["status"] == "ok", run["error"]
+    assert run["method"] == "auto-tr" and run["extra"]["kernel"] == "auto"
+    assert run["values"][0] is None and run["failed_rollouts"] >= 1
+    assert "RolloutAbortedError" in run["rollout_errors"][0]
+    model = run["extra"]["model"]
+    assert model["trust_region"] is not None and model["trust_region"]["length"] > 0

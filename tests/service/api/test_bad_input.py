@@ -363,6 +363,30 @@ def test_invalid_studies_are_422(prepared: Prepared) -> None:
             field="kernel",
         ),
         BadRequest(
+            "trust region shrinking below its restart length",
+            CREATE,
+            study_with(trust_region={"initial_length": 0.1, "min_length": 0.2}),
+            field="trust_region.min_length",
+        ),
+        BadRequest(
+            "trust region capped below its start",
+            CREATE,
+            study_with(trust_region={"initial_length": 0.9, "max_length": 0.5}),
+            field="trust_region.max_length",
+        ),
+        BadRequest(
+            "trust region of negative length",
+            CREATE,
+            study_with(trust_region={"initial_length": -0.5}),
+            field="trust_region.initial_length",
+        ),
+        BadRequest(
+            "trust region with no failure tolerance",
+            CREATE,
+            study_with(trust_region={"failure_tolerance": 0}),
+            field="trust_region.failure_tolerance",
+        ),
+        BadRequest(
             "gmr input outside the dimensions",
             CREATE,
             study_with(space_gmr={"inputs": [2], "grid": GRID}),

@@ -159,3 +159,26 @@ def test_the_auto_choice_survives_a_restart(database_url: str) -> None:
     assert others == {
         c.kernel: c.loo_log_density for c in before.candidates if c.kernel != before.kernel
     }
+
+
+def test_model_reports_the_trust_region_of_a_study_that_has_one(client: httpx.Client) -> None:
+    """``trust_region: {}`` (TuRBO-1's defaults): ``/model`` shows the box around the best
+    trial; its GP asks land inside it; a study without one reports none."""
+    plain = create_study(client, n_initial=4)
+    study_id = create_study(client, name="boxed", n_initial=4, trust_region={})
+    assert client.get(f"/v1/studies/{study_id}").json()["trust_region"]["initial_length"] == 0.8
+    costs = {}
+    for target in (plain, study_id):
+        for _ in range(5):
+            (trial,) = ask(client, target)
+            costs[trial["id"]] = cost_of(trial["policy"])
+            tell(client, target, trial["id"], costs[trial["id"]])
+    assert client.get(f"/v1/studies/{plain}/model").json()["trust_region"] is None
+    summary = ModelSummary.model_validate(client.get(f"/v1/studies/{study_id}/model").json())
+    region = summary.trust_region
+    assert region is not None and 0 < region.length <= 1.6
+    trials = client.get(f"/v1/studies/{study_id}/trials").json()["trials"]
+    best = min(trials, key=lambda t: (costs[t["id"]], t["number"]))
+    assert region.centre_trial == best["number"]
+    assert all(low <= high for low, high in zip(region.lower, region.upper, strict=True))
+    assert region.successes + region.failures == 1  # one GP trial after the 4 of the design
