@@ -61,10 +61,10 @@ Sobol seed (and, per step, NUTS's ``seed`` and torch's, from ``s``), ``cma``'s s
 ``s + 1`` (``cma`` reads 0 as "seed from the clock") and ``random``'s generator. The service
 kernels therefore share their first 8 policies per task and seed.
 
-The service is not bit-for-bit reproducible: after a tell it refits in the background, and an
-ask that comes before the refit is done reuses the previous hyperparameters once a study has
-10 or more observations; with fast rollouts that depends on the machine's load. This is the
-service as it runs.
+The service runs are reproducible: each study is seeded and has one worker, and a seeded
+study's only worker always gets a GP fitted on exactly its data, warm-started from the model
+its previous ask used (``gmmbo.service.model_cache``), whatever the machine's load; runs made
+before that rule (revisions before e8289b5) could differ from trial 9 or 10 on.
 
 Written to DIR: ``search.json`` (settings, machine, invocations and every run: its
 best-so-far curve, per-rollout metrics, unit-cube points, wall and rollout time, method
