@@ -16,7 +16,7 @@ asyncio or trio (the waits between retries are ``anyio.sleep``).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from types import TracebackType
 from typing import Any, TypeVar
 
@@ -25,6 +25,7 @@ import httpx
 
 from gmmbo.client._base import DEFAULT_TIMEOUT, Attempts, BaseClient, Call, RetryPolicy
 from gmmbo.client.schema import (
+    BestBy,
     GMMPolicy,
     Goal,
     KernelName,
@@ -194,10 +195,15 @@ class AsyncClient(BaseClient):
         *,
         failed: bool = False,
         idempotency_key: str | None = None,
+        sems: Mapping[str, float] | None = None,
+        episodes: Mapping[str, Sequence[float]] | None = None,
     ) -> TrialPublic:
         """Report a trial's metrics (``values``, which must hold the objective's metric) or
-        its failure (``failed=True``, no values). An identical repeated tell returns the same
-        trial; a different one on a finished trial is a ``ConflictError``
+        its failure (``failed=True``, no values). A noisy evaluation may give ``sems`` (a
+        standard error per metric of ``values``: the GP takes it as known noise) or
+        ``episodes`` (several episodes' values of a metric instead of one value; the
+        service stores them, their mean and its standard error). An identical repeated
+        tell returns the same trial; a different one on a finished trial is a ``ConflictError``
         (``"trial_finished"``), any tell on a trial whose lease expired too
         (``"trial_expired"``).
 
@@ -205,7 +211,7 @@ class AsyncClient(BaseClient):
         same on every retry: the service stores one result and answers retries with the
         first response. Pass your own key to make a tell repeated across restarts safe.
         """
-        call = self._tell(study_id, trial_id, values, failed, idempotency_key)
+        call = self._tell(study_id, trial_id, values, failed, idempotency_key, sems, episodes)
         return await self._send(call)
 
     async def attach(
@@ -241,10 +247,12 @@ class AsyncClient(BaseClient):
         """Every trial of the study, by number."""
         return await self._send(self._trials(study_id))
 
-    async def best(self, study_id: str) -> TrialPublic:
+    async def best(self, study_id: str, by: BestBy | None = None) -> TrialPublic:
         """The best completed trial (``ConflictError`` with code ``"no_completed_trials"``
-        while there is none)."""
-        return await self._send(self._best(study_id))
+        while there is none): ``by="model"`` the best by the GP's posterior mean
+        (noise-aware), ``"observed"`` by its told value; default ``"model"`` for a study
+        with standard errors or episodes, else ``"observed"``."""
+        return await self._send(self._best(study_id, by))
 
     # ------------------------------------------------------------------ the model
 

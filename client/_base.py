@@ -38,7 +38,7 @@ import numbers
 import os
 import random
 import uuid
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Generic, Literal, TypeVar
 from urllib.parse import quote
@@ -52,6 +52,7 @@ from gmmbo.client.schema import (
     AskRequest,
     AskResponse,
     AttachRequest,
+    BestBy,
     ErrorBody,
     GMMPolicy,
     Goal,
@@ -372,13 +373,24 @@ class BaseClient:
         values: Mapping[str, float] | None,
         failed: bool,
         idempotency_key: str | None = None,
+        sems: Mapping[str, float] | None = None,
+        episodes: Mapping[str, Sequence[float]] | None = None,
     ) -> Call[TrialPublic]:
         if failed:
             body = TellRequest(trial_id=trial_id, status="failed", values=None)
-            if values is not None:
-                raise ValueError("values: a failed trial carries no values")
+            if values is not None or sems is not None or episodes is not None:
+                raise ValueError("values: a failed trial carries no values, sems or episodes")
         else:
-            body = TellRequest(trial_id=trial_id, values=_metric_values(values) if values else None)
+            body = TellRequest(
+                trial_id=trial_id,
+                values=_metric_values(values) if values else None,
+                sems=_metric_values(sems) if sems else None,
+                episodes=(
+                    {name: [float(v) for v in runs] for name, runs in episodes.items()}
+                    if episodes
+                    else None
+                ),
+            )
         path = f"/v1/studies/{_segment(study_id)}/tell"
         headers = _idempotency_headers(idempotency_key)
         return Call("POST", path, _parser(TrialPublic), _body(body), headers=headers)
@@ -407,8 +419,9 @@ class BaseClient:
     def _trials(self, study_id: str) -> Call[list[TrialPublic]]:
         return Call("GET", f"/v1/studies/{_segment(study_id)}/trials", _trials)
 
-    def _best(self, study_id: str) -> Call[TrialPublic]:
-        return Call("GET", f"/v1/studies/{_segment(study_id)}/best", _parser(TrialPublic))
+    def _best(self, study_id: str, by: BestBy | None = None) -> Call[TrialPublic]:
+        path = f"/v1/studies/{_segment(study_id)}/best"
+        return Call("GET", path, _parser(TrialPublic), params=None if by is None else {"by": by})
 
     def _model(self, study_id: str) -> Call[ModelSummary]:
         return Call("GET", f"/v1/studies/{_segment(study_id)}/model", _parser(ModelSummary))

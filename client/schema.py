@@ -43,6 +43,9 @@ Goal = Literal["minimize", "maximize"]
 TrialStatus = Literal["pending", "completed", "failed"]
 #: Why a trial failed: its worker told so, or no heartbeat came within the service's lease.
 FailureReason = Literal["reported", "lease_expired"]
+#: How ``GET /best`` ranks completed trials: by the GP's posterior mean at them (noise-aware)
+#: or by their told values.
+BestBy = Literal["model", "observed"]
 
 #: Largest mixture a study may declare; the kernel's cost grows like K² per pair of policies.
 MAX_COMPONENTS = 32
@@ -868,6 +871,18 @@ MetricValues = Annotated[
 ]
 
 
+#: A standard error of a metric's value: finite and non-negative.
+StandardError = Annotated[float, Strict(), Field(ge=0, allow_inf_nan=False)]
+MetricSems = Annotated[
+    dict[MetricName, StandardError], Field(min_length=1, max_length=64), KeysInPropertyNames()
+]
+#: Several episodes' values of one metric (at least 2: their spread is the noise).
+EpisodeValues = Annotated[list[FiniteFloat], Field(min_length=2, max_length=10_000)]
+MetricEpisodes = Annotated[
+    dict[MetricName, EpisodeValues], Field(min_length=1, max_length=64), KeysInPropertyNames()
+]
+
+
 class AskRequest(WireModel):
     """Body of ``POST /v1/studies/{id}/ask``. A retried ask with the same ``worker_id`` returns
     that worker's pending trials instead of creating new ones."""
@@ -901,6 +916,16 @@ class TrialPublic(WireModel):
         description="Failed trials: `reported` (told failed) or `lease_expired` (no "
         "heartbeat within the lease). Else null.",
     )
+    sems: dict[str, float] | None = Field(
+        default=None,
+        description="Standard errors of `values` where the tell gave them (or its "
+        "episodes gave them: their standard error of the mean). Else null.",
+    )
+    episodes: dict[str, list[float]] | None = Field(
+        default=None,
+        description="The episodes' values of the metrics told as episodes (`values` holds "
+        "their mean). Else null.",
+    )
     suggested_kernel: FittedKernelName | None = Field(
         default=None,
         description="Trials the GP suggested: the kernel of the model that suggested it (for "
@@ -915,19 +940,57 @@ class AskResponse(WireModel):
 
 class TellRequest(WireModel):
     """Body of ``POST /v1/studies/{id}/tell``: either ``values`` (completed) or
-    ``status: "failed"``."""
+    ``status: "failed"``.
+
+    A noisy evaluation may say how noisy: ``sems`` gives a standard error for metrics of
+    ``values``; ``episodes`` gives several episodes' values of a metric instead of one value
+    (the service stores them and models their mean with its standard error).
+    """
 
     trial_id: PlainStr = Field(min_length=1, max_length=64)
     values: MetricValues | None = None
     status: Literal["completed", "failed"] = "completed"
+    sems: MetricSems | None = Field(
+        default=None,
+        description="A standard error (finite, >= 0) per metric of `values`: the GP takes "
+        "it as known noise",
+    )
+    episodes: MetricEpisodes | None = Field(
+        default=None,
+        description="Several episodes' values (at least 2) per metric not in `values`: "
+        "stored, and modelled as their mean with its standard error",
+    )
 
     @model_validator(mode="after")
     def _values_xor_failed(self) -> TellRequest:
-        if self.status == "completed" and self.values is None:
+        if self.status == "completed" and self.values is None and self.episodes is None:
             raise ValueError("values: required unless status is 'failed'")
-        if self.status == "failed" and self.values is not None:
-            raise ValueError("values: a failed trial carries no values")
+        if self.status == "failed":
+            for name in ("values", "sems", "episodes"):
+                if getattr(self, name) is not None:
+                    raise ValueError(f"{name}: a failed trial carries no {name}")
+        told = self.values or {}
+        for metric in self.sems or {}:
+            if metric not in told:
+                raise ValueError(f"sems.{metric}: a standard error of a metric not in values")
+        for metric in self.episodes or {}:
+            if metric in told:
+                raise ValueError(f"episodes.{metric}: the metric is in values too; give one")
         return self
+
+    def observed(self) -> tuple[dict[str, float] | None, dict[str, float] | None]:
+        """The values and standard errors to store: ``values`` and ``sems`` with each
+        episode metric's mean and standard error of the mean (sample std / sqrt(n))."""
+        if self.values is None and self.episodes is None:
+            return None, None
+        values = dict(self.values or {})
+        sems = dict(self.sems or {})
+        for metric, episodes in (self.episodes or {}).items():
+            n = len(episodes)
+            mean = math.fsum(episodes) / n
+            variance = math.fsum((v - mean) ** 2 for v in episodes) / (n - 1)
+            values[metric], sems[metric] = mean, math.sqrt(variance / n)
+        return values, sems or None
 
 
 class AttachRequest(WireModel):

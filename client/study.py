@@ -33,7 +33,7 @@ import socket
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from numbers import Real
 from typing import Any
@@ -45,6 +45,7 @@ from gmmbo.client.exceptions import (
     NotFoundError,
 )
 from gmmbo.client.schema import (
+    BestBy,
     GMMPolicy,
     Goal,
     KernelName,
@@ -210,13 +211,31 @@ class Study:
         *,
         failed: bool = False,
         idempotency_key: str | None = None,
+        sems: float | Mapping[str, float] | None = None,
+        episodes: Sequence[float] | Mapping[str, Sequence[float]] | None = None,
     ) -> TrialPublic:
         """Report a trial's result: the objective as a number, or a dict of metrics that
-        holds it; or ``failed=True`` (see :meth:`client.Client.tell`)."""
+        holds it; or ``failed=True`` (see :meth:`client.Client.tell`).
+
+        A noisy result may carry ``sems`` (a number: the objective's standard error; or a
+        dict per metric of ``value``) or ``episodes`` instead of ``value`` (a list: the
+        objective's episode values; or a dict of lists per metric), e.g.
+        ``study.tell(trial, episodes=[0.12, 0.10, 0.15])``.
+        """
         trial_id = trial if isinstance(trial, str) else trial.id
         values = None if value is None else self._values(value)
+        if sems is not None and not isinstance(sems, Mapping):
+            sems = {self.metric: sems}
+        if episodes is not None and not isinstance(episodes, Mapping):
+            episodes = {self.metric: episodes}
         return self.client.tell(
-            self.id, trial_id, values, failed=failed, idempotency_key=idempotency_key
+            self.id,
+            trial_id,
+            values,
+            failed=failed,
+            idempotency_key=idempotency_key,
+            sems=sems,
+            episodes=episodes,
         )
 
     def attach(
@@ -243,11 +262,12 @@ class Study:
         """Every trial, by number."""
         return self.client.trials(self.id)
 
-    def best(self) -> TrialPublic | None:
+    def best(self, by: BestBy | None = None) -> TrialPublic | None:
         """The best completed trial, or ``None`` while there is none (the service's 409
-        ``no_completed_trials``); ``NotFoundError`` if the study is gone."""
+        ``no_completed_trials``); ``NotFoundError`` if the study is gone. ``by``: see
+        :meth:`client.Client.best` (``"model"``: by the GP's posterior mean)."""
         try:
-            return self.client.best(self.id)
+            return self.client.best(self.id, by)
         except ConflictError as exc:
             if exc.code == "no_completed_trials":
                 return None

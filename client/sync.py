@@ -16,7 +16,7 @@ The call logic (request building, response parsing, error mapping, when to retry
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from types import TracebackType
 from typing import Any, TypeVar
 
@@ -24,6 +24,7 @@ import httpx
 
 from gmmbo.client._base import DEFAULT_TIMEOUT, Attempts, BaseClient, Call, RetryPolicy
 from gmmbo.client.schema import (
+    BestBy,
     GMMPolicy,
     Goal,
     KernelName,
@@ -198,10 +199,15 @@ class Client(BaseClient):
         *,
         failed: bool = False,
         idempotency_key: str | None = None,
+        sems: Mapping[str, float] | None = None,
+        episodes: Mapping[str, Sequence[float]] | None = None,
     ) -> TrialPublic:
         """Report a trial's metrics (``values``, which must hold the objective's metric) or
-        its failure (``failed=True``, no values). An identical repeated tell returns the same
-        trial; a different one on a finished trial is a ``ConflictError``
+        its failure (``failed=True``, no values). A noisy evaluation may give ``sems`` (a
+        standard error per metric of ``values``: the GP takes it as known noise) or
+        ``episodes`` (several episodes' values of a metric instead of one value; the
+        service stores them, their mean and its standard error). An identical repeated
+        tell returns the same trial; a different one on a finished trial is a ``ConflictError``
         (``"trial_finished"``), any tell on a trial whose lease expired too
         (``"trial_expired"``).
 
@@ -209,7 +215,7 @@ class Client(BaseClient):
         same on every retry: the service stores one result and answers retries with the
         first response. Pass your own key to make a tell repeated across restarts safe.
         """
-        call = self._tell(study_id, trial_id, values, failed, idempotency_key)
+        call = self._tell(study_id, trial_id, values, failed, idempotency_key, sems, episodes)
         return self._send(call)
 
     def attach(
@@ -245,10 +251,12 @@ class Client(BaseClient):
         """Every trial of the study, by number."""
         return self._send(self._trials(study_id))
 
-    def best(self, study_id: str) -> TrialPublic:
+    def best(self, study_id: str, by: BestBy | None = None) -> TrialPublic:
         """The best completed trial (``ConflictError`` with code ``"no_completed_trials"``
-        while there is none)."""
-        return self._send(self._best(study_id))
+        while there is none): ``by="model"`` the best by the GP's posterior mean
+        (noise-aware), ``"observed"`` by its told value; default ``"model"`` for a study
+        with standard errors or episodes, else ``"observed"``."""
+        return self._send(self._best(study_id, by))
 
     # ------------------------------------------------------------------ the model
 

@@ -60,6 +60,7 @@ def fit_hyperparameters(
     n_restarts: int,
     seed: int,
     compare: bool = True,
+    train_yvar: list[float] | None = None,
 ) -> dict[str, Any]:
     """Fit the study's GP and return its ``ModelState`` as JSON (runs in the worker; plain
     data in and out).
@@ -72,6 +73,7 @@ def fit_hyperparameters(
         warm_start: the last ``ModelState`` as JSON.
         compare: whether an ``auto`` fit may compare the candidate kernels (see
             ``gmmbo.service.bo.selection.fit_gp``).
+        train_yvar: ``n`` known noise variances (0 where unknown), or ``None``.
     """
     policy_space = PolicySpace.from_spec(SpaceSpec.model_validate(space))
     x = torch.tensor(train_x, dtype=DTYPE).reshape(-1, policy_space.dim)
@@ -86,6 +88,7 @@ def fit_hyperparameters(
         n_restarts=n_restarts,
         seed=seed,
         compare=compare,
+        train_yvar=None if train_yvar is None else torch.tensor(train_yvar, dtype=DTYPE)[:, None],
     )
     return model_state(fitted).to_json()
 
@@ -127,6 +130,7 @@ class FitRunner:
         n_restarts: int,
         seed: int,
         compare: bool = True,
+        train_yvar: torch.Tensor | None = None,
     ) -> ModelState:
         """Fit and return the model state; blocks the calling thread (not the GIL)."""
         args = (
@@ -138,6 +142,7 @@ class FitRunner:
             n_restarts,
             seed,
             compare,
+            None if train_yvar is None else train_yvar.reshape(-1).tolist(),
         )
         state = ModelState.from_json(self._run(args), kernel)
         if state is None:  # pragma: no cover - the worker wrote this very state

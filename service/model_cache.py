@@ -78,6 +78,15 @@ def data_key(trials: Sequence[TrialRecord], metric: str) -> str:
     return digest.hexdigest()
 
 
+def known_variances(completed: Sequence[TrialRecord], metric: str) -> torch.Tensor | None:
+    """The squared standard errors of ``metric`` of completed trials (``n``; 0 where a trial
+    gave none), or ``None`` if none gave one: the study's GP then learns its noise alone."""
+    sems = [(t.sems or {}).get(metric) for t in completed]
+    if all(sem is None for sem in sems):
+        return None
+    return torch.tensor([0.0 if s is None else float(s) ** 2 for s in sems], dtype=DTYPE)
+
+
 def is_reported_failure(trial: TrialRecord) -> bool:
     """Whether ``trial`` was told failed (an observation of failure of its policy)."""
     return trial.status == "failed" and trial.failure_reason == "reported"
@@ -216,6 +225,7 @@ class ModelCache:
             pending_x=self._encode(pending, entry),
             n_trials=snapshot.study.n_trials,
             failed_x=self._encode(failed, entry) if failed else None,
+            completed_yvar=known_variances(completed, metric),
         )
 
     def failure_model(
@@ -245,6 +255,10 @@ class ModelCache:
             with self._lock:
                 entry.failures = (key, model)
         return model
+
+    def encode(self, trials: Sequence[TrialRecord], entry: StudyModels) -> torch.Tensor:
+        """The trials' unit-cube vectors (``n x d``), from the entry's cache where it has them."""
+        return self._encode(trials, entry)
 
     @staticmethod
     def _encode(trials: Sequence[TrialRecord], entry: StudyModels) -> torch.Tensor:
@@ -427,6 +441,7 @@ class ModelCache:
             n_restarts=self.fit_restarts,
             seed=data.seed,
             compare=compare,
+            train_yvar=data.completed_yvar,
         )
         rebuilt = self._model_on(entry, data, state)
         if rebuilt is None:  # pragma: no cover - the worker fitted this very model
@@ -470,6 +485,7 @@ class ModelCache:
             data.completed_y.unsqueeze(-1),
             state,
             terms=self._terms(entry, state.kernel, data.completed_x),
+            train_yvar=data.yvar_column(),
         )
 
     def _terms(

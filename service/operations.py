@@ -47,6 +47,7 @@ from pydantic import BaseModel
 
 from gmmbo.client.schema import (
     AttachRequest,
+    BestBy,
     FailureModelSummary,
     FittedKernelName,
     GMMPolicy,
@@ -103,8 +104,12 @@ def request_fingerprint(route: KeyedRoute, request: BaseModel) -> str:
     Parsed, so that key order, whitespace and spelled-out defaults do not make a retry look
     like another request.
     """
+    body = request.model_dump(mode="json")
+    for name in ("sems", "episodes"):  # fields added later: a request without them
+        if body.get(name, "") is None:  # hashes as it did before they existed
+            del body[name]
     canonical = json.dumps(
-        {"route": route, "body": request.model_dump(mode="json")},
+        {"route": route, "body": body},
         sort_keys=True,
         separators=(",", ":"),
         allow_nan=False,
@@ -670,12 +675,15 @@ class StudyOperations:
         """Finish a trial; with an ``Idempotency-Key``, at most once per key (a retry gets
         the trial back, ``replayed``, and changes nothing)."""
         self._check_tell(study_id, request, owner)
+        values, sems = request.observed()  # episodes: their mean and its standard error
         written = self.storage.finish_trial(
             study_id,
             request.trial_id,
             request.status,
-            request.values,
+            values,
             idempotency_key=_idempotency("tell", request, idempotency_key, owner),
+            sems=sems,
+            episodes=request.episodes,
         )
         if request.status == "completed" and not written.replayed:
             self.models.schedule(study_id)
@@ -683,13 +691,12 @@ class StudyOperations:
 
     def _check_tell(self, study_id: str, request: TellRequest, owner: str | None) -> None:
         metric = self._spec(study_id, owner).objective.metric
-        if request.status == "completed":
-            assert request.values is not None  # TellRequest's validator
-            if metric not in request.values:
-                raise InvalidInputError(
-                    f"values: must contain the objective's metric {metric!r}",
-                    field=f"values.{metric}",
-                )
+        told = {**(request.values or {}), **(request.episodes or {})}
+        if request.status == "completed" and metric not in told:
+            raise InvalidInputError(
+                f"values: must contain the objective's metric {metric!r}",
+                field=f"values.{metric}",
+            )
 
     def attach(
         self,
@@ -749,7 +756,12 @@ class StudyOperations:
         self._spec(study_id, owner)
         return self.storage.get_trial(study_id, trial_id)
 
-    def best(self, study_id: str, owner: str | None = None) -> TrialRecord:
+    def best(
+        self, study_id: str, owner: str | None = None, *, by: BestBy | None = None
+    ) -> TrialRecord:
+        """The best completed trial by its told value (``observed``) or by the GP's
+        posterior mean at it (``model``); ``None``: ``model`` if any trial has a standard
+        error, else ``observed``."""
         study = self.storage.get_study(study_id, owner)
         objective = study.spec_model().objective
         completed = [
@@ -760,6 +772,13 @@ class StudyOperations:
                 f"study {study_id} has no completed trials yet", code="no_completed_trials"
             )
         sign = 1.0 if objective.goal == "maximize" else -1.0
+        if by is None:
+            by = "model" if any(t.sems for t in completed) else "observed"
+        if by == "model" and len(completed) >= 2:
+            model, entry = self._current_model(study_id, owner)
+            means = model.predict_mean(self.models.encode(completed, entry)).tolist()
+            ranked = zip(completed, means, strict=True)
+            return max(ranked, key=lambda pair: (sign * pair[1], -pair[0].number))[0]
         return max(completed, key=lambda t: (sign * float(t.values[objective.metric]), -t.number))  # type: ignore[index]
 
     def _current_model(

@@ -38,6 +38,8 @@ from gpytorch.kernels import ScaleKernel
 from linear_operator import to_linear_operator
 from torch import Tensor
 
+from gmmbo.service.bo.model import noise_variances
+
 
 class PreparedGP(Model):
     """A fitted single-output ``SingleTaskGP`` at fixed hyperparameters (an ask's), with
@@ -52,7 +54,8 @@ class PreparedGP(Model):
         gp: the wrapped model (in eval mode); transform: its ``Standardize``.
         train_x: ``n x d`` training inputs.
         gram: ``n x n`` ``K = k(X, X)``, the output scale included, without noise.
-        chol: ``n x n`` lower Cholesky factor of ``K + σ²I``.
+        chol: ``n x n`` lower Cholesky factor of ``K + σ²I`` (``K + diag(σ²_i)`` for a
+            model with known noise).
         alpha: ``n``, ``(K + σ²I)⁻¹ (y − m)``.
         cross: ``x -> k(x, X)``, ``b x d`` -> ``b x n``.
     """
@@ -71,9 +74,9 @@ class PreparedGP(Model):
         with torch.no_grad():
             train_x = gp.train_inputs[0]
             train_y = gp.train_targets  # standardised
-            noise = gp.likelihood.noise.reshape(-1)[0]
             gram = covar(train_x).to_dense()
-            chol = torch.linalg.cholesky(gram + noise * torch.eye(gram.shape[-1], dtype=gram.dtype))
+            # Per point: a fixed-noise model's known noise differs between trials.
+            chol = torch.linalg.cholesky(gram + torch.diag(noise_variances(gp)))
             constant = gp.mean_module.constant.reshape(())
             alpha = torch.cholesky_solve((train_y - constant).unsqueeze(-1), chol).squeeze(-1)
             outputscale = covar.outputscale.detach().clone().reshape(())

@@ -23,7 +23,9 @@ from botorch.exceptions.warnings import OptimizationWarning
 from botorch.fit import fit_gpytorch_mll
 from botorch.models import SingleTaskGP
 from botorch.models.transforms.outcome import Standardize
+from botorch.models.utils.gpytorch_modules import get_gaussian_likelihood_with_lognormal_prior
 from gpytorch.kernels import Kernel, ScaleKernel
+from gpytorch.likelihoods import FixedNoiseGaussianLikelihood
 from gpytorch.mlls import ExactMarginalLogLikelihood
 from torch import Tensor
 
@@ -50,6 +52,9 @@ if TYPE_CHECKING:
 #: the wire schema's names.
 KERNEL_NAMES: tuple[FittedKernelName, ...] = get_args(FittedKernelName)
 __all__ = ["KERNEL_NAMES", "FittedKernelName", "KernelName"]
+
+#: The smallest known noise variance (standardised) a fixed-noise model takes.
+MIN_KNOWN_NOISE = 1e-6
 
 #: Random starts whose marginal likelihood is evaluated before the best are optimised.
 SCREENED_STARTS = 32
@@ -90,6 +95,8 @@ def build_model(
     train_x: Tensor,
     train_y: Tensor,
     terms: AnyTerms | None = None,
+    *,
+    train_yvar: Tensor | None = None,
 ) -> SingleTaskGP:
     """An unfitted ``SingleTaskGP``.
 
@@ -98,15 +105,54 @@ def build_model(
         train_y: ``n x 1`` objective values in their own units.
         terms: ``kernel``'s terms of exactly ``train_x`` (``ValueError`` otherwise), or
             ``None`` (the kernel then computes everything at every call).
+        train_yvar: ``n x 1`` known noise variances of ``train_y`` (0 where unknown), or
+            ``None`` (no trial's noise is known: a learned homoskedastic noise, as always).
+            Given, the likelihood is GPyTorch's ``FixedNoiseGaussianLikelihood`` with
+            those variances (standardised with ``train_y``) plus a learned noise on every
+            point (``learn_additional_noise``, with the default likelihood's prior): known
+            noise where it is given, learned where not (and any noise the standard errors
+            miss).
     """
     if terms is not None and not terms.covers(train_x.to(DTYPE)):
         raise ValueError("the terms were computed for other training inputs")
-    return SingleTaskGP(
+    model = SingleTaskGP(
         train_x.to(DTYPE),
         train_y.to(DTYPE),
         covar_module=make_kernel(space, kernel, terms),
         outcome_transform=Standardize(m=1),
     )
+    if train_yvar is not None:
+        stdv = _outcome_stats(model)[1]
+        # Standardised like the targets; GPyTorch rounds variances below 1e-6 up (with a
+        # warning): a trial told with a standard error of 0 is exact up to that.
+        known = (train_yvar.reshape(-1).to(DTYPE) / stdv**2).clamp_min(MIN_KNOWN_NOISE)
+        default = get_gaussian_likelihood_with_lognormal_prior()
+        model.likelihood = FixedNoiseGaussianLikelihood(
+            noise=known,
+            learn_additional_noise=True,
+            noise_prior=default.noise_covar.noise_prior,
+            noise_constraint=default.noise_covar.raw_noise_constraint,
+        ).to(DTYPE)
+    return model
+
+
+def noise_variances(model: SingleTaskGP) -> Tensor:
+    """The noise variance of each training point (``n``), in standardised units: the
+    learned noise, plus the known one where the model has it."""
+    likelihood: Any = model.likelihood
+    n = model.train_targets.shape[-1]
+    if isinstance(likelihood, FixedNoiseGaussianLikelihood):
+        return likelihood.noise.reshape(-1)  # GPyTorch's: the fixed noise plus the learned
+    return likelihood.noise.reshape(-1)[0].expand(n)
+
+
+def learned_noise(model: SingleTaskGP) -> Tensor:
+    """The learned (homoskedastic) noise variance, standardised: a scalar."""
+    likelihood: Any = model.likelihood
+    if isinstance(likelihood, FixedNoiseGaussianLikelihood):
+        second = likelihood.second_noise if likelihood.second_noise_covar is not None else 0.0
+        return torch.as_tensor(second, dtype=DTYPE).reshape(-1)[0]
+    return likelihood.noise.reshape(-1)[0]
 
 
 def hyperparameter_state(model: SingleTaskGP) -> HyperparameterState:
@@ -202,7 +248,7 @@ class FittedModel:
         out: dict[str, Any] = {
             "lengthscales": base.lengthscale.detach().reshape(-1).tolist(),
             "outputscale": float(covar.outputscale.detach()) * y_std**2,
-            "noise": float(self.model.likelihood.noise.detach().squeeze()) * y_std**2,
+            "noise": float(learned_noise(self.model).detach()) * y_std**2,
             "component_lengthscales": None,
         }
         if isinstance(base, ProbabilityProductKernel) and base.ard:
@@ -258,6 +304,7 @@ def model_with_hyperparameters(
     state: HyperparameterState,
     *,
     terms: AnyTerms | None = None,
+    train_yvar: Tensor | None = None,
 ) -> FittedModel | None:
     """A GP on new data with given hyperparameters, without a fit; ``None`` if they don't fit.
 
@@ -271,7 +318,7 @@ def model_with_hyperparameters(
     """
     if terms is None:
         terms = training_terms(space, kernel, train_x.to(DTYPE))
-    model = build_model(space, kernel, train_x, train_y, terms)
+    model = build_model(space, kernel, train_x, train_y, terms, train_yvar=train_yvar)
     if not load_hyperparameters(model, state):
         return None
     model.eval()
@@ -288,6 +335,7 @@ def fit_model(
     n_restarts: int = 2,
     seed: int = 0,
     max_iterations: int = 200,
+    train_yvar: Tensor | None = None,
 ) -> FittedModel:
     """Fit a GP by maximum marginal likelihood, with restarts; keep the best.
 
@@ -301,6 +349,8 @@ def fit_model(
             of the defaults and ``SCREENED_STARTS`` draws from the priors.
         seed: seeds the prior draws.
         max_iterations: L-BFGS-B iterations per start.
+        train_yvar: ``n x 1`` known noise variances (0 where unknown), or ``None``; see
+            ``build_model``.
 
     Raises:
         ModelFittingError: if no start gave a finite marginal likelihood.
@@ -309,7 +359,7 @@ def fit_model(
         raise ModelFittingError("no observations to fit")
     # Computed once: every marginal-likelihood step then reuses them.
     terms = training_terms(space, kernel, train_x.to(DTYPE))
-    model = build_model(space, kernel, train_x, train_y, terms)
+    model = build_model(space, kernel, train_x, train_y, terms, train_yvar=train_yvar)
     mll = ExactMarginalLogLikelihood(model.likelihood, model)
     defaults = hyperparameter_state(model)
     starts: list[HyperparameterState] = []

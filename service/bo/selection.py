@@ -52,6 +52,7 @@ from gmmbo.service.bo.model import (
     HyperparameterState,
     fit_model,
     model_with_hyperparameters,
+    noise_variances,
 )
 from gmmbo.service.bo.space import DTYPE, PolicySpace
 
@@ -217,9 +218,8 @@ def loo_log_densities(model: SingleTaskGP) -> Tensor | None:
     n = y.numel()
     with torch.no_grad():
         covar = model.covar_module(x).to_dense().reshape(n, n)
-        noise = model.likelihood.noise.reshape(-1)[0]
         residual = (y - model.mean_module(x).reshape(-1)).unsqueeze(-1)
-        matrix = covar + noise * torch.eye(n, dtype=covar.dtype)
+        matrix = covar + torch.diag(noise_variances(model))
         chol, info = torch.linalg.cholesky_ex(matrix)
         if int(info) != 0:
             jitter = 1e-8 * matrix.diagonal().mean()
@@ -244,6 +244,7 @@ def fit_gp(
     seed: int = 0,
     settings: SelectionSettings | None = None,
     compare: bool = True,
+    train_yvar: Tensor | None = None,
 ) -> FittedModel:
     """Fit the study's GP: the requested kernel, or (``auto``) the best candidate.
 
@@ -255,6 +256,9 @@ def fit_gp(
         compare: ``auto`` only: whether this fit may compare the candidates when a
             comparison is due. ``False`` (a fit an ask waits for) refits the kernel in use
             only and leaves the comparison to the next background fit.
+        train_yvar: ``n x 1`` known noise variances (0 where unknown), or ``None``: every
+            candidate is fitted with them (``gmmbo.service.bo.model.build_model``), and
+            LOO scores each with its own per-point noise.
 
     Raises:
         ModelFittingError: if no kernel could be fitted.
@@ -262,7 +266,14 @@ def fit_gp(
     if requested != "auto":
         params = warm_start.params if warm_start and warm_start.kernel == requested else None
         return fit_model(
-            space, requested, train_x, train_y, warm_start=params, n_restarts=n_restarts, seed=seed
+            space,
+            requested,
+            train_x,
+            train_y,
+            warm_start=params,
+            n_restarts=n_restarts,
+            seed=seed,
+            train_yvar=train_yvar,
         )
     settings = settings or SelectionSettings()
     n = int(train_x.shape[0])
@@ -279,6 +290,7 @@ def fit_gp(
             warm_start=_warm_params(kernel, warm_start),
             n_restarts=n_restarts,
             seed=seed,
+            train_yvar=train_yvar,
         )
         densities = pointwise[kernel] = loo_log_densities(fitted.model)
         loo = float(densities.mean()) if densities is not None else -math.inf
@@ -367,6 +379,7 @@ def model_from_state(
     state: ModelState,
     *,
     terms: AnyTerms | None = None,
+    train_yvar: Tensor | None = None,
 ) -> FittedModel | None:
     """The GP of ``state``'s kernel and hyperparameters on new data, without a fit.
 
@@ -381,7 +394,7 @@ def model_from_state(
     if terms is not None and not terms_fit(terms, state.kernel):
         terms = None
     model = model_with_hyperparameters(
-        space, state.kernel, train_x, train_y, state.params, terms=terms
+        space, state.kernel, train_x, train_y, state.params, terms=terms, train_yvar=train_yvar
     )
     if model is None:
         return None

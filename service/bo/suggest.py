@@ -89,6 +89,8 @@ class StudyData:
             ``None`` if there are none.
         trust_region: the study's ``trust_region`` (``gmmbo.service.bo.trust_region``), or
             ``None``: the acquisition is optimised over the whole cube.
+        completed_yvar: ``n`` known noise variances of ``completed_y`` (squared standard
+            errors; 0 where a trial gave none), or ``None`` if no trial gave one.
     """
 
     space: PolicySpace
@@ -102,6 +104,13 @@ class StudyData:
     n_trials: int
     failed_x: Tensor | None = None
     trust_region: TrustRegionSpec | None = None
+    completed_yvar: Tensor | None = None
+
+    def yvar_column(self, extra: int = 0) -> Tensor | None:
+        """``completed_yvar`` as ``(n + extra) x 1``, 0 for the ``extra`` rows after them."""
+        if self.completed_yvar is None:
+            return None
+        return torch.cat([self.completed_yvar, self.completed_yvar.new_zeros(extra)]).unsqueeze(-1)
 
     @property
     def sign(self) -> float:
@@ -156,6 +165,7 @@ def fit_study_model(
         warm_start=warm_start,
         n_restarts=settings.fit_restarts,
         seed=data.seed,
+        train_yvar=data.yvar_column(),
     )
 
 
@@ -181,6 +191,7 @@ def _acquisition(
             model_state(model),
             # The model's terms, extended by the pending trials' pairs only.
             terms=updated_terms(model.terms, data.space, model.kernel, x),
+            train_yvar=data.yvar_column(data.pending_x.shape[0]),
         )
         if believer is not None:
             return CachedPosteriorLogEI(believer.model, best_f=best, maximize=maximize)

@@ -255,6 +255,8 @@ class Storage(abc.ABC):
         values: Mapping[str, float] | None,
         *,
         idempotency_key: IdempotencyKey | None = None,
+        sems: Mapping[str, float] | None = None,
+        episodes: Mapping[str, Sequence[float]] | None = None,
     ) -> TrialWrite:
         """Complete or fail a pending trial; bumps the version.
 
@@ -274,6 +276,10 @@ class Storage(abc.ABC):
             status: ``"completed"`` (``values`` required) or ``"failed"`` (``values`` None).
             values: The reported metrics.
             idempotency_key: The request's ``Idempotency-Key``, or ``None``.
+            sems: Standard errors of metrics of ``values`` (finite, non-negative), or
+                ``None``.
+            episodes: Episodes' values (at least 2) of metrics of ``values`` (which holds
+                their mean), or ``None``.
 
         Raises:
             NotFoundError: No such study, or no such trial in it.

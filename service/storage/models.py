@@ -163,6 +163,12 @@ class TrialRow(Base):
     #: Of a trial the GP suggested: the fitted kernel of the model the ask used (for
     #: ``auto``, the one chosen then); ``None`` otherwise and before migration 0006.
     suggested_kernel: Mapped[str | None] = mapped_column(String(16))
+    #: Of a completed trial told with standard errors (or episodes): metric -> standard
+    #: error of its value; else ``None`` (and before migration 0007).
+    sems: Mapped[dict[str, Any] | None]
+    #: Of a completed trial told with episodes: metric -> the episodes' values (``values``
+    #: holds their mean); else ``None``.
+    episodes: Mapped[dict[str, Any] | None]
 
 
 class IdempotencyKeyRow(Base):

@@ -162,6 +162,9 @@ class TrialRecord:
             (and ones asked before the service recorded it).
         suggested_kernel: Of a trial the GP suggested, the fitted kernel of the model the
             ask used (for ``auto``, the one chosen then); else ``None``.
+        sems: Of a completed trial told with standard errors (or episodes): metric ->
+            standard error of its value; else ``None``.
+        episodes: Of a completed trial told with episodes: metric -> their values.
     """
 
     id: str
@@ -179,6 +182,8 @@ class TrialRecord:
     lease_expires_at: datetime | None = None
     suggested_by: Suggester | None = None
     suggested_kernel: FittedKernelName | None = None
+    sems: FrozenJSON | None = None
+    episodes: FrozenJSON | None = None
 
     @property
     def is_finished(self) -> bool:
@@ -201,6 +206,8 @@ class TrialRecord:
                 "lease_expires_at": self.lease_expires_at,
                 "failure_reason": self.failure_reason,
                 "suggested_kernel": self.suggested_kernel,
+                "sems": thaw_json(self.sems),
+                "episodes": thaw_json(self.episodes),
             }
         )
 

@@ -628,8 +628,11 @@ class SQLStorage(Storage):
         values: Mapping[str, float] | None,
         *,
         idempotency_key: IdempotencyKey | None = None,
+        sems: Mapping[str, float] | None = None,
+        episodes: Mapping[str, Sequence[float]] | None = None,
     ) -> TrialWrite:
         values_json = _checked_finish(status, values)
+        sems_json, episodes_json = _checked_noise(values_json, sems, episodes)
         _check_idempotency_key(idempotency_key)
         with self._writing() as session:
             study, now, replayed = self._keyed_write(session, study_id, idempotency_key)
@@ -637,7 +640,12 @@ class SQLStorage(Storage):
                 return replayed
             trial = _find_trial(session, study_id, trial_id)
             if trial.status != "pending":
-                same = trial.status == status and trial.values == values_json
+                same = (trial.status, trial.values, trial.sems, trial.episodes) == (
+                    status,
+                    values_json,
+                    sems_json,
+                    episodes_json,
+                )
                 if not same or trial.failure_reason == "lease_expired":
                     # Committed first: the expiry this transaction found is kept.
                     raise _CommitThenRaise(self._not_pending(trial, "takes no other result"))
@@ -645,6 +653,7 @@ class SQLStorage(Storage):
             else:
                 trial.status = status
                 trial.values = values_json
+                trial.sems, trial.episodes = sems_json, episodes_json
                 trial.finished_at = now
                 trial.failure_reason = "reported" if status == "failed" else None
                 study.version += 1
@@ -969,6 +978,8 @@ def _trial_record(row: TrialRow, lease: timedelta | None) -> TrialRecord:
         lease_expires_at=expires,
         suggested_by=cast(Suggester | None, row.suggested_by),
         suggested_kernel=cast(FittedKernelName | None, row.suggested_kernel),
+        sems=freeze_json(row.sems) if row.sems is not None else None,
+        episodes=freeze_json(row.episodes) if row.episodes is not None else None,
     )
 
 
@@ -996,6 +1007,32 @@ def _checked_finish(status: str, values: Mapping[str, float] | None) -> dict[str
     raise InvalidInputError(
         f"status: must be 'completed' or 'failed', got {status!r}", field="status"
     )
+
+
+def _checked_noise(
+    values: Mapping[str, float] | None,
+    sems: Mapping[str, float] | None,
+    episodes: Mapping[str, Sequence[float]] | None,
+) -> tuple[dict[str, float] | None, dict[str, list[float]] | None]:
+    """The standard errors and episodes to store: only of told metrics, sems finite and
+    non-negative, at least 2 finite episodes per metric."""
+    sems_json = json_copy(dict(sems), field="sems") if sems is not None else None
+    for name, sem in (sems_json or {}).items():
+        if values is None or name not in values:
+            raise InvalidInputError(f"sems.{name}: no value told for it", field=f"sems.{name}")
+        if not isinstance(sem, int | float) or isinstance(sem, bool) or sem < 0:
+            raise InvalidInputError(
+                f"sems.{name}: must be a non-negative number", field=f"sems.{name}"
+            )
+    if episodes is None:
+        return sems_json, None
+    episodes_json = json_copy({k: list(v) for k, v in episodes.items()}, field="episodes")
+    for name, runs in episodes_json.items():
+        if values is None or name not in values or len(runs) < 2:
+            raise InvalidInputError(
+                f"episodes.{name}: at least 2 values of a told metric", field=f"episodes.{name}"
+            )
+    return sems_json, episodes_json
 
 
 def _check_idempotency_key(idempotency: IdempotencyKey | None) -> None:

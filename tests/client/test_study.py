@@ -156,3 +156,28 @@ def test_optimize_on_the_failing_task_tells_its_aborted_rollouts_failed(client: 
             aborted.add(trial.number)
     assert failed == aborted and 0 < len(failed) < 6
     assert {t.failure_reason for t in trials if t.status == "failed"} == {"reported"}
+
+
+def test_a_noisy_tell_carries_sems_or_episodes_and_best_ranks_by_the_model(
+    client: Client,
+) -> None:
+    study = Study.create(client, "noisy", tiny_space(), n_initial=10, seed=4)
+    trials = study.ask(4, worker_id="robot")
+    study.tell(trials[0], 1.0, sems=0.01)
+    study.tell(trials[1], {"cost": 0.2, "f1": 3.0}, sems={"cost": 0.6})  # lucky, noisy
+    study.tell(trials[2], episodes=[0.8, 0.9, 1.0])
+    study.tell(trials[3], episodes={"cost": [1.0, 1.1], "f1": [2.0, 2.5]})
+    told = {t.number: t for t in study.trials()}
+    assert told[trials[1].number].sems == {"cost": 0.6}
+    third = told[trials[2].number]
+    assert third.values == {"cost": pytest.approx(0.9)} and third.episodes == {
+        "cost": [0.8, 0.9, 1.0]
+    }
+    assert third.sems is not None and third.sems["cost"] == pytest.approx(0.1 / 3**0.5)
+    observed = study.best(by="observed")
+    assert observed is not None and observed.number == trials[1].number
+    by_model = study.best(by="model")
+    assert by_model is not None and by_model.number == trials[2].number
+    assert study.best() == by_model  # noise was told: by the model
+    with pytest.raises(ValueError):
+        study.tell(trials[0], failed=True, sems=0.1)

@@ -11,6 +11,7 @@ from gmmbo.client.schema import (
     AskRequest,
     AskResponse,
     AttachRequest,
+    BestBy,
     ErrorBody,
     ModelSummary,
     PredictRequest,
@@ -104,8 +105,9 @@ def tell(
     owner: OwnerDep,
     idempotency_key: IdempotencyKeyDep = None,
 ) -> TrialPublic:
-    """Report a trial's result (`values`, which must hold the objective's metric) or its
-    failure (`status: "failed"`). An identical repeated tell returns the same trial; a
+    """Report a trial's result (`values`, which must hold the objective's metric, with
+    optional `sems`; or `episodes` of a metric, stored with their mean and its standard
+    error) or its failure (`status: "failed"`). An identical repeated tell returns the same trial; a
     different tell on a finished trial is 409 `trial_finished`, any tell on a trial whose
     lease expired 409 `trial_expired`. With an `Idempotency-Key`, a retry gets the first
     response back."""
@@ -180,9 +182,14 @@ def heartbeat(
 
 
 @router.get("/best", response_model=TrialPublic, responses=ERRORS)
-def best_trial(study_id: str, operations: OperationsDep, owner: OwnerDep) -> TrialPublic:
-    """The best completed trial (409 `no_completed_trials` while there is none)."""
-    return operations.best(study_id, owner).to_public()
+def best_trial(
+    study_id: str, operations: OperationsDep, owner: OwnerDep, by: BestBy | None = None
+) -> TrialPublic:
+    """The best completed trial (409 `no_completed_trials` while there is none). `by=model`:
+    the one with the best posterior mean of the GP (noise-aware: a lucky noisy value does
+    not win); `by=observed`: the best told value. Default: `model` for a study with any
+    trial told with `sems` or `episodes`, else `observed`."""
+    return operations.best(study_id, owner, by=by).to_public()
 
 
 @router.get("/model", response_model=ModelSummary, responses=ERRORS)

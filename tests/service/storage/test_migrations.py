@@ -46,7 +46,7 @@ def test_upgrade_creates_the_schema_on_an_empty_database(empty_engine: Engine) -
 
     upgrade_database(empty_engine)
 
-    assert current_revision(empty_engine) == head_revision() == "0006"
+    assert current_revision(empty_engine) == head_revision() == "0007"
     tables = {"studies", "trials", "idempotency_keys", "api_keys", "alembic_version"}
     assert tables <= set(inspect(empty_engine).get_table_names())
 
@@ -388,3 +388,24 @@ def test_trials_asked_before_0006_keep_their_suggester_and_have_no_kernel(
             ("gp", None),
             ("gp", "trajectory"),
         ]
+
+
+def test_trials_of_0002_have_no_noise_and_take_sems_and_episodes_after_0007(
+    empty_database_url: str,
+) -> None:
+    study_id = _study_with_an_old_trial(empty_database_url, "0002", None)
+    with SQLStorage(empty_database_url) as storage:
+        (old,) = storage.list_trials(study_id)
+        assert (old.sems, old.episodes) == (None, None)
+        written = storage.finish_trial(
+            study_id,
+            old.id,
+            "completed",
+            {"cost": 0.5, "f1": 1.0},
+            sems={"cost": 0.1},
+            episodes={"f1": [0.5, 1.5]},
+        )
+        assert written.trial.to_public().sems == {"cost": 0.1}
+        (told,) = storage.list_trials(study_id)
+        assert told.to_public().episodes == {"f1": [0.5, 1.5]}
+        assert told.to_public().sems == {"cost": 0.1}
