@@ -182,6 +182,9 @@ class LocalService:
             self.database_url,
             "--log-level",
             self.log_level,
+            # A launcher killed with SIGKILL (a test or benchmark run cut short) must not
+            # leave its server running: it shuts down once this process is gone.
+            "--exit-with-parent",
             *self.args,
         ]
         if self._log is None:

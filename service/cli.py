@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
+import os
+import signal
 import sys
+import threading
+import time
 
 from pydantic import ValidationError
 
@@ -34,11 +38,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--log-level", help="debug, info (default), warning, error")
     parser.add_argument(
+        "--exit-with-parent",
+        action="store_true",
+        help="shut down (as on SIGTERM) when the process that started this one exits: for "
+        "launchers such as the SDK's LocalService, so that a killed benchmark or test run "
+        "leaves no server behind",
+    )
+    parser.add_argument(
         "--allow-open",
         action="store_true",
         help="listen on a non-loopback address without API keys (anyone who can reach it "
         "can read and change every study)",
     )
+
+
+def watch_parent(parent_pid: int, interval: float = 1.0) -> threading.Thread:
+    """Send this process SIGTERM (uvicorn's graceful shutdown) once its parent is gone: an
+    orphan is re-parented, so its parent pid changes. A daemon thread, started here."""
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(interval)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    thread = threading.Thread(target=watch, name="gmmbo-parent-watch", daemon=True)
+    thread.start()
+    return thread
 
 
 def is_loopback(host: str) -> bool:
@@ -107,6 +132,8 @@ def run(args: argparse.Namespace) -> int:
         access_log=False,
     )
     server = uvicorn.Server(config)
+    if args.exit_with_parent:
+        watch_parent(os.getppid())
     if settings.port:  # port 0: the system picks one, uvicorn's own log line names it
         shown = "localhost" if settings.host in ("0.0.0.0", "::") else settings.host
         shown = f"[{shown}]" if ":" in shown else shown

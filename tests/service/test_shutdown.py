@@ -142,3 +142,52 @@ def test_sigterm_during_asks_loses_nothing(database_url: str, tmp_path: Path) ->
         per_worker[trial["worker_id"]] = per_worker.get(trial["worker_id"], 0) + 1
     assert all(count == 1 for count in per_worker.values()), per_worker
     assert all(len(trials) == 1 for trials in retried.values())
+
+
+LAUNCHER = """
+import sys, time
+from gmmbo.commands.local_service import LocalService
+
+service = LocalService(log_level="warning")
+service.start()
+print(service.pid, service.url, flush=True)
+time.sleep(600)
+"""
+
+
+def test_a_server_whose_launcher_was_killed_shuts_down(tmp_path: Path) -> None:
+    """``LocalService`` starts ``gmmbo serve --exit-with-parent``: when the process that
+    launched it dies by SIGKILL (a test or benchmark run cut short, which cannot stop its
+    children), the server notices it was orphaned and shuts down instead of running on."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    launcher = subprocess.Popen(
+        [sys.executable, "-c", LAUNCHER], stdout=subprocess.PIPE, text=True, cwd=tmp_path
+    )
+    try:
+        assert launcher.stdout is not None
+        pid_text, url = launcher.stdout.readline().split()
+        pid = int(pid_text)
+        assert httpx.get(f"{url}/healthz", timeout=10).status_code == 200
+    finally:
+        launcher.kill()
+        launcher.wait()
+        if launcher.stdout is not None:
+            launcher.stdout.close()
+
+    def alive() -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        # A zombie (no parent reaped it yet) has exited too.
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().split(")")[-1].split()[0] != "Z"
+
+    deadline = time.monotonic() + 120  # a bound on waiting, not a timing assertion
+    while alive() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not alive(), f"the orphaned server (pid {pid}) is still running"
