@@ -26,6 +26,10 @@ Methods, each with its own documented defaults (no tuning for this benchmark):
 * ``auto-tr``: ``auto`` in a study with a trust region (``trust_region: {}``, TuRBO-1's
   defaults: the acquisition is optimised in a box around the best trial that grows on
   improvements and shrinks on failures; ``gmmbo.service.bo.trust_region``).
+* ``auto-nofail``: ``auto`` in a study with ``learn_failures: false``: trials told failed
+  are ignored, as the service did before issue 14 part 3 (no failure model, failed policies
+  not in the duplicate check); the baseline of the failure model on the failing tasks (F1,
+  A1F), where ``failed_rollouts`` counts the rollouts each run wasted.
 * ``optuna-gp``, ``optuna-tpe``: Optuna's ``GPSampler`` and ``TPESampler`` with their defaults
   (10 random startup trials), ask/tell in-process. GPSampler optimises its acquisition with
   batched L-BFGS-B when ``greenlet`` is importable (Optuna's recommendation; it is in the
@@ -129,7 +133,7 @@ from gmmbo.commands.local_service import LocalService
 from gmmbo.commands.signals import sigterm_as_interrupt
 from gmmbo.service.bo.space import DTYPE, PolicySpace
 from gmmbo.simulator.adaptation import ADAPTATION_TASKS, AdaptationTask, adaptation_task_named
-from gmmbo.simulator.suite import SUITE, SuiteTask, suite_task
+from gmmbo.simulator.suite import FAILING_TASKS, SUITE, SuiteTask, suite_task
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "benchmarks" / "out" / "search"
@@ -138,8 +142,8 @@ SCHEMA_VERSION = 2
 #: The tasks a run may name: the suite (the default) and the adaptation tasks A1 and A1F
 #: (issue 15: the space is built around a demonstration, which Optuna enqueues first and
 #: from which CMA-ES starts, and the table adds rollouts to success; in A1F contact fails
-#: the rollout).
-TASKS: tuple[str, ...] = SUITE + ADAPTATION_TASKS
+#: the rollout), and F1, whose elbow limit fails rollouts (issue 14 part 3).
+TASKS: tuple[str, ...] = SUITE + ADAPTATION_TASKS + FAILING_TASKS
 #: The names of the first version of this benchmark (one default task, two objectives).
 TASK_ALIASES = {"f1": "T0-f1", "f2": "T0-f2"}
 SERVICE_KERNELS: tuple[KernelName, ...] = (
@@ -154,6 +158,8 @@ SERVICE_KERNELS: tuple[KernelName, ...] = (
 #: trust region at TuRBO-1's defaults (issue 15 part 3).
 SERVICE_VARIANTS: dict[str, tuple[KernelName, dict[str, Any]]] = {
     "auto-tr": ("auto", {"trust_region": {}}),
+    # The service before issue 14 part 3: failed trials ignored (no failure model).
+    "auto-nofail": ("auto", {"learn_failures": False}),
 }
 SERVICE_METHODS: tuple[str, ...] = (*SERVICE_KERNELS, *SERVICE_VARIANTS)
 #: The single kernels ``auto`` is compared with in the "Done when" check.
@@ -167,6 +173,7 @@ DONE_STRICT: tuple[str, ...] = ("optuna-gp", "ax")
 LABELS = {
     "auto": "gmmbo auto",
     "auto-tr": "gmmbo auto, trust region",
+    "auto-nofail": "gmmbo auto, failures ignored",
     "trajectory": "gmmbo trajectory",
     "ppk-smooth": "gmmbo ppk-smooth",
     "euclidean": "gmmbo euclidean",
@@ -182,6 +189,7 @@ LABELS = {
 COLOURS = {
     "auto": "#000000",
     "auto-tr": "#7f8c8d",
+    "auto-nofail": "#bdc3c7",
     "trajectory": "#27ae60",
     "ppk-smooth": "#d4ac0d",
     "euclidean": "#8e44ad",
@@ -503,26 +511,30 @@ def run_service(
     runner: ServiceRunner,
     extra: dict[str, Any],
     trust_region: dict[str, Any] | None = None,
+    learn_failures: bool = True,
 ) -> None:
     client = runner.ensure()
     log = rollouts.log
     kwargs: dict[str, Any] = {}
     if settings.service_n_initial is not None:
         kwargs["n_initial"] = settings.service_n_initial
+    suffix = ("-tr" if trust_region is not None else "") + ("" if learn_failures else "-nofail")
     study = Study.create(
         client,
-        f"search-{log.task}-{kernel}{'-tr' if trust_region is not None else ''}-seed{seed}",
+        f"search-{log.task}-{kernel}{suffix}-seed{seed}",
         rollouts.task.space(),
         metric=log.metric,
         goal=log.goal,
         kernel=kernel,
         seed=seed,
         trust_region=trust_region,
+        learn_failures=learn_failures,
         **kwargs,
     )
     extra["study_id"] = study.id
     extra["n_initial"] = study.info.n_initial
     extra["kernel"] = study.info.kernel
+    extra["learn_failures"] = study.info.learn_failures
 
     def evaluate(policy: GMMPolicy) -> dict[str, float]:
         if rollouts(policy) is None:
@@ -1609,7 +1621,7 @@ def main(argv: list[str] | None = None) -> int:
         type=lambda s: parse_list(s, TASKS, "--tasks", TASK_ALIASES),
         default=None,
         help=f"comma-separated, default the suite: {','.join(SUITE)} (f1, f2: T0-f1, T0-f2); "
-        f"also {','.join(ADAPTATION_TASKS)}",
+        f"also {','.join(ADAPTATION_TASKS + FAILING_TASKS)}",
     )
     parser.add_argument("--seeds", type=parse_seeds, default=None, help="e.g. 0-9 or 0,3,5")
     parser.add_argument("--budget", type=int, default=None, help="rollouts per run")

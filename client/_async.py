@@ -131,6 +131,7 @@ class AsyncClient(BaseClient):
         seed: int | None = None,
         load_if_exists: bool = False,
         trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
+        learn_failures: bool = True,
     ) -> StudyPublic:
         """Create a study (``POST /v1/studies``).
 
@@ -151,15 +152,15 @@ class AsyncClient(BaseClient):
             trust_region: Optimise the acquisition in a TuRBO-style box around the best
                 trial (``{}`` for TuRBO-1's defaults; see ``TrustRegionSpec``); ``None``:
                 over the whole space.
+            learn_failures: Learn from trials told failed (default): a failure model
+                weighs the acquisition by the probability of success and failed policies are
+                never suggested again; ``False`` ignores failed trials.
 
         Not retried after a timeout or a dropped response (it would create a second study),
         except with ``load_if_exists``, which finds the first one again.
         """
-        return await self._send(
-            self._create_study(
-                name, space, metric, goal, kernel, n_initial, seed, load_if_exists, trust_region
-            )
-        )
+        options = (n_initial, seed, load_if_exists, trust_region, learn_failures)
+        return await self._send(self._create_study(name, space, metric, goal, kernel, *options))
 
     async def get_study(self, study_id: str) -> StudyPublic:
         """One study with its trial counts (``NotFoundError`` if there is none)."""

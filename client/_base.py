@@ -318,6 +318,7 @@ class BaseClient:
         seed: int | None,
         load_if_exists: bool = False,
         trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
+        learn_failures: bool = True,
     ) -> Call[StudyPublic]:
         body = StudyCreate(
             name=name,
@@ -331,6 +332,7 @@ class BaseClient:
                 if trust_region is None or isinstance(trust_region, TrustRegionSpec)
                 else TrustRegionSpec.model_validate(trust_region)
             ),
+            learn_failures=learn_failures,
         )
         if load_if_exists:  # the service finds the study again: safe to repeat
             return Call(

@@ -808,6 +808,12 @@ class StudyCreate(WireModel):
         description="Optimise the acquisition in a TuRBO-style box around the best trial "
         "(`{}` for the defaults); null: over the whole space",
     )
+    learn_failures: bool = Field(
+        default=True,
+        description="Learn from trials told failed: a failure model weighs the acquisition "
+        "and failed policies are never suggested again (false: failed trials are ignored, "
+        "as before issue 14)",
+    )
 
     @model_validator(mode="after")
     def _check_kernel(self) -> StudyCreate:
@@ -830,6 +836,7 @@ class StudyPublic(WireModel):
     n_initial: WireInt
     seed: WireInt | None
     trust_region: TrustRegionSpec | None = None
+    learn_failures: bool = True
     created_at: datetime
     n_trials: WireInt = 0
     n_completed: WireInt = 0

@@ -132,6 +132,7 @@ class Study:
         seed: int | None = None,
         load_if_exists: bool = False,
         trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
+        learn_failures: bool = True,
     ) -> Study:
         """Create a study on the service (see :meth:`client.Client.create_study`).
 
@@ -150,6 +151,7 @@ class Study:
             seed=seed,
             load_if_exists=load_if_exists,
             trust_region=trust_region,
+            learn_failures=learn_failures,
         )
         return cls(client, info)
 

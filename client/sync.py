@@ -130,6 +130,7 @@ class Client(BaseClient):
         seed: int | None = None,
         load_if_exists: bool = False,
         trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
+        learn_failures: bool = True,
     ) -> StudyPublic:
         """Create a study (``POST /v1/studies``).
 
@@ -150,6 +151,9 @@ class Client(BaseClient):
             trust_region: Optimise the acquisition in a TuRBO-style box around the best
                 trial (``{}`` for TuRBO-1's defaults; see ``TrustRegionSpec``); ``None``:
                 over the whole space.
+            learn_failures: Learn from trials told failed (default): a failure model
+                weighs the acquisition by the probability of success and failed policies are
+                never suggested again; ``False`` ignores failed trials.
 
         Not retried after a timeout or a dropped response (it would create a second study),
         except with ``load_if_exists``, which finds the first one again.
@@ -164,6 +168,7 @@ class Client(BaseClient):
             seed,
             load_if_exists,
             trust_region=trust_region,
+            learn_failures=learn_failures,
         )
         return self._send(call)
 

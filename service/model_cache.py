@@ -224,7 +224,7 @@ class ModelCache:
             ),
             pending_x=self._encode(pending, entry),
             n_trials=snapshot.study.n_trials,
-            failed_x=self._encode(failed, entry) if failed else None,
+            failed_x=self._encode(failed, entry) if failed and spec.learn_failures else None,
             completed_yvar=known_variances(completed, metric),
         )
 

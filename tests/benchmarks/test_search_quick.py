@@ -380,3 +380,19 @@ def test_auto_with_a_trust_region_runs_on_a1f_where_contact_fails_the_rollout(
     assert "RolloutAbortedError" in run["rollout_errors"][0]
     model = run["extra"]["model"]
     assert model["trust_region"] is not None and model["trust_region"]["length"] > 0
+
+
+def test_auto_with_and_without_the_failure_model_run_on_f1(tmp_path: Path) -> None:
+    """``auto-nofail`` is ``auto`` in a study with ``learn_failures: false`` (the service
+    before the failure model); on F1 the elbow limit fails rollouts, told failed and counted."""
+    result = run_search(tmp_path, "--tasks", "F1", "--methods", "auto,auto-nofail", "--seeds", "0")
+
+    assert result.returncode == 0, result.stderr[-4000:] + result.stdout[-4000:]
+    runs = {run["method"]: run for run in load(tmp_path)["runs"]}
+    assert set(runs) == {"auto", "auto-nofail"}
+    for method, learns in (("auto", True), ("auto-nofail", False)):
+        run = runs[method]
+        assert run["status"] == "ok", run["error"]
+        assert run["extra"]["learn_failures"] is learns
+        assert run["failed_rollouts"] == sum(v is None for v in run["values"]) >= 1
+        assert all("RolloutAbortedError" in e for e in run["rollout_errors"])

@@ -70,3 +70,15 @@ def test_a_study_without_told_failures_reports_no_failure_model(client: httpx.Cl
     response = client.get(f"/v1/studies/{study_id}/model")
     assert response.status_code == 200, response.text
     assert ModelSummary.model_validate(response.json()).failures is None
+
+
+def test_a_study_that_does_not_learn_failures_ignores_them(client: httpx.Client) -> None:
+    study_id = create_study(client, n_initial=2, learn_failures=False)
+    assert client.get(f"/v1/studies/{study_id}").json()["learn_failures"] is False
+    attach_completed(client, study_id, 3, seed=5)
+    (trial,) = ask(client, study_id, worker_id="robot")
+    told = {"trial_id": trial["id"], "status": "failed"}
+    assert client.post(f"/v1/studies/{study_id}/tell", json=told).status_code == 200
+    response = client.get(f"/v1/studies/{study_id}/model")
+    assert response.status_code == 200, response.text
+    assert ModelSummary.model_validate(response.json()).failures is None
