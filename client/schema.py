@@ -980,9 +980,15 @@ class TellRequest(WireModel):
         for metric in self.sems or {}:
             if metric not in told:
                 raise ValueError(f"sems.{metric}: a standard error of a metric not in values")
-        for metric in self.episodes or {}:
+        for metric, episodes in (self.episodes or {}).items():
             if metric in told:
                 raise ValueError(f"episodes.{metric}: the metric is in values too; give one")
+            try:
+                _mean_and_sem(episodes)
+            except (OverflowError, ValueError):
+                raise ValueError(
+                    f"episodes.{metric}: their mean and spread must be finite numbers"
+                ) from None
         return self
 
     def observed(self) -> tuple[dict[str, float] | None, dict[str, float] | None]:
@@ -993,11 +999,23 @@ class TellRequest(WireModel):
         values = dict(self.values or {})
         sems = dict(self.sems or {})
         for metric, episodes in (self.episodes or {}).items():
-            n = len(episodes)
-            mean = math.fsum(episodes) / n
-            variance = math.fsum((v - mean) ** 2 for v in episodes) / (n - 1)
-            values[metric], sems[metric] = mean, math.sqrt(variance / n)
+            values[metric], sems[metric] = _mean_and_sem(episodes)
         return values, sems or None
+
+
+def _mean_and_sem(episodes: Sequence[float]) -> tuple[float, float]:
+    """The mean of ``n >= 2`` values and its standard error (sample std / sqrt(n)).
+
+    Raises:
+        OverflowError, ValueError: the mean or the spread is not a finite number.
+    """
+    n = len(episodes)
+    mean = math.fsum(episodes) / n
+    variance = math.fsum((v - mean) ** 2 for v in episodes) / (n - 1)
+    sem = math.sqrt(variance / n)
+    if not (math.isfinite(mean) and math.isfinite(sem)):
+        raise ValueError("not finite")
+    return mean, sem
 
 
 class AttachRequest(WireModel):

@@ -84,7 +84,10 @@ def known_variances(completed: Sequence[TrialRecord], metric: str) -> torch.Tens
     sems = [(t.sems or {}).get(metric) for t in completed]
     if all(sem is None for sem in sems):
         return None
-    return torch.tensor([0.0 if s is None else float(s) ** 2 for s in sems], dtype=DTYPE)
+    # A standard error past 1e100 says as little as 1e100 (and its square must stay finite).
+    return torch.tensor(
+        [0.0 if s is None else min(float(s), 1e100) ** 2 for s in sems], dtype=DTYPE
+    )
 
 
 def is_reported_failure(trial: TrialRecord) -> bool:

@@ -56,6 +56,7 @@ def test_sems_and_episodes_are_stored_and_episodes_give_their_mean(client: httpx
         ({"values": {"cost": 1.0}, "sems": {"f1": 0.1}}, "sems.f1"),
         ({"values": {"cost": 1.0}, "episodes": {"cost": [1.0, 2.0]}}, "episodes.cost"),
         ({"episodes": {"cost": [1.0]}}, "episodes.cost"),
+        ({"episodes": {"cost": [1e308, 1e308, -1e308]}}, "episodes.cost"),  # overflows
         ({"status": "failed", "sems": {"cost": 0.1}}, "sems"),
         ({"episodes": {"f1": [1.0, 2.0]}}, "values.cost"),
     ],
@@ -115,3 +116,16 @@ def test_best_of_a_study_without_noise_is_by_observed_value(client: httpx.Client
         assert tell_body(client, study_id, {"trial_id": trial["id"], "values": {"cost": value}})
     best = client.get(f"/v1/studies/{study_id}/best").json()
     assert best["values"] == {"cost": 1.0} and best["sems"] is None
+
+
+def test_a_huge_standard_error_is_taken_and_the_trial_barely_counts(client: httpx.Client) -> None:
+    study_id = create_study(client, n_initial=2, kernel="euclidean")
+    values = [(1.0, 0.01), (2.0, 0.01), (-50.0, 1e200)]
+    for trial, (value, sem) in zip(ask(client, study_id, count=3), values, strict=True):
+        body = {"trial_id": trial["id"], "values": {"cost": value}, "sems": {"cost": sem}}
+        assert tell_body(client, study_id, body).status_code == 200
+    best = client.get(f"/v1/studies/{study_id}/best")
+    assert best.status_code == 200, best.text
+    assert best.json()["values"] == {"cost": 1.0}  # not the -50 told with a standard error 1e200
+    (suggested,) = ask(client, study_id)  # the GP asks past the design with it
+    assert suggested["status"] == "pending"
