@@ -30,6 +30,9 @@ Methods, each with its own documented defaults (no tuning for this benchmark):
   are ignored, as the service did before issue 14 part 3 (no failure model, failed policies
   not in the duplicate check); the baseline of the failure model on the failing tasks (F1,
   A1F), where ``failed_rollouts`` counts the rollouts each run wasted.
+* ``auto-div``: ``auto`` with ``divergence_bound: 4.0`` (every suggestion within that
+  normalised PPK distance of the space's centre; ``gmmbo.service.bo.divergence``): for the
+  adaptation tasks, whose spaces have a centre (skipped elsewhere).
 * ``optuna-gp``, ``optuna-tpe``: Optuna's ``GPSampler`` and ``TPESampler`` with their defaults
   (10 random startup trials), ask/tell in-process. GPSampler optimises its acquisition with
   batched L-BFGS-B when ``greenlet`` is importable (Optuna's recommendation; it is in the
@@ -160,6 +163,9 @@ SERVICE_VARIANTS: dict[str, tuple[KernelName, dict[str, Any]]] = {
     "auto-tr": ("auto", {"trust_region": {}}),
     # The service before issue 14 part 3: failed trials ignored (no failure model).
     "auto-nofail": ("auto", {"learn_failures": False}),
+    # Adaptation tasks only (a space with a centre): within half of A1's box by PPK
+    # distance (random policies of it lie at 2.3-5.0 from the demonstration, median 3.9).
+    "auto-div": ("auto", {"divergence_bound": 4.0}),
 }
 SERVICE_METHODS: tuple[str, ...] = (*SERVICE_KERNELS, *SERVICE_VARIANTS)
 #: The single kernels ``auto`` is compared with in the "Done when" check.
@@ -174,6 +180,7 @@ LABELS = {
     "auto": "gmmbo auto",
     "auto-tr": "gmmbo auto, trust region",
     "auto-nofail": "gmmbo auto, failures ignored",
+    "auto-div": "gmmbo auto, divergence bound 4",
     "trajectory": "gmmbo trajectory",
     "ppk-smooth": "gmmbo ppk-smooth",
     "euclidean": "gmmbo euclidean",
@@ -190,6 +197,7 @@ COLOURS = {
     "auto": "#000000",
     "auto-tr": "#7f8c8d",
     "auto-nofail": "#bdc3c7",
+    "auto-div": "#95a5a6",
     "trajectory": "#27ae60",
     "ppk-smooth": "#d4ac0d",
     "euclidean": "#8e44ad",
@@ -512,6 +520,7 @@ def run_service(
     extra: dict[str, Any],
     trust_region: dict[str, Any] | None = None,
     learn_failures: bool = True,
+    divergence_bound: float | None = None,
 ) -> None:
     client = runner.ensure()
     log = rollouts.log
@@ -519,6 +528,7 @@ def run_service(
     if settings.service_n_initial is not None:
         kwargs["n_initial"] = settings.service_n_initial
     suffix = ("-tr" if trust_region is not None else "") + ("" if learn_failures else "-nofail")
+    suffix += "-div" if divergence_bound is not None else ""
     study = Study.create(
         client,
         f"search-{log.task}-{kernel}{suffix}-seed{seed}",
@@ -529,6 +539,7 @@ def run_service(
         seed=seed,
         trust_region=trust_region,
         learn_failures=learn_failures,
+        divergence_bound=divergence_bound,
         **kwargs,
     )
     extra["study_id"] = study.id
@@ -910,6 +921,8 @@ def one_run(
         if method in SERVICE_METHODS:
             kernel, options = SERVICE_VARIANTS.get(method, (cast(KernelName, method), {}))
             reason = service_skip_reason(kernel, task.space())
+            if "divergence_bound" in options and task.space().centre is None:
+                reason = "the task's space has no centre to bound the divergence from"
             if reason is not None:
                 raise SkipRun(reason)
             runner.ensure()  # a (re)start of the service is not the run's time

@@ -132,6 +132,7 @@ class AsyncClient(BaseClient):
         load_if_exists: bool = False,
         trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
         learn_failures: bool = True,
+        divergence_bound: float | None = None,
     ) -> StudyPublic:
         """Create a study (``POST /v1/studies``).
 
@@ -155,12 +156,18 @@ class AsyncClient(BaseClient):
             learn_failures: Learn from trials told failed (default): a failure model
                 weighs the acquisition by the probability of success and failed policies are
                 never suggested again; ``False`` ignores failed trials.
+            divergence_bound: Keep every suggestion within this normalised PPK distance of
+                ``space.centre`` (a space built with ``SpaceSpec.around``); ``None``: no bound.
 
         Not retried after a timeout or a dropped response (it would create a second study),
         except with ``load_if_exists``, which finds the first one again.
         """
         options = (n_initial, seed, load_if_exists, trust_region, learn_failures)
-        return await self._send(self._create_study(name, space, metric, goal, kernel, *options))
+        return await self._send(
+            self._create_study(
+                name, space, metric, goal, kernel, *options, divergence_bound=divergence_bound
+            )
+        )
 
     async def get_study(self, study_id: str) -> StudyPublic:
         """One study with its trial counts (``NotFoundError`` if there is none)."""

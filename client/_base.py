@@ -319,6 +319,7 @@ class BaseClient:
         load_if_exists: bool = False,
         trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
         learn_failures: bool = True,
+        divergence_bound: float | None = None,
     ) -> Call[StudyPublic]:
         body = StudyCreate(
             name=name,
@@ -333,6 +334,7 @@ class BaseClient:
                 else TrustRegionSpec.model_validate(trust_region)
             ),
             learn_failures=learn_failures,
+            divergence_bound=divergence_bound,
         )
         if load_if_exists:  # the service finds the study again: safe to repeat
             return Call(

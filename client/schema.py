@@ -814,9 +814,21 @@ class StudyCreate(WireModel):
         "and failed policies are never suggested again (false: failed trials are ignored, "
         "as before issue 14)",
     )
+    divergence_bound: float | None = Field(
+        default=None,
+        gt=0.0,
+        le=1e6,
+        description="Keep every suggestion within this normalised PPK distance (eq. 2) of "
+        "`space.centre` (a space built around a policy); null: no bound",
+    )
 
     @model_validator(mode="after")
     def _check_kernel(self) -> StudyCreate:
+        if self.divergence_bound is not None and self.space.centre is None:
+            raise ValueError(
+                "divergence_bound: bounds the distance from space.centre, and the space has "
+                "none; build it around a policy (SpaceSpec.around)"
+            )
         if self.kernel == "trajectory" and self.space.gmr is None:
             raise ValueError(
                 "kernel: 'trajectory' compares GMR trajectories; declare space.gmr "
@@ -837,6 +849,7 @@ class StudyPublic(WireModel):
     seed: WireInt | None
     trust_region: TrustRegionSpec | None = None
     learn_failures: bool = True
+    divergence_bound: float | None = None
     created_at: datetime
     n_trials: WireInt = 0
     n_completed: WireInt = 0

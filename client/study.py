@@ -133,6 +133,7 @@ class Study:
         load_if_exists: bool = False,
         trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
         learn_failures: bool = True,
+        divergence_bound: float | None = None,
     ) -> Study:
         """Create a study on the service (see :meth:`client.Client.create_study`).
 
@@ -152,6 +153,7 @@ class Study:
             load_if_exists=load_if_exists,
             trust_region=trust_region,
             learn_failures=learn_failures,
+            divergence_bound=divergence_bound,
         )
         return cls(client, info)
 

@@ -131,6 +131,7 @@ class Client(BaseClient):
         load_if_exists: bool = False,
         trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
         learn_failures: bool = True,
+        divergence_bound: float | None = None,
     ) -> StudyPublic:
         """Create a study (``POST /v1/studies``).
 
@@ -154,6 +155,8 @@ class Client(BaseClient):
             learn_failures: Learn from trials told failed (default): a failure model
                 weighs the acquisition by the probability of success and failed policies are
                 never suggested again; ``False`` ignores failed trials.
+            divergence_bound: Keep every suggestion within this normalised PPK distance of
+                ``space.centre`` (a space built with ``SpaceSpec.around``); ``None``: no bound.
 
         Not retried after a timeout or a dropped response (it would create a second study),
         except with ``load_if_exists``, which finds the first one again.
@@ -169,6 +172,7 @@ class Client(BaseClient):
             load_if_exists,
             trust_region=trust_region,
             learn_failures=learn_failures,
+            divergence_bound=divergence_bound,
         )
         return self._send(call)
 

@@ -219,6 +219,7 @@ class ModelCache:
             goal=spec.objective.goal,
             n_initial=spec.n_initial,
             trust_region=spec.trust_region,
+            divergence_bound=spec.divergence_bound,
             seed=seed,
             completed_x=self._encode(completed, entry),
             completed_y=torch.tensor(

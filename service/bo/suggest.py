@@ -35,6 +35,7 @@ from torch import Tensor
 
 from gmmbo.client.schema import Goal, KernelName, TrustRegionSpec
 from gmmbo.service.bo.acquisition import CachedPosteriorLogEI
+from gmmbo.service.bo.divergence import penalise_divergence, within_bound
 from gmmbo.service.bo.failures import FailureModel, fit_failure_model, weigh_by_success
 from gmmbo.service.bo.kernels.terms import updated_terms
 from gmmbo.service.bo.model import FittedModel, posterior_mean
@@ -89,6 +90,8 @@ class StudyData:
             ``None`` if there are none.
         trust_region: the study's ``trust_region`` (``gmmbo.service.bo.trust_region``), or
             ``None``: the acquisition is optimised over the whole cube.
+        divergence_bound: every suggestion within this PPK distance of ``space.centre``
+            (``gmmbo.service.bo.divergence``), or ``None``.
         completed_yvar: ``n`` known noise variances of ``completed_y`` (squared standard
             errors; 0 where a trial gave none), or ``None`` if no trial gave one.
     """
@@ -104,6 +107,7 @@ class StudyData:
     n_trials: int
     failed_x: Tensor | None = None
     trust_region: TrustRegionSpec | None = None
+    divergence_bound: float | None = None
     completed_yvar: Tensor | None = None
 
     def yvar_column(self, extra: int = 0) -> Tensor | None:
@@ -227,6 +231,15 @@ def _replace_duplicates(data: StudyData, candidates: Tensor) -> Tensor:
 _GLOBAL_RNG = threading.Lock()
 
 
+def _bounded(data: StudyData, x: Tensor) -> Tensor:
+    """``x`` (``n x d``) with the points beyond the study's divergence bound pulled back
+    towards the space's centre (unchanged without a bound)."""
+    if data.divergence_bound is None or data.space.centre is None:
+        return x
+    centre = data.space.encode(data.space.centre)
+    return within_bound(data.space, x, centre, data.divergence_bound)
+
+
 def region_of(data: StudyData, model: FittedModel) -> TrustRegion | None:
     """The study's trust region after its completed trials (``None`` without one); a
     ``euclidean`` model's lengthscales stretch it."""
@@ -315,7 +328,7 @@ def suggest(
     """
     settings = settings or AcquisitionSettings()
     if uses_sobol(data):
-        return Suggestion(initial_points(data, count), "sobol")
+        return Suggestion(_bounded(data, initial_points(data, count)), "sobol")
     if model is None:
         model = fit_study_model(data, warm_start=warm_start, settings=settings)
     acquisition = _acquisition(data, model, count, settings)
@@ -325,6 +338,13 @@ def suggest(
         )
     if failures is not None:
         acquisition = weigh_by_success(acquisition, failures)
+    if data.divergence_bound is not None and data.space.centre is not None:
+        acquisition = penalise_divergence(
+            acquisition,
+            data.space,
+            data.space.encode(data.space.centre),
+            data.divergence_bound,
+        )
     # optimize_acqf draws its raw samples from torch's global generator (its API takes no
     # generator): seed it, holding a lock, so that two studies asked at once on the
     # service's threads cannot reseed or restore it under each other.
@@ -335,7 +355,8 @@ def suggest(
     candidates = candidates.detach().reshape(count, data.space.dim).clamp(0.0, 1.0)
     if not torch.isfinite(candidates).all():  # pragma: no cover - defensive
         candidates = sobol_points(data, count, skip=data.n_trials + 1000)
-    return Suggestion(_replace_duplicates(data, candidates), "gp", model)
+    candidates = _bounded(data, candidates)
+    return Suggestion(_bounded(data, _replace_duplicates(data, candidates)), "gp", model)
 
 
 __all__ = [

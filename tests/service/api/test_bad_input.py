@@ -381,6 +381,18 @@ def test_invalid_studies_are_422(prepared: Prepared) -> None:
             field="trust_region.initial_length",
         ),
         BadRequest(
+            "divergence bound without a centre",
+            CREATE,
+            study_with(divergence_bound=1.0),
+            field="divergence_bound",
+        ),
+        BadRequest(
+            "negative divergence bound",
+            CREATE,
+            study_with(divergence_bound=-1.0),
+            field="divergence_bound",
+        ),
+        BadRequest(
             "trust region with no failure tolerance",
             CREATE,
             study_with(trust_region={"failure_tolerance": 0}),
