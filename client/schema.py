@@ -808,7 +808,7 @@ class StudyCreate(WireModel):
         description="Optimise the acquisition in a TuRBO-style box around the best trial "
         "(`{}` for the defaults); null: over the whole space",
     )
-    learn_failures: bool = Field(
+    learn_failures: Annotated[bool, Strict()] = Field(
         default=True,
         description="Learn from trials told failed: a failure model weighs the acquisition "
         "and failed policies are never suggested again (false: failed trials are ignored, "
