@@ -179,6 +179,49 @@ function progressChart(container, history) {
   return chart;
 }
 
+// The non-dominated completed trials are the server's (/pareto); this only decides whether
+// there is a feasible one to ask for (so that the page never makes a request that is 409).
+function feasible(study, trial) {
+  return (study.constraints || []).every((c) => {
+    const value = trial.values?.[c.metric];
+    return value !== undefined && (c.op === "<=" ? value <= c.bound : value >= c.bound);
+  });
+}
+
+function paretoChart(container, study, trials, front) {
+  const [a, b] = study.objectives;
+  const done = trials.filter((t) => t.status === "completed" && t.values
+    && t.values[a.metric] !== undefined && t.values[b.metric] !== undefined);
+  done.sort((p, q) => p.values[a.metric] - q.values[a.metric]);  // uPlot wants x sorted
+  const onFront = new Set(front.map((t) => t.id));
+  const scatter = (label, color, size) => ({
+    label, stroke: color, fill: color, paths: () => null,
+    points: { show: true, size, stroke: color, fill: color },
+  });
+  const options = {
+    width: Math.max(320, container.clientWidth - 4),
+    height: 300,
+    scales: { x: { time: false } },
+    axes: [{ label: `${a.metric} (${a.goal})` }, { label: `${b.metric} (${b.goal})`, size: 70 }],
+    series: [
+      { label: a.metric },
+      scatter("trials", COLORS.sobol, 5),
+      scatter("Pareto front", COLORS.best, 8),
+    ],
+    legend: { show: true },
+  };
+  const data = [
+    done.map((t) => t.values[a.metric]),
+    done.map((t) => (onFront.has(t.id) ? null : t.values[b.metric])),
+    done.map((t) => (onFront.has(t.id) ? t.values[b.metric] : null)),
+  ];
+  container.replaceChildren();
+  const chart = new uPlot(options, data, container);
+  container.dataset.points = String(done.length);
+  container.dataset.front = String(done.filter((t) => onFront.has(t.id)).length);
+  return chart;
+}
+
 async function studyPage(studyId) {
   const base = `v1/studies/${encodeURIComponent(studyId)}`;
   // The first screen's requests go out together: one round trip's wait, not five in a row.
@@ -197,6 +240,8 @@ async function studyPage(studyId) {
     return request;
   };
   const study = await take("study");
+  // Several objectives: a Pareto scatter beside the curve (of the first objective).
+  const multi = (study.objectives || []).length >= 2;
   setCrumbs([["Studies", "#/"], [study.name]]);
   main.innerHTML = `
     <h1>${esc(study.name)}</h1>
@@ -205,6 +250,9 @@ async function studyPage(studyId) {
       <div class="card"><h2>Progress</h2>
         <label class="muted"><input type="checkbox" id="log-y"> log scale</label>
         <div id="chart" data-points="0"></div></div>
+      ${multi ? `<div class="card"><h2>Pareto front</h2>
+        <p class="muted">${study.objectives.length > 2 ? `The first two of ${study.objectives.length} objectives; ` : ""}black: the non-dominated trials${study.constraints?.length ? " that meet the constraints" : ""}.</p>
+        <div id="pareto" data-points="0" data-front="0"></div></div>` : ""}
       <div class="card"><h2>Model</h2><div id="model" class="muted">No model yet: it needs two completed trials.</div></div>
       <div class="card"><h2>Pending trials</h2><div id="pending"></div></div>
     </div>
@@ -223,11 +271,20 @@ async function studyPage(studyId) {
   let modelWanted = false;
   const chartBox = document.getElementById("chart");
 
+  let pareto = null;
   const drawChart = () => {
     if (!history) return;
     chart?.destroy();
     chart = progressChart(chartBox, history);
-    page.charts = [chart];
+    page.charts = [chart, pareto].filter(Boolean);
+  };
+  const loadPareto = async () => {
+    const all = await api(`${base}/trials`);
+    const anyFeasible = all.trials.some((t) => t.status === "completed" && feasible(study, t));
+    const front = anyFeasible ? (await api(`${base}/pareto`)).trials : [];
+    pareto?.destroy();
+    pareto = paretoChart(document.getElementById("pareto"), study, all.trials, front);
+    page.charts = [chart, pareto].filter(Boolean);
   };
   document.getElementById("log-y").addEventListener("change", drawChart);
 
@@ -243,7 +300,9 @@ async function studyPage(studyId) {
       const values = t.values || {};
       const others = Object.entries(values).filter(([k]) => k !== study.objective.metric)
         .map(([k, v]) => `${esc(k)}=${fmt(v)}`).join(" ");
-      const source = history && t.number < history.number.length ? SOURCE_LABEL[sourceOf(history, t.number)] : "";
+      const known = history && t.number < history.number.length;
+      const kernel = known ? history.kernel?.[t.number] : null;  // the GP's, for auto the chosen one
+      const source = known ? `${SOURCE_LABEL[sourceOf(history, t.number)]}${kernel ? ` (${kernel})` : ""}` : "";
       return `<tr class="link" data-href="#/study/${esc(studyId)}/trial/${esc(t.id)}">
         <td class="num">${t.number}</td><td class="status-${esc(t.status)}">${esc(t.status)}${t.failure_reason ? ` (${esc(t.failure_reason)})` : ""}</td>
         <td>${esc(source)}</td><td class="num">${fmt(values[study.objective.metric])}</td>
@@ -305,6 +364,10 @@ async function studyPage(studyId) {
       ${m.component_lengthscales ? `<p class="muted">component lengthscales: ${m.component_lengthscales.map(fmt).join(", ")}</p>` : ""}
       ${m.lengthscales.length ? `<details><summary class="muted">${m.lengthscales.length} lengthscales, ${fmt(Math.min(...m.lengthscales))} to ${fmt(Math.max(...m.lengthscales))} (short: the objective varies fast along it)</summary>
         <p id="lengthscales">${m.lengthscales.map((l, i) => `${i}: ${fmt(l)}`).join(" · ")}</p></details>` : ""}
+      ${m.trust_region ? `<p id="trust-region">Trust region: side ${fmt(m.trust_region.length)} of the unit cube around trial
+        #${m.trust_region.centre_trial} · ${m.trust_region.successes} improving, ${m.trust_region.failures} not, in a row · ${m.trust_region.restarts} restarts</p>` : ""}
+      ${m.failures ? `<p id="failure-model">Failure model: ${m.failures.n_failures} failed and ${m.failures.n_successes} completed rollouts;
+        asks are weighed by the probability of success</p>` : ""}
       ${candidates}`;
     document.getElementById("model").classList.remove("muted");
   };
@@ -326,7 +389,9 @@ async function studyPage(studyId) {
     version = progress.version;
     history = await (take("history") ?? api(`${base}/history`));
     drawChart();
-    await Promise.all([loadTable(take("table")), loadPending(take("pending"))]);
+    await Promise.all([
+      loadTable(take("table")), loadPending(take("pending")), multi ? loadPareto() : null,
+    ]);
     // When the page first showed its curve and table (ms since navigation; the benchmark's).
     window.gmmboStudyShownAt ??= performance.now();
     if (progress.n_completed >= 2 && progress.n_completed !== modelAt) {

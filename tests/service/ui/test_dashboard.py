@@ -115,6 +115,8 @@ def test_every_page_loads_with_no_console_error_and_no_outside_request(
         page.wait_for_selector("#relevance .bar", timeout=TIMEOUT_MS)
         assert page.locator("#relevance .bar").count() == 3  # one bar per component
         assert page.inner_text("#model-kernel") == "euclidean"
+        # The small study has a trial told failed: its model panel names the failure model.
+        assert "1 failed and 8 completed" in page.inner_text("#failure-model")
         with httpx.Client(base_url=service.url) as client:
             model = client.get(f"/v1/studies/{studies['small']}/model").json()
         page.click("#model summary")
@@ -249,3 +251,4 @@ def test_a_demo_on_a_running_service_says_where_to_watch_it_live(
         page = browser.new_page()
         page.goto(printed.group(0).removeprefix("watch it live: "))
         _wait_for_points(page, 3)
+
