@@ -251,4 +251,3 @@ def test_a_demo_on_a_running_service_says_where_to_watch_it_live(
         page = browser.new_page()
         page.goto(printed.group(0).removeprefix("watch it live: "))
         _wait_for_points(page, 3)
-
