@@ -32,6 +32,7 @@ from gmmbo.client.exceptions import (
     UnexpectedResponseError,
 )
 from gmmbo.client.schema import (
+    ConstraintSpec,
     GMMPolicy,
     ModelSummary,
     ObjectiveSpec,
@@ -51,6 +52,7 @@ __all__ = [
     "Client",
     "ConflictError",
     "ConnectError",
+    "ConstraintSpec",
     "GMMPolicy",
     "GmmboClientError",
     "InvalidInputError",

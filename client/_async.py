@@ -23,13 +23,22 @@ from typing import Any, TypeVar
 import anyio
 import httpx
 
-from gmmbo.client._base import DEFAULT_TIMEOUT, Attempts, BaseClient, Call, RetryPolicy
+from gmmbo.client._base import (
+    DEFAULT_TIMEOUT,
+    Attempts,
+    BaseClient,
+    Call,
+    RetryPolicy,
+    StudyOutcomes,
+)
 from gmmbo.client.schema import (
     BestBy,
+    ConstraintSpec,
     GMMPolicy,
     Goal,
     KernelName,
     ModelSummary,
+    ObjectiveSpec,
     PredictResponse,
     SpaceSpec,
     StudyPublic,
@@ -133,6 +142,9 @@ class AsyncClient(BaseClient):
         trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
         learn_failures: bool = True,
         divergence_bound: float | None = None,
+        objectives: Sequence[ObjectiveSpec | Mapping[str, Any]] | None = None,
+        constraints: Sequence[ConstraintSpec | Mapping[str, Any]] = (),
+        reference_point: Sequence[float] | None = None,
     ) -> StudyPublic:
         """Create a study (``POST /v1/studies``).
 
@@ -141,6 +153,14 @@ class AsyncClient(BaseClient):
             space: The policy space (a ``SpaceSpec`` or its JSON).
             metric: The reported metric the study optimises.
             goal: ``"minimize"`` or ``"maximize"`` it.
+            objectives: Instead of ``metric`` and ``goal``: 1 to 4 ``{metric, goal}``
+                (``ObjectiveSpec``) optimised together; with two or more the study
+                searches for their Pareto front (:meth:`pareto_front`).
+            constraints: Outcome constraints ``{metric, op: "<=" | ">=", bound}``
+                (``ConstraintSpec``): ``best`` and ``pareto_front`` keep the trials that
+                meet them, and the search weighs by the probability that they hold.
+            reference_point: Several objectives: the hypervolume's reference point, one
+                value per objective (default: inferred from the observed front).
             kernel: ``"auto"`` (default: the best-predicting of the others, chosen at
                 every refit), ``"trajectory"`` (needs ``space.gmr``), ``"euclidean"``,
                 ``"ppk-smooth"``, ``"gmm-ard"`` (eq. 4) or ``"gmm"`` (eq. 2).
@@ -163,11 +183,17 @@ class AsyncClient(BaseClient):
         except with ``load_if_exists``, which finds the first one again.
         """
         options = (n_initial, seed, load_if_exists, trust_region, learn_failures)
-        return await self._send(
-            self._create_study(
-                name, space, metric, goal, kernel, *options, divergence_bound=divergence_bound
-            )
+        call = self._create_study(
+            name,
+            space,
+            metric,
+            goal,
+            kernel,
+            *options,
+            divergence_bound=divergence_bound,
+            outcomes=StudyOutcomes(objectives, constraints, reference_point),
         )
+        return await self._send(call)
 
     async def get_study(self, study_id: str) -> StudyPublic:
         """One study with its trial counts (``NotFoundError`` if there is none)."""
@@ -256,11 +282,18 @@ class AsyncClient(BaseClient):
         return await self._send(self._trials(study_id))
 
     async def best(self, study_id: str, by: BestBy | None = None) -> TrialPublic:
-        """The best completed trial (``ConflictError`` with code ``"no_completed_trials"``
-        while there is none): ``by="model"`` the best by the GP's posterior mean
-        (noise-aware), ``"observed"`` by its told value; default ``"model"`` for a study
-        with standard errors or episodes, else ``"observed"``."""
+        """The best completed trial that meets the constraints (``ConflictError`` with code
+        ``"no_completed_trials"`` while there is none, ``"no_feasible_trials"`` while none
+        meets them, ``"multi_objective"`` for several objectives: see
+        :meth:`pareto_front`). ``by="model"``: the best by the GP's posterior
+        mean (noise-aware), ``"observed"`` by its told value; default ``"model"`` for a
+        study with standard errors or episodes, else ``"observed"``."""
         return await self._send(self._best(study_id, by))
+
+    async def pareto_front(self, study_id: str) -> list[TrialPublic]:
+        """The completed trials that meet the constraints and that no other dominates, by
+        number (for one objective: the best). ``ConflictError`` like :meth:`best`."""
+        return await self._send(self._pareto(study_id))
 
     # ------------------------------------------------------------------ the model
 

@@ -40,7 +40,7 @@ import random
 import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Generic, Literal, TypeVar
+from typing import Any, Generic, Literal, NamedTuple, TypeVar
 from urllib.parse import quote
 
 import httpx
@@ -53,6 +53,7 @@ from gmmbo.client.schema import (
     AskResponse,
     AttachRequest,
     BestBy,
+    ConstraintSpec,
     ErrorBody,
     GMMPolicy,
     Goal,
@@ -245,6 +246,14 @@ def _metric_values(values: Mapping[str, Any]) -> dict[str, Any]:
     }
 
 
+class StudyOutcomes(NamedTuple):
+    """What a study optimises besides one ``metric`` (see ``Client.create_study``)."""
+
+    objectives: Sequence[ObjectiveSpec | Mapping[str, Any]] | None = None
+    constraints: Sequence[ConstraintSpec | Mapping[str, Any]] = ()
+    reference_point: Sequence[float] | None = None
+
+
 def _body(model: BaseModel) -> dict[str, Any]:
     return model.model_dump(mode="json", exclude_none=True)
 
@@ -320,11 +329,25 @@ class BaseClient:
         trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
         learn_failures: bool = True,
         divergence_bound: float | None = None,
+        outcomes: StudyOutcomes | None = None,
     ) -> Call[StudyPublic]:
+        objectives, constraints, reference_point = outcomes or StudyOutcomes()
+        several = None
+        if objectives is not None:
+            several = [
+                o if isinstance(o, ObjectiveSpec) else ObjectiveSpec.model_validate(o)
+                for o in objectives
+            ]
         body = StudyCreate(
             name=name,
             space=space if isinstance(space, SpaceSpec) else SpaceSpec.model_validate(space),
-            objective=ObjectiveSpec(metric=metric, goal=goal),
+            objective=ObjectiveSpec(metric=metric, goal=goal) if several is None else None,
+            objectives=several,
+            constraints=[
+                c if isinstance(c, ConstraintSpec) else ConstraintSpec.model_validate(c)
+                for c in constraints
+            ],
+            reference_point=list(reference_point) if reference_point is not None else None,
             kernel=kernel,
             n_initial=n_initial,
             seed=seed,
@@ -426,6 +449,9 @@ class BaseClient:
     def _best(self, study_id: str, by: BestBy | None = None) -> Call[TrialPublic]:
         path = f"/v1/studies/{_segment(study_id)}/best"
         return Call("GET", path, _parser(TrialPublic), params=None if by is None else {"by": by})
+
+    def _pareto(self, study_id: str) -> Call[list[TrialPublic]]:
+        return Call("GET", f"/v1/studies/{_segment(study_id)}/pareto", _trials)
 
     def _model(self, study_id: str) -> Call[ModelSummary]:
         return Call("GET", f"/v1/studies/{_segment(study_id)}/model", _parser(ModelSummary))

@@ -24,11 +24,13 @@ from pydantic import (
     ConfigDict,
     Field,
     GetJsonSchemaHandler,
+    ModelWrapValidatorHandler,
     Strict,
+    ValidationError,
     model_validator,
 )
 from pydantic.json_schema import JsonSchemaValue
-from pydantic_core import CoreSchema
+from pydantic_core import CoreSchema, InitErrorDetails
 
 #: The kernels a fitted model can have (``auto`` always resolves to one of these). The one
 #: list of kernel names: the service and the commands take theirs from these Literals
@@ -794,12 +796,58 @@ class TrustRegionSpec(WireModel):
         return self
 
 
+#: Most objectives a study may have (qLogNEHVI's hypervolume grows costly beyond a few).
+MAX_OBJECTIVES = 4
+#: Most outcome constraints a study may have (one GP each).
+MAX_CONSTRAINTS = 8
+
+
+class ConstraintSpec(WireModel):
+    """An outcome constraint: a trial is feasible when its ``metric`` is ``op`` ``bound``."""
+
+    metric: MetricName = Field(examples=["f1"])
+    op: Literal["<=", ">="] = Field(examples=[">="])
+    bound: FiniteFloat = Field(examples=[0.02])
+
+    def satisfied(self, value: float) -> bool:
+        """Whether ``value`` of the metric meets the constraint."""
+        return value <= self.bound if self.op == "<=" else value >= self.bound
+
+
+def feasible(values: dict[str, float] | None, constraints: Sequence[ConstraintSpec]) -> bool:
+    """Whether a completed trial's ``values`` meet every constraint."""
+    return values is not None and all(c.satisfied(float(values[c.metric])) for c in constraints)
+
+
 class StudyCreate(WireModel):
-    """Body of ``POST /v1/studies``."""
+    """Body of ``POST /v1/studies``: one ``objective`` or a list of ``objectives`` (1 to 4),
+    optionally outcome ``constraints`` and, with several objectives, a ``reference_point``."""
 
     name: PlainStr = Field(min_length=1, max_length=200, examples=["reach-f2"])
     space: SpaceSpec
-    objective: ObjectiveSpec
+    objective: ObjectiveSpec | None = Field(
+        default=None, description="The metric to optimise (or give `objectives`)"
+    )
+    objectives: (
+        Annotated[list[ObjectiveSpec], Field(min_length=1, max_length=MAX_OBJECTIVES)] | None
+    ) = Field(
+        default=None,
+        description="1 to 4 metrics to optimise together (instead of `objective`); with two "
+        "or more, the study searches for their Pareto front (`GET .../pareto`)",
+    )
+    reference_point: (
+        Annotated[list[FiniteFloat], Field(min_length=2, max_length=MAX_OBJECTIVES)] | None
+    ) = Field(
+        default=None,
+        description="Several objectives: the hypervolume's reference point, one value per "
+        "objective in its units (the worst value worth having); default: inferred from the "
+        "observed front",
+    )
+    constraints: Annotated[list[ConstraintSpec], Field(max_length=MAX_CONSTRAINTS)] = Field(
+        default_factory=list,
+        description="Outcome constraints: a trial is feasible when each holds; `best` and "
+        "`pareto` return feasible trials only",
+    )
     kernel: KernelName = "auto"
     n_initial: WireInt = Field(default=8, ge=1, le=1000, description="Sobol trials before the GP")
     seed: WireInt | None = Field(default=None, ge=0, le=2**31 - 1)
@@ -836,6 +884,82 @@ class StudyCreate(WireModel):
             )
         return self
 
+    @model_validator(mode="wrap")
+    @classmethod
+    def _objective_required(
+        cls, data: Any, handler: ModelWrapValidatorHandler[StudyCreate]
+    ) -> StudyCreate:
+        """A body with neither ``objective`` nor ``objectives`` lists the objective among
+        its missing fields, so that one answer names every field to add (the check below
+        runs only once every field has parsed)."""
+        try:
+            return handler(data)
+        except ValidationError as exc:
+            errors = exc.errors()
+            lacks = isinstance(data, dict) and not {"objective", "objectives"} & set(data)
+            if not lacks or any(e["loc"] == () for e in errors):
+                raise
+            details = [
+                InitErrorDetails(
+                    type=e["type"], loc=e["loc"], input=e["input"], ctx=e.get("ctx", {})
+                )
+                for e in errors
+            ]
+            details.append(InitErrorDetails(type="missing", loc=("objective",), input=data))
+            raise ValidationError.from_exception_data(exc.title, details) from None
+
+    @model_validator(mode="after")
+    def _check_outcomes(self) -> StudyCreate:
+        if self.objective is not None and self.objectives is not None:
+            raise ValueError("objectives: give either objective or objectives, not both")
+        if self.objective is None and self.objectives is None:
+            raise ValueError("objective: required (or a list of objectives)")
+        metrics = [o.metric for o in self.all_objectives]
+        for j, metric in enumerate(metrics):
+            if metric in metrics[:j]:
+                raise ValueError(f"objectives[{j}].metric: {metric!r} appears twice")
+        if self.reference_point is not None and len(self.reference_point) != len(metrics):
+            raise ValueError(
+                f"reference_point: expected one value per objective ({len(metrics)}), "
+                f"got {len(self.reference_point)}"
+            )
+        if self.reference_point is not None and len(metrics) < 2:
+            raise ValueError("reference_point: only for two or more objectives")
+        constrained = [c.metric for c in self.constraints]
+        for j, metric in enumerate(constrained):
+            if metric in metrics:
+                raise ValueError(
+                    f"constraints[{j}].metric: {metric!r} is an objective; constrain another metric"
+                )
+            if metric in constrained[:j]:
+                raise ValueError(f"constraints[{j}].metric: {metric!r} appears twice")
+        if self.trust_region is not None and len(self.outcome_metrics) > 1:
+            # The box follows the best trial of one objective, which these studies lack.
+            raise ValueError("trust_region: not with several objectives or outcome constraints")
+        return self
+
+    @property
+    def all_objectives(self) -> list[ObjectiveSpec]:
+        """The objectives, one or more (``objective`` is a list of one)."""
+        if self.objectives is not None:
+            return list(self.objectives)
+        assert self.objective is not None  # checked by the model validator
+        return [self.objective]
+
+    @property
+    def primary(self) -> ObjectiveSpec:
+        """The first objective: the one a single-objective study optimises."""
+        return self.all_objectives[0]
+
+    @property
+    def outcome_metrics(self) -> list[str]:
+        """Every metric a tell must carry: the objectives', then the constrained ones."""
+        return [o.metric for o in self.all_objectives] + [c.metric for c in self.constraints]
+
+    @property
+    def multi_objective(self) -> bool:
+        return len(self.all_objectives) > 1
+
 
 class StudyPublic(WireModel):
     """A study as the API returns it."""
@@ -843,7 +967,12 @@ class StudyPublic(WireModel):
     id: str
     name: str
     space: SpaceSpec
-    objective: ObjectiveSpec
+    objective: ObjectiveSpec = Field(description="The (first) objective")
+    objectives: list[ObjectiveSpec] = Field(
+        description="Every objective (one, unless the study is multi-objective)"
+    )
+    reference_point: list[float] | None = None
+    constraints: list[ConstraintSpec] = Field(default_factory=list)
     kernel: KernelName
     n_initial: WireInt
     seed: WireInt | None
@@ -1070,7 +1199,10 @@ class StudyProgress(WireModel):
     n_completed: WireInt
     n_pending: WireInt
     n_failed: WireInt
-    best_value: float | None = Field(description="Best completed value of the objective")
+    best_value: float | None = Field(
+        description="Best completed value of the objective among the trials that meet the "
+        "constraints; null before one does, and for a study with several objectives"
+    )
     last_activity_at: datetime = Field(
         description="The latest ask, attach or finish (the study's creation before any)"
     )
@@ -1100,7 +1232,10 @@ class TrialHistory(WireModel):
     value: list[float | None] = Field(
         description="The objective's value of a completed trial, else null"
     )
-    best: list[float | None] = Field(description="Best value so far, after each trial")
+    best: list[float | None] = Field(
+        description="Best value so far, after each trial (feasible trials only; null for "
+        "a study with several objectives)"
+    )
     kernel: list[FittedKernelName | None] = Field(
         default_factory=list,
         description="The kernel of the GP that suggested each trial (for `auto`, the one "

@@ -46,20 +46,26 @@ from gmmbo.client.exceptions import (
 )
 from gmmbo.client.schema import (
     BestBy,
+    ConstraintSpec,
     GMMPolicy,
     Goal,
     KernelName,
     ModelSummary,
+    ObjectiveSpec,
     PredictResponse,
     SpaceSpec,
     StudyPublic,
     TellRequest,
     TrialPublic,
     TrustRegionSpec,
+    feasible,
 )
 from gmmbo.client.sync import Client
 
 __all__ = ["Evaluate", "Progress", "Study", "find_study", "lease_seconds"]
+
+#: The service's 409 codes of a study that has no best trial yet.
+NO_TRIALS_YET = ("no_completed_trials", "no_feasible_trials")
 
 logger = logging.getLogger("gmmbo.client.study")
 
@@ -134,6 +140,9 @@ class Study:
         trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
         learn_failures: bool = True,
         divergence_bound: float | None = None,
+        objectives: Sequence[ObjectiveSpec | Mapping[str, Any]] | None = None,
+        constraints: Sequence[ConstraintSpec | Mapping[str, Any]] = (),
+        reference_point: Sequence[float] | None = None,
     ) -> Study:
         """Create a study on the service (see :meth:`client.Client.create_study`).
 
@@ -154,6 +163,9 @@ class Study:
             trust_region=trust_region,
             learn_failures=learn_failures,
             divergence_bound=divergence_bound,
+            objectives=objectives,
+            constraints=constraints,
+            reference_point=reference_point,
         )
         return cls(client, info)
 
@@ -188,6 +200,16 @@ class Study:
     @property
     def goal(self) -> Goal:
         return self.info.objective.goal
+
+    @property
+    def metrics(self) -> list[str]:
+        """Every metric a tell must carry: the objectives', then the constrained ones."""
+        return [o.metric for o in self.info.objectives] + [c.metric for c in self.info.constraints]
+
+    @property
+    def multi_objective(self) -> bool:
+        """Whether the study has several objectives (a Pareto front, no single best)."""
+        return len(self.info.objectives) > 1
 
     @property
     def space(self) -> SpaceSpec:
@@ -267,15 +289,33 @@ class Study:
         return self.client.trials(self.id)
 
     def best(self, by: BestBy | None = None) -> TrialPublic | None:
-        """The best completed trial, or ``None`` while there is none (the service's 409
-        ``no_completed_trials``); ``NotFoundError`` if the study is gone. ``by``: see
-        :meth:`client.Client.best` (``"model"``: by the GP's posterior mean)."""
+        """The best completed trial that meets the constraints, or ``None`` while there is
+        none (the service's 409 ``no_completed_trials`` or ``no_feasible_trials``), and
+        for a study with several objectives (see :meth:`pareto_front`); ``NotFoundError``
+        if the study is gone. ``by``: see :meth:`client.Client.best` (``"model"``: by the
+        GP's posterior mean)."""
+        if self.multi_objective:
+            return None
         try:
             return self.client.best(self.id, by)
         except ConflictError as exc:
-            if exc.code == "no_completed_trials":
+            if exc.code in NO_TRIALS_YET:
                 return None
             raise
+
+    def pareto_front(self) -> list[TrialPublic]:
+        """The completed trials that meet the constraints and that no other dominates, by
+        number (for one objective: the best); ``[]`` while there is none."""
+        try:
+            return self.client.pareto_front(self.id)
+        except ConflictError as exc:
+            if exc.code in NO_TRIALS_YET:
+                return []
+            raise
+
+    def feasible(self, trial: TrialPublic) -> bool:
+        """Whether a completed trial meets the study's constraints."""
+        return trial.status == "completed" and feasible(trial.values, self.info.constraints)
 
     def model(self) -> ModelSummary:
         """The fitted GP (see :meth:`client.Client.model`)."""
@@ -295,7 +335,7 @@ class Study:
     def is_better(self, a: TrialPublic, b: TrialPublic | None) -> bool:
         """Whether completed trial ``a`` beats ``b`` (ties: the earlier trial wins)."""
         value = self.objective_of(a)
-        if value is None:
+        if value is None or self.multi_objective or not self.feasible(a):
             return False
         if b is None or (other := self.objective_of(b)) is None:
             return True
@@ -308,10 +348,15 @@ class Study:
         is not one."""
         if isinstance(value, Mapping):
             values = {str(k): _finite(v, str(k)) for k, v in value.items()}
-            if self.metric not in values:
-                raise ValueError(
-                    f"the metrics {sorted(values)} lack the objective's metric {self.metric!r}"
-                )
+            objectives = [o.metric for o in self.info.objectives]
+            for metric in self.metrics:
+                if metric not in values:
+                    what = "objective's" if metric in objectives else "constrained"
+                    raise ValueError(
+                        f"the metrics {sorted(values)} lack the {what} metric {metric!r}"
+                    )
+        elif len(self.metrics) > 1:
+            raise TypeError(f"expected a dict of the metrics {self.metrics}, got a number")
         else:
             values = {self.metric: _finite(value, self.metric)}
         TellRequest(trial_id="-", values=values)  # metric names and counts, as the API checks

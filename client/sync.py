@@ -22,13 +22,22 @@ from typing import Any, TypeVar
 
 import httpx
 
-from gmmbo.client._base import DEFAULT_TIMEOUT, Attempts, BaseClient, Call, RetryPolicy
+from gmmbo.client._base import (
+    DEFAULT_TIMEOUT,
+    Attempts,
+    BaseClient,
+    Call,
+    RetryPolicy,
+    StudyOutcomes,
+)
 from gmmbo.client.schema import (
     BestBy,
+    ConstraintSpec,
     GMMPolicy,
     Goal,
     KernelName,
     ModelSummary,
+    ObjectiveSpec,
     PredictResponse,
     SpaceSpec,
     StudyPublic,
@@ -132,6 +141,9 @@ class Client(BaseClient):
         trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
         learn_failures: bool = True,
         divergence_bound: float | None = None,
+        objectives: Sequence[ObjectiveSpec | Mapping[str, Any]] | None = None,
+        constraints: Sequence[ConstraintSpec | Mapping[str, Any]] = (),
+        reference_point: Sequence[float] | None = None,
     ) -> StudyPublic:
         """Create a study (``POST /v1/studies``).
 
@@ -140,6 +152,14 @@ class Client(BaseClient):
             space: The policy space (a ``SpaceSpec`` or its JSON).
             metric: The reported metric the study optimises.
             goal: ``"minimize"`` or ``"maximize"`` it.
+            objectives: Instead of ``metric`` and ``goal``: 1 to 4 ``{metric, goal}``
+                (``ObjectiveSpec``) optimised together; with two or more the study
+                searches for their Pareto front (:meth:`pareto_front`).
+            constraints: Outcome constraints ``{metric, op: "<=" | ">=", bound}``
+                (``ConstraintSpec``): ``best`` and ``pareto_front`` keep the trials that
+                meet them, and the search weighs by the probability that they hold.
+            reference_point: Several objectives: the hypervolume's reference point, one
+                value per objective (default: inferred from the observed front).
             kernel: ``"auto"`` (default: the best-predicting of the others, chosen at
                 every refit), ``"trajectory"`` (needs ``space.gmr``), ``"euclidean"``,
                 ``"ppk-smooth"``, ``"gmm-ard"`` (eq. 4) or ``"gmm"`` (eq. 2).
@@ -161,6 +181,7 @@ class Client(BaseClient):
         Not retried after a timeout or a dropped response (it would create a second study),
         except with ``load_if_exists``, which finds the first one again.
         """
+        outcomes = StudyOutcomes(objectives, constraints, reference_point)
         call = self._create_study(
             name,
             space,
@@ -173,6 +194,7 @@ class Client(BaseClient):
             trust_region=trust_region,
             learn_failures=learn_failures,
             divergence_bound=divergence_bound,
+            outcomes=outcomes,
         )
         return self._send(call)
 
@@ -261,11 +283,18 @@ class Client(BaseClient):
         return self._send(self._trials(study_id))
 
     def best(self, study_id: str, by: BestBy | None = None) -> TrialPublic:
-        """The best completed trial (``ConflictError`` with code ``"no_completed_trials"``
-        while there is none): ``by="model"`` the best by the GP's posterior mean
-        (noise-aware), ``"observed"`` by its told value; default ``"model"`` for a study
-        with standard errors or episodes, else ``"observed"``."""
+        """The best completed trial that meets the constraints (``ConflictError`` with code
+        ``"no_completed_trials"`` while there is none, ``"no_feasible_trials"`` while none
+        meets them, ``"multi_objective"`` for several objectives: see
+        :meth:`pareto_front`). ``by="model"``: the best by the GP's posterior
+        mean (noise-aware), ``"observed"`` by its told value; default ``"model"`` for a
+        study with standard errors or episodes, else ``"observed"``."""
         return self._send(self._best(study_id, by))
+
+    def pareto_front(self, study_id: str) -> list[TrialPublic]:
+        """The completed trials that meet the constraints and that no other dominates, by
+        number (for one objective: the best). ``ConflictError`` like :meth:`best`."""
+        return self._send(self._pareto(study_id))
 
     # ------------------------------------------------------------------ the model
 

@@ -14,7 +14,14 @@ from matplotlib.figure import Figure
 
 from gmmbo.client.schema import Goal, ModelSummary
 
-__all__ = ["PAPER", "RELEVANCE_MEANS", "best_so_far", "best_so_far_figure", "relevance_figure"]
+__all__ = [
+    "PAPER",
+    "RELEVANCE_MEANS",
+    "best_so_far",
+    "best_so_far_figure",
+    "pareto_front_figure",
+    "relevance_figure",
+]
 
 #: The paper whose equations the kernels implement (eq. 2: ``gmm``, eq. 4: ``gmm-ard``).
 PAPER = "Kernel Design for Gaussian Mixture Models in Direct Policy Search"
@@ -201,5 +208,63 @@ def relevance_figure(
         fontsize=7.5,
         color="0.3",
     )
+    fig.savefig(path)
+    return fig
+
+
+def pareto_front_figure(
+    points: Sequence[tuple[float, float]],
+    front: Sequence[tuple[float, float]],
+    *,
+    infeasible: Sequence[tuple[float, float]] = (),
+    metrics: tuple[str, str],
+    goals: tuple[Goal, Goal],
+    path: str | Path,
+    title: str | None = None,
+    axis_labels: tuple[str, str] | None = None,
+) -> Figure:
+    """Two objectives of every completed trial (dots), the Pareto front (the non-dominated
+    feasible trials, joined by the steps of the region they dominate) and the infeasible
+    trials (crosses).
+
+    Args:
+        points: ``(first, second)`` objective values of the feasible completed trials.
+        front: The front's values, any order.
+        infeasible: The values of completed trials that miss a constraint.
+        metrics, goals: The two objectives' names and goals.
+        path: The PNG to write.
+        title: The axes title; axis_labels: the axes' labels (default: the metrics).
+    """
+    fig = _figure((6.4, 4.8))
+    ax = fig.add_subplot()
+    if points:
+        ax.plot(*zip(*points, strict=True), "o", color="0.6", ms=4, label="trials")
+    if infeasible:
+        ax.plot(*zip(*infeasible, strict=True), "x", color="tab:red", ms=5, label="infeasible")
+    if front:
+        # Along the first objective from its best end: the second then worsens step by step.
+        ordered = sorted(front, reverse=goals[0] == "maximize")
+        ax.step(
+            [p[0] for p in ordered],
+            [p[1] for p in ordered],
+            where="post",
+            color="tab:blue",
+            lw=1.2,
+        )
+        ax.plot(
+            [p[0] for p in ordered],
+            [p[1] for p in ordered],
+            "o",
+            color="tab:blue",
+            ms=6,
+            label=f"Pareto front ({len(front)} trials)",
+        )
+    labels = axis_labels or metrics
+    ax.set_xlabel(f"{labels[0]} ({goals[0]})")
+    ax.set_ylabel(f"{labels[1]} ({goals[1]})")
+    ax.grid(True, lw=0.3, alpha=0.6)
+    ax.set_title(title or f"{metrics[0]} vs {metrics[1]}: the Pareto front", fontsize=10)
+    if points or infeasible:
+        ax.legend(fontsize=8)
     fig.savefig(path)
     return fig

@@ -45,6 +45,7 @@ from gmmbo.service.bo.errors import ModelFittingError
 from gmmbo.service.bo.failures import FailureModel, fit_failure_model, has_failure_data
 from gmmbo.service.bo.kernels.terms import AnyTerms, updated_terms
 from gmmbo.service.bo.model import FittedModel
+from gmmbo.service.bo.outcomes import OutcomeConstraint, Outcomes
 from gmmbo.service.bo.selection import (
     ModelState,
     comparison_due,
@@ -122,6 +123,9 @@ class StudyModels:
     asked_state: ModelState | None = None
     #: The failure model and the digest of the completed and failed trials it was fitted on.
     failures: tuple[str, FailureModel] | None = None
+    #: The GPs of the other modelled metrics (several objectives, constraints): metric ->
+    #: (data key, model).
+    outcome_models: dict[str, tuple[str, FittedModel]] = field(default_factory=dict)
 
 
 @dataclass
@@ -207,16 +211,32 @@ class ModelCache:
     def study_data(self, snapshot: StudySnapshot, entry: StudyModels) -> StudyData:
         """What the engine reads of a snapshot, with the entry's cached encodings."""
         spec = snapshot.study.spec_model()
-        metric = spec.objective.metric
+        metric = spec.primary.metric
         completed = [t for t in snapshot.trials if t.status == "completed" and t.values]
         pending = [t for t in snapshot.trials if t.status == "pending"]
         # Only a reported failure is the policy's: an expired lease is the worker's.
         failed = [t for t in snapshot.trials if is_reported_failure(t)]
         seed = spec.seed if spec.seed is not None else seed_from_id(snapshot.study.id)
+        outcomes = None
+        if len(spec.outcome_metrics) > 1:
+            outcomes = Outcomes(
+                y=torch.tensor(
+                    [[float(t.values[m]) for m in spec.outcome_metrics] for t in completed],  # type: ignore[index]
+                    dtype=DTYPE,
+                ).reshape(len(completed), len(spec.outcome_metrics)),
+                signs=tuple(1.0 if o.goal == "maximize" else -1.0 for o in spec.all_objectives),
+                constraints=tuple(
+                    OutcomeConstraint(len(spec.all_objectives) + j, c.op, c.bound)
+                    for j, c in enumerate(spec.constraints)
+                ),
+                reference_point=(
+                    tuple(spec.reference_point) if spec.reference_point is not None else None
+                ),
+            )
         return StudyData(
             space=entry.space,
             kernel=spec.kernel,
-            goal=spec.objective.goal,
+            goal=spec.primary.goal,
             n_initial=spec.n_initial,
             trust_region=spec.trust_region,
             divergence_bound=spec.divergence_bound,
@@ -230,6 +250,7 @@ class ModelCache:
             n_trials=snapshot.study.n_trials,
             failed_x=self._encode(failed, entry) if failed and spec.learn_failures else None,
             completed_yvar=known_variances(completed, metric),
+            outcomes=outcomes,
         )
 
     def failure_model(
@@ -511,6 +532,50 @@ class ModelCache:
                     entry.terms = {kernel: terms}
         return terms
 
+    def other_outcomes(
+        self,
+        study: StudyRecord,
+        data: StudyData,
+        trials: Sequence[TrialRecord],
+        entry: StudyModels,
+    ) -> list[FittedModel]:
+        """The GPs of ``data.outcomes``' columns after the first (the first is the study's
+        model): the cached one of a metric if fitted on exactly these data, else a fit in
+        the fit worker warm-started from the last one. Fitted when an ask needs them (no
+        background refits); the study's asks and its prepared suggestions are computed one
+        at a time, so no two fits of one metric race."""
+        if data.outcomes is None:
+            return []
+        spec = study.spec_model()
+        out = []
+        for column, metric in enumerate(spec.outcome_metrics[1:], start=1):
+            key = data_key(trials, metric)
+            with self._lock:
+                known = entry.outcome_models.get(metric)
+            if known is not None and known[0] == key:
+                out.append(known[1])
+                continue
+            y = data.outcomes.y[:, column]
+            start = time.perf_counter()
+            state = self._fits.fit(
+                spec.space,
+                data.kernel,
+                data.completed_x,
+                y,
+                warm_start=model_state(known[1]) if known is not None else None,
+                n_restarts=self.fit_restarts,
+                seed=data.seed,
+            )
+            model = model_from_state(data.space, data.completed_x, y.unsqueeze(-1), state)
+            if model is None:  # pragma: no cover - the worker fitted this very model
+                raise ModelFittingError("the fitted hyperparameters do not fit the model")
+            if self.on_fit is not None:
+                self.on_fit(time.perf_counter() - start)
+            with self._lock:
+                entry.outcome_models[metric] = (key, model)
+            out.append(model)
+        return out
+
     # ------------------------------------------------------------------ background refits
 
     def schedule(self, study_id: str) -> None:
@@ -538,7 +603,7 @@ class ModelCache:
         data = self.study_data(snapshot, entry)
         if data.completed_y.numel() < 2 or data.n_trials + 1 < data.n_initial:
             return  # the next ask still comes from the initial design
-        key = data_key(snapshot.trials, snapshot.study.spec_model().objective.metric)
+        key = data_key(snapshot.trials, snapshot.study.spec_model().primary.metric)
         try:
             self._fit_once(snapshot.study, data, key, entry, compare=True, wait=False)
         except NotFoundError:  # the study was deleted while it was being fitted

@@ -37,7 +37,7 @@ import json
 import logging
 import threading
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Literal
@@ -53,10 +53,12 @@ from gmmbo.client.schema import (
     GMMPolicy,
     KernelCandidate,
     ModelSummary,
+    ObjectiveSpec,
     PredictResponse,
     StudyCreate,
     TellRequest,
     TrustRegionSummary,
+    feasible,
 )
 from gmmbo.service.bo.batch import suggest_in_turn
 from gmmbo.service.bo.errors import BOError, InvalidPolicyError
@@ -297,7 +299,7 @@ class StudyOperations:
         Asks that arrive while the study computes a suggestion wait for that computation;
         the next one serves all of them from one batch (see ``_lead``).
         """
-        metric = self._spec(study_id, owner).objective.metric  # visibility check, no query
+        metric = self._spec(study_id, owner).primary.metric  # visibility check, no query
         if count > self.settings.max_ask_count:
             raise InvalidInputError(
                 f"count: at most {self.settings.max_ask_count} trials per ask, got {count}",
@@ -441,14 +443,20 @@ class StudyOperations:
         # A model for every ask past the initial design, even if the first ask is not.
         last = dataclasses.replace(data, n_trials=data.n_trials + sum(t.count for t in served) - 1)
         if model is None and not uses_sobol(last):
-            key = data_key(snapshot.trials, snapshot.study.spec_model().objective.metric)
+            key = data_key(snapshot.trials, snapshot.study.spec_model().primary.metric)
             model = self.models.for_ask(snapshot.study, data, key, entry, exact=False)
+        others = (
+            self.models.other_outcomes(snapshot.study, data, snapshot.trials, entry)
+            if model is not None
+            else []
+        )
         suggestions = suggest_in_turn(
             data,
             [t.count for t in served],
             model=model,
             settings=self.acquisition,
             failures=None if uses_sobol(last) else self.models.failure_model(snapshot, data, entry),
+            others=others,
         )
         if self.on_suggestion is not None:
             total = sum(t.count for t in served)
@@ -633,7 +641,7 @@ class StudyOperations:
             data = self.models.study_data(snapshot, entry)
             if uses_sobol(data):
                 return  # the initial design costs nothing to compute on the ask
-            metric = snapshot.study.spec_model().objective.metric
+            metric = snapshot.study.spec_model().primary.metric
             model = self.models.current(
                 snapshot.study, data, data_key(snapshot.trials, metric), entry
             )
@@ -644,6 +652,7 @@ class StudyOperations:
                 model=model,
                 settings=self.acquisition,
                 failures=self.models.failure_model(snapshot, data, entry),
+                others=self.models.other_outcomes(snapshot.study, data, snapshot.trials, entry),
             )
         except NotFoundError:
             return  # deleted meanwhile
@@ -690,13 +699,9 @@ class StudyOperations:
         return written
 
     def _check_tell(self, study_id: str, request: TellRequest, owner: str | None) -> None:
-        metric = self._spec(study_id, owner).objective.metric
-        told = {**(request.values or {}), **(request.episodes or {})}
-        if request.status == "completed" and metric not in told:
-            raise InvalidInputError(
-                f"values: must contain the objective's metric {metric!r}",
-                field=f"values.{metric}",
-            )
+        if request.status == "completed":
+            told = {**(request.values or {}), **(request.episodes or {})}
+            _check_values(self._spec(study_id, owner), told)
 
     def attach(
         self,
@@ -724,12 +729,7 @@ class StudyOperations:
         self, study_id: str, request: AttachRequest, owner: str | None
     ) -> tuple[StudyModels, torch.Tensor]:
         study = self.storage.get_study(study_id, owner)
-        spec = study.spec_model()
-        if spec.objective.metric not in request.values:
-            raise InvalidInputError(
-                f"values: must contain the objective's metric {spec.objective.metric!r}",
-                field=f"values.{spec.objective.metric}",
-            )
+        _check_values(study.spec_model(), request.values)
         entry = self.models.entry(study)
         return entry, self._checked_encoding(entry.space, request.policy, "policy")
 
@@ -759,18 +759,19 @@ class StudyOperations:
     def best(
         self, study_id: str, owner: str | None = None, *, by: BestBy | None = None
     ) -> TrialRecord:
-        """The best completed trial by its told value (``observed``) or by the GP's
-        posterior mean at it (``model``); ``None``: ``model`` if any trial has a standard
-        error, else ``observed``."""
+        """The best feasible completed trial of a single-objective study, by its told value
+        (``observed``) or by the GP's posterior mean at it (``model``); ``None``: ``model``
+        if any trial has a standard error, else ``observed``."""
         study = self.storage.get_study(study_id, owner)
-        objective = study.spec_model().objective
-        completed = [
-            t for t in self.storage.list_trials(study_id) if t.status == "completed" and t.values
-        ]
-        if not completed:  # the study exists: 409 like `model`, not a 404 for a missing one
+        spec = study.spec_model()
+        if spec.multi_objective:
             raise ConflictError(
-                f"study {study_id} has no completed trials yet", code="no_completed_trials"
+                f"study {study_id} has {len(spec.all_objectives)} objectives and no single "
+                f"best trial: GET /v1/studies/{study_id}/pareto gives its Pareto front",
+                code="multi_objective",
             )
+        objective = spec.primary
+        completed = self._feasible(study_id, spec)
         sign = 1.0 if objective.goal == "maximize" else -1.0
         if by is None:
             by = "model" if any(t.sems for t in completed) else "observed"
@@ -780,6 +781,31 @@ class StudyOperations:
             ranked = zip(completed, means, strict=True)
             return max(ranked, key=lambda pair: (sign * pair[1], -pair[0].number))[0]
         return max(completed, key=lambda t: (sign * float(t.values[objective.metric]), -t.number))  # type: ignore[index]
+
+    def pareto(self, study_id: str, owner: str | None = None) -> tuple[TrialRecord, ...]:
+        """The non-dominated feasible completed trials, by number (for one objective: the
+        best trial)."""
+        study = self.storage.get_study(study_id, owner)
+        spec = study.spec_model()
+        return pareto_front(self._feasible(study_id, spec), spec.all_objectives)
+
+    def _feasible(self, study_id: str, spec: StudyCreate) -> list[TrialRecord]:
+        """The study's completed trials that meet its constraints (409 if none)."""
+        completed = [
+            t for t in self.storage.list_trials(study_id) if t.status == "completed" and t.values
+        ]
+        if not completed:  # the study exists: 409 like `model`, not a 404 for a missing one
+            raise ConflictError(
+                f"study {study_id} has no completed trials yet", code="no_completed_trials"
+            )
+        kept = [t for t in completed if feasible(t.values, spec.constraints)]  # type: ignore[arg-type]
+        if not kept:
+            raise ConflictError(
+                f"none of study {study_id}'s {len(completed)} completed trials meets its "
+                "constraints yet",
+                code="no_feasible_trials",
+            )
+        return kept
 
     def _current_model(
         self, study_id: str, owner: str | None, *, fitted: bool = False
@@ -795,7 +821,7 @@ class StudyOperations:
                 f"the study has {data.completed_y.numel()} completed trials; a GP needs 2",
                 code="no_model_yet",
             )
-        key = data_key(snapshot.trials, study.spec_model().objective.metric)
+        key = data_key(snapshot.trials, study.spec_model().primary.metric)
         if fitted:
             return self.models.fitted(snapshot.study, data, key, entry), entry
         return self.models.current(snapshot.study, data, key, entry), entry
@@ -898,6 +924,40 @@ def _idempotency(
     return IdempotencyKey(key, owner, route, request_fingerprint(route, request))
 
 
+def _check_values(spec: StudyCreate, values: Mapping[str, object]) -> None:
+    """422 naming the first objective's or constrained metric that ``values`` lacks."""
+    for metric in spec.outcome_metrics:
+        if metric not in values:
+            constrained = metric in {c.metric for c in spec.constraints}
+            what = "constrained" if constrained else "objective's"
+            raise InvalidInputError(
+                f"values: must contain the {what} metric {metric!r}",
+                field=f"values.{metric}",
+            )
+
+
+def pareto_front(
+    trials: Sequence[TrialRecord], objectives: Sequence[ObjectiveSpec]
+) -> tuple[TrialRecord, ...]:
+    """The trials no other trial dominates (at least as good on every objective and better
+    on one), by number; equal trials are all kept."""
+    signs = [1.0 if o.goal == "maximize" else -1.0 for o in objectives]
+    points = [
+        [s * float(t.values[o.metric]) for s, o in zip(signs, objectives, strict=True)]  # type: ignore[index]
+        for t in trials
+    ]
+
+    def dominated(p: list[float]) -> bool:
+        return any(all(a >= b for a, b in zip(q, p, strict=True)) and q != p for q in points)
+
+    return tuple(
+        sorted(
+            (t for t, p in zip(trials, points, strict=True) if not dominated(p)),
+            key=lambda t: t.number,
+        )
+    )
+
+
 def _check_space(spec: StudyCreate) -> None:
     """422 for a space the engine cannot encode, naming the field."""
     try:
@@ -912,10 +972,18 @@ def _differences(stored: StudyCreate, requested: StudyCreate) -> list[str]:
     out: list[str] = []
     old_space, new_space = stored.space.model_dump(), requested.space.model_dump()
     out += [f"space.{key}" for key in old_space if old_space[key] != new_space.get(key)]
-    for key in ("metric", "goal"):
-        old, new = getattr(stored.objective, key), getattr(requested.objective, key)
-        if old != new:
-            out.append(f"objective.{key} ({old!r}, not {new!r})")
+    old_objectives, new_objectives = stored.all_objectives, requested.all_objectives
+    if len(old_objectives) != len(new_objectives):
+        out.append(f"number of objectives ({len(old_objectives)}, not {len(new_objectives)})")
+    for old_objective, new_objective in zip(old_objectives, new_objectives, strict=False):
+        for key in ("metric", "goal"):
+            old, new = getattr(old_objective, key), getattr(new_objective, key)
+            if old != new:
+                out.append(f"objective.{key} ({old!r}, not {new!r})")
+    if stored.constraints != requested.constraints:
+        out.append("constraints")
+    if stored.reference_point != requested.reference_point:
+        out.append("reference_point")
     if stored.kernel != requested.kernel:
         out.append(f"kernel ({stored.kernel!r}, not {requested.kernel!r})")
     return out

@@ -56,16 +56,18 @@ def history(operations: StudyOperations, study_id: str, owner: str | None) -> Tr
     study = operations.get_study(study_id, owner)
     spec = study.spec_model()
     columns = queries.trial_columns(_database(operations), study_id, owner)
-    sign = 1.0 if spec.objective.goal == "maximize" else -1.0
+    sign = 1.0 if spec.primary.goal == "maximize" else -1.0
     best: list[float | None] = []
     so_far = -math.inf
-    for value in columns.value:
-        if value is not None:
+    # Only feasible trials count; several objectives have no single best value.
+    counts = not spec.multi_objective
+    for value, feasible in zip(columns.value, columns.feasible, strict=True):
+        if value is not None and feasible and counts:
             so_far = max(so_far, sign * value)
         best.append(sign * so_far if so_far > -math.inf else None)
     return TrialHistory(
-        metric=spec.objective.metric,
-        goal=spec.objective.goal,
+        metric=spec.primary.metric,
+        goal=spec.primary.goal,
         n_initial=spec.n_initial,
         number=list(columns.number),
         status=list(columns.status),

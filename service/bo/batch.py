@@ -29,6 +29,7 @@ def suggest_in_turn(
     model: FittedModel | None = None,
     settings: AcquisitionSettings | None = None,
     failures: FailureModel | None = None,
+    others: Sequence[FittedModel] = (),
 ) -> list[Suggestion]:
     """One suggestion per ask, ``counts[i] x d`` each, in the order of ``counts``.
 
@@ -38,6 +39,7 @@ def suggest_in_turn(
         model: a GP fitted on ``data``'s completed trials (needed once any ask is past the
             initial design; ``suggest`` fits one otherwise).
         failures: the failure model of ``data`` (see ``suggest``).
+        others: the GPs of the study's other modelled metrics (see ``suggest``).
     """
     out: list[Suggestion] = []
     pending = data.pending_x
@@ -45,7 +47,9 @@ def suggest_in_turn(
         step = dataclasses.replace(
             data, pending_x=pending, n_trials=data.n_trials + sum(s.x.shape[0] for s in out)
         )
-        suggestion = suggest(step, count, model=model, settings=settings, failures=failures)
+        suggestion = suggest(
+            step, count, model=model, settings=settings, failures=failures, others=others
+        )
         out.append(suggestion)
         pending = torch.cat([pending, suggestion.x])
     return out

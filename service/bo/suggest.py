@@ -11,6 +11,9 @@
   the same or a near-same policy. Batches are built greedily (sequential optimisation).
   A single ask while other trials are pending uses a Kriging believer by default (see
   ``AcquisitionSettings.pending_strategy``): as safe against duplicates, and 5x cheaper.
+* A study with several objectives or outcome constraints has one GP per metric and its
+  own acquisition (qLogNEHVI, constrained LogEI or qLogNEI with every pending trial as
+  ``X_pending``; no believer): ``gmmbo.service.bo.outcomes``.
 * A candidate that lands on an existing, pending or failed point (within
   ``DUPLICATE_TOLERANCE`` in the unit cube) is replaced by a fresh Sobol point: a duplicate
   rollout teaches nothing, and a policy whose rollout failed is never suggested again.
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import threading
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -39,6 +43,7 @@ from gmmbo.service.bo.divergence import penalise_divergence, within_bound
 from gmmbo.service.bo.failures import FailureModel, fit_failure_model, weigh_by_success
 from gmmbo.service.bo.kernels.terms import updated_terms
 from gmmbo.service.bo.model import FittedModel, posterior_mean
+from gmmbo.service.bo.outcomes import Outcomes, outcome_acquisition
 from gmmbo.service.bo.selection import ModelState, fit_gp, model_from_state, model_state
 from gmmbo.service.bo.space import DTYPE, PolicySpace
 from gmmbo.service.bo.trust_region import TrustRegion, trust_region
@@ -116,6 +121,10 @@ class StudyData:
             return None
         return torch.cat([self.completed_yvar, self.completed_yvar.new_zeros(extra)]).unsqueeze(-1)
 
+    #: Several objectives or outcome constraints: every modelled metric's observations
+    #: (``completed_y`` is their first column); ``None`` for a single objective.
+    outcomes: Outcomes | None = None
+
     @property
     def sign(self) -> float:
         """+1 to maximise, −1 to minimise: acquisition always maximises ``sign · y``."""
@@ -174,8 +183,32 @@ def fit_study_model(
 
 
 def _acquisition(
-    data: StudyData, model: FittedModel, count: int, settings: AcquisitionSettings
+    data: StudyData,
+    model: FittedModel,
+    count: int,
+    settings: AcquisitionSettings,
+    others: Sequence[FittedModel] = (),
 ) -> AcquisitionFunction:
+    """The (log-valued) acquisition function of the next ``count`` trials.
+
+    Args:
+        model: the GP of ``completed_y``; others: with ``data.outcomes``, the GPs of its
+            other columns, in order.
+    """
+    if data.outcomes is not None:
+        # Pruning the baseline draws from torch's global generator: seeded, so that a
+        # seeded study's suggestion is a function of its data.
+        with _GLOBAL_RNG, torch.random.fork_rng():
+            torch.manual_seed(data.seed + data.n_trials)
+            return outcome_acquisition(
+                data.outcomes,
+                [model, *others],
+                data.completed_x,
+                data.pending_x,
+                count,
+                mc_samples=settings.mc_samples,
+                seed=data.seed + data.n_trials,
+            )
     best = (data.sign * data.completed_y).max() * data.sign
     maximize = data.goal == "maximize"
     if count == 1 and data.pending_x.shape[0] == 0:
@@ -311,6 +344,7 @@ def suggest(
     warm_start: ModelState | None = None,
     settings: AcquisitionSettings | None = None,
     failures: FailureModel | None = None,
+    others: Sequence[FittedModel] = (),
 ) -> Suggestion:
     """The next ``count`` policies of a study.
 
@@ -322,6 +356,8 @@ def suggest(
         settings: the optimiser's effort.
         failures: the failure model of exactly ``data``'s completed and failed trials
             (fitted here if ``None`` and ``data`` has failed trials).
+        others: with ``data.outcomes``, the GPs of its columns after the first (the
+            caller fits them; see ``gmmbo.service.bo.outcomes``).
 
     Returns:
         ``count x d`` unit-cube vectors, where they came from, and the model used.
@@ -331,7 +367,7 @@ def suggest(
         return Suggestion(_bounded(data, initial_points(data, count)), "sobol")
     if model is None:
         model = fit_study_model(data, warm_start=warm_start, settings=settings)
-    acquisition = _acquisition(data, model, count, settings)
+    acquisition = _acquisition(data, model, count, settings, others)
     if failures is None and data.failed_x is not None:
         failures = fit_failure_model(
             data.space, data.completed_x, data.failed_x, seed=data.seed, n_restarts=1

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any, cast, get_args
 
-from sqlalchemy import ColumnElement, case, func, select
+from sqlalchemy import ColumnElement, and_, case, func, literal, select
 from sqlalchemy.orm import Session
 
 from gmmbo.client.schema import FittedKernelName, TrialOrder, TrialOrigin
@@ -53,7 +53,8 @@ class StudyProgressRecord:
             ``None`` before the first fit.
         metric, goal: The objective.
         n_trials, n_completed, n_pending, n_failed: Trial counts.
-        best_value: The objective's best completed value, or ``None``.
+        best_value: The objective's best completed value among the trials that meet the
+            constraints, or ``None`` (also for a study with several objectives).
         last_activity_at: The latest trial creation or finish, else the study's creation.
         version: Changes on every change to the study's trials (a watcher's cue to reload).
     """
@@ -84,6 +85,8 @@ class TrialColumns:
             ``"ask"`` (asked before the service recorded what suggested it).
         value: The objective's value of a completed trial, else ``None``.
         kernel: The kernel of the GP that suggested a trial, else ``None``.
+        feasible: Whether a completed trial meets the study's constraints (without
+            constraints: always true).
     """
 
     number: tuple[int, ...]
@@ -91,11 +94,23 @@ class TrialColumns:
     source: tuple[TrialOrigin, ...]
     value: tuple[float | None, ...]
     kernel: tuple[FittedKernelName | None, ...]
+    feasible: tuple[bool, ...] = ()
 
 
 def _objective(row: StudyRow) -> tuple[str, str]:
-    objective = row.spec["objective"]
+    """The (first) objective's metric and goal, from the stored spec."""
+    objective = (row.spec.get("objectives") or [row.spec["objective"]])[0]
     return str(objective["metric"]), str(objective.get("goal", "minimize"))
+
+
+def _feasible(row: StudyRow) -> list[ColumnElement[bool]]:
+    """SQL conditions that a completed trial meets the study's outcome constraints."""
+    out: list[ColumnElement[bool]] = []
+    for constraint in row.spec.get("constraints") or []:
+        value = TrialRow.values[str(constraint["metric"])].as_float()
+        bound = float(constraint["bound"])
+        out.append(value <= bound if constraint["op"] == "<=" else value >= bound)
+    return out
 
 
 def _metric_value(metric: str) -> ColumnElement[Any]:
@@ -118,6 +133,9 @@ def _progress(session: Session, row: StudyRow) -> StudyProgressRecord:
     metric, goal = _objective(row)
     counts: Counter[str] = _status_counts(session, row.id)
     value = _metric_value(metric)
+    feasible = _feasible(row)
+    if feasible:  # the best value counts feasible trials only
+        value = case((and_(*feasible), value), else_=None)
     best_of = func.max(value) if goal == "maximize" else func.min(value)
     # One pass over the study's trials: the best value counts completed trials only
     # (``_metric_value`` is NULL for the others); the latest ask or finish counts them all.
@@ -126,6 +144,8 @@ def _progress(session: Session, row: StudyRow) -> StudyProgressRecord:
             TrialRow.study_id == row.id
         )
     ).one()
+    if len(row.spec.get("objectives") or ()) > 1:
+        best = None  # several objectives: a front, no single best value
     moments = [m for m in (row.created_at, last_created, last_finished) if m]
     return StudyProgressRecord(
         id=row.id,
@@ -176,6 +196,7 @@ def trial_columns(storage: SQLStorage, study_id: str, owner: str | None) -> Tria
     with storage._reading() as session:
         study = _find_study(session, study_id, owner)
         metric, _ = _objective(study)
+        conditions = _feasible(study)
         rows = session.execute(
             select(
                 TrialRow.number,
@@ -184,6 +205,7 @@ def trial_columns(storage: SQLStorage, study_id: str, owner: str | None) -> Tria
                 TrialRow.suggested_by,
                 _metric_value(metric),
                 TrialRow.suggested_kernel,
+                case((and_(*conditions), True), else_=False) if conditions else literal(True),
             )
             .where(TrialRow.study_id == study_id)
             .order_by(TrialRow.number)
@@ -194,6 +216,7 @@ def trial_columns(storage: SQLStorage, study_id: str, owner: str | None) -> Tria
         source=tuple("attach" if row[2] == "attach" else (row[3] or "ask") for row in rows),
         value=tuple(float(row[4]) if row[4] is not None else None for row in rows),
         kernel=tuple(cast(FittedKernelName | None, row[5]) for row in rows),
+        feasible=tuple(bool(row[6]) for row in rows),
     )
 
 

@@ -126,11 +126,17 @@ class StudyRecord:
 
     def to_public(self) -> StudyPublic:
         """The study in the wire schema."""
+        spec = thaw_json(self.spec)
+        # Old specs have one `objective`, newer ones either that or a list of `objectives`:
+        # the public study always shows both (`objective` is the first of them).
+        objectives = spec.get("objectives") or [spec["objective"]]
         return StudyPublic.model_validate(
             {
                 "id": self.id,
                 "name": self.name,
-                **thaw_json(self.spec),
+                **spec,
+                "objective": objectives[0],
+                "objectives": objectives,
                 "created_at": self.created_at,
                 "n_trials": self.n_trials,
                 "n_completed": self.n_completed,

@@ -105,11 +105,12 @@ def tell(
     owner: OwnerDep,
     idempotency_key: IdempotencyKeyDep = None,
 ) -> TrialPublic:
-    """Report a trial's result (`values`, which must hold the objective's metric, with
-    optional `sems`; or `episodes` of a metric, stored with their mean and its standard
-    error) or its failure (`status: "failed"`). An identical repeated tell returns the same trial; a
-    different tell on a finished trial is 409 `trial_finished`, any tell on a trial whose
-    lease expired 409 `trial_expired`. With an `Idempotency-Key`, a retry gets the first
+    """Report a trial's result (`values`, which must hold every objective's and constrained
+    metric, with optional `sems`; or `episodes` of a metric, stored with their mean and its
+    standard error) or its failure (`status: "failed"`). An identical repeated tell returns
+    the same trial; a different tell on a finished trial is 409 `trial_finished`, any tell
+    on a trial whose lease expired 409 `trial_expired`. With an `Idempotency-Key`, a retry
+    gets the first
     response back."""
     written = operations.tell(study_id, body, owner, idempotency_key=idempotency_key)
     return written_trial(written, response)
@@ -185,11 +186,21 @@ def heartbeat(
 def best_trial(
     study_id: str, operations: OperationsDep, owner: OwnerDep, by: BestBy | None = None
 ) -> TrialPublic:
-    """The best completed trial (409 `no_completed_trials` while there is none). `by=model`:
-    the one with the best posterior mean of the GP (noise-aware: a lucky noisy value does
-    not win); `by=observed`: the best told value. Default: `model` for a study with any
-    trial told with `sems` or `episodes`, else `observed`."""
+    """The best completed trial that meets the study's constraints (409
+    `no_completed_trials` while there is none, `no_feasible_trials` while none meets them).
+    `by=model`: the one with the best posterior mean of the GP (noise-aware: a lucky noisy
+    value does not win); `by=observed`: the best told value. Default: `model` for a study
+    with any trial told with `sems` or `episodes`, else `observed`. A study with several
+    objectives has no single best: 409 `multi_objective`, see `/pareto`."""
     return operations.best(study_id, owner, by=by).to_public()
+
+
+@router.get("/pareto", response_model=TrialList, responses=ERRORS)
+def pareto_front(study_id: str, operations: OperationsDep, owner: OwnerDep) -> TrialList:
+    """The Pareto front: the completed trials that meet the constraints and that no other
+    such trial dominates (as good on every objective, better on one), by number. For one
+    objective, the best trial (and any tied with it). 409 like `/best`."""
+    return TrialList(trials=[t.to_public() for t in operations.pareto(study_id, owner)])
 
 
 @router.get("/model", response_model=ModelSummary, responses=ERRORS)
