@@ -251,3 +251,49 @@ def test_a_demo_on_a_running_service_says_where_to_watch_it_live(
         page = browser.new_page()
         page.goto(printed.group(0).removeprefix("watch it live: "))
         _wait_for_points(page, 3)
+
+
+def test_a_multi_objective_study_shows_its_pareto_front(service: LocalService) -> None:
+    """Two objectives (cost down, f1 up) and a constraint on effort: the study page draws every
+    completed trial on the objectives' plane and marks the service's Pareto front (the
+    non-dominated feasible trials, ``/pareto``), with no console error."""
+    values = [
+        (0.9, 0.1), (0.5, 0.4), (0.2, 0.2), (0.7, 0.9), (0.3, 0.6), (0.1, 0.05),
+        (0.6, 0.3), (0.4, 0.8), (0.8, 0.95), (0.25, 0.1), (0.35, 0.5), (0.15, 0.3),
+    ]  # fmt: skip
+    body = study_body("pareto", n_initial=100)
+    del body["objective"]
+    body["objectives"] = [
+        {"metric": "cost", "goal": "minimize"},
+        {"metric": "f1", "goal": "maximize"},
+    ]
+    body["constraints"] = [{"metric": "effort", "op": "<=", "bound": 0.9}]
+    with httpx.Client(base_url=service.url, timeout=120) as client:
+        created = client.post("/v1/studies", json=body)
+        assert created.status_code == 201, created.text
+        study_id = created.json()["id"]
+        for i, (cost, f1) in enumerate(values):
+            response = client.post(
+                f"/v1/studies/{study_id}/trials",
+                json={
+                    "policy": policy_body(i / 12),
+                    # The cheapest trial breaks the constraint: it is not on the front.
+                    "values": {"cost": cost, "f1": f1, "effort": 1.0 if cost == 0.1 else 0.5},
+                },
+            )
+            assert response.status_code == 201, response.text
+        front = client.get(f"/v1/studies/{study_id}/pareto").json()["trials"]
+    # Of the 11 feasible trials, 5 are non-dominated: (0.15, 0.3), (0.3, 0.6), (0.4, 0.8),
+    # (0.7, 0.9) and (0.8, 0.95).
+    assert len(front) == 5
+    with chromium() as browser:
+        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        console = Console(page)
+        page.goto(f"{service.url}/ui/#/study/{study_id}")
+        page.wait_for_function(
+            f"document.querySelector('#pareto')?.dataset.points === '{len(values)}'",
+            timeout=TIMEOUT_MS,
+        )
+        assert page.get_attribute("#pareto", "data-front") == str(len(front))
+        assert "Pareto front" in page.inner_text("main")
+    assert console.problems == []
