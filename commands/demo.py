@@ -27,13 +27,17 @@ the last one, whose box holds the target (0.99 or more), and the best f2 was 0.1
 1.7 mm. Which kernel auto picks depends on the seed and the budget. Takes one to a few
 minutes.
 
+With --objectives f1:max,f2:min it searches for the front of both costs and draws it
+(pareto_front.png); --constraint 'f1>=0.02' keeps to policies away from singular poses.
+
 It is `gmmbo optimize --task f2` with fewer choices; see `gmmbo optimize --help`."""
 
 EPILOG = """\
 examples:
   gmmbo demo                       # writes ./gmmbo-demo/; open the printed URL to watch
   gmmbo demo --server http://127.0.0.1:8000   # on a running `gmmbo serve`, kept afterwards
-  gmmbo demo --out /tmp/demo --budget 50 --seed 1"""
+  gmmbo demo --out /tmp/demo --budget 50 --seed 1
+  gmmbo demo --objectives f1:max,f2:min   # both costs: draws the Pareto front"""
 
 PROG = "gmmbo demo"
 
@@ -53,6 +57,8 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         server=args.server,
         out=args.out,
+        objectives=args.objectives,
+        constraints=tuple(args.constraints),
     )
     status, outcome = run_search(options, PROG)
     if outcome is not None:

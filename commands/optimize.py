@@ -55,6 +55,7 @@ OUTPUTS = (
     "trials.json",
     "trials.csv",
     "best_so_far.png",
+    "pareto_front.png",
     "best_rollout.png",
     "relevance.png",
     "model.json",
@@ -74,15 +75,23 @@ Without --server a local service is started for the run (`gmmbo serve` on a free
 --server the API key is read from GMMBO_API_KEY. A progress bar shows the trials done and
 the best cost so far. Ctrl-C stops the search and still writes what it found.
 
+--objectives f1:max,f2:min optimises both costs together (instead of --task): the study
+searches for their Pareto front (qLogNEHVI), and pareto_front.png shows it. --constraint
+'f1>=0.02' (repeatable) keeps to the policies whose metric meets the bound: the best (or
+the front) counts those only, and the search weighs by the probability that it holds.
+
 Written to --out DIR: trials.json (the study and every trial with its policy), trials.csv
 (one row per trial: f1, f2, best so far), best_so_far.png, best_rollout.png (the best
 policy's rollout, via gmmbo.simulator.picture), relevance.png and model.json (the fitted GP:
-each component's relevance and the lengthscales)."""
+each component's relevance and the lengthscales); with two objectives pareto_front.png
+instead of the last four."""
 
 EPILOG = """\
 examples:
   gmmbo optimize --task f2 --budget 40 --workers 2 --out runs/f2
   gmmbo optimize --task f1 --kernel gmm --budget 60 --n-initial 10 --seed 3 --out runs/f1
+  gmmbo optimize --objectives f1:max,f2:min --budget 40 --out runs/front
+  gmmbo optimize --task f2 --constraint 'f1>=0.02' --budget 40 --out runs/safe-f2
   GMMBO_API_KEY=... gmmbo optimize --server https://gmmbo.example.org --budget 100
 
 exit status: 0 on success, 1 if the service failed or could not be reached, 2 for bad
@@ -143,12 +152,66 @@ def add_search_arguments(parser: argparse.ArgumentParser, *, budget: int, out: P
         "--seed", type=int, default=0, help="seed of the study's Sobol design and fits (default 0)"
     )
     parser.add_argument(
+        "--objectives",
+        type=parse_objectives,
+        default=(),
+        metavar="M:GOAL,...",
+        help="optimise several of the task's costs together, e.g. f1:max,f2:min (instead "
+        "of --task; the study searches for their Pareto front)",
+    )
+    parser.add_argument(
+        "--constraint",
+        type=parse_constraint,
+        action="append",
+        default=[],
+        metavar="M<=B",
+        dest="constraints",
+        help="an outcome constraint on a cost the study does not optimise, e.g. 'f1>=0.02' "
+        "(repeatable): only policies that meet it count",
+    )
+    parser.add_argument(
         "--server",
         metavar="URL",
         default=None,
         help="a running gmmbo service, e.g. one `gmmbo serve` started, whose dashboard shows "
         "the search live (default: start a local one for this run)",
     )
+
+
+GOALS: dict[str, Goal] = {
+    "max": "maximize",
+    "maximize": "maximize",
+    "min": "minimize",
+    "minimize": "minimize",
+}
+
+
+def parse_objectives(text: str) -> tuple[tuple[TaskName, Goal], ...]:
+    """``"f1:max,f2:min"`` -> ``(("f1", "maximize"), ("f2", "minimize"))``."""
+    out: list[tuple[TaskName, Goal]] = []
+    for part in text.split(","):
+        metric, _, goal = part.strip().partition(":")
+        if metric not in OBJECTIVES:
+            raise argparse.ArgumentTypeError(f"{metric!r} is not one of {sorted(OBJECTIVES)}")
+        if goal.lower() not in GOALS:
+            raise argparse.ArgumentTypeError(f"{part!r}: the goal is max or min, e.g. f1:max")
+        out.append((metric, GOALS[goal.lower()]))  # type: ignore[arg-type]
+    return tuple(out)
+
+
+def parse_constraint(text: str) -> tuple[TaskName, Literal["<=", ">="], float]:
+    """``"f1>=0.02"`` -> ``("f1", ">=", 0.02)``."""
+    for op in ("<=", ">="):
+        metric, found, bound = text.partition(op)
+        if found:
+            metric = metric.strip()
+            if metric not in OBJECTIVES:
+                raise argparse.ArgumentTypeError(f"{metric!r} is not one of {sorted(OBJECTIVES)}")
+            try:
+                return metric, op, float(bound)  # type: ignore[return-value]
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"{bound!r} is not a number") from None
+    raise argparse.ArgumentTypeError(f"{text!r}: expected METRIC<=BOUND or METRIC>=BOUND")
 
 
 @dataclass(frozen=True)
@@ -164,10 +227,29 @@ class SearchOptions:
     server: str | None = None
     out: Path = DEFAULT_OUT
     name: str | None = None
+    #: Several objectives (instead of ``task``): ``(metric, goal)`` pairs.
+    objectives: tuple[tuple[TaskName, Goal], ...] = ()
+    #: Outcome constraints: ``(metric, op, bound)``.
+    constraints: tuple[tuple[TaskName, Literal["<=", ">="], float], ...] = ()
 
     @property
     def goal(self) -> Goal:
-        return OBJECTIVES[self.task]
+        return self.objectives[0][1] if self.objectives else OBJECTIVES[self.task]
+
+    @property
+    def metric(self) -> TaskName:
+        """The (first) objective."""
+        return self.objectives[0][0] if self.objectives else self.task
+
+    @property
+    def multi_objective(self) -> bool:
+        return len(self.objectives) > 1
+
+    def label(self) -> str:
+        """What the study optimises, in a few words."""
+        pairs = self.objectives or ((self.task, self.goal),)
+        text = ", ".join(f"{m} ({g})" for m, g in pairs)
+        return text + "".join(f", {m} {op} {b:g}" for m, op, b in self.constraints)
 
     def initial(self) -> int:
         return self.n_initial if self.n_initial is not None else max(1, min(8, self.budget))
@@ -186,6 +268,8 @@ class SearchOutcome:
     interrupted: bool = False
     #: The GP on every completed trial, read after the run (``GET /model``).
     model: ModelSummary | None = None
+    #: Several objectives: the Pareto front (``GET /pareto``).
+    front: list[TrialPublic] = field(default_factory=list)
 
 
 class UsageError(Exception):
@@ -217,6 +301,12 @@ def check_options(options: SearchOptions) -> None:
         raise UsageError("--n-initial: at least 1")
     if options.seed is not None and not 0 <= options.seed <= 2**31 - 1:
         raise UsageError("--seed: between 0 and 2**31 - 1")
+    metrics = [m for m, _ in options.objectives] or [options.task]
+    if len(set(metrics)) != len(metrics):
+        raise UsageError("--objectives: each metric once")
+    for metric, _, _ in options.constraints:
+        if metric in metrics:
+            raise UsageError(f"--constraint: {metric} is an objective; constrain the other cost")
     if options.out.exists() and not options.out.is_dir():
         raise UsageError(f"--out: {options.out} exists and is not a directory")
 
@@ -231,7 +321,7 @@ def search(options: SearchOptions, console: Console) -> SearchOutcome:
     """
     check_options(options)
     sim = _Simulator()
-    metric, goal = options.task, options.goal
+    metric, goal = options.metric, options.goal
     with contextlib.ExitStack() as stack:
         if options.server is None:
             console.print("[dim]starting a local gmmbo service...[/dim]")
@@ -241,7 +331,8 @@ def search(options: SearchOptions, console: Console) -> SearchOutcome:
         else:
             url = options.server
         client = stack.enter_context(Client(url))
-        name = options.name or f"{options.task}-{datetime.now(UTC):%Y%m%dT%H%M%SZ}"
+        task = "-".join(m for m, _ in options.objectives) or options.task
+        name = options.name or f"{task}-{datetime.now(UTC):%Y%m%dT%H%M%SZ}"
         study = Study.create(
             client,
             name,
@@ -251,6 +342,8 @@ def search(options: SearchOptions, console: Console) -> SearchOutcome:
             kernel=options.kernel,
             n_initial=options.initial(),
             seed=options.seed,
+            objectives=[{"metric": m, "goal": g} for m, g in options.objectives] or None,
+            constraints=[{"metric": m, "op": op, "bound": b} for m, op, b in options.constraints],
         )
         # soft_wrap: the address stays on one line, whatever the terminal's width.
         console.print(f"watch it live: {url.rstrip('/')}/ui/#/study/{study.id}", soft_wrap=True)
@@ -270,6 +363,8 @@ def search(options: SearchOptions, console: Console) -> SearchOutcome:
         outcome = SearchOutcome(
             study.id, study.trials(), study.best(), seconds, interrupted=interrupted
         )
+        if study.multi_objective:
+            outcome.front = study.pareto_front()
         write_results(study, outcome, options, sim)
         return outcome
 
@@ -277,7 +372,7 @@ def search(options: SearchOptions, console: Console) -> SearchOutcome:
 def _run_with_progress(
     study: Study, evaluate: Any, options: SearchOptions, console: Console
 ) -> None:
-    unit = UNITS[options.task]
+    unit = UNITS[options.metric]
     columns = (
         SpinnerColumn(),
         TextColumn("[bold]{task.description}"),
@@ -288,16 +383,14 @@ def _run_with_progress(
         TimeElapsedColumn(),
     )
     with Progress(*columns, console=console, transient=False) as bar:
-        task_id = bar.add_task(
-            f"{options.task} ({options.goal})", total=options.budget, best="", failed=""
-        )
+        task_id = bar.add_task(options.label(), total=options.budget, best="", failed="")
 
         def update(progress: TrialProgress) -> None:
             best = study.objective_of(progress.best) if progress.best is not None else None
             bar.update(
                 task_id,
                 completed=progress.n_done,
-                best="" if best is None else f"best {options.task} {best:.4g}{unit}",
+                best="" if best is None else f"best {options.metric} {best:.4g}{unit}",
                 failed=f"{progress.n_failed} failed" if progress.n_failed else "",
             )
 
@@ -316,12 +409,14 @@ def write_results(
         (out / name).unlink(missing_ok=True)
     trials, best = outcome.trials, outcome.best
     metric = study.metric
-    values = [study.objective_of(t) for t in trials]
+    # Infeasible trials (an outcome constraint missed) never count as the best.
+    values = [study.objective_of(t) if study.feasible(t) else None for t in trials]
 
     path = out / "trials.json"
     body = {
         "study": study.refresh().model_dump(mode="json"),
         "best_trial": None if best is None else best.number,
+        "pareto_front": [t.number for t in outcome.front],
         "seconds": round(outcome.seconds, 3),
         "trials": [t.model_dump(mode="json") for t in trials],
     }
@@ -350,6 +445,9 @@ def write_results(
             )
     outcome.written.append(path)
 
+    if study.multi_objective:
+        _write_front(study, outcome, options, figures)
+        return
     path = out / "best_so_far.png"
     figures.best_so_far_figure(
         [t.number for t in trials],
@@ -359,7 +457,7 @@ def write_results(
         metric=metric,
         n_initial=study.info.n_initial,
         path=path,
-        axis_label=AXIS_LABELS[options.task],
+        axis_label=AXIS_LABELS[options.metric],
         title=f"{metric} ({study.goal}) with the {study.info.kernel} kernel: "
         f"best so far over {len(trials)} trials",
     )
@@ -400,6 +498,32 @@ def write_results(
     outcome.written.append(path)
 
 
+def _write_front(
+    study: Study, outcome: SearchOutcome, options: SearchOptions, figures: ModuleType
+) -> None:
+    """pareto_front.png: the first two objectives of every completed trial and the front."""
+    (first, goal_1), (second, goal_2) = options.objectives[:2]
+    done = [t for t in outcome.trials if t.status == "completed" and t.values]
+
+    def pair(trial: TrialPublic) -> tuple[float, float]:
+        assert trial.values is not None
+        return float(trial.values[first]), float(trial.values[second])
+
+    path = options.out / "pareto_front.png"
+    figures.pareto_front_figure(
+        [pair(t) for t in done if study.feasible(t)],
+        [pair(t) for t in outcome.front],
+        infeasible=[pair(t) for t in done if not study.feasible(t)],
+        metrics=(first, second),
+        goals=(goal_1, goal_2),
+        axis_labels=(AXIS_LABELS[first], AXIS_LABELS[second]),
+        path=path,
+        title=f"{options.label()}: the Pareto front of {len(outcome.trials)} trials "
+        f"({study.info.kernel} kernel)",
+    )
+    outcome.written.append(path)
+
+
 def relevance_line(model: ModelSummary, metric: str) -> str:
     """Which component the GP on all the trials says ``metric`` depends on, in one line."""
     relevance = model.component_relevance
@@ -421,18 +545,30 @@ def describe(outcome: SearchOutcome, options: SearchOptions) -> list[str]:
     n = len(outcome.trials)
     failed = sum(t.status == "failed" for t in outcome.trials)
     lines = []
-    if outcome.best is not None and outcome.best.values is not None:
-        value = outcome.best.values[options.task]
+    metric = options.metric
+    if outcome.front:
         lines.append(
-            f"best {options.task} = {value:.4g}{UNITS[options.task]} "
+            f"Pareto front ({options.label()}): {len(outcome.front)} of {n} trials"
+            + (f", {failed} failed" if failed else "")
+            + f", in {outcome.seconds:.1f} s"
+        )
+        for trial in outcome.front:
+            got = trial.values or {}
+            shown = ", ".join(f"{m} = {got[m]:.4g}{UNITS[m]}" for m, _ in options.objectives)
+            lines.append(f"  trial {trial.number}: {shown}")
+    elif outcome.best is not None and outcome.best.values is not None:
+        value = outcome.best.values[metric]
+        lines.append(
+            f"best {metric} = {value:.4g}{UNITS[metric]} "
             f"(trial {outcome.best.number} of {n}"
             + (f", {failed} failed" if failed else "")
             + f") in {outcome.seconds:.1f} s"
         )
     else:
-        lines.append(f"no completed trial among {n} in {outcome.seconds:.1f} s")
+        which = "trial meets the constraints" if options.constraints else "completed trial"
+        lines.append(f"no {which} among {n} in {outcome.seconds:.1f} s")
     if outcome.model is not None:
-        lines.append(relevance_line(outcome.model, options.task))
+        lines.append(relevance_line(outcome.model, metric))
     names = " ".join(p.name for p in outcome.written)
     lines.append(f"wrote {options.out}/: {names}")
     lines.extend(outcome.notes)
@@ -474,6 +610,8 @@ def run(args: argparse.Namespace) -> int:
         server=args.server,
         out=args.out,
         name=args.name,
+        objectives=args.objectives,
+        constraints=tuple(args.constraints),
     )
     status, _ = run_search(options, PROG)
     return status

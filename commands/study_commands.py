@@ -112,15 +112,17 @@ def _show(client: Client, args: argparse.Namespace) -> None:
     study = Study.load(client, args.name)
     trials = study.trials()
     best = study.best()
+    front = study.pareto_front() if study.multi_objective else []
     if args.json:
         _print_json(
             {
                 "study": study.info.model_dump(mode="json"),
                 "best_trial": None if best is None else best.model_dump(mode="json"),
+                "pareto_front": [t.model_dump(mode="json") for t in front],
             }
         )
         return
-    for line in describe(study.info, trials, best):
+    for line in describe(study.info, trials, best, front):
         print(line)
 
 
@@ -144,7 +146,10 @@ def _delete(client: Client, args: argparse.Namespace) -> None:
 
 
 def describe(
-    study: StudyPublic, trials: Sequence[TrialPublic], best: TrialPublic | None
+    study: StudyPublic,
+    trials: Sequence[TrialPublic],
+    best: TrialPublic | None,
+    front: Sequence[TrialPublic] = (),
 ) -> list[str]:
     """The lines ``gmmbo studies show`` prints."""
     space = study.space
@@ -153,7 +158,8 @@ def describe(
     lines = [
         f"{study.name}  {study.id}",
         f"  created    {study.created_at:%Y-%m-%d %H:%M:%S} UTC",
-        f"  objective  {study.objective.goal} {metric}",
+        "  objective  " + ", ".join(f"{o.goal} {o.metric}" for o in study.objectives),
+        *(f"  subject to {c.metric} {c.op} {c.bound:g}" for c in study.constraints),
         f"  kernel     {study.kernel}",
         f"  space      K = {space.n_components} components in D = {space.n_dims} dimensions, "
         f"{space.covariance} covariances, {space.weights} weights",
@@ -162,7 +168,14 @@ def describe(
         f"  trials     {len(trials)}: {counts['completed']} completed, "
         f"{counts['pending']} pending, {counts['failed']} failed",
     ]
-    if best is not None and best.values is not None:
+    if len(study.objectives) > 1:
+        names = [o.metric for o in study.objectives]
+        lines.append(f"  front      {len(front)} trials (non-dominated, feasible)")
+        for trial in front:
+            got = trial.values or {}
+            shown = ", ".join(f"{m} = {got[m]:.4g}" for m in names)
+            lines.append(f"             trial {trial.number}: {shown}")
+    elif best is not None and best.values is not None:
         others = ", ".join(f"{k} = {v:.4g}" for k, v in best.values.items() if k != metric)
         lines.append(
             f"  best       trial {best.number}: {metric} = {best.values[metric]:.4g}"

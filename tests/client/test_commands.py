@@ -218,3 +218,92 @@ def test_bad_options_are_refused_before_anything_starts(
     assert status == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "never").exists()
+
+
+def test_optimize_two_objectives_writes_the_front(service: LocalService, tmp_path: Path) -> None:
+    out = tmp_path / "front"
+    result = gmmbo(
+        "optimize", "--objectives", "f1:max,f2:min", "--budget", "5", "--n-initial", "3",
+        "--seed", "2", "--server", service.url, "--out", str(out), "--name", "cli-front",
+        env={"GMMBO_API_KEY": API_KEY},
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    body = json.loads((out / "trials.json").read_text())
+    study = StudyPublic.model_validate(body["study"])
+    assert [(o.metric, o.goal) for o in study.objectives] == [
+        ("f1", "maximize"),
+        ("f2", "minimize"),
+    ]
+    values = {t["number"]: t["values"] for t in body["trials"]}
+    assert len(values) == 5
+
+    def dominated(v: dict[str, float]) -> bool:
+        return any(o["f1"] >= v["f1"] and o["f2"] <= v["f2"] and o != v for o in values.values())
+
+    front = [n for n, v in values.items() if not dominated(v)]
+    assert body["pareto_front"] == front and front
+    data = (out / "pareto_front.png").read_bytes()
+    assert data.startswith(PNG_MAGIC) and len(data) > 5000
+    assert not (out / "best_rollout.png").exists()  # a front has no single best
+    assert f"Pareto front (f1 (maximize), f2 (minimize)): {len(front)} of 5 trials" in (
+        result.stdout
+    )
+    assert len(re.findall(r"^  trial \d+: f1 = ", result.stdout, re.M)) == len(front)
+    shown = gmmbo(
+        "studies", "show", "cli-front", "--url", service.url, env={"GMMBO_API_KEY": API_KEY}
+    )
+    assert shown.returncode == 0, shown.stderr
+    assert "objective  maximize f1, minimize f2" in shown.stdout
+    assert f"front      {len(front)} trials" in shown.stdout
+
+
+def test_optimize_with_a_constraint_reports_the_best_feasible_trial(
+    service: LocalService, tmp_path: Path
+) -> None:
+    out = tmp_path / "safe"
+    result = gmmbo(
+        "optimize", "--task", "f2", "--constraint", "f1>=0.02", "--budget", "5",
+        "--n-initial", "3", "--seed", "0", "--server", service.url, "--out", str(out),
+        env={"GMMBO_API_KEY": API_KEY},
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    body = json.loads((out / "trials.json").read_text())
+    study = StudyPublic.model_validate(body["study"])
+    assert [(c.metric, c.op, c.bound) for c in study.constraints] == [("f1", ">=", 0.02)]
+    feasible = [t for t in body["trials"] if t["values"]["f1"] >= 0.02]
+    if not feasible:  # seed 0's Sobol design has feasible trials: else the test is void
+        pytest.fail("no feasible trial in 5")
+    best = min(feasible, key=lambda t: (t["values"]["f2"], t["number"]))
+    assert body["best_trial"] == best["number"]
+    assert f"best f2 = {best['values']['f2']:.4g} m (trial {best['number']} of 5)" in (
+        result.stdout
+    )
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--objectives", "f1:up"],
+        ["--objectives", "f3:max"],
+        ["--constraint", "f1=0.02"],
+        ["--constraint", "f1>=x"],
+    ],
+)
+def test_bad_outcome_options_are_usage_errors(
+    args: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exited:
+        main(["optimize", *args, "--out", str(tmp_path / "never")])
+    assert exited.value.code == 2
+    assert args[0] in capsys.readouterr().err
+    assert not (tmp_path / "never").exists()
+
+
+def test_a_constraint_on_an_objective_is_refused_before_anything_starts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["--objectives", "f1:max,f2:min", "--constraint", "f2<=0.1"]
+    status = main(["optimize", *args, "--out", str(tmp_path / "never")])
+    assert status == 2
+    assert "--constraint: f2 is an objective" in capsys.readouterr().err
+    assert not (tmp_path / "never").exists()

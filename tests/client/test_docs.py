@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from gmmbo.client import Client, GMMPolicy
 from gmmbo.commands.local_service import LocalService
@@ -77,3 +78,31 @@ def test_the_demonstration_example_runs_from_the_commands_to_the_study(
     assert [t.status for t in trials] == ["completed"] * 10
     np.testing.assert_allclose(trials[0].policy.means, demonstration.means, atol=1e-9)
     np.testing.assert_allclose(trials[0].policy.weights, demonstration.weights, atol=1e-9)
+
+
+def test_the_outcomes_example_runs(service: LocalService, tmp_path: Path) -> None:
+    """docs/client.md's constrained (min f2 s.t. f1 >= 0.02) and two-objective studies."""
+    result = run_example("outcomes-example", service, tmp_path, timeout=600)
+    assert result.returncode == 0, result.stderr
+    feasible = re.search(r"^(\d+) of 12 trials feasible$", result.stdout, re.M)
+    best = re.search(r"^best f2 ([0-9.]+) m with f1 ([0-9.]+)$", result.stdout, re.M)
+    assert feasible is not None and best is not None, result.stdout
+    assert int(feasible.group(1)) >= 1 and float(best.group(2)) >= 0.02
+    with Client(service.url, api_key=API_KEY) as client:
+        (safe,) = client.list_studies(name="safe-reach")
+        trials = client.trials(safe.id)
+        (front_study,) = client.list_studies(name="reach-front")
+        both = [t for t in client.trials(front_study.id) if t.values is not None]
+    kept = [t for t in trials if t.values is not None and t.values["f1"] >= 0.02]
+    assert len(kept) == int(feasible.group(1))
+    assert float(best.group(1)) == pytest.approx(min(t.values["f2"] for t in kept), abs=1e-4)  # type: ignore[index]
+    front = re.findall(r"^front: trial (\d+): f1 ([0-9.]+), f2 ([0-9.]+) m$", result.stdout, re.M)
+    assert front
+    values = {t.number: t.values for t in both}
+    for number, _, _ in front:  # no trial of the study dominates a trial of the front
+        v = values[int(number)]
+        assert v is not None
+        assert not any(
+            o is not None and o["f1"] >= v["f1"] and o["f2"] <= v["f2"] and o != v
+            for o in values.values()
+        )
