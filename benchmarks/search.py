@@ -168,6 +168,10 @@ SERVICE_VARIANTS: dict[str, tuple[KernelName, dict[str, Any]]] = {
     "auto-div": ("auto", {"divergence_bound": 4.0}),
 }
 SERVICE_METHODS: tuple[str, ...] = (*SERVICE_KERNELS, *SERVICE_VARIANTS)
+#: Variants that need a space with a centre (an adaptation task): skipped on the others.
+CENTRE_METHODS: tuple[str, ...] = tuple(
+    m for m, (_, options) in SERVICE_VARIANTS.items() if "divergence_bound" in options
+)
 #: The single kernels ``auto`` is compared with in the "Done when" check.
 SINGLE_KERNELS: tuple[KernelName, ...] = tuple(k for k in SERVICE_KERNELS if k != "auto")
 PEERS: tuple[str, ...] = ("optuna-gp", "ax", "saasbo", "optuna-tpe", "cma-es", "random")
@@ -921,7 +925,7 @@ def one_run(
         if method in SERVICE_METHODS:
             kernel, options = SERVICE_VARIANTS.get(method, (cast(KernelName, method), {}))
             reason = service_skip_reason(kernel, task.space())
-            if "divergence_bound" in options and task.space().centre is None:
+            if method in CENTRE_METHODS and task.space().centre is None:
                 reason = "the task's space has no centre to bound the divergence from"
             if reason is not None:
                 raise SkipRun(reason)

@@ -699,9 +699,10 @@ class StudyOperations:
         return written
 
     def _check_tell(self, study_id: str, request: TellRequest, owner: str | None) -> None:
+        spec = self._spec(study_id, owner)  # the visibility check, for every status
         if request.status == "completed":
             told = {**(request.values or {}), **(request.episodes or {})}
-            _check_values(self._spec(study_id, owner), told)
+            _check_values(spec, told)
 
     def attach(
         self,

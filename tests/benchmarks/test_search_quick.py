@@ -75,25 +75,34 @@ def test_every_method_ran(quick_run: tuple[Path, str]) -> None:
     keys = sorted((r["task"], r["method"], r["seed"]) for r in results["runs"])
     assert keys == sorted((HEAVY_TASK, m, 0) for m in METHODS)
     for run in results["runs"]:
+        if run["method"] in search.CENTRE_METHODS:  # T0's space has no centre to bound
+            assert run["status"] == "skipped" and "no centre" in run["error"]
+            continue
         assert run["status"] == "ok", run["error"]
         assert (run["goal"], run["metric"]) == ("maximize", "f1")
         assert run["budget"] == BUDGET
 
 
 def test_curves_are_the_running_best_in_the_goal_direction(merged_run: Path) -> None:
-    runs = load(merged_run)["runs"]
+    runs = [r for r in load(merged_run)["runs"] if r["status"] != "skipped"]
     assert {r["goal"] for r in runs} == {"maximize", "minimize"}
     for run in runs:
         curve, values = run["best_so_far"], run["values"]
         assert len(curve) == len(values) == len(run["metrics"]) == BUDGET
-        assert run["failed_rollouts"] == 0 and None not in curve
+        # Rollouts fail only on the tasks made to fail (F1's joint limit, A1F's contact).
+        assert run["failed_rollouts"] == sum(v is None for v in values)
+        if run["task"] not in (*search.FAILING_TASKS, "A1F"):
+            assert run["failed_rollouts"] == 0 and None not in curve
         # The objective is the task's metric, as evaluated (with the others alongside).
-        assert values == [m[run["metric"]] for m in run["metrics"]]
-        # In the goal direction the curve never gets worse, and it is the running best.
+        assert values == [None if m is None else m[run["metric"]] for m in run["metrics"]]
+        # In the goal direction the curve never gets worse, and it is the running best of
+        # the completed rollouts (None before the first).
         pick = max if run["goal"] == "maximize" else min
-        assert curve == [pick(values[: i + 1]) for i in range(BUDGET)]
+        told = [[v for v in values[: i + 1] if v is not None] for i in range(BUDGET)]
+        assert curve == [pick(t) if t else None for t in told]
         sign = 1.0 if run["goal"] == "maximize" else -1.0
-        assert all(sign * b >= sign * a for a, b in itertools.pairwise(curve))
+        known = [c for c in curve if c is not None]
+        assert all(sign * b >= sign * a for a, b in itertools.pairwise(known))
         # Every method searched the task's unit cube.
         d = search.get_space(run["task"]).dim
         assert len(run["u"]) == BUDGET

@@ -74,6 +74,8 @@ def test_study_to_public_matches_wire_schema(storage: Storage) -> None:
 
     assert isinstance(public, StudyPublic)
     expected = {**spec.model_dump(), "id": study.id, "n_trials": 2, "n_completed": 0}
+    # The public form lists every objective, also a single one given as ``objective``.
+    expected["objectives"] = [spec.primary.model_dump()]
     assert public.model_dump(exclude={"created_at"}) == expected
     assert public.created_at == study.created_at
 
