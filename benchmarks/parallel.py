@@ -36,6 +36,7 @@ from typing import Any
 
 import httpx
 import numpy as np
+from prometheus_client.parser import text_string_to_metric_families
 
 from benchmarks.machine_info import describe
 from benchmarks.results import write_json, write_text
@@ -79,13 +80,15 @@ class TimedAsks(httpx.HTTPTransport):
         return response
 
 
-def served_prepared(client: Client, url: str) -> int:
-    """Asks the server answered from prepared suggestions so far."""
+def served_prepared(url: str) -> int:
+    """Asks the server answered from prepared suggestions so far (``/metrics``)."""
     text = httpx.get(f"{url}/metrics", timeout=30).text
-    for line in text.splitlines():
-        if line.startswith('gmmbo_ask_seconds_count{source="prepared"}'):
-            return int(float(line.split()[-1]))
-    return 0
+    return sum(
+        int(sample.value)
+        for family in text_string_to_metric_families(text)
+        for sample in family.samples
+        if sample.name == "gmmbo_ask_seconds_count" and sample.labels.get("source") == "prepared"
+    )
 
 
 def one_run(
@@ -95,7 +98,7 @@ def one_run(
     transport = TimedAsks()
     sign = 1.0 if task.goal == "maximize" else -1.0
     with Client(service.url, transport=transport) as client:
-        before = served_prepared(client, service.url)
+        before = served_prepared(service.url)
         study = Study.create(
             client,
             f"parallel-lag{lag}-seed{seed}",
@@ -113,7 +116,7 @@ def one_run(
         study.optimize(evaluate, settings.budget, n_workers=settings.workers)
         wall = time.perf_counter() - start
         values = [study.objective_of(t) for t in study.trials()]
-        prepared = served_prepared(client, service.url) - before
+        prepared = served_prepared(service.url) - before
     told = [v for v in values if v is not None]
     best = max(told, key=lambda v: sign * v)
     asks = np.array(transport.seconds)

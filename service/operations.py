@@ -197,8 +197,6 @@ class StudyOperations:
             if background_fits and settings.prepared_max_lag > 0
             else None
         )
-        #: Counters of the prepared suggestions: computed (asks' worth) and served.
-        self.prepared_stats = {"prepared": 0, "served": 0}
         #: Metrics hook: one suggestion computed for ``count`` trials of ``asks`` asks.
         self.on_suggestion: Callable[[str, int, int], None] | None = None
 
@@ -574,7 +572,6 @@ class StudyOperations:
                 with self._lock:
                     stock.take()
                     stock.stored([t.id for t in trials])
-                    self.prepared_stats["served"] += 1
                 created_so_far += len(trials)
                 if self.on_suggestion is not None:
                     self.on_suggestion("prepared", len(trials), 1)
@@ -667,7 +664,6 @@ class StudyOperations:
                 self._prepared.move_to_end(study_id)
                 while len(self._prepared) > max(1, self.settings.gp_cache_size):
                     self._prepared.popitem(last=False)
-            self.prepared_stats["prepared"] += count
         logger.info(
             "prepared suggestions",
             extra={"study_id": study_id, "count": count, "version": stock.version},
@@ -777,7 +773,7 @@ class StudyOperations:
         if by is None:
             by = "model" if any(t.sems for t in completed) else "observed"
         if by == "model" and len(completed) >= 2:
-            model, entry = self._current_model(study_id, owner)
+            model, entry, _, _ = self._current_model(study_id, owner)
             means = model.predict_mean(self.models.encode(completed, entry)).tolist()
             ranked = zip(completed, means, strict=True)
             return max(ranked, key=lambda pair: (sign * pair[1], -pair[0].number))[0]
@@ -810,9 +806,11 @@ class StudyOperations:
 
     def _current_model(
         self, study_id: str, owner: str | None, *, fitted: bool = False
-    ) -> tuple[FittedModel, StudyModels]:
+    ) -> tuple[FittedModel, StudyModels, StudySnapshot, StudyData]:
         """The GP on the study's current data; with ``fitted``, one whose hyperparameters
-        were fitted to exactly these data (waits for the fit in flight, or fits now)."""
+        were fitted to exactly these data (waits for the fit in flight, or fits now). Also
+        the study's entry, and the snapshot and data the GP is on (for the model's
+        summary: one read)."""
         study = self.storage.get_study(study_id, owner)
         snapshot = self.storage.snapshot(study_id)
         entry = self.models.entry(study)
@@ -824,16 +822,16 @@ class StudyOperations:
             )
         key = data_key(snapshot.trials, study.spec_model().primary.metric)
         if fitted:
-            return self.models.fitted(snapshot.study, data, key, entry), entry
-        return self.models.current(snapshot.study, data, key, entry), entry
+            return self.models.fitted(snapshot.study, data, key, entry), entry, snapshot, data
+        return self.models.current(snapshot.study, data, key, entry), entry, snapshot, data
 
     def model_summary(self, study_id: str, owner: str | None = None) -> ModelSummary:
         # What a user reads off the model (relevance, lengthscales) must describe a fit to
         # all the data, not hyperparameters carried over while a refit runs.
-        model, entry = self._current_model(study_id, owner, fitted=True)
+        model, entry, snapshot, data = self._current_model(study_id, owner, fitted=True)
         known = self.models.cached_summary(entry, model)
         if known is not None:
-            return self._with_failures(study_id, known, entry)
+            return self._with_failures(known, entry, snapshot, data)
         relevance = component_relevance(model.predict_mean, entry.space)
         hyper = model.hyperparameters()
         selection = model.selection
@@ -856,17 +854,16 @@ class StudyOperations:
             lengthscales=hyper["lengthscales"],
             outputscale=hyper["outputscale"],
             noise=hyper["noise"],
-            trust_region=self._trust_region_summary(study_id, entry, model),
+            trust_region=self._trust_region_summary(snapshot, data, model),
         )
         self.models.keep_summary(entry, model, summary)
-        return self._with_failures(study_id, summary, entry)
+        return self._with_failures(summary, entry, snapshot, data)
 
+    @staticmethod
     def _trust_region_summary(
-        self, study_id: str, entry: StudyModels, model: FittedModel
+        snapshot: StudySnapshot, data: StudyData, model: FittedModel
     ) -> TrustRegionSummary | None:
         """The box the study's next GP ask optimises in (``None`` without a trust region)."""
-        snapshot = self.storage.snapshot(study_id)
-        data = self.models.study_data(snapshot, entry)
         region = region_of(data, model)
         if region is None:
             return None
@@ -882,14 +879,11 @@ class StudyOperations:
         )
 
     def _with_failures(
-        self, study_id: str, summary: ModelSummary, entry: StudyModels
+        self, summary: ModelSummary, entry: StudyModels, snapshot: StudySnapshot, data: StudyData
     ) -> ModelSummary:
-        """``summary`` with the failure model of the study's current trials (not cached with
-        the GP's summary: a failed tell changes it, not the GP)."""
-        snapshot = self.storage.snapshot(study_id)
-        failures = self.models.failure_model(
-            snapshot, self.models.study_data(snapshot, entry), entry
-        )
+        """``summary`` with the failure model of the snapshot's trials (not cached with the
+        GP's summary: a failed tell changes it, not the GP)."""
+        failures = self.models.failure_model(snapshot, data, entry)
         if failures is None:
             return summary
         part = FailureModelSummary(
@@ -911,7 +905,7 @@ class StudyOperations:
                 for i, policy in enumerate(policies)
             ]
         )
-        model, _ = self._current_model(study_id, owner)
+        model, *_ = self._current_model(study_id, owner)
         mean, std = model.predict(x)
         return PredictResponse(mean=mean.tolist(), std=std.tolist())
 
