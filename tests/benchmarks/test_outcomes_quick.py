@@ -1,14 +1,15 @@
-"""``python -m benchmarks.outcomes --quick``: the harness of issue 14 part 5 runs and its
-numbers agree with the rollouts it records."""
+"""``python -m benchmarks.outcomes --quick``: the harness of issue 14 part 5 runs, its
+numbers agree with the rollouts it records, and a second invocation resumes."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from benchmarks.outcomes import F1_BOUND, F2_REFERENCE, hypervolume, main
+from benchmarks.outcomes import F1_BOUND, F2_REFERENCE, QUICK_METHODS, hypervolume, main
 
 
 def test_hypervolume_of_a_small_front() -> None:
@@ -19,13 +20,20 @@ def test_hypervolume_of_a_small_front() -> None:
     assert hypervolume([(0.0, 0.0), (0.1, F2_REFERENCE)]) == 0.0  # on the reference point
 
 
-def test_the_quick_run_writes_consistent_results(tmp_path: Path) -> None:
+def test_the_quick_run_writes_consistent_results_and_resumes(tmp_path: Path) -> None:
     assert main(["--quick", "--out", str(tmp_path)]) == 0
     body = json.loads((tmp_path / "outcomes.json").read_text())
-    methods = {(r["problem"], r["method"]) for r in body["runs"]}
-    assert ("front", "service") in methods and ("constrained", "optuna-tpe") in methods
+    expected = {(p, m) for p, methods in QUICK_METHODS.items() for m in methods}
+    assert {(r["problem"], r["method"]) for r in body["runs"]} == expected
     for run in body["runs"]:
-        assert len(run["f1"]) == len(run["f2"]) == len(run["curve"]) == 4
+        assert len(run["f2"]) == len(run["curve"]) == 4
+        if run["problem"] == "noisy":
+            # The curve is the best observed mean; the reported best's true cost comes
+            # from other rollouts, so it is a positive distance but not one of the means.
+            assert run["curve"] == list(np.minimum.accumulate(run["f2"]))
+            assert run["final"] == run["reported"]["default"] > 0
+            assert run["final"] not in run["f2"]
+            continue
         pairs = list(zip(run["f1"], run["f2"], strict=True))
         if run["problem"] == "front":
             assert run["curve"] == sorted(run["curve"])  # the hypervolume never shrinks
@@ -34,4 +42,17 @@ def test_the_quick_run_writes_consistent_results(tmp_path: Path) -> None:
             feasible = [f2 for f1, f2 in pairs if f1 >= F1_BOUND]
             assert run["infeasible"] == 4 - len(feasible)
             assert run["final"] == (min(feasible) if feasible else None)
-    assert set(body["summary"]) == {"front", "constrained"}
+    (service,) = [r for r in body["runs"] if r["problem"] == "noisy" and r["method"] == "service"]
+    assert set(service["reported"]) == {"default", "model", "observed"}
+    assert service["reported"]["default"] == service["reported"]["model"]  # a noisy study
+    assert set(body["summary"]) == {"front", "constrained", "noisy"}
+    assert (tmp_path / "outcomes.png").stat().st_size > 0
+    assert "| gmmbo | 1 |" in (tmp_path / "outcomes.md").read_text()
+
+    # A second invocation finds every run done: nothing reruns, the results stay.
+    assert main(["--quick", "--out", str(tmp_path)]) == 0
+    again = json.loads((tmp_path / "outcomes.json").read_text())
+    assert again["runs"] == body["runs"]
+    # Another budget in the same directory is refused, not mixed in.
+    with pytest.raises(SystemExit, match="budget 4"):
+        main(["--budget", "5", "--out", str(tmp_path)])
