@@ -502,13 +502,13 @@ def main(argv: list[str] | None = None) -> int:
     runs = load_runs(path, budget, n_initial, args.fresh)
     done = {r.key for r in runs}
     machine = describe(revision=git_revision())
+    # Seed by seed, every method: a run cut short leaves whole seeds to compare.
     todo = [
         Run(problem, method, seed)
+        for seed in args.seeds
         for problem in problems
         for method in methods[problem]
-        if wanted is None or method in wanted
-        for seed in args.seeds
-        if (problem, method, seed) not in done
+        if (wanted is None or method in wanted) and (problem, method, seed) not in done
     ]
     if todo:
         with LocalService(log_level="warning") as service, Client(service.url) as client:
