@@ -26,6 +26,12 @@ cheap synthetic objective; then each ask is followed by its tell, at two paces:
   refit (same process, same cores). This is the worst case: evaluations that take no time.
   No ``GET /model`` here: it waits for the refit in flight, which would settle the pace.
 
+By default the server prepares no suggestion (``GMMBO_PREPARED_MAX_LAG=0``): every ask is
+*cold*, computing its own suggestion, and that is what the CPU columns compare with
+GPSampler. With ``--prepared`` the server keeps its default, and a settled ask is served the
+suggestion the server computed after the refit (source ``prepared``): the latency a robot
+whose reset outlasts the refit sees.
+
 Optuna's ``GPSampler`` (in-process, seed fixed) asks once per run on the same space flattened
 into a box (the d unit-cube coordinates as float parameters in [0, 1]) with the same history:
 the same random policies and values, then its own suggestions, with as many completed trials
@@ -224,8 +230,10 @@ class Server(LocalService):
     Stopping it takes its GP-fit worker along (``LocalService`` kills what is left of its
     process group)."""
 
-    def __init__(self, directory: Path, env: dict[str, str] | None = None) -> None:
-        super().__init__(directory, env=env, log_level="warning")
+    def __init__(
+        self, directory: Path, env: dict[str, str] | None = None, database_url: str | None = None
+    ) -> None:
+        super().__init__(directory, env=env, log_level="warning", database_url=database_url)
 
     def processes(self) -> list[int]:
         """The server's pid and its descendants' (e.g. a GP-fit worker process)."""
@@ -241,9 +249,15 @@ class Server(LocalService):
 
 
 @contextlib.contextmanager
-def running_server() -> Iterator[tuple[Server, httpx.Client]]:
+def running_server(
+    *, prepared: bool = False, database_url: str | None = None
+) -> Iterator[tuple[Server, httpx.Client]]:
+    """A server for the measurement, on a fresh SQLite file or ``database_url``; without
+    ``prepared`` it prepares no suggestion, so that every ask computes its own (a cold
+    ask: what the CPU columns compare)."""
+    env = None if prepared else {"GMMBO_PREPARED_MAX_LAG": "0"}
     with tempfile.TemporaryDirectory(prefix="gmmbo-latency-") as directory:
-        server = Server(Path(directory))
+        server = Server(Path(directory), env=env, database_url=database_url)
         server.start()
         try:
             with httpx.Client(base_url=server.url, timeout=600.0) as client:
@@ -262,6 +276,8 @@ def server_counters(client: httpx.Client) -> dict[str, float]:
         'gmmbo_ask_seconds_count{source="sobol"}': "sobol_asks",
         'gmmbo_ask_seconds_sum{source="gp"}': "gp_ask_seconds",
         'gmmbo_ask_seconds_sum{source="sobol"}': "sobol_ask_seconds",
+        'gmmbo_ask_seconds_count{source="prepared"}': "prepared_asks",
+        'gmmbo_ask_seconds_sum{source="prepared"}': "prepared_ask_seconds",
         "gmmbo_gp_fit_seconds_count": "fits",
         "gmmbo_gp_fit_seconds_sum": "fit_seconds",
     }
@@ -407,7 +423,10 @@ def measure_level(
             outcome = ask_and_tell(client, study.study_id, server, model=pace == "settled")
             after = server_counters(client)
             study.completed += 1
-            source = "gp" if after["gp_asks"] > before["gp_asks"] else "sobol"
+            source = next(
+                (s for s in ("gp", "prepared") if after[f"{s}_asks"] > before[f"{s}_asks"]),
+                "sobol",
+            )
             record["completed_before_ask"].append(study.completed - 1)
             record["ask_s"].append(outcome.ask_s)
             record["tell_s"].append(outcome.tell_s)
@@ -449,6 +468,8 @@ def measure_gmmbo(
     history: History,
     *,
     warm_up: bool = True,
+    prepared: bool = False,
+    database_url: str | None = None,
 ) -> dict[str, Any]:
     """Ask/tell latency of a real ``gmmbo serve``, one study per kernel, at each level.
 
@@ -457,7 +478,7 @@ def measure_gmmbo(
     machine's load over the run does not fall on one kernel only. ``warm_up``: one untimed
     ask per kernel first, on studies of their own (imports, first calls of its GP code)."""
     results: dict[str, list[dict[str, Any]]] = {kernel: [] for kernel in kernels}
-    with running_server() as (server, client):
+    with running_server(prepared=prepared, database_url=database_url) as (server, client):
         for kernel in kernels if warm_up else ():
             warm = create_study(client, f"latency-warm-up-{kernel}", kernel)
             for i in range(N_INITIAL + 2):
@@ -730,6 +751,8 @@ def run(
     kernels: Sequence[str] = DEFAULT_KERNELS,
     *,
     warm_up: bool = True,
+    prepared: bool = False,
+    database_url: str | None = None,
 ) -> dict[str, Any]:
     torch.set_num_threads(1)  # as the server runs (GPSampler sets this itself too)
     spec = benchmark_spec()
@@ -756,7 +779,8 @@ def run(
             "gmr_points": spec.gmr.n_points,
             "n_initial": N_INITIAL,
             "gmmbo_warm_up": warm_up,
-            "storage": "sqlite (fresh file)",
+            "prepared_suggestions": prepared,
+            "storage": "sqlite (fresh file)" if database_url is None else _dialect(database_url),
             "torch_threads": 1,
         },
     }
@@ -766,7 +790,16 @@ def run(
         f"importable: {report['machine']['greenlet']['importable']}",
         file=sys.stderr,
     )
-    report["gmmbo"] = measure_gmmbo(kernels, levels, asks, paces, history, warm_up=warm_up)
+    report["gmmbo"] = measure_gmmbo(
+        kernels,
+        levels,
+        asks,
+        paces,
+        history,
+        warm_up=warm_up,
+        prepared=prepared,
+        database_url=database_url,
+    )
     report["optuna"] = measure_optuna(levels, asks * len(paces), history, space)
     report["table"] = table_rows(report)
     report["machine"]["load_average_at_end"] = load_average()
@@ -788,6 +821,12 @@ def parse_kernels(text: str) -> tuple[str, ...]:
     if len(set(names)) != len(names):
         raise argparse.ArgumentTypeError(f"each kernel once, got {text!r}")
     return names
+
+
+def _dialect(database_url: str) -> str:
+    """``postgresql+psycopg://user@host/db`` -> ``postgresql (db)``: no credentials."""
+    scheme, _, rest = database_url.partition("://")
+    return f"{scheme.split('+')[0]} ({rest.rsplit('/', 1)[-1]})"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -819,6 +858,17 @@ def main(argv: list[str] | None = None) -> int:
         help=f"comma-separated study kernels, each measured on a study of its own "
         f"(default {','.join(DEFAULT_KERNELS)}; any of {', '.join(KERNELS)})",
     )
+    parser.add_argument(
+        "--prepared",
+        action="store_true",
+        help="leave the server's prepared suggestions on (GMMBO_PREPARED_MAX_LAG): a settled "
+        "ask is then served what was computed after the refit; by default every ask is cold",
+    )
+    parser.add_argument(
+        "--database-url",
+        help="an empty database for the server (e.g. postgresql+psycopg://postgres@127.0.0.1/"
+        "latency); default a fresh SQLite file",
+    )
     args = parser.parse_args(argv)
     levels = args.levels or (QUICK_LEVELS if args.quick else FULL_LEVELS)
     asks = args.asks or (QUICK_ASKS if args.quick else FULL_ASKS)
@@ -827,7 +877,16 @@ def main(argv: list[str] | None = None) -> int:
     if asks < 1:
         parser.error("--asks must be at least 1")
     paces = PACES if args.pace == "both" else (args.pace,)
-    report = run(levels, asks, paces, args.out, kernels=args.kernels, warm_up=not args.quick)
+    report = run(
+        levels,
+        asks,
+        paces,
+        args.out,
+        kernels=args.kernels,
+        warm_up=not args.quick,
+        prepared=args.prepared,
+        database_url=args.database_url,
+    )
     machine_info = report["machine"]
     print(
         f"\n{machine_info['cpu_model']}, {machine_info['cores']} cores, load average at start "

@@ -154,6 +154,8 @@ class ModelCache:
         self.fit_restarts = fit_restarts
         self.stats = FitStats()
         self.on_fit: Callable[[float], None] | None = None  # metrics hook: seconds per fit
+        #: Called with the study's id after each background refit that fitted a model.
+        self.on_refit: Callable[[str], None] | None = None
         self._lock = threading.Lock()
         self._entries: OrderedDict[str, StudyModels] = OrderedDict()
         self._queued: set[str] = set()
@@ -607,9 +609,12 @@ class ModelCache:
         try:
             self._fit_once(snapshot.study, data, key, entry, compare=True, wait=False)
         except NotFoundError:  # the study was deleted while it was being fitted
-            pass
+            return
         except Exception:  # an ask waiting on it re-raises it
             logger.exception("background fit failed", extra={"study_id": study_id})
+            return
+        if self.on_refit is not None:
+            self.on_refit(study_id)
 
 
 def _saved_state(study: StudyRecord) -> ModelState | None:

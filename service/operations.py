@@ -15,7 +15,10 @@ persists. This layer joins them:
 * **Prepared suggestions** (``gmmbo.service.prepared``): after an ask that leaves several
   trials pending, the next asks are computed in the background, so that the workers'
   next asks are served from them without a fit or an acquisition optimisation (within
-  ``Settings.prepared_max_lag`` trials finished since they were computed).
+  ``Settings.prepared_max_lag`` trials finished since they were computed); after a
+  background refit of a study with nothing pending, its next ask is computed on exactly
+  its data, as the ask would compute it, so that a worker who asks after the refit
+  (its robot still resetting) is answered at once.
 * **GP fits** are the model cache's (``gmmbo.service.model_cache``): single-flight fits,
   background refits after tells, hyperparameters carried over while a refit runs, and the
   rules that make a seeded study reproducible.
@@ -32,6 +35,7 @@ persists. This layer joins them:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
@@ -87,6 +91,7 @@ from gmmbo.service.storage import (
     Storage,
     StudyRecord,
     StudySnapshot,
+    StudyStates,
     TrialRecord,
     TrialWrite,
 )
@@ -199,6 +204,10 @@ class StudyOperations:
         )
         #: Metrics hook: one suggestion computed for ``count`` trials of ``asks`` asks.
         self.on_suggestion: Callable[[str, int, int], None] | None = None
+        if self._prepare_executor is not None:
+            # After a refit: only a study with nothing pending (its worker's next ask). With
+            # several pending, the stock prepared after their asks stands (CPU is the limit).
+            self.models.on_refit = functools.partial(self._schedule_preparation, idle_only=True)
 
     def close(self) -> None:
         if self._prepare_executor is not None:
@@ -366,12 +375,17 @@ class StudyOperations:
             waited = False  # for a preparation in flight: once per ask
             for _ in range(MAX_ASK_ATTEMPTS):
                 waited = waited or self._awaited_preparation(study_id)
+                with self._lock:
+                    stock = self._prepared.get(study_id)
+                if stock is not None and stock.items:
+                    # Ids and statuses are all a prepared ask checks: no policies parsed.
+                    states = self.storage.trial_states(study_id)
+                    if self._serve_prepared(states, queue, own, unserved):
+                        if not unserved:
+                            return
+                        continue  # the rest on a read with the trials just stored
                 snapshot = self.storage.snapshot(study_id)
                 entry = self.models.entry(snapshot.study)
-                if self._serve_prepared(snapshot, entry, queue, own, unserved):
-                    if not unserved:
-                        return
-                    continue  # the rest on a snapshot with the trials just stored
                 data = self.models.study_data(snapshot, entry)
                 model = None
                 if not uses_sobol(data):
@@ -518,8 +532,7 @@ class StudyOperations:
 
     def _serve_prepared(
         self,
-        snapshot: StudySnapshot,
-        entry: StudyModels,
+        snapshot: StudyStates,
         queue: _AskQueue,
         own: _AskTicket,
         tickets: list[_AskTicket],
@@ -538,6 +551,7 @@ class StudyOperations:
         if stock is None or not stock.servable(snapshot, own.count, max_lag):
             return False
         self._take(queue, own, tickets)
+        entry = self.models.entry(snapshot.study)
         room = self.settings.max_pending_per_study - snapshot.study.n_pending
         created_so_far = 0
         answered: dict[str, tuple[TrialRecord, ...]] = {}  # by worker, this pass
@@ -585,8 +599,9 @@ class StudyOperations:
             self._schedule_preparation(study_id)
         return created_so_far > 0 or len(answered) > 0
 
-    def _schedule_preparation(self, study_id: str) -> None:
-        """Prepare the study's next asks in the background (queued once per study)."""
+    def _schedule_preparation(self, study_id: str, *, idle_only: bool = False) -> None:
+        """Prepare the study's next asks in the background (queued once per study;
+        ``idle_only``: only if nothing is pending then)."""
         if self._prepare_executor is None:
             return
         with self._lock:
@@ -594,7 +609,7 @@ class StudyOperations:
                 return
             done = self._preparing[study_id] = threading.Event()
         try:
-            self._prepare_executor.submit(self._prepare_then_signal, study_id, done)
+            self._prepare_executor.submit(self._prepare_then_signal, study_id, done, idle_only)
         except RuntimeError:  # shut down: the service is closing
             with self._lock:
                 self._preparing.pop(study_id, None)
@@ -612,37 +627,48 @@ class StudyOperations:
         done.wait()
         return True
 
-    def _prepare_then_signal(self, study_id: str, done: threading.Event) -> None:
+    def _prepare_then_signal(self, study_id: str, done: threading.Event, idle_only: bool) -> None:
         try:
-            self._prepare(study_id)
+            self._prepare(study_id, idle_only=idle_only)
         finally:
             with self._lock:
                 if self._preparing.get(study_id) is done:
                     del self._preparing[study_id]
             done.set()
 
-    def _prepare(self, study_id: str) -> None:
-        """Suggestions for the asks the study's pending trials' workers will make: as many
-        as there are pending trials, at most ``prepared_max_lag``, each with the pending
-        trials and the earlier prepared ones pending (``suggest_in_turn``)."""
+    def _prepare(self, study_id: str, *, idle_only: bool = False) -> None:
+        """Suggestions for the asks the study's workers will make next, conditioned on the
+        pending trials (``suggest_in_turn``): with two or more pending, one per pending
+        trial, at most ``prepared_max_lag``, each with the earlier prepared ones pending;
+        with none pending, the one ask an idle worker makes next, computed as that ask would
+        compute it (for a seeded study on a model fitted on exactly these data), so serving
+        it changes no trial. With one pending, nothing: the worker of that trial asks after
+        telling it, and a suggestion that did not know its value would not be served."""
         try:
             snapshot = self.storage.snapshot(study_id)
             n_pending = sum(1 for t in snapshot.trials if t.status == "pending")
-            if n_pending < 2:
-                return  # a single worker asks on exactly its data (rule 3): nothing to serve
+            if n_pending == 1 or (idle_only and n_pending > 0):
+                return
             with self._lock:
                 current = self._prepared.get(study_id)
+                asking = n_pending == 0 and study_id in self._ask_queues
             if current is not None and current.version >= snapshot.study.version:
                 return  # prepared on these data already
+            if asking:
+                return  # that ask computes the suggestion itself: it would be stale here
             entry = self.models.entry(snapshot.study)
             data = self.models.study_data(snapshot, entry)
             if uses_sobol(data):
                 return  # the initial design costs nothing to compute on the ask
             metric = snapshot.study.spec_model().primary.metric
-            model = self.models.current(
-                snapshot.study, data, data_key(snapshot.trials, metric), entry
-            )
-            count = min(n_pending, self.settings.prepared_max_lag)
+            key = data_key(snapshot.trials, metric)
+            if n_pending == 0:  # the model _lead would ask on
+                seeded = snapshot.study.spec_model().seed is not None
+                model = self.models.for_ask(snapshot.study, data, key, entry, exact=seeded)
+                count = 1
+            else:
+                model = self.models.current(snapshot.study, data, key, entry)
+                count = min(n_pending, self.settings.prepared_max_lag)
             suggestions = suggest_in_turn(
                 data,
                 [1] * count,

@@ -4,8 +4,10 @@ While several workers run one study, what they will ask next is known: each work
 pending trial will tell it and ask again. So after an ask leaves two or more trials pending,
 the service computes that many suggestions on a background thread (at most ``max_lag``;
 ``gmmbo.service.bo.batch.suggest_in_turn``: each with the study's pending trials and the
-earlier prepared ones pending) and keeps them here, in this process's memory. The next asks
-are then served from them in one read and one insert: no fit and no acquisition
+earlier prepared ones pending) and keeps them here, in this process's memory. And after the
+background refit that a tell starts, a study with nothing pending (its worker is resetting
+its robot) gets its next ask computed on exactly its data, as that ask would compute it. The
+next asks are then served from them in one read and one insert: no fit and no acquisition
 optimisation on the ask's path.
 
 A prepared suggestion is served only if, on the snapshot the ask reads:
@@ -21,8 +23,8 @@ A prepared suggestion is served only if, on the snapshot the ask reads:
    the next computation; until then the GP already knows that those policies were tried.
 3. **Several workers.** The study still has pending trials, or nothing finished since. A
    single worker (nothing pending when it asks) always gets a suggestion on exactly its
-   data, as if nothing were prepared: sequential BO keeps its quality, and a seeded study
-   its reproducibility.
+   data, the one it would have computed itself (prepared after the refit, or computed on
+   its ask): sequential BO keeps its quality, and a seeded study its reproducibility.
 
 Several replicas: each prepares for the asks it serves. Rule 1 is checked against the
 database snapshot, and the insert checks that no trial was created in between (as every ask
@@ -39,7 +41,7 @@ from torch import Tensor
 
 from gmmbo.client.schema import FittedKernelName
 from gmmbo.service.bo.suggest import Suggestion
-from gmmbo.service.storage import StudySnapshot
+from gmmbo.service.storage import StudySnapshot, StudyStates
 
 
 @dataclass(frozen=True)
@@ -83,11 +85,11 @@ class PreparedStock:
             ],
         )
 
-    def lag(self, snapshot: StudySnapshot) -> int:
+    def lag(self, snapshot: StudySnapshot | StudyStates) -> int:
         """How many of the trials the stock treated as pending have finished since."""
         return sum(1 for t in snapshot.trials if t.id in self.pending and t.status != "pending")
 
-    def servable(self, snapshot: StudySnapshot, count: int, max_lag: int) -> bool:
+    def servable(self, snapshot: StudySnapshot | StudyStates, count: int, max_lag: int) -> bool:
         """Whether the next prepared ask may answer an ask for ``count`` trials on
         ``snapshot`` (rules 1-3 of the module's docstring)."""
         if not self.items or self.items[0].x.shape[0] != count:

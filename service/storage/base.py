@@ -19,6 +19,7 @@ from gmmbo.service.storage.records import (
     StorageTotals,
     StudyRecord,
     StudySnapshot,
+    StudyStates,
     Suggester,
     TrialRecord,
     TrialWrite,
@@ -165,6 +166,15 @@ class Storage(abc.ABC):
     @abc.abstractmethod
     def snapshot(self, study_id: str) -> StudySnapshot:
         """The study and all its trials, read consistently in one transaction.
+
+        Raises:
+            NotFoundError: No such study.
+        """
+
+    @abc.abstractmethod
+    def trial_states(self, study_id: str) -> StudyStates:
+        """The study and its trials' ids and statuses, read in one transaction (what a
+        prepared ask checks: much cheaper than ``snapshot`` on a long study).
 
         Raises:
             NotFoundError: No such study.

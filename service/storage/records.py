@@ -33,9 +33,11 @@ __all__ = [
     "StorageTotals",
     "StudyRecord",
     "StudySnapshot",
+    "StudyStates",
     "Suggester",
     "TrialRecord",
     "TrialSource",
+    "TrialState",
     "TrialWrite",
     "freeze_json",
     "json_copy",
@@ -270,6 +272,21 @@ class StudySnapshot(NamedTuple):
 
     study: StudyRecord
     trials: tuple[TrialRecord, ...]
+
+
+class TrialState(NamedTuple):
+    """A trial's id and status: what the prepared-suggestion check reads."""
+
+    id: str
+    status: TrialStatus
+
+
+class StudyStates(NamedTuple):
+    """A study and its trials' ids and statuses (ordered by number), read in one
+    transaction: a snapshot without the policies and values."""
+
+    study: StudyRecord
+    trials: tuple[TrialState, ...]
 
 
 class StorageTotals(NamedTuple):

@@ -98,9 +98,11 @@ from gmmbo.service.storage.records import (
     StorageTotals,
     StudyRecord,
     StudySnapshot,
+    StudyStates,
     Suggester,
     TrialRecord,
     TrialSource,
+    TrialState,
     TrialWrite,
     freeze_json,
     json_copy,
@@ -480,6 +482,18 @@ class SQLStorage(Storage):
             trials = _trials_of(session, study_id, self._lease)
             counts = Counter[str](trial.status for trial in trials)
             return StudySnapshot(_study_record(row, counts), trials)
+
+    def trial_states(self, study_id: str) -> StudyStates:
+        with self._reading() as session:
+            row = _find_study(session, study_id, None)
+            rows = session.execute(
+                select(TrialRow.id, TrialRow.status)
+                .where(TrialRow.study_id == study_id)
+                .order_by(TrialRow.number)
+            ).all()
+            states = tuple(TrialState(id, cast(TrialStatus, status)) for id, status in rows)
+            counts = Counter[str](state.status for state in states)
+            return StudyStates(_study_record(row, counts), states)
 
     def pending_trials_of(
         self, study_id: str, worker_id: str, *, renew: bool = False
@@ -956,6 +970,13 @@ def _api_key_record(row: ApiKeyRow) -> ApiKeyRecord:
     )
 
 
+#: The optional columns' types, built once: a ``cast`` to ``X | None`` written in the call
+#: builds the union on every trial read (a third of a 200-trial snapshot's time).
+_OptionalFailureReason = FailureReason | None
+_OptionalSuggester = Suggester | None
+_OptionalKernel = FittedKernelName | None
+
+
 def _trial_record(row: TrialRow, lease: timedelta | None) -> TrialRecord:
     expires = (
         row.heartbeat_at + lease
@@ -974,10 +995,10 @@ def _trial_record(row: TrialRow, lease: timedelta | None) -> TrialRecord:
         created_at=row.created_at,
         finished_at=row.finished_at,
         heartbeat_at=row.heartbeat_at,
-        failure_reason=cast(FailureReason | None, row.failure_reason),
+        failure_reason=cast(_OptionalFailureReason, row.failure_reason),
         lease_expires_at=expires,
-        suggested_by=cast(Suggester | None, row.suggested_by),
-        suggested_kernel=cast(FittedKernelName | None, row.suggested_kernel),
+        suggested_by=cast(_OptionalSuggester, row.suggested_by),
+        suggested_kernel=cast(_OptionalKernel, row.suggested_kernel),
         sems=freeze_json(row.sems) if row.sems is not None else None,
         episodes=freeze_json(row.episodes) if row.episodes is not None else None,
     )

@@ -38,8 +38,17 @@ def encoded(trial: dict[str, Any]) -> torch.Tensor:
 
 
 def prepared(server: LiveServer) -> None:
-    """Wait until the preparations queued so far are done."""
-    server.app.state.operations._prepare_executor.submit(lambda: None).result()
+    """Wait until the preparations queued so far are done (if the server prepares)."""
+    executor = server.app.state.operations._prepare_executor
+    if executor is not None:
+        executor.submit(lambda: None).result()
+
+
+def settled(server: LiveServer) -> None:
+    """Wait until the background refits queued so far and the preparations they queued
+    are done (a robot whose reset outlasts them)."""
+    server.app.state.operations.models._executor.submit(lambda: None).result()
+    prepared(server)
 
 
 def stock(server: LiveServer, study_id: str) -> Any:
@@ -61,9 +70,10 @@ def started_study(
         (trial,) = ask(client, study_id, worker_id="robot-0")
         tell(client, study_id, trial["id"], cost(trial))
     (first,) = ask(client, study_id, worker_id="robot-0")
-    prepared(server)
-    # One worker: its next ask must be computed on exactly its data, so nothing is prepared.
-    assert stock(server, study_id) is None
+    settled(server)
+    # One worker with its trial pending: it asks after telling, so nothing is prepared.
+    alone = stock(server, study_id)
+    assert alone is None or not alone.items
     second = ask(client, study_id, second_count, worker_id="robot-1")
     prepared(server)
     return study_id, [first, *second]
@@ -104,6 +114,29 @@ def test_a_worker_that_tells_and_asks_again_is_served_the_prepared_suggestion(
         renewed = stock(server, study_id)
         assert renewed is not ready and renewed.pending == {third["id"], fourth["id"]}
         assert renewed.served == [fifth["id"]]
+
+
+def test_an_idle_worker_is_served_what_it_would_have_computed(tmp_path: Path) -> None:
+    """A seeded study's only worker who asks after the refit gets the suggestion prepared
+    on exactly its data: the same trials as a service that prepares nothing."""
+    trials: dict[int, list[dict[str, Any]]] = {}
+    for max_lag in (4, 0):
+        settings = service_settings(
+            f"sqlite:///{tmp_path / f'idle{max_lag}.db'}", prepared_max_lag=max_lag
+        )
+        with live_server(settings, background_fits=True) as server, server.client() as client:
+            study_id = create_study(client, kernel="euclidean", n_initial=3, seed=11)
+            for _ in range(6):
+                (trial,) = ask(client, study_id, worker_id="robot")
+                tell(client, study_id, trial["id"], cost(trial))
+                settled(server)
+                if max_lag:  # after the design, the next ask is ready before it comes
+                    assert (stock(server, study_id) is not None) == (trial["number"] >= 2)
+            assert served(client) == (3 if max_lag else 0)  # the GP asks 4-6
+            trials[max_lag] = client.get(f"/v1/studies/{study_id}/trials").json()["trials"]
+    for with_stock, without in zip(trials[4], trials[0], strict=True):
+        assert with_stock["policy"] == without["policy"]
+        assert with_stock["suggested_kernel"] == without["suggested_kernel"]
 
 
 def test_a_stock_is_not_served_past_the_tolerance(tmp_path: Path) -> None:

@@ -604,6 +604,22 @@ def test_snapshot_reads_study_and_trials_consistently(storage: Storage) -> None:
     assert study_then.n_pending == sum(t.status == "pending" for t in trials)
 
 
+def test_trial_states_are_the_snapshot_without_policies(storage: Storage) -> None:
+    study = storage.create_study(make_spec())
+    asked, _ = storage.insert_asked_trials(study.id, [make_policy()] * 3, "w", None)
+    storage.finish_trial(study.id, asked[1].id, "completed", {"cost": 1.0})
+    storage.finish_trial(study.id, asked[2].id, "failed", None)
+    storage.attach_trial(study.id, make_policy(), {"cost": 0.5})
+
+    states = storage.trial_states(study.id)
+    snapshot = storage.snapshot(study.id)
+    assert states.study == snapshot.study
+    assert [(s.id, s.status) for s in states.trials] == [(t.id, t.status) for t in snapshot.trials]
+    assert [s.status for s in states.trials] == ["pending", "completed", "failed", "completed"]
+    with pytest.raises(NotFoundError):
+        storage.trial_states("no-such-study")
+
+
 def test_records_are_immutable_snapshots(storage: Storage) -> None:
     study = storage.create_study(make_spec())
     policy = make_policy()
