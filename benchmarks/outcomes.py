@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import math
 import statistics
 import time
 import warnings
@@ -360,16 +361,26 @@ def summary(runs: Sequence[Run]) -> dict[str, dict[str, dict[str, float | None]]
         for method in sorted({r.method for r in runs if r.problem == problem}):
             mine = [r for r in runs if r.problem == problem and r.method == method]
             finals = [r.final() for r in mine]
-            quartiles = statistics.quantiles(finals, n=4) if len(finals) > 1 else finals * 3
             out.setdefault(problem, {})[method] = {
                 "median": _finite(statistics.median(finals)),
-                "q1": _finite(quartiles[0]),
-                "q3": _finite(quartiles[-1]),
+                "q1": _finite(quantile(finals, 0.25)),
+                "q3": _finite(quantile(finals, 0.75)),
                 "infeasible": statistics.median(r.infeasible() for r in mine),
                 "seconds": statistics.median(r.seconds for r in mine),
                 "runs": len(mine),
             }
     return out
+
+
+def quantile(values: Sequence[float], q: float) -> float:
+    """The ``q`` quantile, linear between the sorted values (numpy's default: the quartiles
+    of a few runs lie between them); ``inf`` (no feasible rollout) where a neighbour is."""
+    ordered = sorted(values)
+    position = q * (len(ordered) - 1)
+    low, high = ordered[int(position)], ordered[min(int(position) + 1, len(ordered) - 1)]
+    if math.isinf(low) or math.isinf(high):
+        return high if position > int(position) else low
+    return low + (high - low) * (position - int(position))
 
 
 def _finite(value: float) -> float | None:
@@ -488,6 +499,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--problems", default=",".join(PROBLEMS))
     parser.add_argument("--methods", default=None, help="comma-separated; default all")
     parser.add_argument("--fresh", action="store_true", help="discard the runs in DIR")
+    parser.add_argument(
+        "--report-only", action="store_true", help="only rewrite DIR's table and picture"
+    )
     parser.add_argument("--out", type=Path, default=Path("runs/outcomes"))
     args = parser.parse_args(argv)
     budget, n_initial, methods = args.budget, args.n_initial, METHODS
@@ -510,7 +524,7 @@ def main(argv: list[str] | None = None) -> int:
         for method in methods[problem]
         if (wanted is None or method in wanted) and (problem, method, seed) not in done
     ]
-    if todo:
+    if todo and not args.report_only:
         with LocalService(log_level="warning") as service, Client(service.url) as client:
             for number, run in enumerate(todo, 1):
                 run_one(client, run, budget, n_initial)

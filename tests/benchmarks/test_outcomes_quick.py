@@ -9,7 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmarks.outcomes import F1_BOUND, F2_REFERENCE, QUICK_METHODS, hypervolume, main
+from benchmarks.outcomes import (
+    F1_BOUND,
+    F2_REFERENCE,
+    QUICK_METHODS,
+    hypervolume,
+    main,
+    quantile,
+)
 
 
 def test_hypervolume_of_a_small_front() -> None:
@@ -18,6 +25,13 @@ def test_hypervolume_of_a_small_front() -> None:
     points = [(0.2, F2_REFERENCE - 0.2), (0.1, F2_REFERENCE - 0.25), (0.05, F2_REFERENCE - 0.1)]
     assert hypervolume(points) == pytest.approx(0.1 * 0.25 + 0.1 * 0.2)
     assert hypervolume([(0.0, 0.0), (0.1, F2_REFERENCE)]) == 0.0  # on the reference point
+
+
+def test_quartiles_lie_between_the_runs_and_keep_infinity() -> None:
+    assert quantile([2.0, 1.0], 0.25) == pytest.approx(np.percentile([1.0, 2.0], 25))
+    assert quantile([0.1, 0.4, 0.2, 0.9, 0.5], 0.75) == pytest.approx(0.5)
+    assert quantile([1.0, float("inf")], 0.75) == float("inf")  # no feasible rollout
+    assert quantile([1.0, 3.0, float("inf")], 0.25) == pytest.approx(2.0)
 
 
 def test_the_quick_run_writes_consistent_results_and_resumes(tmp_path: Path) -> None:
@@ -53,6 +67,11 @@ def test_the_quick_run_writes_consistent_results_and_resumes(tmp_path: Path) -> 
     assert main(["--quick", "--out", str(tmp_path)]) == 0
     again = json.loads((tmp_path / "outcomes.json").read_text())
     assert again["runs"] == body["runs"]
+    # --report-only redraws the table from the runs, running nothing.
+    (tmp_path / "outcomes.md").unlink()
+    assert main(["--quick", "--report-only", "--seeds", "1", "--out", str(tmp_path)]) == 0
+    assert "| gmmbo | 1 |" in (tmp_path / "outcomes.md").read_text()
+    assert json.loads((tmp_path / "outcomes.json").read_text())["runs"] == body["runs"]
     # Another budget in the same directory is refused, not mixed in.
     with pytest.raises(SystemExit, match="budget 4"):
         main(["--budget", "5", "--out", str(tmp_path)])
