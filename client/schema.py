@@ -43,11 +43,19 @@ CovarianceKind = Literal["diagonal", "full"]
 WeightsKind = Literal["learned", "equal"]
 Goal = Literal["minimize", "maximize"]
 TrialStatus = Literal["pending", "completed", "failed"]
+#: What a tell finishes a trial as.
+FinishStatus = Literal["completed", "failed"]
 #: Why a trial failed: its worker told so, or no heartbeat came within the service's lease.
 FailureReason = Literal["reported", "lease_expired"]
 #: How ``GET /best`` ranks completed trials: by the GP's posterior mean at them (noise-aware)
 #: or by their told values.
 BestBy = Literal["model", "observed"]
+#: The score ``auto`` chooses a kernel by: leave-one-out predictive density or evidence.
+SelectionCriterion = Literal["loo", "evidence"]
+#: What suggested an asked trial: the initial Sobol design or the GP's acquisition.
+Suggester = Literal["sobol", "gp"]
+#: An outcome constraint's relation: a trial is feasible when ``metric op bound``.
+ConstraintOp = Literal["<=", ">="]
 
 #: Largest mixture a study may declare; the kernel's cost grows like K² per pair of policies.
 MAX_COMPONENTS = 32
@@ -806,7 +814,7 @@ class ConstraintSpec(WireModel):
     """An outcome constraint: a trial is feasible when its ``metric`` is ``op`` ``bound``."""
 
     metric: MetricName = Field(examples=["f1"])
-    op: Literal["<=", ">="] = Field(examples=[">="])
+    op: ConstraintOp = Field(examples=[">="])
     bound: FiniteFloat = Field(examples=[0.02])
 
     def satisfied(self, value: float) -> bool:
@@ -1098,7 +1106,7 @@ class TellRequest(WireModel):
 
     trial_id: PlainStr = Field(min_length=1, max_length=64)
     values: MetricValues | None = None
-    status: Literal["completed", "failed"] = "completed"
+    status: FinishStatus = "completed"
     sems: MetricSems | None = Field(
         default=None,
         description="A standard error (finite, >= 0) per metric of `values`: the GP takes "
@@ -1177,7 +1185,7 @@ class TrialList(WireModel):
 
 #: Where a trial came from: the Sobol design, the GP, attached (evaluated elsewhere), or
 #: ``ask`` (asked before the service recorded Sobol or GP).
-TrialOrigin = Literal["sobol", "gp", "attach", "ask"]
+TrialOrigin = Literal[Suggester, "attach", "ask"]
 #: Sort orders of ``GET /v1/studies/{id}/trial-page``: by number or by the objective's value.
 TrialOrder = Literal["number", "-number", "value", "-value"]
 
@@ -1318,7 +1326,7 @@ class ModelSummary(WireModel):
         default_factory=list,
         description="`auto` only: every kernel it compared at its last choice",
     )
-    selection: Literal["loo", "evidence"] | None = Field(
+    selection: SelectionCriterion | None = Field(
         default=None, description="`auto` only: the score it chooses by"
     )
     n_observations: WireInt

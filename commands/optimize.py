@@ -31,7 +31,7 @@ from rich.progress import (
 )
 
 from gmmbo.client.exceptions import ConflictError, GmmboClientError, UnavailableError
-from gmmbo.client.schema import Goal, KernelName, ModelSummary, TrialPublic
+from gmmbo.client.schema import ConstraintOp, Goal, KernelName, ModelSummary, TrialPublic
 from gmmbo.client.study import Progress as TrialProgress
 from gmmbo.client.study import Study
 from gmmbo.client.sync import Client
@@ -199,9 +199,9 @@ def parse_objectives(text: str) -> tuple[tuple[TaskName, Goal], ...]:
     return tuple(out)
 
 
-def parse_constraint(text: str) -> tuple[TaskName, Literal["<=", ">="], float]:
+def parse_constraint(text: str) -> tuple[TaskName, ConstraintOp, float]:
     """``"f1>=0.02"`` -> ``("f1", ">=", 0.02)``."""
-    for op in ("<=", ">="):
+    for op in get_args(ConstraintOp):
         metric, found, bound = text.partition(op)
         if found:
             metric = metric.strip()
@@ -230,7 +230,7 @@ class SearchOptions:
     #: Several objectives (instead of ``task``): ``(metric, goal)`` pairs.
     objectives: tuple[tuple[TaskName, Goal], ...] = ()
     #: Outcome constraints: ``(metric, op, bound)``.
-    constraints: tuple[tuple[TaskName, Literal["<=", ">="], float], ...] = ()
+    constraints: tuple[tuple[TaskName, ConstraintOp, float], ...] = ()
 
     @property
     def goal(self) -> Goal:

@@ -60,6 +60,7 @@ from gmmbo.client.schema import (
     ObjectiveSpec,
     PredictResponse,
     StudyCreate,
+    Suggester,
     TellRequest,
     TrustRegionSummary,
     feasible,
@@ -504,7 +505,7 @@ class StudyOperations:
         worker_id: str | None,
         x: torch.Tensor,
         expected_n_trials: int,
-        source: Literal["sobol", "gp"],
+        source: Suggester,
         kernel: FittedKernelName | None,
     ) -> tuple[tuple[TrialRecord, ...], bool]:
         """Store one ask's trials (``x``: ``count x d``) if the study still has

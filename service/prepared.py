@@ -35,11 +35,10 @@ does), so a stock prepared on one replica is never served after another replica'
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
 
 from torch import Tensor
 
-from gmmbo.client.schema import FittedKernelName
+from gmmbo.client.schema import FittedKernelName, Suggester
 from gmmbo.service.bo.suggest import Suggestion
 from gmmbo.service.storage import StudySnapshot, StudyStates
 
@@ -49,7 +48,7 @@ class PreparedItem:
     """One prepared ask's trials: ``count x d`` unit-cube vectors and what made them."""
 
     x: Tensor
-    source: Literal["sobol", "gp"]
+    source: Suggester
     kernel: FittedKernelName | None
 
 

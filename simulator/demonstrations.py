@@ -27,17 +27,16 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from gmmbo.client.schema import GMMPolicy
+from gmmbo.client.schema import CovarianceKind, GMMPolicy
 from gmmbo.simulator.errors import SimulatorError
 from gmmbo.simulator.kinematics import FloatArray
 from gmmbo.simulator.policy import policy_from_arrays
 
-CovarianceType = Literal["full", "diagonal"]
 #: The variance added to every covariance's diagonal during EM (scikit-learn's ``reg_covar``):
 #: keeps a component that sits on a few nearly collinear points positive definite.
 DEFAULT_REGULARISATION = 1e-6
@@ -68,7 +67,7 @@ class FittedDemonstrations:
     n_parameters: int
 
 
-def n_mixture_parameters(n_components: int, n_dims: int, covariance: CovarianceType) -> int:
+def n_mixture_parameters(n_components: int, n_dims: int, covariance: CovarianceKind) -> int:
     """The free parameters of a ``K``-component mixture in ``D`` dimensions.
 
     ``K − 1`` weights, ``K·D`` means and ``K·D(D + 1)/2`` (full) or ``K·D`` (diagonal)
@@ -222,7 +221,7 @@ def fit_policy(
     demonstrations: Sequence[npt.ArrayLike],
     n_components: int,
     *,
-    covariance: CovarianceType = "full",
+    covariance: CovarianceKind = "full",
     seed: int = 0,
     regularisation: float = DEFAULT_REGULARISATION,
     starts: int = DEFAULT_STARTS,

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Literal
 
 import torch
 from botorch.acquisition import AcquisitionFunction, qLogNoisyExpectedImprovement
@@ -36,6 +35,7 @@ from botorch.utils.multi_objective.hypervolume import infer_reference_point
 from botorch.utils.multi_objective.pareto import is_non_dominated
 from torch import Tensor
 
+from gmmbo.client.schema import ConstraintOp
 from gmmbo.service.bo.model import FittedModel
 from gmmbo.service.bo.space import DTYPE
 
@@ -45,7 +45,7 @@ class OutcomeConstraint:
     """``outcomes_y[:, column] op bound`` for a feasible trial."""
 
     column: int
-    op: Literal["<=", ">="]
+    op: ConstraintOp
     bound: float
 
     def violation(self, z: Tensor) -> Tensor:

@@ -37,13 +37,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal, cast
+from typing import Any, cast
 
 import torch
 from botorch.models import SingleTaskGP
 from torch import Tensor
 
-from gmmbo.client.schema import FittedKernelName, KernelName
+from gmmbo.client.schema import FittedKernelName, KernelName, SelectionCriterion
 from gmmbo.service.bo.errors import ModelFittingError
 from gmmbo.service.bo.kernels.terms import AnyTerms, terms_fit
 from gmmbo.service.bo.model import (
@@ -56,7 +56,7 @@ from gmmbo.service.bo.model import (
 )
 from gmmbo.service.bo.space import DTYPE, PolicySpace
 
-Criterion = Literal["loo", "evidence"]
+Criterion = SelectionCriterion
 #: The version of :meth:`ModelState.to_json`'s layout (a flat dict of lists is version 1).
 STATE_FORMAT = 2
 

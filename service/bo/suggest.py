@@ -37,7 +37,7 @@ from botorch.optim import optimize_acqf
 from botorch.sampling import SobolQMCNormalSampler
 from torch import Tensor
 
-from gmmbo.client.schema import Goal, KernelName, TrustRegionSpec
+from gmmbo.client.schema import Goal, KernelName, Suggester, TrustRegionSpec
 from gmmbo.service.bo.acquisition import CachedPosteriorLogEI
 from gmmbo.service.bo.divergence import penalise_divergence, within_bound
 from gmmbo.service.bo.failures import FailureModel, fit_failure_model, weigh_by_success
@@ -136,7 +136,7 @@ class Suggestion:
     """The next ``count`` policies, as ``count x d`` unit-cube vectors."""
 
     x: Tensor
-    source: Literal["sobol", "gp"]
+    source: Suggester
     model: FittedModel | None = None
 
 

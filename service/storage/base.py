@@ -9,9 +9,9 @@ from __future__ import annotations
 import abc
 from collections.abc import Mapping, Sequence
 from types import TracebackType
-from typing import Any, Final, Literal, Self
+from typing import Any, Final, Self
 
-from gmmbo.client.schema import FittedKernelName, StudyCreate
+from gmmbo.client.schema import FinishStatus, FittedKernelName, StudyCreate
 from gmmbo.service.storage.records import (
     ApiKeyRecord,
     AskedTrials,
@@ -26,8 +26,6 @@ from gmmbo.service.storage.records import (
 )
 
 __all__ = ["DEFAULT_IDEMPOTENCY_KEY_RETENTION_SECONDS", "FinishStatus", "Storage"]
-
-FinishStatus = Literal["completed", "failed"]
 
 #: How long an ``Idempotency-Key`` answers its retries: 24 hours.
 DEFAULT_IDEMPOTENCY_KEY_RETENTION_SECONDS: Final = 24 * 3600.0

@@ -20,6 +20,7 @@ from gmmbo.client.schema import (
     FittedKernelName,
     StudyCreate,
     StudyPublic,
+    Suggester,
     TrialPublic,
     TrialStatus,
 )
@@ -45,8 +46,6 @@ __all__ = [
 ]
 
 TrialSource = Literal["ask", "attach"]
-#: What suggested an asked trial: the initial Sobol design or the GP's acquisition.
-Suggester = Literal["sobol", "gp"]
 
 #: A read-only JSON object: nested mappings are ``MappingProxyType``, arrays are tuples.
 FrozenJSON = Mapping[str, Any]
