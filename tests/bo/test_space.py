@@ -194,6 +194,23 @@ def test_the_simulators_c_vine_is_this_one(n_dims: int, data: st.DataObject) -> 
     np.testing.assert_allclose(torch_factor.numpy(), numpy_factor, rtol=0, atol=1e-12)
 
 
+@settings(max_examples=50, deadline=None)
+@given(n_dims=st.integers(1, 7), data=st.data())
+def test_the_schemas_inverse_c_vine_is_this_one(n_dims: int, data: st.DataObject) -> None:
+    """The schema checks a space's centre in pure Python (the client installs without numpy
+    or torch): its partial correlations of a covariance are the ones the service encodes."""
+    n = n_dims * (n_dims - 1) // 2
+    partial = data.draw(arrays("float64", (n,), elements=st.floats(-0.95, 0.95)))
+    stds = data.draw(arrays("float64", (n_dims,), elements=st.floats(0.01, 10.0)))
+    chol = partial_correlations_to_cholesky(torch.from_numpy(partial), n_dims)
+    covariance = (chol @ chol.T) * torch.from_numpy(np.outer(stds, stds))
+    pure_python = partial_correlations(covariance.tolist())
+    corr = covariance / torch.from_numpy(np.outer(stds, stds))
+    service = cholesky_to_partial_correlations(torch.linalg.cholesky(corr))
+    np.testing.assert_allclose(pure_python, service.numpy(), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(pure_python, partial, rtol=0, atol=1e-8)
+
+
 def _simulator_point(space: PolicySpace, sampler: SpaceSampler, u: torch.Tensor) -> np.ndarray:
     """The point of the simulator's cube (one block per component) that stands for the
     same policy as ``u`` of this space's cube (one segment per kind of parameter)."""
