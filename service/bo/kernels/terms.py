@@ -7,7 +7,7 @@ computed once into a :class:`TrainingTerms` object and handed to the kernel when
 built (``gmmbo.service.bo.model.make_kernel``); the kernel's ``forward`` stays a pure
 function of its inputs and hyperparameters and uses the terms only where its inputs are
 those training points (``covers``). Who builds the model owns the terms: a fit builds them
-for its data, the service's study cache (``gmmbo.service.operations``) keeps them between
+for its data, the service's model cache (``gmmbo.service.model_cache``) keeps them between
 asks and extends them when trials are appended (:func:`updated_terms`), so the next ask's
 model computes only the pairs with the new trials.
 
