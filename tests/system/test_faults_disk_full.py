@@ -1,7 +1,8 @@
 """The SQLite file's disk fills up under a running service (issue 12, "faults not yet tried").
 
 The database lives on a 2 MiB tmpfs mounted for the test (``mount -t tmpfs``: root, or a
-container allowed to mount; the test is skipped, saying why, where that is refused). A real
+container allowed to mount; the test is skipped, saying why, where that is refused, unless
+``GMMBO_REQUIRE_TMPFS=1``, as in CI, where it fails instead). A real
 ``gmmbo serve`` (``LocalService``) serves it; a filler file takes the rest of the space, a
 mix of writes runs against the full disk, then the filler is deleted and the writes go on.
 
@@ -44,6 +45,14 @@ from tests.system.oracles import (
 )
 
 DISK_BYTES = 2 * 1024 * 1024
+REQUIRE_TMPFS_VARIABLE = "GMMBO_REQUIRE_TMPFS"
+
+
+def _cannot_mount(why: str) -> None:
+    """Skip, or fail where the small disk is required (CI runs as root: it can mount)."""
+    if os.environ.get(REQUIRE_TMPFS_VARIABLE) == "1":
+        pytest.fail(f"{REQUIRE_TMPFS_VARIABLE}=1 but {why}", pytrace=False)
+    pytest.skip(why)
 
 
 @pytest.fixture
@@ -52,14 +61,14 @@ def small_disk(tmp_path: Path) -> Iterator[Path]:
     mountpoint = tmp_path / "disk"
     mountpoint.mkdir()
     if shutil.which("mount") is None:
-        pytest.skip("no `mount` command: cannot make a small disk")
+        _cannot_mount("no `mount` command: cannot make a small disk")
     mounted = subprocess.run(
         ["mount", "-t", "tmpfs", "-o", f"size={DISK_BYTES}", "tmpfs", str(mountpoint)],
         capture_output=True,
         text=True,
     )
     if mounted.returncode != 0:
-        pytest.skip(f"cannot mount a small tmpfs here ({mounted.stderr.strip()}): needs root")
+        _cannot_mount(f"cannot mount a small tmpfs here ({mounted.stderr.strip()}): needs root")
     try:
         yield mountpoint
     finally:
