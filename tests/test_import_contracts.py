@@ -2,7 +2,7 @@
 
 ``make test`` runs ``lint-imports`` on the tree as it is; these cases run it on a copy of the
 package (the symlinked folders copied as real files) with one forbidden import added, and
-expect exactly that contract to break, so a contract that stopped matching anything (a
+expect exactly the contracts it breaks to break, so a contract that stopped matching anything (a
 renamed package, a typo in a module name) fails here instead of passing silently.
 """
 
@@ -22,7 +22,8 @@ LINT_IMPORTS = Path(sys.executable).with_name("lint-imports")
 BO_PURE = "gmmbo.service.bo imports no web or database code"
 CLIENT_ALONE = "gmmbo.client imports nothing of the service, the simulator, the commands or torch"
 SIMULATOR_NO_SERVICE = "gmmbo.simulator imports nothing of the service"
-CONTRACTS = (BO_PURE, CLIENT_ALONE, SIMULATOR_NO_SERVICE)
+SERVICE_LAYERS = "gmmbo.service's layers import downwards only"
+CONTRACTS = (BO_PURE, CLIENT_ALONE, SIMULATOR_NO_SERVICE, SERVICE_LAYERS)
 
 
 def lint_copy(tmp_path: Path, module: str = "", line: str = "") -> subprocess.CompletedProcess[str]:
@@ -58,21 +59,25 @@ def test_the_unchanged_copy_keeps_every_contract(tmp_path: Path) -> None:
     ("module", "line", "broken"),
     [
         ("gmmbo.service.bo.model", "import fastapi", BO_PURE),
-        # Indirect: storage imports SQLAlchemy, so the BO engine may not import storage.
-        ("gmmbo.service.bo.suggest", "import gmmbo.service.storage", BO_PURE),
+        # Indirect: storage imports SQLAlchemy, so the BO engine may not import storage (and
+        # storage is a layer above it).
+        ("gmmbo.service.bo.suggest", "import gmmbo.service.storage", (BO_PURE, SERVICE_LAYERS)),
         ("gmmbo.client.study", "import gmmbo.service.settings", CLIENT_ALONE),
         ("gmmbo.client.schema", "import gmmbo.simulator.task", CLIENT_ALONE),
         ("gmmbo.client.sync", "from gmmbo.commands import wait", CLIENT_ALONE),
         ("gmmbo.client.schema", "import torch", CLIENT_ALONE),
         ("gmmbo.simulator.task", "from gmmbo.service.bo import space", SIMULATOR_NO_SERVICE),
+        # Upwards: storage under the operations that call it.
+        ("gmmbo.service.storage.sql", "import gmmbo.service.operations", SERVICE_LAYERS),
+        # Sideways: the model cache and the prepared suggestions know nothing of each other.
+        ("gmmbo.service.prepared", "import gmmbo.service.model_cache", SERVICE_LAYERS),
     ],
 )
 def test_a_forbidden_import_breaks_its_contract(
-    tmp_path: Path, module: str, line: str, broken: str
+    tmp_path: Path, module: str, line: str, broken: str | tuple[str, ...]
 ) -> None:
     result = lint_copy(tmp_path, module, line)
     assert result.returncode == 1, result.stdout + result.stderr
-    assert f"{broken} BROKEN" in result.stdout
+    expected = {broken} if isinstance(broken, str) else set(broken)
     for name in CONTRACTS:
-        if name != broken:
-            assert f"{name} KEPT" in result.stdout
+        assert f"{name} {'BROKEN' if name in expected else 'KEPT'}" in result.stdout, name
