@@ -10,7 +10,6 @@ runs): on a shared machine wall time measures the load as much as the code.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import time
@@ -20,6 +19,8 @@ from typing import Any
 
 import torch
 
+from benchmarks.machine_info import describe, git_revision
+from benchmarks.results import write_json
 from gmmbo.client.schema import SpaceSpec
 from gmmbo.service.bo.kernels.ppk import ProbabilityProductKernel
 from gmmbo.service.bo.kernels.terms import training_terms
@@ -108,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="small sizes (for the tests)")
     parser.add_argument("--out", type=Path, help="write the figures as JSON here")
     args = parser.parse_args(argv)
+    machine = describe(torch_threads=1, gmmbo_revision=git_revision())
     if args.quick:
         results = run(n_gram=40, n_fit=20, n_components=2, n_dims=2, repeats=2)
     else:
@@ -117,8 +119,7 @@ def main(argv: list[str] | None = None) -> int:
         shown = f"{value * 1000:9.1f} ms" if key.endswith("_s") else str(value)
         print(f"{key:<{width}}  {shown}")
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(results, indent=2))
+        write_json(args.out, results | {"machine_info": machine})
     return 0
 
 

@@ -29,6 +29,9 @@ def test_kernel_benchmark_quick(tmp_path: Path) -> None:
     assert {"gmm-ard_fit_20_s", "gmm_gram_40_s", "euclidean_fit_20_s"} <= set(timings)
     assert all(v > 0 for v in timings.values())
     assert "gmm-ard_gram_40_s" in result.stdout
+    # The machine, as every benchmark records it (benchmarks.machine_info).
+    recorded = figures["machine_info"]
+    assert {"cpu_model", "cores", "load_average_at_start", "gmmbo_revision"} <= set(recorded)
 
 
 def test_dashboard_benchmark_quick(tmp_path: Path) -> None:
