@@ -462,13 +462,13 @@ class ModelCache:
         state = self._fits.fit(
             study.spec_model().space,
             data.kernel,
-            data.completed_x,
-            data.completed_y,
+            data.training.x,
+            data.training.y,
             warm_start=warm,
             n_restarts=self.fit_restarts,
             seed=data.seed,
             compare=compare,
-            train_yvar=data.completed_yvar,
+            train_yvar=data.training.yvar,
         )
         rebuilt = self._model_on(entry, data, state)
         if rebuilt is None:  # pragma: no cover - the worker fitted this very model
@@ -487,7 +487,7 @@ class ModelCache:
             },
         )
         with self._lock:
-            entry.fitted_n = max(entry.fitted_n or 0, model.n_observations)
+            entry.fitted_n = max(entry.fitted_n or 0, model.n_completed)
             if _chosen_at(model) > _chosen_at(entry.choice):
                 # A comparison that finished after newer data arrived loses the race for
                 # the cache slot below, but its choice of kernel must not be lost with it
@@ -504,16 +504,21 @@ class ModelCache:
     def _model_on(
         self, entry: StudyModels, data: StudyData, state: ModelState
     ) -> FittedModel | None:
-        """``state``'s GP on ``data``'s completed trials, without a fit, built with the
-        entry's terms (only the new trials' pairs are computed)."""
-        return model_from_state(
+        """``state``'s GP on ``data``'s training set (its completed trials, or their local
+        subset), without a fit, built with the entry's terms (only the new trials' pairs are
+        computed)."""
+        training = data.training
+        model = model_from_state(
             data.space,
-            data.completed_x,
-            data.completed_y.unsqueeze(-1),
+            training.x,
+            training.y.unsqueeze(-1),
             state,
-            terms=self._terms(entry, state.kernel, data.completed_x),
+            terms=self._terms(entry, state.kernel, training.x),
             train_yvar=data.yvar_column(),
         )
+        if model is None or not training.local:
+            return model
+        return dataclasses.replace(model, n_data=int(data.completed_y.numel()))
 
     def _terms(
         self, entry: StudyModels, kernel: FittedKernelName, x: torch.Tensor
@@ -634,7 +639,7 @@ def _chosen_at(fit: FittedModel | ModelState | None) -> int:
 def _freshness(model: FittedModel) -> tuple[int, int]:
     """Which of two fits is newer: more observations, then the later kernel comparison
     (an ask's quick refit of the kernel in use must not undo a comparison on the same data)."""
-    return model.n_observations, _chosen_at(model)
+    return model.n_completed, _chosen_at(model)
 
 
 def _newest_state(model: FittedModel | None, choice: ModelState | None) -> ModelState | None:

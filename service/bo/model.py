@@ -208,6 +208,8 @@ class FittedModel:
         selection: ``auto`` studies: the candidates compared when ``kernel`` was chosen.
         terms: the training set's terms the model's kernel was built with (``None`` for a
             kernel without any): what a model on more trials extends.
+        n_data: the completed trials the model stands for, when it was fitted on a subset
+            of them (``gmmbo.service.bo.subset``); ``None``: its training set.
     """
 
     space: PolicySpace
@@ -218,10 +220,18 @@ class FittedModel:
     fitted: bool = True  # False: hyperparameters carried over from an earlier fit
     selection: KernelSelection | None = None
     terms: AnyTerms | None = field(default=None, repr=False)
+    n_data: int | None = None
 
     @property
     def n_observations(self) -> int:
+        """The trials in the model's training set."""
         return int(self.model.train_inputs[0].shape[-2])
+
+    @property
+    def n_completed(self) -> int:
+        """The completed trials the model stands for (more than ``n_observations`` when
+        it was fitted on a local subset): which of two models saw newer data."""
+        return self.n_observations if self.n_data is None else self.n_data
 
     def predict(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Posterior mean and standard deviation of the latent objective.

@@ -26,7 +26,8 @@ from __future__ import annotations
 import threading
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import cached_property
 from typing import Literal
 
 import torch
@@ -46,6 +47,7 @@ from gmmbo.service.bo.model import FittedModel, posterior_mean
 from gmmbo.service.bo.outcomes import Outcomes, outcome_acquisition
 from gmmbo.service.bo.selection import ModelState, fit_gp, model_from_state, model_state
 from gmmbo.service.bo.space import DTYPE, PolicySpace
+from gmmbo.service.bo.subset import MAX_EXACT, TrainingSet, training_set
 from gmmbo.service.bo.trust_region import TrustRegion, trust_region
 
 #: Two unit-cube points closer than this (max-norm) are the same policy.
@@ -99,6 +101,8 @@ class StudyData:
             (``gmmbo.service.bo.divergence``), or ``None``.
         completed_yvar: ``n`` known noise variances of ``completed_y`` (squared standard
             errors; 0 where a trial gave none), or ``None`` if no trial gave one.
+        max_exact: above this many completed trials the GP is fitted on a local subset
+            (``training``, ``gmmbo.service.bo.subset``); ``None``: always on every trial.
     """
 
     space: PolicySpace
@@ -115,15 +119,31 @@ class StudyData:
     divergence_bound: float | None = None
     completed_yvar: Tensor | None = None
 
-    def yvar_column(self, extra: int = 0) -> Tensor | None:
-        """``completed_yvar`` as ``(n + extra) x 1``, 0 for the ``extra`` rows after them."""
-        if self.completed_yvar is None:
-            return None
-        return torch.cat([self.completed_yvar, self.completed_yvar.new_zeros(extra)]).unsqueeze(-1)
-
     #: Several objectives or outcome constraints: every modelled metric's observations
     #: (``completed_y`` is their first column); ``None`` for a single objective.
     outcomes: Outcomes | None = None
+    max_exact: int | None = MAX_EXACT
+
+    @cached_property
+    def training(self) -> TrainingSet:
+        """The completed trials the study's GP is fitted on: all of them, or past
+        ``max_exact`` (single objective only) the local subset."""
+        limit = self.max_exact if self.outcomes is None else None
+        return training_set(
+            self.completed_x,
+            self.completed_y,
+            self.completed_yvar,
+            sign=self.sign,
+            max_exact=limit,
+        )
+
+    def yvar_column(self, extra: int = 0) -> Tensor | None:
+        """The training set's known noise variances as ``(m + extra) x 1``, 0 for the
+        ``extra`` rows after them (``None`` if no trial gave one)."""
+        yvar = self.training.yvar
+        if yvar is None:
+            return None
+        return torch.cat([yvar, yvar.new_zeros(extra)]).unsqueeze(-1)
 
     @property
     def sign(self) -> float:
@@ -168,18 +188,21 @@ def fit_study_model(
     warm_start: ModelState | None = None,
     settings: AcquisitionSettings | None = None,
 ) -> FittedModel:
-    """Fit the study's GP on its completed trials."""
+    """Fit the study's GP on its training set (``StudyData.training``)."""
     settings = settings or AcquisitionSettings()
-    return fit_gp(
+    model = fit_gp(
         data.space,
         data.kernel,
-        data.completed_x,
-        data.completed_y.unsqueeze(-1),
+        data.training.x,
+        data.training.y.unsqueeze(-1),
         warm_start=warm_start,
         n_restarts=settings.fit_restarts,
         seed=data.seed,
         train_yvar=data.yvar_column(),
     )
+    if not data.training.local:
+        return model
+    return replace(model, n_data=int(data.completed_y.numel()))
 
 
 def _acquisition(
@@ -220,11 +243,11 @@ def _acquisition(
         # is sent elsewhere, at the cost of one LogEI instead of an MC qLogNEI (measured at
         # n = 50, K = 4, D = 3: 0.5 s instead of 2.5-3 s per ask).
         believed = posterior_mean(model.model, data.pending_x)
-        x = torch.cat([data.completed_x, data.pending_x])
+        x = torch.cat([data.training.x, data.pending_x])
         believer = model_from_state(
             data.space,
             x,
-            torch.cat([data.completed_y, believed]).unsqueeze(-1),
+            torch.cat([data.training.y, believed]).unsqueeze(-1),
             model_state(model),
             # The model's terms, extended by the pending trials' pairs only.
             terms=updated_terms(model.terms, data.space, model.kernel, x),
@@ -237,7 +260,7 @@ def _acquisition(
     )
     return qLogNoisyExpectedImprovement(
         model.model,
-        X_baseline=data.completed_x,
+        X_baseline=data.training.x,
         sampler=sampler,
         objective=LinearMCObjective(torch.tensor([data.sign], dtype=DTYPE)),
         X_pending=data.pending_x if data.pending_x.shape[0] else None,
@@ -289,6 +312,14 @@ def region_of(data: StudyData, model: FittedModel) -> TrustRegion | None:
         n_initial=data.n_initial,
         lengthscales=lengthscales,
     )
+
+
+def _within_box(bounds: Tensor, box: Tensor) -> Tensor:
+    """``bounds`` (``2 x d``) cut to ``box`` (``2 x d``) where they overlap; a coordinate
+    where they do not keeps ``bounds``."""
+    low, high = torch.maximum(bounds[0], box[0]), torch.minimum(bounds[1], box[1])
+    keep = low > high
+    return torch.stack([torch.where(keep, bounds[0], low), torch.where(keep, bounds[1], high)])
 
 
 def _optimize_seeded(
@@ -386,6 +417,8 @@ def suggest(
     # service's threads cannot reseed or restore it under each other.
     region = region_of(data, model)
     bounds = data.space.bounds if region is None else region.bounds
+    if data.training.local:
+        bounds = _within_box(bounds, data.training.box())
     with _GLOBAL_RNG:
         candidates = _optimize_seeded(data, acquisition, count, settings, bounds)
     candidates = candidates.detach().reshape(count, data.space.dim).clamp(0.0, 1.0)
