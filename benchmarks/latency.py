@@ -1,7 +1,7 @@
 """Ask and tell latency of ``gmmbo serve`` over HTTP for several kernels, side by side with
 Optuna's GPSampler.
 
-    python -m benchmarks.latency                 # 50, 100 and 200 completed trials, 10 asks
+    python -m benchmarks.latency                 # 50 ... 2,000 completed trials, 10 asks
     python -m benchmarks.latency --quick         # 12 completed trials, 1 ask per pace (tests)
     python -m benchmarks.latency --kernels auto,gmm-ard,euclidean
     python -m benchmarks.latency --out DIR       # DIR/latency.json, DIR/latency.png
@@ -71,11 +71,14 @@ from benchmarks.results import write_json
 from gmmbo.client.schema import GMMPolicy, GMRGrid, GMRSpec, KernelName, SpaceSpec
 from gmmbo.commands.local_service import LocalService
 from gmmbo.service.bo.space import DTYPE, PolicySpace
+from gmmbo.service.bo.subset import MAX_EXACT
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "benchmarks" / "out" / "latency"
 
-FULL_LEVELS = (50, 100, 200)
+#: Up to 200 trials the study's GP is exact; past ``MAX_EXACT`` it is fitted on a local subset
+#: (``gmmbo.service.bo.subset``): 500, 1,000 and 2,000 measure how an ask grows past it.
+FULL_LEVELS = (50, 100, 200, 500, 1000, 2000)
 FULL_ASKS = 10
 QUICK_LEVELS = (12,)
 QUICK_ASKS = 1
@@ -633,6 +636,76 @@ def table_rows(report: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
+def growth_exponent(levels: Sequence[int], seconds: Sequence[float]) -> float | None:
+    """The exponent ``b`` of ``seconds ≈ a nᵇ`` (least squares on log-log), ``None`` for
+    fewer than two levels."""
+    if len(levels) < 2:
+        return None
+    slope, _ = np.polyfit(np.log(np.asarray(levels, float)), np.log(np.asarray(seconds, float)), 1)
+    return float(slope)
+
+
+def growth(report: dict[str, Any]) -> list[dict[str, Any]]:
+    """How the p50 ask (wall time at the first pace, CPU time where recorded) grows with the
+    number of completed trials, per kernel and for GPSampler: the exponent fitted over the
+    levels where the GP is exact (up to ``MAX_EXACT``) and over those past it."""
+    pace = report["config"]["paces"][0]
+    series: list[tuple[str, list[int], list[float], list[float | None]]] = []
+    for kernel in report["config"]["kernels"]:
+        rows = report["gmmbo"]["kernels"][kernel]["levels"]
+        cpu = [r[pace]["ask_cpu"]["p50"] if r[pace].get("ask_cpu") else None for r in rows]
+        wall = [r[pace]["ask"]["p50"] for r in rows]
+        series.append((f"gmmbo {kernel}", [r["level"] for r in rows], wall, cpu))
+    rows = report["optuna"]["levels"]
+    series.append(
+        (
+            "GPSampler",
+            [r["level"] for r in rows],
+            [r["ask"]["p50"] for r in rows],
+            [r["ask_cpu"]["p50"] for r in rows],
+        )
+    )
+    out = []
+    for name, levels, wall, cpu in series:
+        entry: dict[str, Any] = {"system": name, "pace": pace if name != "GPSampler" else None}
+        for part, keep in (
+            ("exact", [n <= MAX_EXACT for n in levels]),
+            ("subset", [n >= MAX_EXACT for n in levels]),
+        ):
+            chosen = [i for i, k in enumerate(keep) if k]
+            entry[f"levels_{part}"] = [levels[i] for i in chosen]
+            entry[f"wall_exponent_{part}"] = growth_exponent(
+                [levels[i] for i in chosen], [wall[i] for i in chosen]
+            )
+            with_cpu = [i for i in chosen if cpu[i] is not None]
+            entry[f"cpu_exponent_{part}"] = growth_exponent(
+                [levels[i] for i in with_cpu],
+                [float(cpu[i]) for i in with_cpu],  # type: ignore[arg-type]
+            )
+        out.append(entry)
+    return out
+
+
+def growth_table(report: dict[str, Any]) -> str:
+    """The growth exponents as a markdown table."""
+
+    def cell(value: float | None) -> str:
+        return "–" if value is None else f"{value:.2f}"
+
+    lines = [
+        f"| system | exponent, wall (≤ {MAX_EXACT}) | exponent, CPU (≤ {MAX_EXACT}) "
+        f"| exponent, wall (≥ {MAX_EXACT}) | exponent, CPU (≥ {MAX_EXACT}) |",
+        "|---|---|---|---|---|",
+    ]
+    for entry in report["growth"]:
+        lines.append(
+            f"| {entry['system']} | {cell(entry['wall_exponent_exact'])} "
+            f"| {cell(entry['cpu_exponent_exact'])} | {cell(entry['wall_exponent_subset'])} "
+            f"| {cell(entry['cpu_exponent_subset'])} |"
+        )
+    return "\n".join(lines)
+
+
 def _pair(summary: dict[str, Any] | None, scale: float = 1.0, fmt: str = ".2f") -> str:
     if summary is None:
         return "–"
@@ -735,7 +808,10 @@ def plot(report: dict[str, Any], path: Path) -> None:
         axes.set_yscale("log")
         axes.yaxis.set_major_formatter(FormatStrFormatter("%g"))
         axes.yaxis.set_minor_formatter(FormatStrFormatter("%g"))
+        axes.set_xscale("log")
         axes.set_xticks(levels)
+        axes.xaxis.set_major_formatter(FormatStrFormatter("%g"))
+        axes.xaxis.set_minor_formatter(FormatStrFormatter(""))
         axes.grid(True, which="both", alpha=0.3)
         axes.legend(fontsize=7)
     figure.tight_layout()
@@ -778,6 +854,7 @@ def run(
             "gmr": spec.gmr.model_dump(),
             "gmr_points": spec.gmr.n_points,
             "n_initial": N_INITIAL,
+            "max_exact": MAX_EXACT,
             "gmmbo_warm_up": warm_up,
             "prepared_suggestions": prepared,
             "storage": "sqlite (fresh file)" if database_url is None else _dialect(database_url),
@@ -802,6 +879,7 @@ def run(
     )
     report["optuna"] = measure_optuna(levels, asks * len(paces), history, space)
     report["table"] = table_rows(report)
+    report["growth"] = growth(report)
     report["machine"]["load_average_at_end"] = load_average()
     report["duration_s"] = (dt.datetime.now(dt.UTC) - started).total_seconds()
     out.mkdir(parents=True, exist_ok=True)
@@ -894,6 +972,8 @@ def main(argv: list[str] | None = None) -> int:
         f"greenlet importable: {machine_info['greenlet']['importable']}"
     )
     print(markdown_table(report))
+    print("\nask time against completed trials, p50 ≈ a nᵇ:\n")
+    print(growth_table(report))
     print(f"\nwrote {args.out / 'latency.json'} and {args.out / 'latency.png'}")
     return 0
 

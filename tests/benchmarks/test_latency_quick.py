@@ -157,3 +157,19 @@ def test_kernels_option_takes_known_names_once() -> None:
         with pytest.raises(SystemExit) as error:
             latency.main(["--kernels", bad, "--out", "/nonexistent"])
         assert error.value.code == 2
+
+
+def test_the_growth_exponent_of_a_power_law() -> None:
+    levels = [50, 100, 200, 500]
+    assert latency.growth_exponent(levels, [3e-4 * n**1.5 for n in levels]) == pytest.approx(1.5)
+    assert latency.growth_exponent([50], [1.0]) is None
+
+
+def test_the_quick_run_reports_growth_per_system(quick_run: tuple[Path, str]) -> None:
+    report = report_of(quick_run)
+    systems = [entry["system"] for entry in report["growth"]]
+    assert systems == [f"gmmbo {k}" for k in KERNELS] + ["GPSampler"]
+    for entry in report["growth"]:
+        assert entry["levels_exact"] == [LEVEL]  # one level: nothing to fit
+        assert entry["wall_exponent_exact"] is None
+    assert "exponent, wall" in quick_run[1]

@@ -54,3 +54,18 @@ def test_dashboard_benchmark_quick(tmp_path: Path) -> None:
     assert all(seconds > 0 for seconds in report["page_load_median_seconds"].values())
     assert report["api_seconds"]["history_bytes"] > 40 * 20  # 40 trials' columns
     assert "| study_10k |" in (tmp_path / "dashboard.md").read_text()
+
+
+def test_local_subset_benchmark_quick(tmp_path: Path) -> None:
+    result = run_benchmark("benchmarks.local_subset", "--quick", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    report = json.loads((tmp_path / "local_subset.json").read_text())
+    assert report["config"]["budget"] == 14 and report["config"]["subset"] == 10
+    for arm in ("exact", "subset"):
+        (run,) = report["runs"][arm]
+        assert len(run["best"]) == 14 and len(run["cpu_s"]) == 14
+        # The running best never gets worse (T0-f2 is minimised).
+        assert all(b <= a for a, b in zip(run["best"], run["best"][1:], strict=False))
+    assert report["runs"]["subset"][0]["max_exact"] == 10
+    assert report["runs"]["exact"][0]["max_exact"] is None
+    assert "median best after" in result.stdout
