@@ -568,7 +568,8 @@ def measure_optuna(
             completed_before.append(completed)
             completed += 1
             print(
-                f"  optuna {completed - 1:4d} completed  {'in-process':<12}  ask {elapsed:7.3f} s",
+                f"  optuna {completed - 1:4d} completed  {'in-process':<12}  ask {elapsed:7.3f} s"
+                f"  cpu {cpu:6.3f} s",
                 file=sys.stderr,
                 flush=True,
             )

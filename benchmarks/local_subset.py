@@ -106,11 +106,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--budget", type=int, default=120)
     parser.add_argument("--subset", type=int, default=40, help="the lowered subset limit")
     parser.add_argument("--seeds", type=int, default=5, help="seeds 0 .. SEEDS-1")
+    parser.add_argument(
+        "--effort",
+        choices=["default", "fast"],
+        default="default",
+        help="both arms' acquisition effort (fast: GMMBO_ACQUISITION_EFFORT=fast's)",
+    )
     args = parser.parse_args(argv)
     budget, subset, seeds = (14, 10, 1) if args.quick else (args.budget, args.subset, args.seeds)
     if not N_INITIAL < subset < budget:
         parser.error(f"need {N_INITIAL} < --subset < --budget")
-    settings = FAST_ACQUISITION if args.quick else AcquisitionSettings()
+    fast = args.quick or args.effort == "fast"
+    settings = FAST_ACQUISITION if fast else AcquisitionSettings()
     torch.set_num_threads(1)
     started = time.time()
     report: dict[str, Any] = {
@@ -122,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
             "subset": subset,
             "seeds": list(range(seeds)),
             "n_initial": N_INITIAL,
-            "effort": "fast" if args.quick else "default",
+            "effort": "fast" if fast else "default",
         },
         "runs": {"exact": [], "subset": []},
     }
