@@ -515,7 +515,7 @@ def main(argv: list[str] | None = None) -> int:
     path = args.out / "outcomes.json"
     runs = load_runs(path, budget, n_initial, args.fresh)
     done = {r.key for r in runs}
-    machine = describe(revision=git_revision())
+
     # Seed by seed, every method: a run cut short leaves whole seeds to compare.
     todo = [
         Run(problem, method, seed)
@@ -524,6 +524,9 @@ def main(argv: list[str] | None = None) -> int:
         for method in methods[problem]
         if (wanted is None or method in wanted) and (problem, method, seed) not in done
     ]
+    machine = describe(revision=git_revision())
+    if (args.report_only or not todo) and path.exists():  # the runs' machine: none run here
+        machine = json.loads(path.read_text()).get("machine", machine)
     if todo and not args.report_only:
         with LocalService(log_level="warning") as service, Client(service.url) as client:
             for number, run in enumerate(todo, 1):

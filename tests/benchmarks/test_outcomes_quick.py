@@ -71,7 +71,8 @@ def test_the_quick_run_writes_consistent_results_and_resumes(tmp_path: Path) -> 
     (tmp_path / "outcomes.md").unlink()
     assert main(["--quick", "--report-only", "--seeds", "1", "--out", str(tmp_path)]) == 0
     assert "| gmmbo | 1 |" in (tmp_path / "outcomes.md").read_text()
-    assert json.loads((tmp_path / "outcomes.json").read_text())["runs"] == body["runs"]
+    redrawn = json.loads((tmp_path / "outcomes.json").read_text())
+    assert redrawn["runs"] == body["runs"] and redrawn["machine"] == body["machine"]
     # Another budget in the same directory is refused, not mixed in.
     with pytest.raises(SystemExit, match="budget 4"):
         main(["--budget", "5", "--out", str(tmp_path)])
