@@ -528,7 +528,11 @@ def main(argv: list[str] | None = None) -> int:
     if (args.report_only or not todo) and path.exists():  # the runs' machine: none run here
         machine = json.loads(path.read_text()).get("machine", machine)
     if todo and not args.report_only:
-        with LocalService(log_level="warning") as service, Client(service.url) as client:
+        # A seeded ask waits for the fit on its data: minutes at nice 19 on a busy machine.
+        with (
+            LocalService(log_level="warning") as service,
+            Client(service.url, timeout=1800.0) as client,
+        ):
             for number, run in enumerate(todo, 1):
                 run_one(client, run, budget, n_initial)
                 runs.append(run)
