@@ -146,6 +146,10 @@ def test_the_curve_has_a_point_per_completed_trial_and_the_table_pages(
         page.goto(f"{service.url}/ui/#/study/{studies['large']}")
         _wait_for_points(page, N_ATTACHED)
         assert page.get_attribute("#chart", "data-trials") == str(N_ATTACHED)
+        # The table is its own request: the chart may be drawn before its first page is in.
+        page.wait_for_function(
+            "document.querySelector('#range').textContent.length > 0", timeout=TIMEOUT_MS
+        )
         assert page.inner_text("#range") == f"1–50 of {N_ATTACHED}"
         numbers = page.locator("#trials tbody td:first-child").all_inner_texts()
         assert numbers == [str(i) for i in range(50)]
