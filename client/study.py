@@ -452,6 +452,9 @@ class _Loop:
         self.n_failed = 0
         self.best = best
         self.error: BaseException | None = None
+        #: Exception types whose traceback was logged: a robot that fails often (a joint
+        #: limit, a fall) gets one traceback per kind of failure, then a line per trial.
+        self.traced: set[type[BaseException]] = set()
 
     def _claim(self) -> bool:
         with self.lock:
@@ -482,8 +485,16 @@ class _Loop:
             values = study._values(self.evaluate(trial.policy))
         except Exception as exc:
             error = exc
+            with self.lock:
+                first = type(exc) not in self.traced
+                self.traced.add(type(exc))
             logger.warning(
-                "trial %d failed: %s: %s", trial.number, type(exc).__name__, exc, exc_info=exc
+                "trial %d failed: %s: %s%s",
+                trial.number,
+                type(exc).__name__,
+                exc,
+                "" if first else " (traceback logged for its first failure)",
+                exc_info=exc if first else None,
             )
         finally:
             self.heartbeats.remove(trial.id)

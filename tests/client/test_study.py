@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 from typing import Any
@@ -135,6 +136,23 @@ def test_optimize_refuses_bad_arguments(client: Client, study: Any) -> None:
         handle.optimize(cost_of, n_trials=-1)
     assert handle.optimize(cost_of, n_trials=0) is None
     assert handle.trials() == []
+
+
+def test_a_kind_of_failure_logs_its_traceback_once_then_a_line_per_trial(
+    client: Client, caplog: pytest.LogCaptureFixture
+) -> None:
+    study = Study.create(client, "often-failing", tiny_space(), n_initial=10, seed=5)
+    raised = iter([RuntimeError("joint limit"), RuntimeError("joint limit"), KeyError("x")])
+
+    def evaluate(policy: GMMPolicy) -> float:
+        raise next(raised)
+
+    with caplog.at_level(logging.WARNING, logger="gmmbo.client.study"):
+        study.optimize(evaluate, n_trials=3, n_workers=1)
+    failures = [r for r in caplog.records if "failed:" in r.getMessage()]
+    assert [r.exc_info is not None for r in failures] == [True, False, True]
+    assert "RuntimeError: joint limit (traceback logged" in failures[1].getMessage()
+    assert [t.status for t in study.trials()] == ["failed"] * 3
 
 
 def test_optimize_on_the_failing_task_tells_its_aborted_rollouts_failed(client: Client) -> None:
