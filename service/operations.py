@@ -392,13 +392,7 @@ class StudyOperations:
                 model = None
                 if not uses_sobol(data):
                     key = data_key(snapshot.trials, metric)
-                    # A seeded study's only worker gets the same model whatever finished
-                    # first: hyperparameters fitted on exactly these data.
-                    exact = (
-                        snapshot.study.spec_model().seed is not None
-                        and data.pending_x.shape[0] == 0
-                    )
-                    model = self.models.for_ask(snapshot.study, data, key, entry, exact=exact)
+                    model = self._ask_model(snapshot, data, key, entry)
                 self._take(queue, own, unserved)
                 if self._serve(snapshot, data, model, entry, unserved):
                     if model is not None:
@@ -638,6 +632,15 @@ class StudyOperations:
                     del self._preparing[study_id]
             done.set()
 
+    def _ask_model(
+        self, snapshot: StudySnapshot, data: StudyData, key: str, entry: StudyModels
+    ) -> FittedModel:
+        """The GP an ask (and the suggestion prepared for an idle worker) is computed on.
+        A seeded study's only worker gets the same model whatever finished first:
+        hyperparameters fitted on exactly these data."""
+        exact = snapshot.study.spec_model().seed is not None and data.pending_x.shape[0] == 0
+        return self.models.for_ask(snapshot.study, data, key, entry, exact=exact)
+
     def _prepare(self, study_id: str, *, idle_only: bool = False) -> None:
         """Suggestions for the asks the study's workers will make next, conditioned on the
         pending trials (``suggest_in_turn``): with two or more pending, one per pending
@@ -664,9 +667,8 @@ class StudyOperations:
                 return  # the initial design costs nothing to compute on the ask
             metric = snapshot.study.spec_model().primary.metric
             key = data_key(snapshot.trials, metric)
-            if n_pending == 0:  # the model _lead would ask on
-                seeded = snapshot.study.spec_model().seed is not None
-                model = self.models.for_ask(snapshot.study, data, key, entry, exact=seeded)
+            if n_pending == 0:
+                model = self._ask_model(snapshot, data, key, entry)  # the one _lead asks on
                 count = 1
             else:
                 model = self.models.current(snapshot.study, data, key, entry)
