@@ -297,14 +297,19 @@ class AsyncClient(BaseClient):
 
     # ------------------------------------------------------------------ the model
 
-    async def model(self, study_id: str) -> ModelSummary:
-        """The fitted GP: hyperparameters and each component's relevance
-        (``ConflictError`` with code ``"no_model_yet"`` below 2 completed trials)."""
-        return await self._send(self._model(study_id))
+    async def model(self, study_id: str, metric: str | None = None) -> ModelSummary:
+        """The fitted GP of the first objective, or of ``metric`` (a second objective or a
+        constrained metric: each has its own GP): hyperparameters and each component's
+        relevance (``ConflictError`` with code ``"no_model_yet"`` below 2 completed
+        trials; ``InvalidInputError`` for a metric the study does not model)."""
+        return await self._send(self._model(study_id, metric))
 
     async def predict(
-        self, study_id: str, policies: Iterable[GMMPolicy | Mapping[str, Any]]
+        self,
+        study_id: str,
+        policies: Iterable[GMMPolicy | Mapping[str, Any]],
+        metric: str | None = None,
     ) -> PredictResponse:
-        """The GP's posterior mean and standard deviation at ``policies``, in the objective's
-        units."""
-        return await self._send(self._predict(study_id, policies))
+        """The GP's posterior mean and standard deviation at ``policies``, in the units of
+        the first objective or of ``metric``."""
+        return await self._send(self._predict(study_id, policies, metric))

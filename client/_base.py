@@ -453,13 +453,18 @@ class BaseClient:
     def _pareto(self, study_id: str) -> Call[list[TrialPublic]]:
         return Call("GET", f"/v1/studies/{_segment(study_id)}/pareto", _trials)
 
-    def _model(self, study_id: str) -> Call[ModelSummary]:
-        return Call("GET", f"/v1/studies/{_segment(study_id)}/model", _parser(ModelSummary))
+    def _model(self, study_id: str, metric: str | None = None) -> Call[ModelSummary]:
+        path = f"/v1/studies/{_segment(study_id)}/model"
+        params = None if metric is None else {"metric": metric}
+        return Call("GET", path, _parser(ModelSummary), params=params)
 
     def _predict(
-        self, study_id: str, policies: Iterable[GMMPolicy | Mapping[str, Any]]
+        self,
+        study_id: str,
+        policies: Iterable[GMMPolicy | Mapping[str, Any]],
+        metric: str | None = None,
     ) -> Call[PredictResponse]:
-        body = PredictRequest(policies=[_policy(p) for p in policies])
+        body = PredictRequest(policies=[_policy(p) for p in policies], metric=metric)
         path = f"/v1/studies/{_segment(study_id)}/predict"
         return Call("POST", path, _parser(PredictResponse), _body(body))
 

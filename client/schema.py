@@ -1318,6 +1318,11 @@ class TrustRegionSummary(WireModel):
 class ModelSummary(WireModel):
     """The study's fitted GP, as ``GET /v1/studies/{id}/model`` reports it."""
 
+    metric: str | None = Field(
+        default=None,
+        description="The metric this GP models: the first objective's, or the one asked for "
+        "with `?metric=` (a second objective, a constrained metric)",
+    )
     kernel: FittedKernelName = Field(description="The kernel of the model in use")
     requested_kernel: KernelName = Field(
         default="auto", description="The study's kernel setting (`auto` chooses `kernel`)"
@@ -1347,16 +1352,22 @@ class ModelSummary(WireModel):
     )
     trust_region: TrustRegionSummary | None = Field(
         default=None,
-        description="A study with a trust region: the box its next GP ask optimises in",
+        description="A study with a trust region: the box its next GP ask optimises in "
+        "(on the first objective's summary)",
     )
 
 
 class PredictRequest(WireModel):
     policies: list[GMMPolicy] = Field(min_length=1, max_length=1000)
+    metric: str | None = Field(
+        default=None,
+        description="The modelled metric to predict (a second objective, a constrained "
+        "metric); null: the first objective's",
+    )
 
 
 class PredictResponse(WireModel):
-    """Posterior mean and standard deviation, in the objective's units."""
+    """Posterior mean and standard deviation, in the metric's units."""
 
     mean: list[float]
     std: list[float]

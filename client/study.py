@@ -317,13 +317,16 @@ class Study:
         """Whether a completed trial meets the study's constraints."""
         return trial.status == "completed" and feasible(trial.values, self.info.constraints)
 
-    def model(self) -> ModelSummary:
-        """The fitted GP (see :meth:`client.Client.model`)."""
-        return self.client.model(self.id)
+    def model(self, metric: str | None = None) -> ModelSummary:
+        """The fitted GP of the first objective or of ``metric`` (see
+        :meth:`client.Client.model`)."""
+        return self.client.model(self.id, metric)
 
-    def predict(self, policies: Iterable[GMMPolicy | Mapping[str, Any]]) -> PredictResponse:
+    def predict(
+        self, policies: Iterable[GMMPolicy | Mapping[str, Any]], metric: str | None = None
+    ) -> PredictResponse:
         """The GP's posterior at ``policies`` (see :meth:`client.Client.predict`)."""
-        return self.client.predict(self.id, policies)
+        return self.client.predict(self.id, policies, metric)
 
     def objective_of(self, trial: TrialPublic) -> float | None:
         """The trial's objective value (``None`` unless it completed)."""

@@ -298,14 +298,19 @@ class Client(BaseClient):
 
     # ------------------------------------------------------------------ the model
 
-    def model(self, study_id: str) -> ModelSummary:
-        """The fitted GP: hyperparameters and each component's relevance
-        (``ConflictError`` with code ``"no_model_yet"`` below 2 completed trials)."""
-        return self._send(self._model(study_id))
+    def model(self, study_id: str, metric: str | None = None) -> ModelSummary:
+        """The fitted GP of the first objective, or of ``metric`` (a second objective or a
+        constrained metric: each has its own GP): hyperparameters and each component's
+        relevance (``ConflictError`` with code ``"no_model_yet"`` below 2 completed
+        trials; ``InvalidInputError`` for a metric the study does not model)."""
+        return self._send(self._model(study_id, metric))
 
     def predict(
-        self, study_id: str, policies: Iterable[GMMPolicy | Mapping[str, Any]]
+        self,
+        study_id: str,
+        policies: Iterable[GMMPolicy | Mapping[str, Any]],
+        metric: str | None = None,
     ) -> PredictResponse:
-        """The GP's posterior mean and standard deviation at ``policies``, in the objective's
-        units."""
-        return self._send(self._predict(study_id, policies))
+        """The GP's posterior mean and standard deviation at ``policies``, in the units of
+        the first objective or of ``metric``."""
+        return self._send(self._predict(study_id, policies, metric))

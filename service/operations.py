@@ -834,13 +834,22 @@ class StudyOperations:
         return kept
 
     def _current_model(
-        self, study_id: str, owner: str | None, *, fitted: bool = False
+        self,
+        study_id: str,
+        owner: str | None,
+        *,
+        fitted: bool = False,
+        metric: str | None = None,
     ) -> tuple[FittedModel, StudyModels, StudySnapshot, StudyData]:
         """The GP on the study's current data; with ``fitted``, one whose hyperparameters
         were fitted to exactly these data (waits for the fit in flight, or fits now). Also
         the study's entry, and the snapshot and data the GP is on (for the model's
-        summary: one read)."""
+        summary: one read). ``metric``: the GP of another modelled metric than the first
+        objective (a second objective, a constrained metric), always fitted on these data;
+        422 naming ``metric`` for one the study does not model."""
         study = self.storage.get_study(study_id, owner)
+        spec = study.spec_model()
+        column = self._metric_column(spec, metric)
         snapshot = self.storage.snapshot(study_id)
         entry = self.models.entry(study)
         data = self.models.study_data(snapshot, entry)
@@ -849,24 +858,47 @@ class StudyOperations:
                 f"the study has {data.completed_y.numel()} completed trials; a GP needs 2",
                 code="no_model_yet",
             )
-        key = data_key(snapshot.trials, study.spec_model().primary.metric)
+        if column > 0:
+            models = self.models.other_outcomes(snapshot.study, data, snapshot.trials, entry)
+            return models[column - 1], entry, snapshot, data
+        key = data_key(snapshot.trials, spec.primary.metric)
         if fitted:
             return self.models.fitted(snapshot.study, data, key, entry), entry, snapshot, data
         return self.models.current(snapshot.study, data, key, entry), entry, snapshot, data
 
-    def model_summary(self, study_id: str, owner: str | None = None) -> ModelSummary:
+    @staticmethod
+    def _metric_column(spec: StudyCreate, metric: str | None) -> int:
+        """Which of the study's modelled metrics ``metric`` is (0: the first objective's,
+        also for ``None``); 422 naming ``metric`` for one it does not model."""
+        if metric is None:
+            return 0
+        if metric not in spec.outcome_metrics:
+            raise InvalidInputError(
+                f"metric: the study models {list(spec.outcome_metrics)}, not {metric!r}",
+                field="metric",
+            )
+        return spec.outcome_metrics.index(metric)
+
+    def model_summary(
+        self, study_id: str, owner: str | None = None, *, metric: str | None = None
+    ) -> ModelSummary:
         # What a user reads off the model (relevance, lengthscales) must describe a fit to
         # all the data, not hyperparameters carried over while a refit runs.
-        model, entry, snapshot, data = self._current_model(study_id, owner, fitted=True)
-        known = self.models.cached_summary(entry, model)
+        model, entry, snapshot, data = self._current_model(
+            study_id, owner, fitted=True, metric=metric
+        )
+        spec = snapshot.study.spec_model()
+        primary = self._metric_column(spec, metric) == 0
+        known = self.models.cached_summary(entry, model) if primary else None
         if known is not None:
             return self._with_failures(known, entry, snapshot, data)
         relevance = component_relevance(model.predict_mean, entry.space)
         hyper = model.hyperparameters()
         selection = model.selection
         summary = ModelSummary(
+            metric=spec.outcome_metrics[self._metric_column(spec, metric)],
             kernel=model.kernel,
-            requested_kernel=self._spec(study_id, owner).kernel,
+            requested_kernel=spec.kernel,
             candidates=[
                 KernelCandidate(
                     kernel=c.kernel,
@@ -883,9 +915,11 @@ class StudyOperations:
             lengthscales=hyper["lengthscales"],
             outputscale=hyper["outputscale"],
             noise=hyper["noise"],
-            trust_region=self._trust_region_summary(snapshot, data, model),
+            # The trust region follows the first objective: its summary carries it.
+            trust_region=self._trust_region_summary(snapshot, data, model) if primary else None,
         )
-        self.models.keep_summary(entry, model, summary)
+        if primary:
+            self.models.keep_summary(entry, model, summary)
         return self._with_failures(summary, entry, snapshot, data)
 
     @staticmethod
@@ -923,18 +957,25 @@ class StudyOperations:
         return summary.model_copy(update={"failures": part})
 
     def predict(
-        self, study_id: str, policies: Sequence[GMMPolicy], owner: str | None = None
+        self,
+        study_id: str,
+        policies: Sequence[GMMPolicy],
+        owner: str | None = None,
+        *,
+        metric: str | None = None,
     ) -> PredictResponse:
-        # Refuse bad policies before fitting: a refused request must not store a fit. The
-        # spec comes from memory (visibility checked), so this costs no extra read.
-        space = PolicySpace.from_spec(self._spec(study_id, owner).space)
+        # Refuse bad policies and metrics before fitting: a refused request must not store
+        # a fit. The spec comes from memory (visibility checked): no extra read.
+        spec = self._spec(study_id, owner)
+        self._metric_column(spec, metric)
+        space = PolicySpace.from_spec(spec.space)
         x = torch.stack(
             [
                 self._checked_encoding(space, policy, f"policies[{i}]")
                 for i, policy in enumerate(policies)
             ]
         )
-        model, *_ = self._current_model(study_id, owner)
+        model, *_ = self._current_model(study_id, owner, metric=metric)
         mean, std = model.predict(x)
         return PredictResponse(mean=mean.tolist(), std=std.tolist())
 

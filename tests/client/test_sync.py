@@ -83,6 +83,23 @@ def test_attach_best_model_and_predict(client: Client, study: StudyPublic) -> No
     assert len(prediction.mean) == len(prediction.std) == 2
     assert prediction.mean[0] < prediction.mean[1]  # it learned the observed order
     assert all(s >= 0 for s in prediction.std)
+    assert summary.metric == "cost"
+    with pytest.raises(InvalidInputError) as unmodelled:
+        client.model(study.id, metric="f1")  # a single-objective study models its cost only
+    assert unmodelled.value.field == "metric"
+    with pytest.raises(InvalidInputError):
+        client.predict(study.id, [tiny_policy()], metric="f1")
+
+
+def test_the_model_and_predictions_of_a_constrained_metric(client: Client) -> None:
+    constraint = {"metric": "g", "op": "<=", "bound": 0.5}
+    study = client.create_study("constrained", tiny_space(), n_initial=3, constraints=[constraint])
+    for x, y in [(0.3, 0.7), (0.9, 0.1), (0.5, 0.5), (0.1, 0.2)]:
+        policy = tiny_policy(x, y)
+        client.attach(study.id, policy, {"cost": cost_of(policy), "g": x})
+    assert client.model(study.id, metric="g").metric == "g"
+    low, high = client.predict(study.id, [tiny_policy(0.1, 0.5), tiny_policy(0.9, 0.5)], "g").mean
+    assert low < high  # g is the first mean coordinate: not the cost's order
 
 
 def test_a_study_id_stays_one_path_segment(client: Client, transport: Counting) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Request, Response, status
+from fastapi import APIRouter, Body, Query, Request, Response, status
 
 from gmmbo.client.schema import (
     AskRequest,
@@ -204,10 +204,22 @@ def pareto_front(study_id: str, operations: OperationsDep, owner: OwnerDep) -> T
 
 
 @router.get("/model", response_model=ModelSummary, responses=ERRORS)
-def model(study_id: str, operations: OperationsDep, owner: OwnerDep) -> ModelSummary:
-    """The fitted GP: its hyperparameters and which mixture component the objective depends
-    on (`component_relevance`). 409 while fewer than 2 trials are completed."""
-    return operations.model_summary(study_id, owner)
+def model(
+    study_id: str,
+    operations: OperationsDep,
+    owner: OwnerDep,
+    metric: Annotated[
+        str | None,
+        Query(
+            description="Another modelled metric than the first objective: a second "
+            "objective or a constrained metric (each has its own GP)"
+        ),
+    ] = None,
+) -> ModelSummary:
+    """The fitted GP: its hyperparameters and which mixture component the objective (or
+    `metric`) depends on (`component_relevance`). 409 while fewer than 2 trials are
+    completed; 422 for a metric the study does not model."""
+    return operations.model_summary(study_id, owner, metric=metric)
 
 
 @router.post(
@@ -223,5 +235,6 @@ def model(study_id: str, operations: OperationsDep, owner: OwnerDep) -> ModelSum
 def predict(
     study_id: str, body: PredictRequest, operations: OperationsDep, owner: OwnerDep
 ) -> PredictResponse:
-    """The posterior mean and standard deviation at these policies, in the objective's units."""
-    return operations.predict(study_id, body.policies, owner)
+    """The posterior mean and standard deviation at these policies, in the units of the
+    objective (or of the body's `metric`)."""
+    return operations.predict(study_id, body.policies, owner, metric=body.metric)

@@ -178,3 +178,33 @@ def test_old_specs_without_the_new_fields_still_load() -> None:
     model = StudyCreate.model_validate(spec)
     assert [o.metric for o in model.all_objectives] == ["cost"] and model.constraints == []
     assert model.outcome_metrics == ["cost"] and not model.multi_objective
+
+
+def test_each_modelled_metric_has_its_own_model_and_predictions(client: httpx.Client) -> None:
+    constraint = {"metric": "g", "op": ">=", "bound": 0.2}
+    study_id = create_study(
+        client, objective={"metric": "f2", "goal": "minimize"}, constraints=[constraint]
+    )
+    run(client, study_id, 5)
+    trials = client.get(f"/v1/studies/{study_id}/trials").json()["trials"]
+    path = f"/v1/studies/{study_id}"
+    first = client.get(f"{path}/model").json()
+    of_g = client.get(f"{path}/model", params={"metric": "g"}).json()
+    assert first["metric"] == "f2" and of_g["metric"] == "g"
+    assert of_g["n_observations"] == first["n_observations"] == len(trials)
+    assert of_g["trust_region"] is None  # carried by the first objective's summary
+    policies = [t["policy"] for t in trials]
+    mean_g = client.post(f"{path}/predict", json={"policies": policies, "metric": "g"}).json()
+    mean_f2 = client.post(f"{path}/predict", json={"policies": policies}).json()
+    told_g = [t["values"]["g"] for t in trials]
+    told_f2 = [t["values"]["f2"] for t in trials]
+    assert mean_g["mean"] == pytest.approx(told_g, abs=0.05)  # g ranges over [-0.5, 0.5]
+    assert mean_f2["mean"] == pytest.approx(told_f2, abs=0.05)
+    assert max(abs(a - b) for a, b in zip(told_g, told_f2, strict=True)) > 0.1  # not alike
+
+    for response in (
+        client.get(f"{path}/model", params={"metric": "nope"}),
+        client.post(f"{path}/predict", json={"policies": policies, "metric": "nope"}),
+    ):
+        assert "'g'" in assert_error(response, 422, field="metric").detail
+    assert client.get(f"{path}/trials").json()["trials"] == trials
