@@ -242,6 +242,11 @@ async function studyPage(studyId) {
   const study = await take("study");
   // Several objectives: a Pareto scatter beside the curve (of the first objective).
   const multi = (study.objectives || []).length >= 2;
+  // Every modelled metric has its own GP (GET /model?metric=): the objectives, then the
+  // constrained metrics.
+  const modelled = [...new Set([...(study.objectives || [study.objective]).map((o) => o.metric),
+    ...(study.constraints || []).map((c) => c.metric)])];
+  let modelMetric = modelled[0];
   setCrumbs([["Studies", "#/"], [study.name]]);
   main.innerHTML = `
     <h1>${esc(study.name)}</h1>
@@ -253,7 +258,9 @@ async function studyPage(studyId) {
       ${multi ? `<div class="card"><h2>Pareto front</h2>
         <p class="muted">${study.objectives.length > 2 ? `The first two of ${study.objectives.length} objectives; ` : ""}black: the non-dominated trials${study.constraints?.length ? " that meet the constraints" : ""}.</p>
         <div id="pareto" data-points="0" data-front="0"></div></div>` : ""}
-      <div class="card"><h2>Model</h2><div id="model" class="muted">No model yet: it needs two completed trials.</div></div>
+      <div class="card"><h2>Model</h2>${modelled.length > 1 ? `<label class="muted">GP of
+        <select id="model-metric">${modelled.map((m) => `<option value="${esc(m)}">${esc(m)}</option>`).join("")}</select></label>` : ""}
+        <div id="model" class="muted">No model yet: it needs two completed trials.</div></div>
       <div class="card"><h2>Pending trials</h2><div id="pending"></div></div>
     </div>
     <div class="card" style="margin-top:16px"><h2>Trials</h2>
@@ -329,6 +336,11 @@ async function studyPage(studyId) {
     table.offset += table.limit;
     loadTable().catch(report);
   });
+  document.getElementById("model-metric")?.addEventListener("change", (event) => {
+    modelMetric = event.target.value;
+    document.getElementById("model").textContent = `Loading the GP of ${modelMetric}…`;
+    loadModel().catch(report);
+  });
   document.getElementById("page-size").addEventListener("change", (event) => {
     table.limit = Number(event.target.value);
     table.offset = 0;
@@ -347,7 +359,8 @@ async function studyPage(studyId) {
   };
 
   const loadModel = async () => {
-    const m = await api(`${base}/model`);
+    const m = await api(modelMetric === modelled[0] ? `${base}/model`
+      : `${base}/model?metric=${encodeURIComponent(modelMetric)}`);
     const relevance = m.component_relevance.map((share, k) => `
       <div class="bar"><span>component ${k + 1}</span>
         <div class="track"><div class="fill" style="width:${(100 * share).toFixed(1)}%"></div></div>
@@ -369,6 +382,7 @@ async function studyPage(studyId) {
       ${m.failures ? `<p id="failure-model">Failure model: ${m.failures.n_failures} failed and ${m.failures.n_successes} completed rollouts;
         asks are weighed by the probability of success</p>` : ""}
       ${candidates}`;
+    document.getElementById("model").dataset.metric = m.metric ?? modelled[0];
     document.getElementById("model").classList.remove("muted");
   };
 

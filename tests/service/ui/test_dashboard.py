@@ -300,4 +300,15 @@ def test_a_multi_objective_study_shows_its_pareto_front(service: LocalService) -
         )
         assert page.get_attribute("#pareto", "data-front") == str(len(front))
         assert "Pareto front" in page.inner_text("main")
+        # Each modelled metric has its own GP: the model panel shows the one chosen.
+        options = page.locator("#model-metric option").all_inner_texts()
+        assert options == ["cost", "f1", "effort"]
+        page.wait_for_selector("#model[data-metric='cost'] #relevance .bar", timeout=TIMEOUT_MS)
+        page.select_option("#model-metric", "f1")
+        page.wait_for_selector("#model[data-metric='f1'] #relevance .bar", timeout=TIMEOUT_MS)
+        with httpx.Client(base_url=service.url, timeout=120) as client:
+            of_f1 = client.get(f"/v1/studies/{study_id}/model", params={"metric": "f1"}).json()
+        assert page.inner_text("#model-kernel") == of_f1["kernel"]
+        shown = page.locator("#relevance .bar .num").all_inner_texts()
+        assert shown == [f"{100 * share:.1f} %" for share in of_f1["component_relevance"]]
     assert console.problems == []
