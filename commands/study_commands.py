@@ -1,4 +1,5 @@
-"""``gmmbo studies list | show NAME | delete NAME``: the studies of a running service.
+"""``gmmbo studies list | show NAME | model NAME | delete NAME``: the studies of a running
+service.
 
 A study is named by its name or its id wherever one is expected (``Study.load``'s rule: the
 study called NAME, else the study whose id is NAME). Needs the client only.
@@ -16,14 +17,15 @@ from typing import Any
 
 from gmmbo.client._base import API_KEY_VARIABLE, DEFAULT_URL, URL_VARIABLE
 from gmmbo.client.exceptions import AmbiguousStudyNameError, GmmboClientError
-from gmmbo.client.schema import StudyPublic, TrialPublic
+from gmmbo.client.schema import ModelSummary, StudyPublic, TrialPublic
 from gmmbo.client.study import Study, find_study
 from gmmbo.client.sync import Client
 
 DESCRIPTION = f"""\
-List, show and delete the studies of a running gmmbo service (--url, default: ${URL_VARIABLE},
-else {DEFAULT_URL}; the API key from ${API_KEY_VARIABLE}). NAME is a study's name or its id;
-a name that several studies share is refused with their ids (`delete --all` takes them all).
+List, show, read the model of and delete the studies of a running gmmbo service (--url,
+default: ${URL_VARIABLE}, else {DEFAULT_URL}; the API key from ${API_KEY_VARIABLE}). NAME is a
+study's name or its id; a name that several studies share is refused with their ids
+(`delete --all` takes them all).
 --json prints JSON instead of text, for scripts."""
 
 EPILOG = """\
@@ -31,6 +33,8 @@ examples:
   gmmbo studies list
   gmmbo studies show reach-f2
   gmmbo studies show reach-f2 --json | jq .best_trial.values
+  gmmbo studies model reach-f2
+  gmmbo studies model reach-two-costs --metric f1
   gmmbo studies delete 912530387ed64fbd8f37995c8623b227
   gmmbo studies delete reach-x --all
 
@@ -56,6 +60,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     show.add_argument("name", metavar="NAME", help="the study's name or id")
     show.set_defaults(_action=_show)
+    model = actions.add_parser(
+        "model",
+        parents=[common],
+        help="the fitted GP: which mixture component the objective depends on",
+    )
+    model.add_argument("name", metavar="NAME", help="the study's name or id")
+    model.add_argument(
+        "--metric",
+        default=None,
+        help="another modelled metric's GP (a second objective, a constrained metric)",
+    )
+    model.set_defaults(_action=_model)
     delete = actions.add_parser(
         "delete", parents=[common], help="delete a study and all its trials"
     )
@@ -126,6 +142,16 @@ def _show(client: Client, args: argparse.Namespace) -> None:
         print(line)
 
 
+def _model(client: Client, args: argparse.Namespace) -> None:
+    study = Study.load(client, args.name)
+    summary = study.model(args.metric)
+    if args.json:
+        _print_json(summary.model_dump(mode="json"))
+        return
+    for line in describe_model(study.info, summary):
+        print(line)
+
+
 def _delete(client: Client, args: argparse.Namespace) -> None:
     try:
         doomed = [find_study(client, args.name)]
@@ -183,6 +209,42 @@ def describe(
         )
     else:
         lines.append("  best       none yet")
+    return lines
+
+
+#: Characters of the longest relevance bar.
+BAR_WIDTH = 40
+
+
+def describe_model(study: StudyPublic, summary: ModelSummary) -> list[str]:
+    """The lines ``gmmbo studies model`` prints: the kernel, each component's relevance as
+    a bar, the hyperparameters."""
+    kernel = summary.kernel + (" (chosen by auto)" if summary.requested_kernel == "auto" else "")
+    lines = [
+        f"{study.name}  {study.id}",
+        f"  GP of      {summary.metric or study.objective.metric}",
+        f"  kernel     {kernel}, {summary.n_observations} observations",
+        "  relevance  (share of the posterior mean's variance owed to each component)",
+    ]
+    for k, share in enumerate(summary.component_relevance):
+        bar = "#" * round(BAR_WIDTH * share)
+        lines.append(f"    component {k + 1:<3} {100 * share:5.1f} %  {bar}")
+    if summary.component_lengthscales is not None:
+        shown = ", ".join(f"{value:.3g}" for value in summary.component_lengthscales)
+        lines.append(f"  component lengthscales  {shown}")
+    lines.append(f"  outputscale {summary.outputscale:.3g}, noise {summary.noise:.3g}")
+    for candidate in summary.candidates:
+        score = candidate.loo_log_density
+        lines.append(
+            f"  candidate  {candidate.kernel:<12} LOO log density "
+            + ("-" if score is None else f"{score:.3f}")
+            + (" (in use)" if candidate.kernel == summary.kernel else "")
+        )
+    if summary.failures is not None:
+        lines.append(
+            f"  failures   {summary.failures.n_failures} failed, "
+            f"{summary.failures.n_successes} completed: asks weigh the probability of success"
+        )
     return lines
 
 

@@ -256,6 +256,23 @@ def test_optimize_two_objectives_writes_the_front(service: LocalService, tmp_pat
     assert "objective  maximize f1, minimize f2" in shown.stdout
     assert f"front      {len(front)} trials" in shown.stdout
 
+    key = {"GMMBO_API_KEY": API_KEY}
+    modelled = gmmbo("studies", "model", "cli-front", "--metric", "f2", "--json",
+                     "--url", service.url, env=key)  # fmt: skip
+    assert modelled.returncode == 0, modelled.stderr
+    of_f2 = ModelSummary.model_validate_json(modelled.stdout)
+    assert of_f2.metric == "f2" and of_f2.n_observations == 5
+    text = gmmbo("studies", "model", "cli-front", "--metric", "f2", "--url", service.url, env=key)
+    assert text.returncode == 0, text.stderr
+    assert "GP of      f2" in text.stdout
+    bars = re.findall(r"^    component (\d+) +([\d.]+) %", text.stdout, re.M)
+    assert [float(share) for _, share in bars] == pytest.approx(
+        [100 * share for share in of_f2.component_relevance], abs=0.051
+    )
+    unmodelled = gmmbo("studies", "model", "cli-front", "--metric", "f9", "--url", service.url,
+                       env=key)  # fmt: skip
+    assert unmodelled.returncode == 1 and "metric" in unmodelled.stderr
+
 
 def test_optimize_with_a_constraint_reports_the_best_feasible_trial(
     service: LocalService, tmp_path: Path
