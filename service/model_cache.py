@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from gmmbo.client.schema import FittedKernelName, GMMPolicy, ModelSummary
+from gmmbo.client.schema import FittedKernelName, GMMPolicy, ModelSummary, StudyCreate
 from gmmbo.service.bo.errors import ModelFittingError
 from gmmbo.service.bo.failures import FailureModel, fit_failure_model, has_failure_data
 from gmmbo.service.bo.kernels.terms import AnyTerms, updated_terms
@@ -123,9 +123,12 @@ class StudyModels:
     asked_state: ModelState | None = None
     #: The failure model and the digest of the completed and failed trials it was fitted on.
     failures: tuple[str, FailureModel] | None = None
-    #: The GPs of the other modelled metrics (several objectives, constraints): metric ->
-    #: (data key, model).
+    #: The GPs of the other modelled metrics (several objectives, constraints) the asks
+    #: used: metric -> (data key, model); each is the next ask's warm start.
     outcome_models: dict[str, tuple[str, FittedModel]] = field(default_factory=dict)
+    #: The same fitted for reads (``GET /model?metric=``, ``/predict``) on data no ask has
+    #: seen: kept apart, so that looking at a model never changes what a seeded study asks.
+    outcome_reads: dict[str, tuple[str, FittedModel]] = field(default_factory=dict)
 
 
 @dataclass
@@ -545,12 +548,16 @@ class ModelCache:
         data: StudyData,
         trials: Sequence[TrialRecord],
         entry: StudyModels,
+        *,
+        read: bool = False,
     ) -> list[FittedModel]:
         """The GPs of ``data.outcomes``' columns after the first (the first is the study's
         model): the cached one of a metric if fitted on exactly these data, else a fit in
-        the fit worker warm-started from the last one. Fitted when an ask needs them (no
-        background refits); the study's asks and its prepared suggestions are computed one
-        at a time, so no two fits of one metric race."""
+        the fit worker warm-started from the one the last ask used. Fitted when an ask
+        needs them (no background refits); the study's asks and its prepared suggestions
+        are computed one at a time, so no two fits of one metric race. ``read``: for a
+        read of the model, whose fits are kept apart from the asks' (a seeded study's
+        next ask warm-starts from its last ask's, whether anyone looked or not)."""
         if data.outcomes is None:
             return []
         spec = study.spec_model()
@@ -559,29 +566,44 @@ class ModelCache:
             key = data_key(trials, metric)
             with self._lock:
                 known = entry.outcome_models.get(metric)
-            if known is not None and known[0] == key:
-                out.append(known[1])
-                continue
-            y = data.outcomes.y[:, column]
-            start = time.perf_counter()
-            state = self._fits.fit(
-                spec.space,
-                data.kernel,
-                data.completed_x,
-                y,
-                warm_start=model_state(known[1]) if known is not None else None,
-                n_restarts=self.fit_restarts,
-                seed=data.seed,
-            )
-            model = model_from_state(data.space, data.completed_x, y.unsqueeze(-1), state)
-            if model is None:  # pragma: no cover - the worker fitted this very model
-                raise ModelFittingError("the fitted hyperparameters do not fit the model")
-            if self.on_fit is not None:
-                self.on_fit(time.perf_counter() - start)
-            with self._lock:
-                entry.outcome_models[metric] = (key, model)
-            out.append(model)
+                seen = entry.outcome_reads.get(metric) if read else None
+            for cached in (known, seen):
+                if cached is not None and cached[0] == key:
+                    out.append(cached[1])
+                    break
+            else:
+                model = self._fit_outcome(spec, data, column, known)
+                with self._lock:
+                    (entry.outcome_reads if read else entry.outcome_models)[metric] = (key, model)
+                out.append(model)
         return out
+
+    def _fit_outcome(
+        self,
+        spec: StudyCreate,
+        data: StudyData,
+        column: int,
+        known: tuple[str, FittedModel] | None,
+    ) -> FittedModel:
+        """The GP of ``data.outcomes``' column ``column``, warm-started from ``known``."""
+        assert data.outcomes is not None
+        y = data.outcomes.y[:, column]
+        start = time.perf_counter()
+        state = self._fits.fit(
+            spec.space,
+            data.kernel,
+            data.completed_x,
+            y,
+            warm_start=model_state(known[1]) if known is not None else None,
+            n_restarts=self.fit_restarts,
+            seed=data.seed,
+        )
+        model = model_from_state(data.space, data.completed_x, y.unsqueeze(-1), state)
+        if model is None:  # pragma: no cover - the worker fitted this very model
+            raise ModelFittingError("the fitted hyperparameters do not fit the model")
+        if self.on_fit is not None:
+            self.on_fit(time.perf_counter() - start)
+        return model
 
     # ------------------------------------------------------------------ background refits
 

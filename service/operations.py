@@ -859,7 +859,9 @@ class StudyOperations:
                 code="no_model_yet",
             )
         if column > 0:
-            models = self.models.other_outcomes(snapshot.study, data, snapshot.trials, entry)
+            models = self.models.other_outcomes(
+                snapshot.study, data, snapshot.trials, entry, read=True
+            )
             return models[column - 1], entry, snapshot, data
         key = data_key(snapshot.trials, spec.primary.metric)
         if fitted:

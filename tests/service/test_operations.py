@@ -377,3 +377,39 @@ def test_the_study_cache_extends_its_kernel_terms_as_trials_are_appended(tmp_pat
     finally:
         operations.close()
         operations.storage.close()
+
+
+def test_a_read_of_another_metrics_model_leaves_the_asks_warm_start_alone(
+    tmp_path: Path,
+) -> None:
+    """``GET /model?metric=g`` on data no ask has seen fits g's GP; a seeded study's next
+    ask must still warm-start g's fit from the model its last ask used."""
+    operations = make_operations(tmp_path, background_fits=False)
+    constraint = {"metric": "g", "op": "<=", "bound": 0.5}
+    spec = StudyCreate.model_validate({**SPEC.model_dump(), "constraints": [constraint]})
+    try:
+        study = operations.create_study(spec)
+
+        def step() -> None:
+            (trial,) = operations.ask(study.id, 1, "w").trials
+            policy = dict(trial.policy)
+            values = {"cost": cost(policy), "g": float(policy["means"][0][0])}
+            operations.tell(study.id, TellRequest(trial_id=trial.id, values=values))
+
+        for _ in range(4):  # the Sobol design, then a GP ask: it fits g's GP
+            step()
+        entry = operations.models.entry(operations.get_study(study.id))
+        asked = dict(entry.outcome_models)
+        assert set(asked) == {"g"}
+        summary = operations.model_summary(study.id, metric="g")  # on 4 trials: no ask's
+        assert summary.metric == "g" and summary.n_observations == 4
+        assert entry.outcome_models == asked  # the ask's model is still the warm start
+        (key, read_model) = entry.outcome_reads["g"]
+        assert operations.model_summary(study.id, metric="g").n_observations == 4
+        assert entry.outcome_reads["g"][1] is read_model  # the next read reuses it
+        step()  # the ask on these 4 trials fits its own g, from the ask's last one
+        assert entry.outcome_models["g"][0] == key
+        assert entry.outcome_models["g"][1] is not read_model
+    finally:
+        operations.close()
+        operations.storage.close()
