@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 from torch import Tensor
@@ -268,50 +269,15 @@ class PolicySpace:
         Returns:
             The decoded GMMs, every tensor with leading shape ``batch``.
         """
-        if u.shape[-1] != self.dim:
-            raise InvalidPolicyError(f"expected vectors of length {self.dim}, got {u.shape[-1]}")
-        K, D = self.n_components, self.n_dims
-        batch = u.shape[:-1]
-        s_weight, s_mean, s_std, s_corr = self._segments()
-        dtype, device = u.dtype, u.device
+        layout = self._layout
+        if u.shape[-1] != layout.dim:
+            raise InvalidPolicyError(f"expected vectors of length {layout.dim}, got {u.shape[-1]}")
+        return layout.decode(u)
 
-        if self.weights == "learned":
-            logit_low = self.logit_low.to(u)
-            logit_mask = self.free_logit_mask.to(device)
-            logits = logit_low.expand(*batch, K - 1).clone()
-            logit_span = self.logit_high.to(u) - logit_low
-            logits[..., logit_mask] = (
-                logit_low[logit_mask] + u[..., s_weight] * logit_span[logit_mask]
-            )
-            logits = torch.cat([torch.zeros(*batch, 1, dtype=dtype, device=device), logits], -1)
-            log_weights = torch.log_softmax(logits, dim=-1)
-        else:
-            log_weights = torch.full((*batch, K), -math.log(K), dtype=dtype, device=device)
-
-        low, high = self.mean_low.to(u), self.mean_high.to(u)
-        means = low.expand(*batch, K, D).clone()
-        mask = self.free_mean_mask.to(device)
-        free_low, free_span = low[mask], (high - low)[mask]
-        means[..., mask] = free_low + u[..., s_mean] * free_span
-
-        log_std_low = self.std_low.to(u).log()
-        log_std_span = self.std_high.to(u).log() - log_std_low
-        log_stds = log_std_low.expand(*batch, K, D).clone()
-        std_mask = self.free_std_mask.to(device)
-        log_stds[..., std_mask] = log_std_low[std_mask] + u[..., s_std] * log_std_span[std_mask]
-        stds = log_stds.exp()
-
-        corr_cholesky = None
-        if self.covariance == "full":
-            partial_low = self.partial_low.to(u)
-            partial_span = self.partial_high.to(u) - partial_low
-            partial_mask = self.free_partial_mask.to(device)
-            partial = partial_low.expand(*batch, *partial_low.shape).clone()
-            partial[..., partial_mask] = (
-                partial_low[partial_mask] + u[..., s_corr] * partial_span[partial_mask]
-            )
-            corr_cholesky = partial_correlations_to_cholesky(partial, D)
-        return GMMTensors(log_weights, means, stds, corr_cholesky)
+    @cached_property
+    def _layout(self) -> _DecodeLayout:
+        # The space is immutable (frozen, its bounds never written): computed once.
+        return _DecodeLayout.of(self)
 
     def to_policies(self, u: Tensor) -> list[GMMPolicy]:
         """Decode ``n x d`` vectors into wire-format policies."""
@@ -499,6 +465,121 @@ class PolicySpace:
         return engine.draw(n, dtype=DTYPE)
 
 
+@dataclass(frozen=True)
+class _DecodeLayout:
+    """:meth:`PolicySpace.decode` as one affine map and a few operations.
+
+    Every segment of ``u`` decodes by ``low + u (high − low)`` (the weight logits, the means,
+    the log stds and the partial correlations), so all of them are one product with a
+    ``d x F`` matrix that holds each coordinate's span in the column of the entry it sets,
+    plus an ``F`` offset that holds every entry's low bound (and the fixed ones'
+    values): ``full = u M + offset``. Each column has at most one non-zero, so the product
+    is the same ``u · span`` (no sum of several terms is rounded), and ``full`` holds the
+    same values as the segment-by-segment assignment did, for about a fifth of the
+    operations (an acquisition step decodes a few candidates hundreds of times, where
+    per-operation overhead dominates).
+
+    ``full`` is laid out as ``[logits (K, component 0's fixed at 0; learned weights
+    only), means (K x D), log stds (K x D), partial correlations in the strictly lower
+    triangle of a K x D x D block (full covariances only; 0 elsewhere)]``.
+    """
+
+    dim: int
+    n_components: int
+    n_dims: int
+    learned: bool
+    full_covariance: bool
+    matrix: Tensor  # d x F
+    offset: Tensor  # F
+    log_weights: Tensor  # K, for equal weights
+
+    @classmethod
+    def of(cls, space: PolicySpace) -> _DecodeLayout:
+        K, D = space.n_components, space.n_dims
+        learned = space.weights == "learned"
+        full_cov = space.covariance == "full"
+        n_logits = K if learned else 0
+        F = n_logits + 2 * K * D + (K * D * D if full_cov else 0)
+        offset = torch.zeros(F, dtype=DTYPE)
+        spans: list[Tensor] = []
+        slots: list[Tensor] = []
+
+        def segment(start: int, low: Tensor, span: Tensor, index: Tensor, mask: Tensor) -> None:
+            """Entries ``index`` (of ``full``) get ``low``; the free ones (``mask``) a
+            coordinate of ``u`` each, in order."""
+            offset[start + index] = low
+            spans.append(span[mask])
+            slots.append(start + index[mask])
+
+        if learned:
+            # Component 0's logit stays 0 (no coordinate); the others are entries 1 .. K−1.
+            mask = space.free_logit_mask
+            span = space.logit_high - space.logit_low
+            segment(0, space.logit_low, span, torch.arange(1, K), mask)
+        means_at = n_logits
+        flat = torch.arange(K * D)
+        segment(
+            means_at,
+            space.mean_low.flatten(),
+            (space.mean_high - space.mean_low).flatten(),
+            flat,
+            space.free_mean_mask.flatten(),
+        )
+        log_low = space.std_low.log()
+        segment(
+            means_at + K * D,
+            log_low.flatten(),
+            (space.std_high.log() - log_low).flatten(),
+            flat,
+            space.free_std_mask.flatten(),
+        )
+        if full_cov:
+            rows, cols = torch.tril_indices(D, D, offset=-1)
+            index = (torch.arange(K).unsqueeze(-1) * D * D + rows * D + cols).flatten()
+            segment(
+                means_at + 2 * K * D,
+                space.partial_low.flatten(),
+                (space.partial_high - space.partial_low).flatten(),
+                index,
+                space.free_partial_mask.flatten(),
+            )
+        span_all, slot_all = torch.cat(spans), torch.cat(slots)
+        matrix = torch.zeros(span_all.numel(), F, dtype=DTYPE)
+        matrix[torch.arange(span_all.numel()), slot_all] = span_all
+        return cls(
+            dim=space.dim,
+            n_components=K,
+            n_dims=D,
+            learned=learned,
+            full_covariance=full_cov,
+            matrix=matrix,
+            offset=offset,
+            log_weights=torch.full((K,), -math.log(K), dtype=DTYPE),
+        )
+
+    def decode(self, u: Tensor) -> GMMTensors:
+        """``batch x d`` -> the GMMs (see :meth:`PolicySpace.decode`)."""
+        K, D = self.n_components, self.n_dims
+        batch = u.shape[:-1]
+        matrix, offset = self.matrix, self.offset
+        if u.dtype != matrix.dtype or u.device != matrix.device:
+            matrix, offset = matrix.to(u), offset.to(u)
+        full = u @ matrix + offset  # batch x F
+        at = 0
+        if self.learned:
+            log_weights = torch.log_softmax(full[..., :K], dim=-1)
+            at = K
+        else:
+            log_weights = self.log_weights.to(u).expand(*batch, K)
+        means = full[..., at : at + K * D].reshape(*batch, K, D)
+        stds = full[..., at + K * D : at + 2 * K * D].reshape(*batch, K, D).exp()
+        corr_cholesky = None
+        if self.full_covariance:
+            z = full[..., at + 2 * K * D :].reshape(*batch, K, D, D)
+            corr_cholesky = _vine_cholesky(z)
+        return GMMTensors(log_weights, means, stds, corr_cholesky)
+
+
 def _shape_only(n_components: int, n_dims: int) -> SpaceSpec:
     return SpaceSpec.model_construct(n_components=n_components, n_dims=n_dims)
 
@@ -527,12 +608,21 @@ def partial_correlations_to_cholesky(partial: Tensor, n_dims: int) -> Tensor:
     rows, cols = torch.tril_indices(D, D, offset=-1, device=partial.device)
     z = partial.new_zeros(*partial.shape[:-1], D, D)
     z[..., rows, cols] = partial
+    return _vine_cholesky(z)
+
+
+def _vine_cholesky(z: Tensor) -> Tensor:
+    """:func:`partial_correlations_to_cholesky` from the partial correlations placed in the
+    strictly lower triangle of ``batch x D x D`` zeros."""
+    D = z.shape[-1]
     # √(1 − z²) below the diagonal, 1 elsewhere; an exclusive cumulative product along a row,
     # as a sum of logs (|z| < 1): cumprod's backward is many times slower than cumsum's.
     log_w = 0.5 * torch.log1p(-(z**2))
     prefix = torch.exp(torch.cumsum(log_w, dim=-1) - log_w)
-    eye = torch.eye(D, dtype=partial.dtype, device=partial.device)
-    return z * prefix + eye * prefix
+    eye = torch.eye(D, dtype=z.dtype, device=z.device)
+    # z + eye: z below the diagonal, 1 on it (z is 0 there); the same values as
+    # z · prefix + eye · prefix, one operation fewer.
+    return (z + eye) * prefix
 
 
 def cholesky_to_partial_correlations(cholesky: Tensor) -> Tensor:

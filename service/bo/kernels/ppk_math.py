@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -582,3 +583,211 @@ def side_points(side: SmoothedSide, axis: int) -> SmoothedSide:
         expand(side.covariances, tail),
         side.diagonal,
     )
+
+
+# ------------------------------------------------------------------------------------------
+# ppk-smooth's cross kernel with its gradient in closed form (the acquisition search's step)
+# ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SmoothedCrossSide:
+    """The training side of ``k(x, X)`` for :class:`SmoothedCrossKernel`: constants of an
+    acquisition search (``n`` training points, bandwidth and hyperparameters fixed).
+
+    Attributes:
+        log_weights: ``n x K``.
+        means: ``D x n x K``: the coordinate axis first, so that each coordinate's slice of
+            a pair tensor is contiguous.
+        covariances: ``D x D x n x K``, ``Σ + Λ`` (full covariances only).
+        self_products: ``n``, ``⟨b, b⟩_Λ`` (unnormalised).
+        smoothing: ``D``, diag(Λ).
+        norm: the normalising constant ``N(0 | 0, 2 Σ_ref + Λ)`` d² is divided by.
+        lengthscale: λ.
+    """
+
+    log_weights: Tensor
+    means: Tensor
+    covariances: Tensor
+    self_products: Tensor
+    smoothing: Tensor
+    norm: float
+    lengthscale: float
+
+
+def smoothed_cross_side(
+    b: SmoothedSide, self_products: Tensor, smoothing: Tensor, norm: float, lengthscale: float
+) -> SmoothedCrossSide:
+    """:class:`SmoothedCrossSide` of a smoothed training side (``n`` points, full
+    covariances)."""
+    return SmoothedCrossSide(
+        b.log_weights,
+        b.means.permute(2, 0, 1).contiguous(),
+        b.covariances.permute(2, 3, 0, 1).contiguous(),
+        self_products,
+        smoothing,
+        norm,
+        lengthscale,
+    )
+
+
+def _pair_gaussians(
+    cov: Callable[[int, int], Tensor], diff: Tensor, log_weights: Tensor
+) -> tuple[Tensor, list[list[Tensor]], list[Tensor]]:
+    """``log π π' N(diff | 0, S)`` of every pair, with the Cholesky factor and ``L⁻¹ diff``
+    that the gradient needs (the arithmetic of :func:`smoothed_log_inner_side`).
+
+    Args:
+        cov: ``S[i, j]`` (``i ≥ j``) of the pairs, formed when asked for; diff: ``D x ...``;
+            log_weights: ``...``.
+    """
+    D = diff.shape[0]
+    lower, log_det = unrolled_cholesky(cov, D)
+    solved: list[Tensor] = []
+    maha: Tensor | float = 0.0
+    for i in range(D):
+        y = diff[i]
+        for m in range(i):
+            y = y - lower[i][m] * solved[m]
+        y = y / lower[i][i]
+        solved.append(y)
+        maha = maha + y**2
+    log_n = log_weights - 0.5 * (D * LOG_2PI + log_det + maha)
+    return log_n, lower, solved
+
+
+def _pair_gradients(
+    lower: list[list[Tensor]], solved: list[Tensor], weight: Tensor, dims: tuple[int, ...]
+) -> tuple[Tensor, Tensor]:
+    """The gradients of ``Σ_pairs weight · log N(diff | 0, S)`` with respect to ``diff``
+    and to ``S`` (symmetric: ``−½ (S⁻¹ − z zᵀ)`` with ``z = S⁻¹ diff``), summed over the
+    pair tensors' ``dims``.
+
+    Returns:
+        ``D x rest`` and ``D x D x rest``, ``rest`` the pair shape without ``dims``.
+    """
+    D = len(solved)
+    # L⁻¹, unrolled (lower triangular): row i, column j ≤ i.
+    inv: list[list[Tensor]] = [[] for _ in range(D)]
+    for i in range(D):
+        for j in range(i):
+            acc = lower[i][j] * inv[j][j]
+            for m in range(j + 1, i):
+                acc = acc + lower[i][m] * inv[m][j]
+            inv[i].append(-acc / lower[i][i])
+        inv[i].append(1.0 / lower[i][i])
+    # z = S⁻¹ diff = L⁻ᵀ (L⁻¹ diff).
+    z = []
+    for i in range(D):
+        acc = inv[i][i] * solved[i]
+        for m in range(i + 1, D):
+            acc = acc + inv[m][i] * solved[m]
+        z.append(acc)
+    wz = [weight * zi for zi in z]
+    grad_diff = torch.stack([-t.sum(dims) for t in wz])
+    entries: dict[tuple[int, int], Tensor] = {}
+    for i in range(D):
+        for j in range(i + 1):
+            s_inv = inv[i][j] * inv[i][i]
+            for m in range(i + 1, D):
+                s_inv = s_inv + inv[m][i] * inv[m][j]
+            entries[i, j] = (-0.5 * (weight * s_inv - wz[i] * z[j])).sum(dims)
+    grad_cov = torch.stack(
+        [torch.stack([entries[max(i, j), min(i, j)] for j in range(D)]) for i in range(D)]
+    )
+    return grad_diff, grad_cov
+
+
+class SmoothedCrossKernel(torch.autograd.Function):
+    """``k(x, X) = exp(−d²_Λ(x, X) / (2 λ²))`` of ``ppk-smooth`` (full covariances) for new
+    points given decoded, against a fixed training side, with its gradient in closed form.
+
+    What it computes is :func:`smoothed_log_inner_side` and the kernel's d² and RBF (the
+    same arithmetic, pair by pair); what it saves is the autograd graph of those ~40 unrolled
+    operations per Gaussian product and their backward: the gradient of
+    ``log N(μ_a − μ_b | 0, S)`` is ``−S⁻¹ δ`` in ``μ_a`` and ``−½ (S⁻¹ − S⁻¹ δ δᵀ S⁻¹)`` in
+    ``Σ_a``, weighted by each product's share of its logsumexp. A new point's self product
+    ``⟨a, a⟩_Λ`` is computed in the same pass (its own smoothed copy appended to the
+    training side); it is symmetric in the two components, so its gradient is twice the
+    first slot's.
+
+    Inputs: ``log_weights`` ``m x K``, ``means`` ``m x K x D``, ``covariances``
+    ``m x K x D x D`` (unsmoothed), ``side`` a :class:`SmoothedCrossSide`. Returns ``m x n``.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any, log_weights: Tensor, means: Tensor, covariances: Tensor, side: SmoothedCrossSide
+    ) -> Tensor:
+        m, K, D = means.shape
+        n = side.self_products.shape[0]
+        # The coordinate axes first, then m x (points) x K x K' for the pairs.
+        mu_a = means.permute(2, 0, 1).unsqueeze(-2).unsqueeze(-1)  # D x m x 1 x K x 1
+        cov_a = covariances.permute(2, 3, 0, 1).unsqueeze(-2).unsqueeze(-1)  # D x D x m x 1 x K x 1
+        lw_a = log_weights.unsqueeze(1).unsqueeze(-1)  # m x 1 x K x 1
+        own = covariances + torch.diag_embed(side.smoothing)  # m x K x D x D: ⟨a, a⟩_Λ's side
+        own_mu = means.permute(2, 0, 1).unsqueeze(-2).unsqueeze(-2)  # D x m x 1 x 1 x K'
+        own_cov = own.permute(2, 3, 0, 1).unsqueeze(-2).unsqueeze(-2)
+        own_lw = log_weights.unsqueeze(1).unsqueeze(1)  # m x 1 x 1 x K'
+        train_mu = side.means.unsqueeze(1).unsqueeze(-2)  # D x 1 x n x 1 x K'
+        train_cov = side.covariances.unsqueeze(2).unsqueeze(-2)  # D x D x 1 x n x 1 x K'
+        train_lw = side.log_weights.unsqueeze(0).unsqueeze(-2)  # 1 x n x 1 x K'
+        if m <= ONE_PASS_MAX_POINTS:
+            # One pass: each new point against the training side and itself (per-operation
+            # overhead, not arithmetic, dominates at an acquisition step's size).
+            other_mu = torch.cat([train_mu.expand(D, m, n, 1, K), own_mu], 2)
+            other_cov = torch.cat([train_cov.expand(D, D, m, n, 1, K), own_cov], 3)
+            other_lw = torch.cat([train_lw.expand(m, n, 1, K), own_lw], 1)
+            blocks = [(other_mu, other_cov, other_lw)]
+        else:
+            blocks = [(train_mu, train_cov, train_lw), (own_mu, own_cov, own_lw)]
+        saved = []
+        lse_parts = []
+        for o_mu, o_cov, o_lw in blocks:
+
+            def entry(i: int, j: int, o_cov: Tensor = o_cov) -> Tensor:
+                return cov_a[i, j] + o_cov[i, j]
+
+            log_n, lower, solved = _pair_gaussians(entry, mu_a - o_mu, lw_a + o_lw)
+            lse = torch.logsumexp(log_n.flatten(-2), dim=-1)  # m x (points)
+            saved.append((log_n, lse, lower, solved))
+            lse_parts.append(lse)
+        products = (lse_parts[0] if len(lse_parts) == 1 else torch.cat(lse_parts, -1)).exp()
+        raw = (products[:, n:] + side.self_products - 2.0 * products[:, :n]) / side.norm
+        k = torch.exp(-0.5 * raw.clamp_min(0.0) / side.lengthscale**2)
+        if ctx.needs_input_grad[0] or ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
+            ctx.save_for_backward(products, raw, k)
+            ctx.blocks = saved
+        ctx.side = side
+        return k
+
+    @staticmethod
+    def backward(ctx: Any, grad_k: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        products, raw, k = ctx.saved_tensors
+        side: SmoothedCrossSide = ctx.side
+        grad_d2 = (grad_k * k * (-0.5 / side.lengthscale**2)).masked_fill(raw < 0.0, 0.0)
+        grad_d2 = grad_d2 / side.norm
+        # d² = (⟨a,a⟩ + ⟨b,b⟩ − 2 ⟨a,b⟩) / c, and d⟨·,·⟩ / d log⟨·,·⟩ = ⟨·,·⟩; the self
+        # product's gradient is doubled (both of its slots are the new point).
+        grad_lse = torch.cat([-2.0 * grad_d2, 2.0 * grad_d2.sum(-1, keepdim=True)], -1) * products
+        grad_lw: Tensor | float = 0.0
+        grad_mu: Tensor | float = 0.0
+        grad_cov: Tensor | float = 0.0
+        start = 0
+        for log_n, lse, lower, solved in ctx.blocks:
+            points = lse.shape[-1]
+            share = (log_n - lse.unsqueeze(-1).unsqueeze(-1)).exp()  # m x points x K x K'
+            weight = grad_lse[:, start : start + points].unsqueeze(-1).unsqueeze(-1) * share
+            start += points
+            g_diff, g_cov = _pair_gradients(lower, solved, weight, (1, 3))  # ... x m x K
+            grad_lw = grad_lw + weight.sum((1, 3))
+            grad_mu = grad_mu + g_diff
+            grad_cov = grad_cov + g_cov
+        assert isinstance(grad_mu, Tensor) and isinstance(grad_cov, Tensor)
+        return grad_lw, grad_mu.permute(1, 2, 0), grad_cov.permute(2, 3, 0, 1), None  # type: ignore[return-value]
+
+
+def smoothed_cross_kernel(a: GMMTensors, side: SmoothedCrossSide) -> Tensor:
+    """``k(a, X)`` (``m x n``) of new points ``a`` (batch ``m``, full covariances) against a
+    training side: :class:`SmoothedCrossKernel`."""
+    return SmoothedCrossKernel.apply(a.log_weights, a.means, a.covariances, side)  # type: ignore[no-any-return]

@@ -42,6 +42,8 @@ from gmmbo.service.bo.kernels.ppk_math import (
     expand_pairs,
     log_inner_from_sums,
     side_points,
+    smoothed_cross_kernel,
+    smoothed_cross_side,
     smoothed_log_inner,
     smoothed_log_inner_side,
     smoothed_side,
@@ -186,11 +188,15 @@ class SmoothedProbabilityProductKernel(Kernel):
             norm = self._log_norm(smoothing).exp()
             lengthscale = self.lengthscale.detach().clone()
 
-        def cross(x: Tensor) -> Tensor:
-            d2 = (_cross_d2(self.space.decode(x), b, self_b, smoothing) / norm).clamp_min(0.0)
-            return torch.exp(-0.5 * d2 / lengthscale**2)
+        if b.diagonal:
 
-        return cross
+            def cross(x: Tensor) -> Tensor:
+                d2 = (_cross_d2(self.space.decode(x), b, self_b, smoothing) / norm).clamp_min(0.0)
+                return torch.exp(-0.5 * d2 / lengthscale**2)
+
+            return cross
+        side = smoothed_cross_side(b, self_b, smoothing, float(norm), float(lengthscale))
+        return lambda x: smoothed_cross_kernel(self.space.decode(x), side)
 
 
 def _cross_d2(a: GMMTensors, b: SmoothedSide, self_b: Tensor, smoothing: Tensor) -> Tensor:

@@ -1,0 +1,163 @@
+"""The acquisition step's fast paths compute what the plain code computed.
+
+``PolicySpace.decode`` as one affine map (``space._DecodeLayout``) and ``ppk-smooth``'s cross
+kernel with its gradient in closed form (``ppk_math.SmoothedCrossKernel``) exist only to do
+the same arithmetic in fewer operations: seeded studies must suggest the same policies as
+before. Each is checked against the implementation it replaced (kept here, or still in the
+kernel for its other callers), and the closed-form gradient against finite differences.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch import Tensor
+
+from gmmbo.service.bo.kernels import ppk_math
+from gmmbo.service.bo.kernels.ppk_math import (
+    SmoothedCrossKernel,
+    smoothed_cross_side,
+    smoothed_log_inner_side,
+    smoothed_side,
+)
+from gmmbo.service.bo.kernels.ppk_smooth import _cross_d2
+from gmmbo.service.bo.model import fit_model
+from gmmbo.service.bo.space import DTYPE, GMMTensors, PolicySpace, partial_correlations_to_cholesky
+from tests.bo.conftest import make_space
+
+
+def reference_decode(space: PolicySpace, u: Tensor) -> GMMTensors:
+    """``PolicySpace.decode`` as it was before the affine map (segment by segment)."""
+    K, D = space.n_components, space.n_dims
+    batch = u.shape[:-1]
+    a = space.n_weight_params
+    b = a + space.n_mean_params
+    c = b + space.n_std_params
+    if space.weights == "learned":
+        mask = space.free_logit_mask
+        logits = space.logit_low.expand(*batch, K - 1).clone()
+        span = space.logit_high - space.logit_low
+        logits[..., mask] = space.logit_low[mask] + u[..., :a] * span[mask]
+        logits = torch.cat([torch.zeros(*batch, 1, dtype=DTYPE), logits], -1)
+        log_weights = torch.log_softmax(logits, dim=-1)
+    else:
+        log_weights = torch.full((*batch, K), -math.log(K), dtype=DTYPE)
+    low, high = space.mean_low, space.mean_high
+    means = low.expand(*batch, K, D).clone()
+    mask = space.free_mean_mask
+    means[..., mask] = low[mask] + u[..., a:b] * (high - low)[mask]
+    log_low = space.std_low.log()
+    log_span = space.std_high.log() - log_low
+    log_stds = log_low.expand(*batch, K, D).clone()
+    mask = space.free_std_mask
+    log_stds[..., mask] = log_low[mask] + u[..., b:c] * log_span[mask]
+    corr = None
+    if space.covariance == "full":
+        p_low, p_span = space.partial_low, space.partial_high - space.partial_low
+        mask = space.free_partial_mask
+        partial = p_low.expand(*batch, *p_low.shape).clone()
+        partial[..., mask] = p_low[mask] + u[..., c:] * p_span[mask]
+        corr = partial_correlations_to_cholesky(partial, D)
+    return GMMTensors(log_weights, means, log_stds.exp(), corr)
+
+
+SPACES = {
+    "full, learned": dict(n_components=4, n_dims=3, covariance="full", weights="learned"),
+    "diagonal, equal": dict(n_components=3, n_dims=2, covariance="diagonal", weights="equal"),
+    "full, equal, D=4": dict(n_components=2, n_dims=4, covariance="full", weights="equal"),
+    "time-indexed": dict(n_components=3, n_dims=3, time_indexed=True),
+    "fixed stds": dict(n_components=2, n_dims=3, std_bounds=[0.2, 0.2]),
+}
+
+
+@pytest.mark.parametrize("name", SPACES)
+def test_decode_is_bitwise_the_segment_by_segment_decode(name: str) -> None:
+    space = make_space(**SPACES[name])  # type: ignore[arg-type]
+    u = space.sample(24, seed=1).reshape(2, 12, -1)
+    fields = ("log_weights", "means", "stds", "corr_cholesky")
+    results: list[tuple[GMMTensors, Tensor | None]] = []
+    for decode in (space.decode, lambda x: reference_decode(space, x)):
+        x = u.clone().requires_grad_(True)
+        gmm = decode(x)
+        loss = gmm.log_weights.sin().sum() + gmm.means.cos().sum() + gmm.stds.sum()
+        loss = loss + (gmm.covariances**2).sum()
+        loss.backward()
+        results.append((gmm, x.grad))
+    (new, g_new), (old, g_old) = results
+    for field in fields:
+        a, b = getattr(new, field), getattr(old, field)
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert a.shape == b.shape and torch.equal(a, b), field
+    assert g_new is not None and g_old is not None and torch.equal(g_new, g_old)
+
+
+def _side(space: PolicySpace, n: int, seed: int) -> tuple[GMMTensors, Tensor]:
+    decoded = space.decode(space.sample(n, seed=seed))
+    smoothing = torch.linspace(0.05, 0.2, space.n_dims, dtype=DTYPE) ** 2
+    return decoded, smoothing
+
+
+@pytest.mark.parametrize("m", [3, ppk_math.ONE_PASS_MAX_POINTS + 2])  # one pass, two blocks
+@pytest.mark.parametrize("n_dims", [2, 3])
+def test_the_closed_form_cross_gradient_passes_gradcheck(m: int, n_dims: int) -> None:
+    space = make_space(n_components=2, n_dims=n_dims, covariance="full", weights="learned")
+    decoded, smoothing = _side(space, 4, seed=2)
+    b = smoothed_side(decoded, smoothing)
+    self_b = smoothed_log_inner_side(decoded, b).exp()
+    side = smoothed_cross_side(b, self_b, smoothing, norm=0.7, lengthscale=0.9)
+    a = space.decode(space.sample(m, seed=3))
+    # A well-conditioned covariance input: the factors of a's covariances, perturbed freely
+    # (gradcheck moves each entry alone, so the covariance it passes must stay symmetric).
+    factor = (a.stds.unsqueeze(-1) * a.corr_cholesky).detach().requires_grad_(True)  # type: ignore[operator]
+    log_w = a.log_weights.detach().requires_grad_(True)
+    means = a.means.detach().requires_grad_(True)
+
+    def kernel(lw: Tensor, mu: Tensor, f: Tensor) -> Tensor:
+        return SmoothedCrossKernel.apply(lw, mu, f @ f.transpose(-1, -2), side)  # type: ignore[no-any-return]
+
+    assert torch.autograd.gradcheck(kernel, (log_w, means, factor), eps=1e-6, atol=1e-8)
+
+
+def _fitted_kernel(space: PolicySpace, n: int):  # type: ignore[no-untyped-def]
+    x = space.sample(n, seed=0)
+    gmm = space.decode(x)
+    y = ((gmm.means[..., 1, :] - 0.3) ** 2).sum(-1) + gmm.stds.sum((-1, -2))
+    model = fit_model(space, "ppk-smooth", x, y.unsqueeze(-1), n_restarts=1, max_iterations=15)
+    return model.model.covar_module.base_kernel, x
+
+
+@pytest.mark.parametrize("m", [4, ppk_math.ONE_PASS_MAX_POINTS + 8])
+def test_the_fused_cross_kernel_is_the_autograd_composition(m: int) -> None:
+    """``prepared_cross`` of ``ppk-smooth`` against the eager composition it replaced
+    (``_cross_d2``, the normalisation and the RBF, differentiated by autograd)."""
+    space = make_space(n_components=4, n_dims=3, covariance="full", weights="learned")
+    kernel, train_x = _fitted_kernel(space, 20)
+    fused = kernel.prepared_cross(train_x)
+    with torch.no_grad():
+        smoothing = kernel.bandwidth**2
+        b = smoothed_side(kernel.space.decode(train_x), smoothing)
+        self_b = smoothed_log_inner_side(kernel.space.decode(train_x), b).exp()
+        norm = kernel._log_norm(smoothing).exp()
+        lengthscale = kernel.lengthscale.clone()
+
+    def eager(x: Tensor) -> Tensor:
+        d2 = (_cross_d2(space.decode(x), b, self_b, smoothing) / norm).clamp_min(0.0)
+        return torch.exp(-0.5 * d2 / lengthscale**2)
+
+    new = space.sample(m, seed=7)
+    weights = torch.randn(
+        m, train_x.shape[0], dtype=DTYPE, generator=torch.Generator().manual_seed(1)
+    )
+    results = []
+    for f in (fused, eager):
+        x = new.clone().requires_grad_(True)
+        k = f(x)
+        (k * weights).sum().backward()
+        results.append((k.detach(), x.grad))
+    (k_new, g_new), (k_old, g_old) = results
+    assert g_new is not None and g_old is not None
+    torch.testing.assert_close(k_new, k_old, rtol=1e-12, atol=0.0)
+    torch.testing.assert_close(g_new, g_old, rtol=1e-10, atol=1e-12 * float(g_old.abs().max()))
