@@ -29,10 +29,17 @@ from typing import Any, cast
 
 import torch
 from botorch.acquisition import LogExpectedImprovement
+from botorch.acquisition.analytic import (
+    _log_abs_u_Phi_div_phi,
+    _log_ei_helper,
+    _scaled_improvement,
+)
 from botorch.models import SingleTaskGP
 from botorch.models.model import Model
 from botorch.models.transforms.outcome import Standardize
 from botorch.posteriors import GPyTorchPosterior, TransformedPosterior
+from botorch.utils.probability.utils import log_phi
+from botorch.utils.transforms import t_batch_mode_transform
 from gpytorch.distributions import MultivariateNormal
 from gpytorch.kernels import ScaleKernel
 from linear_operator import to_linear_operator
@@ -168,6 +175,15 @@ class CachedPosteriorLogEI(LogExpectedImprovement):
         self._y_mean = prepared.transform.means.reshape(())  # type: ignore[union-attr, operator]
         self._y_std = prepared.transform.stdvs.reshape(())  # type: ignore[union-attr, operator]
 
+    @t_batch_mode_transform(expected_q=1)
+    def forward(self, X: Tensor) -> Tensor:
+        """``LogExpectedImprovement.forward`` (``(b1 x ... bk) x 1 x d`` -> ``b1 x ... bk``),
+        its formula's gradient in closed form (:class:`_LogEIOfMoments`)."""
+        mean, sigma = self._mean_and_sigma(X)
+        assert sigma is not None
+        log_ei = _LogEIOfMoments.apply(mean, sigma, self.best_f, self.maximize)
+        return log_ei.squeeze(-1)  # type: ignore[no-any-return]
+
     def _mean_and_sigma(
         self, X: Tensor, compute_sigma: bool = True, min_var: float = 1e-12
     ) -> tuple[Tensor, Tensor | None]:
@@ -180,6 +196,45 @@ class CachedPosteriorLogEI(LogExpectedImprovement):
         if sigma is None:
             return mean, None
         return mean, (sigma * self._y_std).reshape(*batch, 1)
+
+
+class _LogEIOfMoments(torch.autograd.Function):
+    """BoTorch's ``log EI = log h(u) + log σ``, ``u = ±(μ − f*) / σ``, ``h(u) = φ(u) + u Φ(u)``
+    (the value is BoTorch's ``_log_ei_helper``'s), with the gradient in closed form instead
+    of through the ~40 operations of the helper's two branches: ``h'(u) = Φ(u)``, so
+    ``∂/∂μ = ±Φ(u) / (h(u) σ)`` and ``∂/∂σ = φ(u) / (h(u) σ)`` (``1 − u Φ/h = φ/h``).
+
+    The ratios: for ``u ≥ −1`` from logs, ``exp(log Φ(u) − log h(u))`` (``log h`` is of order
+    one there); below, from ``w = log(|u| Φ(u) / φ(u))`` (BoTorch's erfcx form, no large
+    logs to subtract): ``φ/h = −1 / expm1(w)`` and ``Φ/h = (e^w / |u|) φ/h``.
+
+    Inputs: ``mean`` and ``sigma`` of one shape, ``best_f`` (broadcastable), ``maximize``.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any, mean: Tensor, sigma: Tensor, best_f: Tensor, maximize: bool
+    ) -> Tensor:
+        u = _scaled_improvement(mean, sigma, best_f, maximize)
+        log_h = _log_ei_helper(u)
+        ctx.save_for_backward(u, log_h, sigma)
+        ctx.maximize = maximize
+        return log_h + sigma.log()
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        u, log_h, sigma = ctx.saved_tensors
+        upper = u >= -1.0
+        u_up, u_low = u.clamp_min(-1.0), u.clamp_max(-1.0)  # each branch finite everywhere
+        w = _log_abs_u_Phi_div_phi(u_low)
+        phi_low = -1.0 / torch.expm1(w)  # φ/h below −1
+        phi_ratio = torch.where(upper, (log_phi(u_up) - log_h).exp(), phi_low)
+        cdf_ratio = torch.where(
+            upper, (torch.special.log_ndtr(u_up) - log_h).exp(), w.exp() * phi_low / -u_low
+        )
+        scaled = grad / sigma
+        d_mean = scaled * cdf_ratio
+        return (d_mean if ctx.maximize else -d_mean), scaled * phi_ratio, None, None
 
 
 def _prepared_cross(covar: ScaleKernel, train_x: Tensor) -> Callable[[Tensor], Tensor]:

@@ -1,10 +1,11 @@
 """The acquisition step's fast paths compute what the plain code computed.
 
-``PolicySpace.decode`` as one affine map (``space._DecodeLayout``) and ``ppk-smooth``'s cross
-kernel with its gradient in closed form (``ppk_math.SmoothedCrossKernel``) exist only to do
-the same arithmetic in fewer operations: seeded studies must suggest the same policies as
-before. Each is checked against the implementation it replaced (kept here, or still in the
-kernel for its other callers), and the closed-form gradient against finite differences.
+``PolicySpace.decode`` as one affine map (``space._DecodeLayout``), ``ppk-smooth``'s cross
+kernel with its gradient in closed form (``ppk_math.SmoothedCrossKernel``) and log EI's
+(``acquisition._LogEIOfMoments``) exist only to do the same arithmetic in fewer operations:
+seeded studies must suggest the same policies as before. Each is checked against the
+implementation it replaced (kept here, still in the kernel for its other callers, or
+BoTorch's), and the closed-form cross gradient against finite differences.
 """
 
 from __future__ import annotations
@@ -13,8 +14,10 @@ import math
 
 import pytest
 import torch
+from botorch.acquisition.analytic import _log_ei_helper, _scaled_improvement
 from torch import Tensor
 
+from gmmbo.service.bo.acquisition import _LogEIOfMoments
 from gmmbo.service.bo.kernels import ppk_math
 from gmmbo.service.bo.kernels.ppk_math import (
     SmoothedCrossKernel,
@@ -161,3 +164,37 @@ def test_the_fused_cross_kernel_is_the_autograd_composition(m: int) -> None:
     assert g_new is not None and g_old is not None
     torch.testing.assert_close(k_new, k_old, rtol=1e-12, atol=0.0)
     torch.testing.assert_close(g_new, g_old, rtol=1e-10, atol=1e-12 * float(g_old.abs().max()))
+
+
+@pytest.mark.parametrize("maximize", [True, False])
+def test_the_closed_form_log_ei_gradient_is_botorchs(maximize: bool) -> None:
+    """``_LogEIOfMoments`` against autograd through BoTorch's own formula, over the range of
+    improvements an acquisition search meets (log EI down to about −2·10⁴); both branches
+    of the closed form (u above and below −1) and the switch between them."""
+    u = torch.cat(
+        [
+            -torch.logspace(-3, math.log10(200.0), 120, dtype=DTYPE),
+            torch.logspace(-3, 1.5, 60, dtype=DTYPE),
+            torch.tensor([0.0, -1.0, -1.0 - 1e-9, -1.0 + 1e-9], dtype=DTYPE),
+        ]
+    )
+    sigma = torch.linspace(0.1, 3.0, u.numel(), dtype=DTYPE)
+    best = torch.tensor(0.3, dtype=DTYPE)
+    mean = best + (u if maximize else -u) * sigma
+    results = []
+    for fused in (True, False):
+        m, s = mean.clone().requires_grad_(True), sigma.clone().requires_grad_(True)
+        if fused:
+            value = _LogEIOfMoments.apply(m, s, best, maximize)
+        else:
+            value = _log_ei_helper(_scaled_improvement(m, s, best, maximize)) + s.log()
+        value.sum().backward()
+        results.append((value.detach(), m.grad, s.grad))
+    (v_new, dm_new, ds_new), (v_old, dm_old, ds_old) = results
+    assert dm_new is not None and ds_new is not None and dm_old is not None and ds_old is not None
+    assert torch.equal(v_new, v_old)  # the value is BoTorch's code
+    # Relative to the gradient's size: where u is large and positive, ∂/∂σ ∝ φ(u)/h(u) is
+    # ~1e-100 and autograd's 1 − u Φ/h is round-off.
+    scale = dm_old.abs() + ds_old.abs()
+    assert ((dm_new - dm_old).abs() / scale).max() < 1e-10
+    assert ((ds_new - ds_old).abs() / scale).max() < 1e-10
