@@ -175,7 +175,7 @@ class CachedPosteriorLogEI(LogExpectedImprovement):
         self._y_mean = prepared.transform.means.reshape(())  # type: ignore[union-attr, operator]
         self._y_std = prepared.transform.stdvs.reshape(())  # type: ignore[union-attr, operator]
 
-    @t_batch_mode_transform(expected_q=1)
+    @t_batch_mode_transform(expected_q=1)  # type: ignore[arg-type]
     def forward(self, X: Tensor) -> Tensor:
         """``LogExpectedImprovement.forward`` (``(b1 x ... bk) x 1 x d`` -> ``b1 x ... bk``),
         its formula's gradient in closed form (:class:`_LogEIOfMoments`)."""

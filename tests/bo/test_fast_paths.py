@@ -132,7 +132,9 @@ def _fitted_kernel(space: PolicySpace, n: int):  # type: ignore[no-untyped-def]
     return model.model.covar_module.base_kernel, x
 
 
-@pytest.mark.parametrize("m", [4, ppk_math.ONE_PASS_MAX_POINTS + 8])
+@pytest.mark.parametrize(
+    "m", [4, ppk_math.ONE_PASS_MAX_POINTS + 8, ppk_math.CROSS_CHUNK_POINTS + 5]
+)
 def test_the_fused_cross_kernel_is_the_autograd_composition(m: int) -> None:
     """``prepared_cross`` of ``ppk-smooth`` against the eager composition it replaced
     (``_cross_d2``, the normalisation and the RBF, differentiated by autograd)."""

@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import torch
@@ -631,6 +632,14 @@ def smoothed_cross_side(
     )
 
 
+def _entry_of(cov: Tensor, i: int, j: int) -> Tensor:
+    return cov[i, j]
+
+
+def _sum_entry(a: Tensor, b: Tensor, i: int, j: int) -> Tensor:
+    return a[i, j] + b[i, j]
+
+
 def _pair_gaussians(
     cov: Callable[[int, int], Tensor], diff: Tensor, log_weights: Tensor
 ) -> tuple[Tensor, list[list[Tensor]], list[Tensor]]:
@@ -683,18 +692,22 @@ def _pair_gradients(
         for m in range(i + 1, D):
             acc = acc + inv[m][i] * solved[m]
         z.append(acc)
-    wz = [weight * zi for zi in z]
-    grad_diff = torch.stack([-t.sum(dims) for t in wz])
-    entries: dict[tuple[int, int], Tensor] = {}
+    # Stacked (entry axis first), so that the weighting and the sums over pairs are one
+    # operation each, not one per entry.
+    shifted = tuple(d + 1 for d in dims)
+    grad_diff = -(weight * torch.stack(z)).sum(shifted)
+    s_inv, zz = [], []
     for i in range(D):
         for j in range(i + 1):
-            s_inv = inv[i][j] * inv[i][i]
+            entry = inv[i][j] * inv[i][i]
             for m in range(i + 1, D):
-                s_inv = s_inv + inv[m][i] * inv[m][j]
-            entries[i, j] = (-0.5 * (weight * s_inv - wz[i] * z[j])).sum(dims)
-    grad_cov = torch.stack(
-        [torch.stack([entries[max(i, j), min(i, j)] for j in range(D)]) for i in range(D)]
-    )
+                entry = entry + inv[m][i] * inv[m][j]
+            s_inv.append(entry)
+            zz.append(z[i] * z[j])
+    lower_grad = -0.5 * (weight * (torch.stack(s_inv) - torch.stack(zz))).sum(shifted)
+    # The lower entries (i, j), i ≥ j, sit at i (i + 1) / 2 + j; S is symmetric.
+    full = [max(i, j) * (max(i, j) + 1) // 2 + min(i, j) for i in range(D) for j in range(D)]
+    grad_cov = lower_grad[full].reshape(D, D, *lower_grad.shape[1:])
     return grad_diff, grad_cov
 
 
@@ -744,10 +757,13 @@ class SmoothedCrossKernel(torch.autograd.Function):
         saved = []
         lse_parts = []
         for o_mu, o_cov, o_lw in blocks:
-
-            def entry(i: int, j: int, o_cov: Tensor = o_cov) -> Tensor:
-                return cov_a[i, j] + o_cov[i, j]
-
+            entry: Callable[[int, int], Tensor]
+            if len(blocks) == 1:
+                # Small: every entry of every S in one operation (the upper ones unused).
+                entry = partial(_entry_of, cov_a + o_cov)
+            else:
+                # Large (raw samples): each entry formed when the Cholesky reads it.
+                entry = partial(_sum_entry, cov_a, o_cov)
             log_n, lower, solved = _pair_gaussians(entry, mu_a - o_mu, lw_a + o_lw)
             lse = torch.logsumexp(log_n.flatten(-2), dim=-1)  # m x (points)
             saved.append((log_n, lse, lower, solved))
@@ -787,7 +803,25 @@ class SmoothedCrossKernel(torch.autograd.Function):
         return grad_lw, grad_mu.permute(1, 2, 0), grad_cov.permute(2, 3, 0, 1), None  # type: ignore[return-value]
 
 
+#: :func:`smoothed_cross_kernel` evaluates this many new points at a time: the pair tensors
+#: of 256 raw samples against 200 trials (about 8 MB each, ~40 of them) leave the cache at
+#: every operation; in chunks of 32 they stay in it. Measured (K = 4, D = 3, 300 points, one
+#: thread, loaded machine): 170-207 ms at once against 92-97 ms in chunks at n = 200, 53
+#: against 33 ms at n = 50. The values are the same (each point's row is computed alone).
+CROSS_CHUNK_POINTS = 32
+
+
 def smoothed_cross_kernel(a: GMMTensors, side: SmoothedCrossSide) -> Tensor:
     """``k(a, X)`` (``m x n``) of new points ``a`` (batch ``m``, full covariances) against a
-    training side: :class:`SmoothedCrossKernel`."""
-    return SmoothedCrossKernel.apply(a.log_weights, a.means, a.covariances, side)  # type: ignore[no-any-return]
+    training side: :class:`SmoothedCrossKernel`, ``CROSS_CHUNK_POINTS`` points at a time."""
+    covariances = a.covariances
+    m = a.means.shape[0]
+    if m <= CROSS_CHUNK_POINTS:
+        return SmoothedCrossKernel.apply(a.log_weights, a.means, covariances, side)  # type: ignore[no-any-return]
+    chunks = zip(
+        a.log_weights.split(CROSS_CHUNK_POINTS),
+        a.means.split(CROSS_CHUNK_POINTS),
+        covariances.split(CROSS_CHUNK_POINTS),
+        strict=True,
+    )
+    return torch.cat([SmoothedCrossKernel.apply(lw, mu, cov, side) for lw, mu, cov in chunks])
