@@ -69,3 +69,13 @@ def test_local_subset_benchmark_quick(tmp_path: Path) -> None:
     assert report["runs"]["subset"][0]["max_exact"] == 10
     assert report["runs"]["exact"][0]["max_exact"] is None
     assert "median best after" in result.stdout
+
+
+def test_cold_ask_benchmark_quick(tmp_path: Path) -> None:
+    out = tmp_path / "cold_ask.json"
+    result = run_benchmark("benchmarks.cold_ask", "--quick", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["kernel"] == "ppk-smooth" and row["n"] == 12
+    assert row["suggest_p50_s"] > 0 and row["pass_ms"] > 0 and row["ops"] > 50
+    assert "| ppk-smooth | 12 |" in result.stdout
