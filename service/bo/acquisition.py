@@ -20,6 +20,10 @@ is computed once per ask: BoTorch's ``sample_around_best`` asks for the posterio
 training points, which :meth:`PreparedGP.posterior` answers from ``K`` and the solve
 (GPyTorch would compute the joint train/test matrix's three ``n x n`` blocks again: for
 ``ppk-smooth``, whose Gram depends on its bandwidth, about 50 ms each at n = 200).
+
+LogEI's value is BoTorch's formula; its gradient is taken in closed form
+(:class:`_LogEIOfMoments`) rather than by autograd through the formula's two branches: an
+L-BFGS-B step is per-operation overhead at these sizes.
 """
 
 from __future__ import annotations

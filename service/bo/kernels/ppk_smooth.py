@@ -20,7 +20,10 @@ depend on Λ, so between marginal-likelihood steps only the decoded training pol
 their pairs can be reused: they are handed in (``terms``, a
 :class:`~gmmbo.service.bo.kernels.terms.DecodedTerms`). An acquisition search, during which Λ
 does not change, also reuses the training side's smoothed covariances and self products
-(:meth:`SmoothedProbabilityProductKernel.prepared_cross`).
+(:meth:`SmoothedProbabilityProductKernel.prepared_cross`), and for full covariances
+evaluates ``k(x, X)`` as one autograd function with its gradient in closed form
+(:class:`~gmmbo.service.bo.kernels.ppk_math.SmoothedCrossKernel`: the same values, a third
+of the operations of autograd over the unrolled products).
 """
 
 from __future__ import annotations
