@@ -20,7 +20,10 @@ depend on Λ, so between marginal-likelihood steps only the decoded training pol
 their pairs can be reused: they are handed in (``terms``, a
 :class:`~gmmbo.service.bo.kernels.terms.DecodedTerms`). An acquisition search, during which Λ
 does not change, also reuses the training side's smoothed covariances and self products
-(:meth:`SmoothedProbabilityProductKernel.prepared_cross`).
+(:meth:`SmoothedProbabilityProductKernel.prepared_cross`), and for full covariances
+evaluates ``k(x, X)`` as one autograd function with its gradient in closed form
+(:class:`~gmmbo.service.bo.kernels.ppk_math.SmoothedCrossKernel`: the same values, a third
+of the operations of autograd over the unrolled products).
 """
 
 from __future__ import annotations
@@ -42,6 +45,8 @@ from gmmbo.service.bo.kernels.ppk_math import (
     expand_pairs,
     log_inner_from_sums,
     side_points,
+    smoothed_cross_kernel,
+    smoothed_cross_side,
     smoothed_log_inner,
     smoothed_log_inner_side,
     smoothed_side,
@@ -186,11 +191,15 @@ class SmoothedProbabilityProductKernel(Kernel):
             norm = self._log_norm(smoothing).exp()
             lengthscale = self.lengthscale.detach().clone()
 
-        def cross(x: Tensor) -> Tensor:
-            d2 = (_cross_d2(self.space.decode(x), b, self_b, smoothing) / norm).clamp_min(0.0)
-            return torch.exp(-0.5 * d2 / lengthscale**2)
+        if b.diagonal:
 
-        return cross
+            def cross(x: Tensor) -> Tensor:
+                d2 = (_cross_d2(self.space.decode(x), b, self_b, smoothing) / norm).clamp_min(0.0)
+                return torch.exp(-0.5 * d2 / lengthscale**2)
+
+            return cross
+        side = smoothed_cross_side(b, self_b, smoothing, float(norm), float(lengthscale))
+        return lambda x: smoothed_cross_kernel(self.space.decode(x), side)
 
 
 def _cross_d2(a: GMMTensors, b: SmoothedSide, self_b: Tensor, smoothing: Tensor) -> Tensor:
