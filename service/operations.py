@@ -39,7 +39,6 @@ import functools
 import hashlib
 import json
 import logging
-import math
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
@@ -1014,30 +1013,31 @@ def model_best(
     the others' by its standard error (a random-effects estimate, DerSimonian-Laird), so
     a lucky value with a large error is not taken for the best; then by number."""
     values = [sign * float(t.values[metric]) for t in trials]  # type: ignore[index]
-    variances = [float((t.sems or {}).get(metric, 0.0)) ** 2 for t in trials]
+    errors = [float((t.sems or {}).get(metric, 0.0)) for t in trials]
     signed = [sign * m for m in means]
     top = max(signed)
     spread = max(values) - min(values)
     tolerance = 1e-9 * max(spread, abs(top), 1e-300)
     tied = [i for i, m in enumerate(signed) if top - m <= tolerance]
-    shrunk = shrunk_values([values[i] for i in tied], [variances[i] for i in tied])
+    shrunk = shrunk_values([values[i] for i in tied], [errors[i] for i in tied])
     ranked = zip(tied, shrunk, strict=True)
     return trials[max(ranked, key=lambda pair: (pair[1], -trials[pair[0]].number))[0]]
 
 
-def shrunk_values(values: Sequence[float], variances: Sequence[float]) -> list[float]:
+def shrunk_values(values: Sequence[float], errors: Sequence[float]) -> list[float]:
     """Each value's random-effects estimate: ``mu + tau2 / (tau2 + v_i) * (y_i - mu)``, with
-    the between-trial variance ``tau2`` by DerSimonian-Laird's moments and ``mu`` the
-    precision-weighted mean; a value without an error is its own estimate."""
+    ``v_i`` its standard error squared, the between-trial variance ``tau2`` by
+    DerSimonian-Laird's moments and ``mu`` the precision-weighted mean; a value without an
+    error (0) is its own estimate."""
     spread = max(values) - min(values) if values else 0.0
-    if len(values) < 2 or spread == 0.0 or max(variances) == 0.0:
+    if len(values) < 2 or spread == 0.0 or max(errors) == 0.0:
         return list(values)
     # In units of the spread, so nothing overflows; a value told without an error weighs as
     # one known to a part in a million of the spread, one with an error a million times
     # the spread as one that says nothing.
     base = min(values)
     scaled = [(y - base) / spread for y in values]
-    ratios = [min(max(math.sqrt(v) / spread, 1e-6), 1e6) for v in variances]
+    ratios = [min(max(e / spread, 1e-6), 1e6) for e in errors]
     variances = [r * r for r in ratios]
     weights = [1.0 / v for v in variances]
     total = sum(weights)

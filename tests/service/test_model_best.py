@@ -38,7 +38,7 @@ TRIALS = [told(0, 1.0, 0.01), told(1, 0.2, 0.6), told(2, 0.9, 0.1 / 3**0.5), tol
 def test_a_flat_model_ranks_by_each_value_shrunk_by_its_error() -> None:
     flat = [0.9933491186393051, 0.993349118639305, 0.993349118639305, 0.9933491186393051]
     assert model_best(TRIALS, flat, "cost", sign=-1.0).number == 2
-    shrunk = shrunk_values([1.0, 0.2, 0.9, 1.05], [1e-4, 0.36, 0.01 / 3, 0.0025])
+    shrunk = shrunk_values([1.0, 0.2, 0.9, 1.05], [0.01, 0.6, 0.1 / 3**0.5, 0.05])
     assert shrunk[1] > shrunk[2]  # the lucky value moves most of the way to the others
     assert shrunk[0] == pytest.approx(1.0, abs=0.002)  # a precise value barely moves
     assert model_best(TRIALS, flat, "cost", sign=1.0).number == 3  # maximising
@@ -57,17 +57,16 @@ def test_without_errors_a_flat_model_falls_back_to_the_values_then_the_number() 
 
 
 def test_values_within_their_errors_of_each_other_all_shrink_to_one_mean() -> None:
-    shrunk = shrunk_values([1.0, 1.1, 0.95], [0.25, 0.25, 0.25])
+    shrunk = shrunk_values([1.0, 1.1, 0.95], [0.5, 0.5, 0.5])
     assert max(shrunk) - min(shrunk) == pytest.approx(0.0, abs=1e-12)
 
 
-@given(st.lists(st.tuples(st.floats(-1e3, 1e3), st.floats(0.0, 1e2)), min_size=1, max_size=12))
+@given(st.lists(st.tuples(st.floats(-1e3, 1e3), st.floats(0.0, 1e300)), min_size=1, max_size=12))
 def test_each_estimate_lies_between_its_value_and_the_weighted_mean(
     pairs: list[tuple[float, float]],
 ) -> None:
     values = [y for y, _ in pairs]
-    variances = [s * s for _, s in pairs]
-    shrunk = shrunk_values(values, variances)
+    shrunk = shrunk_values(values, [e for _, e in pairs])
     assert len(shrunk) == len(values)
     low, high = min(values), max(values)
     slack = 1e-9 * max(1.0, high - low, abs(high), abs(low))
