@@ -169,19 +169,10 @@ def metric_samples(client: httpx.Client, name: str) -> dict[tuple[tuple[str, str
     }
 
 
-def asks_by_source(client: httpx.Client, *, separate_prepared: bool = False) -> dict[str, int]:
-    """How many asks created trials, by source (``sobol`` or ``gp``), per ``/metrics``.
-
-    A GP suggestion prepared for an idle worker after the refit (source ``prepared``)
-    counts as ``gp`` unless ``separate_prepared``: whether the refit and the preparation
-    finish before the client's next ask is a matter of timing on a loaded machine."""
-    counts: dict[str, int] = {}
-    for labels, value in metric_samples(client, "gmmbo_ask_seconds_count").items():
-        source = dict(labels)["source"]
-        if source == "prepared" and not separate_prepared:
-            source = "gp"
-        counts[source] = counts.get(source, 0) + int(value)
-    return counts
+def asks_by_source(client: httpx.Client) -> dict[str, int]:
+    """How many asks created trials, by source (``sobol`` or ``gp``), per ``/metrics``."""
+    samples = metric_samples(client, "gmmbo_ask_seconds_count")
+    return {dict(labels)["source"]: int(value) for labels, value in samples.items()}
 
 
 def random_policy(rng: random.Random) -> dict[str, Any]:

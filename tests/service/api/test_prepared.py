@@ -148,12 +148,12 @@ def test_a_stock_is_not_served_past_the_tolerance(tmp_path: Path) -> None:
         ready = stock(server, study_id)
         assert ready is not None and len(ready.items) == 1  # at most the tolerance
         before = served(client)
-        gp_before = asks_by_source(client, separate_prepared=True).get("gp", 0)
+        gp_before = asks_by_source(client).get("gp", 0)
         tell(client, study_id, first["id"], cost(first))
         tell(client, study_id, second["id"], cost(second))  # the third one stays pending
         ask(client, study_id, worker_id="robot-0")
         assert served(client) == before
-        assert asks_by_source(client, separate_prepared=True).get("gp", 0) == gp_before + 1
+        assert asks_by_source(client).get("gp", 0) == gp_before + 1
         assert stock(server, study_id) is ready  # kept until a newer one replaces it
 
 
