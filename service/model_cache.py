@@ -548,35 +548,43 @@ class ModelCache:
         data: StudyData,
         trials: Sequence[TrialRecord],
         entry: StudyModels,
-        *,
-        read: bool = False,
     ) -> list[FittedModel]:
         """The GPs of ``data.outcomes``' columns after the first (the first is the study's
-        model): the cached one of a metric if fitted on exactly these data, else a fit in
-        the fit worker warm-started from the one the last ask used. Fitted when an ask
-        needs them (no background refits); the study's asks and its prepared suggestions
-        are computed one at a time, so no two fits of one metric race. ``read``: for a
-        read of the model, whose fits are kept apart from the asks' (a seeded study's
-        next ask warm-starts from its last ask's, whether anyone looked or not)."""
+        model), as an ask uses them (:meth:`outcome_model`). Fitted when an ask needs them
+        (no background refits); the study's asks and its prepared suggestions are computed
+        one at a time, so no two of their fits of one metric race."""
         if data.outcomes is None:
             return []
-        spec = study.spec_model()
-        out = []
-        for column, metric in enumerate(spec.outcome_metrics[1:], start=1):
-            key = data_key(trials, metric)
-            with self._lock:
-                known = entry.outcome_models.get(metric)
-                seen = entry.outcome_reads.get(metric) if read else None
-            for cached in (known, seen):
-                if cached is not None and cached[0] == key:
-                    out.append(cached[1])
-                    break
-            else:
-                model = self._fit_outcome(spec, data, column, known)
-                with self._lock:
-                    (entry.outcome_reads if read else entry.outcome_models)[metric] = (key, model)
-                out.append(model)
-        return out
+        metrics = study.spec_model().outcome_metrics[1:]
+        return [self.outcome_model(study, data, trials, entry, m) for m in metrics]
+
+    def outcome_model(
+        self,
+        study: StudyRecord,
+        data: StudyData,
+        trials: Sequence[TrialRecord],
+        entry: StudyModels,
+        metric: str,
+        *,
+        read: bool = False,
+    ) -> FittedModel:
+        """The GP of ``metric``, a modelled metric after the first: the cached one if fitted
+        on exactly these data, else a fit in the fit worker warm-started from the one the
+        last ask used. ``read``: for a read of the model, whose fits are kept apart from
+        the asks' (a seeded study's next ask warm-starts from its last ask's, whether
+        anyone looked or not; a read and an ask may then fit the same data at once)."""
+        key = data_key(trials, metric)
+        with self._lock:
+            known = entry.outcome_models.get(metric)
+            seen = entry.outcome_reads.get(metric) if read else None
+        for cached in (known, seen):
+            if cached is not None and cached[0] == key:
+                return cached[1]
+        column = study.spec_model().outcome_metrics.index(metric)
+        model = self._fit_outcome(study.spec_model(), data, column, known)
+        with self._lock:
+            (entry.outcome_reads if read else entry.outcome_models)[metric] = (key, model)
+        return model
 
     def _fit_outcome(
         self,

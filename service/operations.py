@@ -858,10 +858,15 @@ class StudyOperations:
                 code="no_model_yet",
             )
         if column > 0:
-            models = self.models.other_outcomes(
-                snapshot.study, data, snapshot.trials, entry, read=True
+            model = self.models.outcome_model(
+                snapshot.study,
+                data,
+                snapshot.trials,
+                entry,
+                spec.outcome_metrics[column],
+                read=True,
             )
-            return models[column - 1], entry, snapshot, data
+            return model, entry, snapshot, data
         key = data_key(snapshot.trials, spec.primary.metric)
         if fitted:
             return self.models.fitted(snapshot.study, data, key, entry), entry, snapshot, data
@@ -889,7 +894,8 @@ class StudyOperations:
             study_id, owner, fitted=True, metric=metric
         )
         spec = snapshot.study.spec_model()
-        primary = self._metric_column(spec, metric) == 0
+        column = self._metric_column(spec, metric)
+        primary = column == 0
         known = self.models.cached_summary(entry, model) if primary else None
         if known is not None:
             return self._with_failures(known, entry, snapshot, data)
@@ -897,7 +903,7 @@ class StudyOperations:
         hyper = model.hyperparameters()
         selection = model.selection
         summary = ModelSummary(
-            metric=spec.outcome_metrics[self._metric_column(spec, metric)],
+            metric=spec.outcome_metrics[column],
             kernel=model.kernel,
             requested_kernel=spec.kernel,
             candidates=[
