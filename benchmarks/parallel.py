@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 import threading
@@ -56,6 +57,9 @@ class ParallelSettings:
     rollout_seconds: float = 1.0
     lags: tuple[int, ...] = (0, 4)
     seeds: tuple[int, ...] = (0, 1, 2)
+    #: A final best to reach (e.g. one worker's median after 60 rollouts, from
+    #: ``benchmarks.search``): each run then records how many rollouts it took.
+    target: float | None = None
 
 
 #: The initial design (8) and four GP trials, two workers.
@@ -132,7 +136,23 @@ def one_run(
         "ask_p95_s": float(np.percentile(asks, 95)),
         "ask_max_s": float(asks.max()),
         "ask_seconds": [round(float(s), 4) for s in asks],
+        "rollouts_to_target": (
+            None
+            if settings.target is None
+            else rollouts_to_reach(values, settings.target, task.goal)
+        ),
     }
+
+
+def rollouts_to_reach(values: Sequence[float | None], target: float, goal: str) -> int | None:
+    """Trials, in the order they were asked, up to and including the first whose value is
+    at least as good as ``target`` (``None``: never). Every trial asked before it counts,
+    finished or not: the rollouts the study had spent by then."""
+    sign = 1.0 if goal == "maximize" else -1.0
+    for number, value in enumerate(values, start=1):
+        if value is not None and sign * value >= sign * target:
+            return number
+    return None
 
 
 def table(results: dict[str, Any]) -> str:
@@ -145,16 +165,31 @@ def table(results: dict[str, Any]) -> str:
         "ask max | asks served prepared | wall |",
         "|---:|---:|---|---:|---:|---:|---:|---:|",
     ]
+    target = settings.get("target")
+    if target is not None:
+        lines[0] += f" Rollouts to reach {target:.4g}: median over seeds (seeds that never did)."
+        lines[2] = lines[2].replace(" wall |", " wall | rollouts to reach target |")
+        lines[3] += "---:|"
     for lag in sorted({r["lag"] for r in results["runs"]}):
         runs = [r for r in results["runs"] if r["lag"] == lag]
         best = [r["final_best"] for r in runs]
         asks = np.concatenate([np.array(r["ask_seconds"]) for r in runs])
+        reach = ""
+        if target is not None:
+            counts = [r.get("rollouts_to_target") for r in runs]
+            reached = [c for c in counts if c is not None]
+            # A seed that never reached counts as more than the budget: the median is then
+            # a lower bound, shown with a ">".
+            ranked = sorted(c if c is not None else math.inf for c in counts)
+            middle = statistics.median(ranked)
+            shown = f"> {settings['budget']}" if math.isinf(middle) else f"{middle:g}"
+            reach = f" {shown} ({len(counts) - len(reached)}) |"
         lines.append(
             f"| {lag} | {len(runs)} | {statistics.median(best):.4g} "
             f"[{min(best):.4g}, {max(best):.4g}] | {np.percentile(asks, 50):.3f} s | "
             f"{np.percentile(asks, 95):.3f} s | {asks.max():.3f} s | "
             f"{sum(r['asks_prepared'] for r in runs)} / {sum(r['asks'] for r in runs)} | "
-            f"{statistics.median(r['wall_time_s'] for r in runs):.0f} s |"
+            f"{statistics.median(r['wall_time_s'] for r in runs):.0f} s |" + reach
         )
     return "\n".join(lines) + "\n"
 
@@ -222,6 +257,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--rollout-seconds", type=float)
     parser.add_argument("--lags", type=parse_lags, help="e.g. 0,4")
     parser.add_argument("--seeds", type=parse_seeds, help="e.g. 0-2")
+    parser.add_argument(
+        "--target",
+        type=float,
+        help="a final best to reach (e.g. one worker's median from benchmarks.search): "
+        "each run records the rollouts it took",
+    )
     args = parser.parse_args(argv)
     base = QUICK if args.quick else ParallelSettings()
     overrides = {
@@ -233,6 +274,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "rollout_seconds": args.rollout_seconds,
             "lags": args.lags,
             "seeds": tuple(args.seeds) if args.seeds else None,
+            "target": args.target,
         }.items()
         if value is not None
     }
