@@ -28,12 +28,13 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from botorch.acquisition import AcquisitionFunction, qLogNoisyExpectedImprovement
 from botorch.acquisition.objective import LinearMCObjective
 from botorch.exceptions.warnings import BadInitialCandidatesWarning, OptimizationWarning
+from botorch.generation.gen import gen_candidates_scipy
 from botorch.optim import optimize_acqf
 from botorch.sampling import SobolQMCNormalSampler
 from torch import Tensor
@@ -322,6 +323,26 @@ def _within_box(bounds: Tensor, box: Tensor) -> Tensor:
     return torch.stack([torch.where(keep, bounds[0], low), torch.where(keep, bounds[1], high)])
 
 
+def _gen_candidates(
+    initial_conditions: Tensor, acquisition_function: AcquisitionFunction, **kwargs: Any
+) -> tuple[Tensor, Tensor]:
+    """BoTorch's ``gen_candidates_scipy`` with "no fixed features" passed as ``None``.
+
+    ``optimize_acqf`` hands its candidate generator an empty dict of fixed features, and
+    for any dict, empty or not, ``gen_candidates_scipy``'s objective rebuilds each
+    evaluation's ``b x q x d`` input column by column (``fix_features``: ``d`` slice copies
+    in the forward pass and ``d`` more in autograd's backward, for an identity map). The
+    values and gradients are the same; measured at n = 50 (K = 4, D = 3, d = 39), a cold
+    ``suggest`` spent about a quarter of its CPU there.
+
+    Returns:
+        The candidates (``b x q x d``) and their acquisition values (``b``).
+    """
+    if not kwargs.get("fixed_features"):
+        kwargs["fixed_features"] = None
+    return gen_candidates_scipy(initial_conditions, acquisition_function, **kwargs)  # type: ignore[no-any-return]
+
+
 def _optimize_seeded(
     data: StudyData,
     acquisition: AcquisitionFunction,
@@ -361,6 +382,7 @@ def _optimize_seeded(
                 },
                 sequential=count > 1,
                 retry_on_optimization_warning=False,
+                gen_candidates=_gen_candidates,
             )
     finally:
         torch.random.set_rng_state(torch_state)

@@ -9,13 +9,15 @@ from typing import Any
 import pytest
 import torch
 from botorch.acquisition import LogExpectedImprovement
+from botorch.generation import gen as botorch_gen
+from botorch.generation.gen import gen_candidates_scipy
 
 from gmmbo.service.bo.acquisition import CachedPosteriorLogEI, PreparedGP
 from gmmbo.service.bo.kernels.ppk_smooth import SmoothedProbabilityProductKernel
 from gmmbo.service.bo.model import KERNEL_NAMES, fit_model
 from gmmbo.service.bo.space import PolicySpace
 from gmmbo.service.bo.suggest import FAST_ACQUISITION as FAST
-from gmmbo.service.bo.suggest import AcquisitionSettings, StudyData, suggest
+from gmmbo.service.bo.suggest import AcquisitionSettings, StudyData, _gen_candidates, suggest
 from tests.bo.conftest import make_space
 
 
@@ -124,6 +126,41 @@ def test_an_ask_computes_the_training_gram_once(monkeypatch: pytest.MonkeyPatch)
     suggestion = suggest(data, 1, model=model, settings=FAST)
     assert suggestion.source == "gp"
     assert len(grams) == 1
+
+
+def test_the_candidate_search_is_botorchs_without_rebuilding_its_inputs(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``optimize_acqf`` passes "no fixed features" as ``{}``, for which BoTorch rebuilds
+    every evaluation's input column by column; ``_gen_candidates`` passes ``None``: from the
+    same starts, the same candidates and values (bitwise), without those copies."""
+    space = make_space(n_components=2, n_dims=2, covariance="full", weights="learned")
+    data = study_data(space, 10, kernel="ppk-smooth")
+    model = fit_model(
+        space, "ppk-smooth", data.completed_x, data.completed_y.unsqueeze(-1), n_restarts=1
+    )
+    acquisition = CachedPosteriorLogEI(model.model, best_f=data.completed_y.min(), maximize=False)
+    starts = space.sample(3, seed=4).unsqueeze(-2)
+    kwargs: dict[str, Any] = {
+        "lower_bounds": space.bounds[0],
+        "upper_bounds": space.bounds[1],
+        "options": {"maxiter": 10},
+        "fixed_features": {},
+    }
+    expected = gen_candidates_scipy(starts, acquisition, **kwargs)
+    rebuilt = []
+    fix_features = botorch_gen.fix_features
+
+    def counting(X: torch.Tensor, fixed_features: Any = None, **kw: Any) -> torch.Tensor:
+        if fixed_features is not None:
+            rebuilt.append(X.shape)
+        return fix_features(X, fixed_features=fixed_features, **kw)
+
+    monkeypatch.setattr(botorch_gen, "fix_features", counting)
+    candidates, values = _gen_candidates(starts, acquisition, **kwargs)
+    assert torch.equal(candidates, expected[0]) and torch.equal(values, expected[1])
+    assert not torch.equal(candidates, starts)  # it searched
+    assert rebuilt == []
 
 
 def test_gp_suggestions_stay_in_the_box_and_avoid_known_points() -> None:
