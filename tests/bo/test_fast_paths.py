@@ -104,7 +104,7 @@ def _side(space: PolicySpace, n: int, seed: int) -> tuple[GMMTensors, Tensor]:
 
 
 @pytest.mark.parametrize("m", [3, ppk_math.ONE_PASS_MAX_POINTS + 2])  # one pass, two blocks
-@pytest.mark.parametrize("n_dims", [2, 3])
+@pytest.mark.parametrize("n_dims", [1, 2, 3, 4])  # closed forms up to 3, Cholesky above
 def test_the_closed_form_cross_gradient_passes_gradcheck(m: int, n_dims: int) -> None:
     space = make_space(n_components=2, n_dims=n_dims, covariance="full", weights="learned")
     decoded, smoothing = _side(space, 4, seed=2)

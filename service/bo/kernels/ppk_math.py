@@ -31,13 +31,13 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import partial
+from functools import cache, partial
 from typing import Any
 
 import torch
 from torch import Tensor
 
-from gmmbo.service.bo.space import GMMTensors, PolicySpace
+from gmmbo.service.bo.space import DTYPE, GMMTensors, PolicySpace
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -600,9 +600,10 @@ class SmoothedCrossSide:
         log_weights: ``n x K``.
         means: ``D x n x K``: the coordinate axis first, so that each coordinate's slice of
             a pair tensor is contiguous.
-        covariances: ``D x D x n x K``, ``Σ + Λ`` (full covariances only).
+        covariances: ``P x n x K``, the entries ``(i, j)``, ``i ≥ j``, of ``Σ + Λ`` in row
+            order (:func:`lower_entries`; full covariances only).
         self_products: ``n``, ``⟨b, b⟩_Λ`` (unnormalised).
-        smoothing: ``D``, diag(Λ).
+        smoothing: ``P``, diag(Λ) at the diagonal entries of that order, 0 elsewhere.
         norm: the normalising constant ``N(0 | 0, 2 Σ_ref + Λ)`` d² is divided by.
         lengthscale: λ.
     """
@@ -616,35 +617,159 @@ class SmoothedCrossSide:
     lengthscale: float
 
 
+def lower_entries(D: int) -> tuple[Tensor, Tensor]:
+    """The rows and columns of a ``D x D`` matrix's entries ``i ≥ j`` in row order (``P``
+    each, ``P = D (D + 1) / 2``): ``(0, 0), (1, 0), (1, 1), (2, 0), …``."""
+    tables = _entry_tables(D)
+    return tables.rows, tables.cols
+
+
+@dataclass(frozen=True)
+class _EntryTables:
+    """Index tables of a symmetric ``D x D`` matrix kept as its ``P`` entries ``i ≥ j`` in
+    row order (built once per D: an acquisition step is per-call overhead).
+
+    Attributes:
+        rows, cols: ``P``, each entry's row and column.
+        twice: ``P``, 1 on the diagonal and 2 off it (``xᵀ S x`` over the entries).
+        full: ``D²``, for each entry of the full matrix in row-major order, its position.
+    """
+
+    rows: Tensor
+    cols: Tensor
+    twice: Tensor
+    full: Tensor
+
+
+@cache
+def _entry_tables(D: int) -> _EntryTables:
+    rows, cols = torch.tril_indices(D, D)
+    full = [max(i, j) * (max(i, j) + 1) // 2 + min(i, j) for i in range(D) for j in range(D)]
+    return _EntryTables(
+        rows,
+        cols,
+        torch.where(rows == cols, 1.0, 2.0).to(DTYPE),
+        torch.tensor(full),
+    )
+
+
 def smoothed_cross_side(
     b: SmoothedSide, self_products: Tensor, smoothing: Tensor, norm: float, lengthscale: float
 ) -> SmoothedCrossSide:
     """:class:`SmoothedCrossSide` of a smoothed training side (``n`` points, full
-    covariances)."""
+    covariances); ``smoothing`` is diag(Λ), ``D``."""
+    D = b.means.shape[-1]
+    rows, cols = lower_entries(D)
+    packed_smoothing = torch.where(rows == cols, smoothing[rows], 0.0)
     return SmoothedCrossSide(
         b.log_weights,
         b.means.permute(2, 0, 1).contiguous(),
-        b.covariances.permute(2, 3, 0, 1).contiguous(),
+        b.covariances[..., rows, cols].permute(2, 0, 1).contiguous(),
         self_products,
-        smoothing,
+        packed_smoothing,
         norm,
         lengthscale,
     )
 
 
-def _entry_of(cov: Tensor, i: int, j: int) -> Tensor:
-    return cov[i, j]
+#: Up to this D, :class:`SmoothedCrossKernel` inverts each ``S = Σ_a + Σ_b + Λ`` by its
+#: adjugate (closed form); above it, by the unrolled Cholesky factor.
+CLOSED_FORM_MAX_DIMS = 3
+
+#: The adjugate of a symmetric 3 x 3 matrix from its entries ``s`` in row order
+#: (``s00 s10 s11 s20 s21 s22``), in the same order: ``adj[p] = s[A] s[B] − s[C] s[D]``
+#: with ``A, B, C, D`` the rows of this table (flattened) at column p.
+_ADJUGATE_3 = torch.tensor(
+    [[2, 3, 0, 1, 1, 0], [5, 4, 5, 4, 3, 2], [4, 1, 3, 2, 0, 1], [4, 5, 3, 3, 4, 1]]
+).flatten()
+#: The entries (i, 0) of a 3 x 3 matrix in that order: the determinant's expansion.
+_FIRST_COLUMN_3 = torch.tensor([0, 1, 3])
 
 
-def _sum_entry(a: Tensor, b: Tensor, i: int, j: int) -> Tensor:
-    return a[i, j] + b[i, j]
+def _packed_adjugate(s: Tensor, D: int) -> tuple[Tensor, Tensor]:
+    """The adjugate and determinant of symmetric ``D x D`` matrices, ``D ≤ 3``, given by
+    their entries ``i ≥ j`` in row order (``s``, ``P x ...``): a few operations on the
+    stacked entries (the 3 x 3 minors' factors gathered at once).
+
+    Returns:
+        The adjugate in the same order (``P x ...``) and the determinant (``...``), the
+        expansion along the first column.
+    """
+    if D == 1:
+        return torch.ones_like(s), s[0]
+    if D == 2:
+        a, b, c = s.unbind(0)
+        return torch.stack([c, -b, a]), a * c - b * b
+    if D != 3:  # pragma: no cover - callers check CLOSED_FORM_MAX_DIMS
+        raise ValueError(f"no closed form for D = {D}")
+    factors = s.index_select(0, _ADJUGATE_3).reshape(4, 6, *s.shape[1:])
+    adj = factors[0] * factors[1] - factors[2] * factors[3]
+    first = s.index_select(0, _FIRST_COLUMN_3)
+    return adj, torch.linalg.vecdot(first, adj.index_select(0, _FIRST_COLUMN_3), dim=0)
+
+
+@dataclass
+class _Gaussians:
+    """What :func:`_log_gaussians` keeps of a block of pairs for the gradient: the adjugate
+    (``P x ...``), determinant and difference of means (``D x ...``) in closed form, or the
+    unrolled Cholesky factor and ``L⁻¹ diff``."""
+
+    diff: Tensor
+    adjugate: Tensor | None = None
+    det: Tensor | None = None
+    lower: list[list[Tensor]] | None = None
+    solved: list[Tensor] | None = None
+
+
+def _log_gaussians(
+    cov_a: Tensor, cov_b: Tensor, diff: Tensor, log_weights: Tensor, *, small: bool
+) -> tuple[Tensor, _Gaussians]:
+    """``log π π' N(diff | 0, S)`` of every pair, ``S = cov_a + cov_b``, with what the
+    gradient needs (the arithmetic of :func:`smoothed_log_inner_side`).
+
+    Args:
+        cov_a, cov_b: the entries ``i ≥ j`` of the two covariances in row order, ``P x ...``
+            (broadcasting); diff: ``D x ...``; log_weights: ``...``.
+        small: an acquisition step's pair tensors (per-operation overhead dominates): ``S``
+            formed in one operation, and for ``D ≤ CLOSED_FORM_MAX_DIMS`` inverted by its
+            adjugate with the entries stacked (about half the operations of the unrolled
+            Cholesky). Otherwise (the raw samples' large blocks, memory-bound) the unrolled
+            Cholesky factor, each entry of ``S`` formed as it is read, so that the pair
+            tensors stay in cache (the stacked closed form was measured slower there).
+    """
+    D = diff.shape[0]
+    if small and D <= CLOSED_FORM_MAX_DIMS:
+        # S is positive definite (Λ > 0): det > 0.
+        adj, det = _packed_adjugate(cov_a + cov_b, D)
+        tables = _entry_tables(D)
+        twice = tables.twice.to(diff).reshape(-1, *([1] * (diff.dim() - 1)))
+        # δᵀ adj δ over the entries i ≥ j (off-diagonal ones twice).
+        outer = diff.index_select(0, tables.rows) * diff.index_select(0, tables.cols) * twice
+        quadratic = torch.linalg.vecdot(adj, outer, dim=0)
+        exponent = det.log() + quadratic / det
+        log_n = log_weights - 0.5 * (D * LOG_2PI + exponent)
+        return log_n, _Gaussians(diff, adjugate=adj, det=det)
+    entry: Callable[[int, int], Tensor] = (
+        partial(_packed_entry, cov_a + cov_b) if small else partial(_packed_sum, cov_a, cov_b)
+    )
+    log_n, lower, solved = _pair_gaussians(entry, diff, log_weights)
+    return log_n, _Gaussians(diff, lower=lower, solved=solved)
+
+
+def _packed_entry(cov: Tensor, i: int, j: int) -> Tensor:
+    return cov[i * (i + 1) // 2 + j]
+
+
+def _packed_sum(a: Tensor, b: Tensor, i: int, j: int) -> Tensor:
+    p = i * (i + 1) // 2 + j
+    return a[p] + b[p]
 
 
 def _pair_gaussians(
     cov: Callable[[int, int], Tensor], diff: Tensor, log_weights: Tensor
 ) -> tuple[Tensor, list[list[Tensor]], list[Tensor]]:
-    """``log π π' N(diff | 0, S)`` of every pair, with the Cholesky factor and ``L⁻¹ diff``
-    that the gradient needs (the arithmetic of :func:`smoothed_log_inner_side`).
+    """``log π π' N(diff | 0, S)`` of every pair through the unrolled Cholesky factor, with
+    the factor and ``L⁻¹ diff`` that the gradient needs.
 
     Args:
         cov: ``S[i, j]`` (``i ≥ j``) of the pairs, formed when asked for; diff: ``D x ...``;
@@ -665,8 +790,8 @@ def _pair_gaussians(
     return log_n, lower, solved
 
 
-def _pair_gradients(
-    lower: list[list[Tensor]], solved: list[Tensor], weight: Tensor, dims: tuple[int, ...]
+def _gaussian_gradients(
+    kept: _Gaussians, weight: Tensor, dims: tuple[int, ...]
 ) -> tuple[Tensor, Tensor]:
     """The gradients of ``Σ_pairs weight · log N(diff | 0, S)`` with respect to ``diff``
     and to ``S`` (symmetric: ``−½ (S⁻¹ − z zᵀ)`` with ``z = S⁻¹ diff``), summed over the
@@ -675,6 +800,31 @@ def _pair_gradients(
     Returns:
         ``D x rest`` and ``D x D x rest``, ``rest`` the pair shape without ``dims``.
     """
+    if kept.adjugate is None:
+        assert kept.lower is not None and kept.solved is not None
+        return _pair_gradients(kept.lower, kept.solved, weight, dims)
+    assert kept.det is not None
+    diff, adj = kept.diff, kept.adjugate
+    D = diff.shape[0]
+    tables = _entry_tables(D)
+    inv_det = 1.0 / kept.det
+    # z = S⁻¹ diff = adj diff / det, the adjugate in full (symmetric) form.
+    full = adj.index_select(0, tables.full).reshape(D, D, *adj.shape[1:])
+    z = (full * diff.unsqueeze(0)).sum(1) * inv_det
+    shifted = tuple(d + 1 for d in dims)
+    grad_diff = -(weight * z).sum(shifted)
+    s_inv = adj * inv_det
+    zz = z.index_select(0, tables.rows) * z.index_select(0, tables.cols)
+    lower_grad = -0.5 * (weight * (s_inv - zz)).sum(shifted)
+    grad_cov = lower_grad.index_select(0, tables.full).reshape(D, D, *lower_grad.shape[1:])
+    return grad_diff, grad_cov
+
+
+def _pair_gradients(
+    lower: list[list[Tensor]], solved: list[Tensor], weight: Tensor, dims: tuple[int, ...]
+) -> tuple[Tensor, Tensor]:
+    """:func:`_gaussian_gradients` from the unrolled Cholesky factor ``lower`` and
+    ``L⁻¹ diff`` (``solved``)."""
     D = len(solved)
     # L⁻¹, unrolled (lower triangular): row i, column j ≤ i.
     inv: list[list[Tensor]] = [[] for _ in range(D)]
@@ -705,9 +855,7 @@ def _pair_gradients(
             s_inv.append(entry)
             zz.append(z[i] * z[j])
     lower_grad = -0.5 * (weight * (torch.stack(s_inv) - torch.stack(zz))).sum(shifted)
-    # The lower entries (i, j), i ≥ j, sit at i (i + 1) / 2 + j; S is symmetric.
-    full = [max(i, j) * (max(i, j) + 1) // 2 + min(i, j) for i in range(D) for j in range(D)]
-    grad_cov = lower_grad[full].reshape(D, D, *lower_grad.shape[1:])
+    grad_cov = lower_grad[_entry_tables(D).full].reshape(D, D, *lower_grad.shape[1:])
     return grad_diff, grad_cov
 
 
@@ -715,17 +863,21 @@ class SmoothedCrossKernel(torch.autograd.Function):
     """``k(x, X) = exp(−d²_Λ(x, X) / (2 λ²))`` of ``ppk-smooth`` (full covariances) for new
     points given decoded, against a fixed training side, with its gradient in closed form.
 
-    What it computes is :func:`smoothed_log_inner_side` and the kernel's d² and RBF (the
-    same arithmetic, pair by pair); what it saves is the autograd graph of those ~40 unrolled
-    operations per Gaussian product and their backward: the gradient of
-    ``log N(μ_a − μ_b | 0, S)`` is ``−S⁻¹ δ`` in ``μ_a`` and ``−½ (S⁻¹ − S⁻¹ δ δᵀ S⁻¹)`` in
-    ``Σ_a``, weighted by each product's share of its logsumexp. A new point's self product
-    ``⟨a, a⟩_Λ`` is computed in the same pass (its own smoothed copy appended to the
-    training side); it is symmetric in the two components, so its gradient is twice the
-    first slot's.
+    What it computes is :func:`smoothed_log_inner_side` and the kernel's d² and RBF, pair
+    by pair; in an acquisition step (up to ``ONE_PASS_MAX_POINTS`` new points) with
+    ``D ≤ CLOSED_FORM_MAX_DIMS``, each ``N(δ | 0, S)`` through the adjugate of ``S``
+    (``log |S|`` and ``δᵀ S⁻¹ δ = δᵀ adj(S) δ / |S|``: the same values to round-off, in
+    about half the operations), otherwise through the unrolled Cholesky factor. What it saves is
+    the autograd graph of those unrolled operations per Gaussian product and their
+    backward: the gradient of ``log N(μ_a − μ_b | 0, S)`` is ``−S⁻¹ δ`` in ``μ_a`` and
+    ``−½ (S⁻¹ − S⁻¹ δ δᵀ S⁻¹)`` in ``Σ_a``, weighted by each product's share of its
+    logsumexp. A new point's self product ``⟨a, a⟩_Λ`` is computed in the same pass (its
+    own smoothed copy appended to the training side); it is symmetric in the two
+    components, so its gradient is twice the first slot's.
 
     Inputs: ``log_weights`` ``m x K``, ``means`` ``m x K x D``, ``covariances``
-    ``m x K x D x D`` (unsmoothed), ``side`` a :class:`SmoothedCrossSide`. Returns ``m x n``.
+    ``m x K x D x D`` (unsmoothed; only the entries ``i ≥ j`` are read), ``side`` a
+    :class:`SmoothedCrossSide`. Returns ``m x n``.
     """
 
     @staticmethod
@@ -734,22 +886,27 @@ class SmoothedCrossKernel(torch.autograd.Function):
     ) -> Tensor:
         m, K, D = means.shape
         n = side.self_products.shape[0]
-        # The coordinate axes first, then m x (points) x K x K' for the pairs.
-        mu_a = means.permute(2, 0, 1).unsqueeze(-2).unsqueeze(-1)  # D x m x 1 x K x 1
-        cov_a = covariances.permute(2, 3, 0, 1).unsqueeze(-2).unsqueeze(-1)  # D x D x m x 1 x K x 1
+        rows, cols = lower_entries(D)
+        packed = covariances[..., rows, cols].permute(2, 0, 1)  # P x m x K
+        P = packed.shape[0]
+        # The coordinate (or entry) axis first, then m x (points) x K x K' for the pairs.
+        mu = means.permute(2, 0, 1)  # D x m x K
+        mu_a = mu.unsqueeze(-2).unsqueeze(-1)  # D x m x 1 x K x 1
+        cov_a = packed.unsqueeze(-2).unsqueeze(-1)  # P x m x 1 x K x 1
         lw_a = log_weights.unsqueeze(1).unsqueeze(-1)  # m x 1 x K x 1
-        own = covariances + torch.diag_embed(side.smoothing)  # m x K x D x D: ⟨a, a⟩_Λ's side
-        own_mu = means.permute(2, 0, 1).unsqueeze(-2).unsqueeze(-2)  # D x m x 1 x 1 x K'
-        own_cov = own.permute(2, 3, 0, 1).unsqueeze(-2).unsqueeze(-2)
+        own = packed + side.smoothing.unsqueeze(-1).unsqueeze(-1)  # P x m x K: ⟨a, a⟩_Λ's side
+        own_mu = mu.unsqueeze(-2).unsqueeze(-2)  # D x m x 1 x 1 x K'
+        own_cov = own.unsqueeze(-2).unsqueeze(-2)  # P x m x 1 x 1 x K'
         own_lw = log_weights.unsqueeze(1).unsqueeze(1)  # m x 1 x 1 x K'
         train_mu = side.means.unsqueeze(1).unsqueeze(-2)  # D x 1 x n x 1 x K'
-        train_cov = side.covariances.unsqueeze(2).unsqueeze(-2)  # D x D x 1 x n x 1 x K'
+        train_cov = side.covariances.unsqueeze(1).unsqueeze(-2)  # P x 1 x n x 1 x K'
         train_lw = side.log_weights.unsqueeze(0).unsqueeze(-2)  # 1 x n x 1 x K'
-        if m <= ONE_PASS_MAX_POINTS:
+        together = m <= ONE_PASS_MAX_POINTS
+        if together:
             # One pass: each new point against the training side and itself (per-operation
             # overhead, not arithmetic, dominates at an acquisition step's size).
             other_mu = torch.cat([train_mu.expand(D, m, n, 1, K), own_mu], 2)
-            other_cov = torch.cat([train_cov.expand(D, D, m, n, 1, K), own_cov], 3)
+            other_cov = torch.cat([train_cov.expand(P, m, n, 1, K), own_cov], 2)
             other_lw = torch.cat([train_lw.expand(m, n, 1, K), own_lw], 1)
             blocks = [(other_mu, other_cov, other_lw)]
         else:
@@ -757,16 +914,9 @@ class SmoothedCrossKernel(torch.autograd.Function):
         saved = []
         lse_parts = []
         for o_mu, o_cov, o_lw in blocks:
-            entry: Callable[[int, int], Tensor]
-            if len(blocks) == 1:
-                # Small: every entry of every S in one operation (the upper ones unused).
-                entry = partial(_entry_of, cov_a + o_cov)
-            else:
-                # Large (raw samples): each entry formed when the Cholesky reads it.
-                entry = partial(_sum_entry, cov_a, o_cov)
-            log_n, lower, solved = _pair_gaussians(entry, mu_a - o_mu, lw_a + o_lw)
+            log_n, kept = _log_gaussians(cov_a, o_cov, mu_a - o_mu, lw_a + o_lw, small=together)
             lse = torch.logsumexp(log_n.flatten(-2), dim=-1)  # m x (points)
-            saved.append((log_n, lse, lower, solved))
+            saved.append((log_n, lse, kept))
             lse_parts.append(lse)
         products = (lse_parts[0] if len(lse_parts) == 1 else torch.cat(lse_parts, -1)).exp()
         raw = (products[:, n:] + side.self_products - 2.0 * products[:, :n]) / side.norm
@@ -790,12 +940,12 @@ class SmoothedCrossKernel(torch.autograd.Function):
         grad_mu: Tensor | float = 0.0
         grad_cov: Tensor | float = 0.0
         start = 0
-        for log_n, lse, lower, solved in ctx.blocks:
+        for log_n, lse, kept in ctx.blocks:
             points = lse.shape[-1]
             share = (log_n - lse.unsqueeze(-1).unsqueeze(-1)).exp()  # m x points x K x K'
             weight = grad_lse[:, start : start + points].unsqueeze(-1).unsqueeze(-1) * share
             start += points
-            g_diff, g_cov = _pair_gradients(lower, solved, weight, (1, 3))  # ... x m x K
+            g_diff, g_cov = _gaussian_gradients(kept, weight, (1, 3))  # ... x m x K
             grad_lw = grad_lw + weight.sum((1, 3))
             grad_mu = grad_mu + g_diff
             grad_cov = grad_cov + g_cov
