@@ -79,3 +79,20 @@ def test_cold_ask_benchmark_quick(tmp_path: Path) -> None:
     assert row["kernel"] == "ppk-smooth" and row["n"] == 12
     assert row["suggest_p50_s"] > 0 and row["pass_ms"] > 0 and row["ops"] > 50
     assert "| ppk-smooth | 12 |" in result.stdout
+
+
+def test_acquisition_effort_benchmark_quick(tmp_path: Path) -> None:
+    out = tmp_path / "effort.json"
+    result = run_benchmark("benchmarks.acquisition_effort", "--quick", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    report = json.loads(out.read_text())
+    (row,) = report["results"]
+    assert row["task"] == "latency" and row["n"] == 12
+    assert set(row["settings"]) == {"baseline", "it5", "reference"}
+    baseline = row["settings"]["baseline"]
+    # The baseline's suggestion is itself: distance 0, the model's correlation 1.
+    assert baseline["distance"] == 0.0 and abs(baseline["correlation"] - 1.0) < 1e-9
+    # Five iterations of two restarts do fewer evaluations than thirty of four.
+    assert row["settings"]["it5"]["evaluations"] < baseline["evaluations"]
+    assert report["settings"]["baseline"]["max_iterations"] == 30
+    assert "| it5 |" in result.stdout
