@@ -59,15 +59,18 @@ from gmmbo.service.bo.suggest import (
 from gmmbo.simulator.suite import suite_task
 
 #: The search as it was before this benchmark (session 9): the loss is measured against it.
-BASELINE = AcquisitionSettings(num_restarts=4, raw_samples=256, max_iterations=30)
+BASELINE = AcquisitionSettings(
+    num_restarts=4, raw_samples=256, max_iterations=30, mc_samples=128, fit_restarts=2
+)
 #: A search far beyond any setting's effort: each history's near-optimum.
-REFERENCE = AcquisitionSettings(num_restarts=16, raw_samples=1024, max_iterations=200)
+REFERENCE = dataclasses.replace(BASELINE, num_restarts=16, raw_samples=1024, max_iterations=200)
 DEFAULT_CANDIDATES = {
-    "it20": AcquisitionSettings(max_iterations=20),
-    "it15": AcquisitionSettings(max_iterations=15),
-    "raw128": AcquisitionSettings(raw_samples=128),
-    "raw128-it20": AcquisitionSettings(raw_samples=128, max_iterations=20),
-    "current": AcquisitionSettings(),
+    "it20": dataclasses.replace(BASELINE, max_iterations=20),
+    "it15": dataclasses.replace(BASELINE, max_iterations=15),
+    "raw128": dataclasses.replace(BASELINE, raw_samples=128),
+    "raw128-it20": dataclasses.replace(BASELINE, raw_samples=128, max_iterations=20),
+    "raw128-it15": dataclasses.replace(BASELINE, raw_samples=128, max_iterations=15),
+    "raw64-it20": dataclasses.replace(BASELINE, raw_samples=64, max_iterations=20),
 }
 TASKS = ("T0-f2", "T1", "T3", "latency")
 LEVELS = (20, 50, 100, 200)
@@ -237,8 +240,8 @@ def parse_setting(text: str) -> tuple[str, AcquisitionSettings]:
     """``name=restarts,raw,iterations``."""
     name, _, values = text.partition("=")
     restarts, raw, iterations = (int(v) for v in values.split(","))
-    return name, AcquisitionSettings(
-        num_restarts=restarts, raw_samples=raw, max_iterations=iterations
+    return name, dataclasses.replace(
+        BASELINE, num_restarts=restarts, raw_samples=raw, max_iterations=iterations
     )
 
 
