@@ -200,3 +200,30 @@ def test_the_closed_form_log_ei_gradient_is_botorchs(maximize: bool) -> None:
     scale = dm_old.abs() + ds_old.abs()
     assert ((dm_new - dm_old).abs() / scale).max() < 1e-10
     assert ((ds_new - ds_old).abs() / scale).max() < 1e-10
+
+
+@pytest.mark.parametrize("n_dims", [1, 2, 3])
+def test_the_adjugate_gaussians_are_the_cholesky_ones(n_dims: int) -> None:
+    """The closed form an acquisition step uses for ``N(δ | 0, S)`` (``D ≤ 3``) against the
+    unrolled Cholesky it replaced there (still the raw samples' path): the same log
+    densities and the same gradients in δ and S, to round-off."""
+    D = n_dims
+    generator = torch.Generator().manual_seed(4)
+    rows, cols = ppk_math.lower_entries(D)
+
+    def covariances(*batch: int) -> Tensor:
+        factor = torch.randn(*batch, D, D, dtype=DTYPE, generator=generator)
+        cov = factor @ factor.transpose(-1, -2) + 0.1 * torch.eye(D, dtype=DTYPE)
+        return cov[..., rows, cols].movedim(-1, 0)  # P x batch
+
+    cov_a, cov_b = covariances(5, 1, 3, 1), covariances(1, 7, 1, 3)
+    diff = torch.randn(D, 5, 7, 3, 3, dtype=DTYPE, generator=generator)
+    log_weights = torch.randn(5, 7, 3, 3, dtype=DTYPE, generator=generator)
+    weight = torch.rand(5, 7, 3, 3, dtype=DTYPE, generator=generator)
+    results = []
+    for small in (True, False):
+        log_n, kept = ppk_math._log_gaussians(cov_a, cov_b, diff, log_weights, small=small)
+        assert (kept.adjugate is not None) == small
+        results.append((log_n, *ppk_math._gaussian_gradients(kept, weight, (1, 3))))
+    for closed, cholesky in zip(*results, strict=True):
+        torch.testing.assert_close(closed, cholesky, rtol=1e-12, atol=1e-12)
