@@ -3,6 +3,7 @@
     python -m benchmarks.cold_ask                          # ppk-smooth, n = 50, 100, 200
     python -m benchmarks.cold_ask --kernels ppk-smooth gmm-ard --repeats 5
     python -m benchmarks.cold_ask --quick                  # n = 12, for the tests
+    python -m benchmarks.cold_ask --gpsampler              # and GPSampler's ask, same run
 
 The history is ``benchmarks.latency``'s (its space: K = 4, D = 3, full covariances, learned
 weights; its random policies and synthetic cost), so the numbers compare with that
@@ -19,6 +20,13 @@ number of completed trials the GP is fitted once (``fit_study_model``), then:
 * ``ops``: the aten operations of that pass called from Python or autograd (nested calls
   inside an operation not counted), from ``torch.profiler``.
 
+With ``--gpsampler``, Optuna's GPSampler then asks ``repeats`` times at each level on the
+same history (``benchmarks.latency.measure_optuna``: its whole ask, its own GP fit included,
+as that benchmark compares it with a server's cold ask, whose fit ran after the last tell),
+and the table gains its CPU and the in-process ratio. Over HTTP a cold ask also pays for
+the request, the snapshot and the model's rebuild: ``benchmarks.latency`` is the real
+comparison.
+
 CPU, not wall time: on a shared machine wall time measures the load as much as the code.
 """
 
@@ -33,7 +41,7 @@ from typing import Any
 import torch
 import torch.profiler
 
-from benchmarks.latency import N_INITIAL, benchmark_spec, make_history
+from benchmarks.latency import HISTORY_SEED, N_INITIAL, benchmark_spec, make_history, measure_optuna
 from benchmarks.machine_info import describe, git_revision
 from benchmarks.results import write_json
 from gmmbo.client.schema import KernelName
@@ -111,6 +119,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="suggest calls per level")
     parser.add_argument("--passes", type=int, default=300, help="acquisition passes per level")
     parser.add_argument("--quick", action="store_true", help="n = 12, 1 repeat (for the tests)")
+    parser.add_argument(
+        "--gpsampler", action="store_true", help="also GPSampler's in-process ask per level"
+    )
     parser.add_argument("--out", type=Path, help="write the figures as JSON here")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)  # as the server runs
@@ -130,6 +141,20 @@ def main(argv: list[str] | None = None) -> int:
                 f"| {row['kernel']} | {n} | {row['suggest_p50_s']:.3f} ({every}) | "
                 f"{row['pass_ms']:.2f} ({row['pass_min_ms']:.2f}) | {row['ops']} |",
                 flush=True,
+            )
+    gpsampler: dict[int, float] = {}
+    if args.gpsampler:
+        history = make_history(space, max(levels) + repeats, seed=HISTORY_SEED)
+        report = measure_optuna(levels, repeats, history, space)
+        gpsampler = {r["level"]: r["ask_cpu"]["p50"] for r in report["levels"]}
+        print("\n| kernel | trials | suggest CPU s p50 | GPSampler ask CPU s p50 | ratio |")
+        print("|---|---|---|---|---|")
+        for row in rows:
+            optuna_s = gpsampler[row["n"]]
+            row["gpsampler_cpu_p50_s"] = optuna_s
+            print(
+                f"| {row['kernel']} | {row['n']} | {row['suggest_p50_s']:.3f} | {optuna_s:.3f} |"
+                f" {row['suggest_p50_s'] / optuna_s:.2f}x |"
             )
     if args.out:
         machine = describe(torch_threads=1, gmmbo_revision=git_revision())

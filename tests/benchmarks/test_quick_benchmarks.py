@@ -73,12 +73,14 @@ def test_local_subset_benchmark_quick(tmp_path: Path) -> None:
 
 def test_cold_ask_benchmark_quick(tmp_path: Path) -> None:
     out = tmp_path / "cold_ask.json"
-    result = run_benchmark("benchmarks.cold_ask", "--quick", "--out", str(out))
+    result = run_benchmark("benchmarks.cold_ask", "--quick", "--gpsampler", "--out", str(out))
     assert result.returncode == 0, result.stderr
     (row,) = json.loads(out.read_text())["rows"]
     assert row["kernel"] == "ppk-smooth" and row["n"] == 12
     assert row["suggest_p50_s"] > 0 and row["pass_ms"] > 0 and row["ops"] > 50
+    assert row["gpsampler_cpu_p50_s"] > 0
     assert "| ppk-smooth | 12 |" in result.stdout
+    assert "GPSampler ask CPU s p50" in result.stdout
 
 
 def test_acquisition_effort_benchmark_quick(tmp_path: Path) -> None:
