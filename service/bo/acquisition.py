@@ -34,6 +34,7 @@ from typing import Any, cast
 import torch
 from botorch.acquisition import LogExpectedImprovement
 from botorch.acquisition.analytic import (
+    _ei_helper,
     _log_abs_u_Phi_div_phi,
     _log_ei_helper,
     _scaled_improvement,
@@ -220,7 +221,10 @@ class _LogEIOfMoments(torch.autograd.Function):
         ctx: Any, mean: Tensor, sigma: Tensor, best_f: Tensor, maximize: bool
     ) -> Tensor:
         u = _scaled_improvement(mean, sigma, best_f, maximize)
-        log_h = _log_ei_helper(u)
+        # Where every u is above BoTorch's branch point (−1), its helper's value is its
+        # upper branch, log h(u) on u itself: computed alone, bitwise the same, without
+        # the ~25 operations of the lower branch (an L-BFGS-B step's few candidates).
+        log_h = _ei_helper(u).log() if bool((u > -1.0).all()) else _log_ei_helper(u)
         ctx.save_for_backward(u, log_h, sigma)
         ctx.maximize = maximize
         return log_h + sigma.log()

@@ -227,3 +227,20 @@ def test_the_adjugate_gaussians_are_the_cholesky_ones(n_dims: int) -> None:
         results.append((log_n, *ppk_math._gaussian_gradients(kept, weight, (1, 3))))
     for closed, cholesky in zip(*results, strict=True):
         torch.testing.assert_close(closed, cholesky, rtol=1e-12, atol=1e-12)
+
+
+def test_log_ei_above_the_branch_point_is_botorchs_bitwise() -> None:
+    """Where every ``u > −1`` (most L-BFGS-B steps), ``_LogEIOfMoments`` computes only the
+    upper branch of BoTorch's helper: the same values, bitwise, as with both branches."""
+    u = torch.cat([torch.linspace(-1.0 + 1e-12, 3.0, 50, dtype=DTYPE), torch.tensor([25.0])])
+    sigma = torch.linspace(0.2, 2.0, u.numel(), dtype=DTYPE)
+    best = torch.tensor(-0.4, dtype=DTYPE)
+    mean = best + u * sigma
+    expected = _log_ei_helper(_scaled_improvement(mean, sigma, best, True)) + sigma.log()
+    alone = _LogEIOfMoments.apply(mean, sigma, best, True)
+    # With one u below −1 appended, both branches are computed.
+    low = torch.tensor([-3.0], dtype=DTYPE)
+    both = _LogEIOfMoments.apply(
+        torch.cat([mean, best + low]), torch.cat([sigma, 1 + 0 * low]), best, True
+    )
+    assert torch.equal(alone, expected) and torch.equal(both[:-1], expected)
