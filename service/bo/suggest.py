@@ -324,7 +324,10 @@ def _within_box(bounds: Tensor, box: Tensor) -> Tensor:
 
 
 def _gen_candidates(
-    initial_conditions: Tensor, acquisition_function: AcquisitionFunction, **kwargs: Any
+    initial_conditions: Tensor,
+    acquisition_function: AcquisitionFunction,
+    *args: Any,
+    **kwargs: Any,
 ) -> tuple[Tensor, Tensor]:
     """BoTorch's ``gen_candidates_scipy`` with "no fixed features" passed as ``None``.
 
@@ -340,7 +343,7 @@ def _gen_candidates(
     """
     if not kwargs.get("fixed_features"):
         kwargs["fixed_features"] = None
-    return gen_candidates_scipy(initial_conditions, acquisition_function, **kwargs)  # type: ignore[no-any-return]
+    return gen_candidates_scipy(initial_conditions, acquisition_function, *args, **kwargs)
 
 
 def _optimize_seeded(
