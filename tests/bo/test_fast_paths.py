@@ -104,7 +104,7 @@ def _side(space: PolicySpace, n: int, seed: int) -> tuple[GMMTensors, Tensor]:
 
 
 @pytest.mark.parametrize("m", [3, ppk_math.ONE_PASS_MAX_POINTS + 2])  # one pass, two blocks
-@pytest.mark.parametrize("n_dims", [2, 3])
+@pytest.mark.parametrize("n_dims", [1, 2, 3, 4])  # closed forms up to 3, Cholesky above
 def test_the_closed_form_cross_gradient_passes_gradcheck(m: int, n_dims: int) -> None:
     space = make_space(n_components=2, n_dims=n_dims, covariance="full", weights="learned")
     decoded, smoothing = _side(space, 4, seed=2)
@@ -200,3 +200,47 @@ def test_the_closed_form_log_ei_gradient_is_botorchs(maximize: bool) -> None:
     scale = dm_old.abs() + ds_old.abs()
     assert ((dm_new - dm_old).abs() / scale).max() < 1e-10
     assert ((ds_new - ds_old).abs() / scale).max() < 1e-10
+
+
+@pytest.mark.parametrize("n_dims", [1, 2, 3])
+def test_the_adjugate_gaussians_are_the_cholesky_ones(n_dims: int) -> None:
+    """The closed form an acquisition step uses for ``N(δ | 0, S)`` (``D ≤ 3``) against the
+    unrolled Cholesky it replaced there (still the raw samples' path): the same log
+    densities and the same gradients in δ and S, to round-off."""
+    D = n_dims
+    generator = torch.Generator().manual_seed(4)
+    rows, cols = ppk_math.lower_entries(D)
+
+    def covariances(*batch: int) -> Tensor:
+        factor = torch.randn(*batch, D, D, dtype=DTYPE, generator=generator)
+        cov = factor @ factor.transpose(-1, -2) + 0.1 * torch.eye(D, dtype=DTYPE)
+        return cov[..., rows, cols].movedim(-1, 0)  # P x batch
+
+    cov_a, cov_b = covariances(5, 1, 3, 1), covariances(1, 7, 1, 3)
+    diff = torch.randn(D, 5, 7, 3, 3, dtype=DTYPE, generator=generator)
+    log_weights = torch.randn(5, 7, 3, 3, dtype=DTYPE, generator=generator)
+    weight = torch.rand(5, 7, 3, 3, dtype=DTYPE, generator=generator)
+    results = []
+    for small in (True, False):
+        log_n, kept = ppk_math._log_gaussians(cov_a, cov_b, diff, log_weights, small=small)
+        assert (kept.adjugate is not None) == small
+        results.append((log_n, *ppk_math._gaussian_gradients(kept, weight, (1, 3))))
+    for closed, cholesky in zip(*results, strict=True):
+        torch.testing.assert_close(closed, cholesky, rtol=1e-12, atol=1e-12)
+
+
+def test_log_ei_above_the_branch_point_is_botorchs_bitwise() -> None:
+    """Where every ``u > −1`` (most L-BFGS-B steps), ``_LogEIOfMoments`` computes only the
+    upper branch of BoTorch's helper: the same values, bitwise, as with both branches."""
+    u = torch.cat([torch.linspace(-1.0 + 1e-12, 3.0, 50, dtype=DTYPE), torch.tensor([25.0])])
+    sigma = torch.linspace(0.2, 2.0, u.numel(), dtype=DTYPE)
+    best = torch.tensor(-0.4, dtype=DTYPE)
+    mean = best + u * sigma
+    expected = _log_ei_helper(_scaled_improvement(mean, sigma, best, True)) + sigma.log()
+    alone = _LogEIOfMoments.apply(mean, sigma, best, True)
+    # With one u below −1 appended, both branches are computed.
+    low = torch.tensor([-3.0], dtype=DTYPE)
+    both = _LogEIOfMoments.apply(
+        torch.cat([mean, best + low]), torch.cat([sigma, 1 + 0 * low]), best, True
+    )
+    assert torch.equal(alone, expected) and torch.equal(both[:-1], expected)
