@@ -13,7 +13,12 @@ of the arm depend on different features of a policy) and combines them in one Bo
 * **Constraints** (``metric <= bound`` or ``>= bound``) weigh the acquisition by the
   probability of feasibility: BoTorch's ``constraints=`` callables (feasible where
   ``c(Z) <= 0``) on qLogNEHVI and qLogNEI; a single ask with nothing pending on a
-  single-objective study uses the analytic ``LogConstrainedExpectedImprovement``.
+  single-objective study uses the analytic ``LogConstrainedExpectedImprovement``, its
+  moments read off each metric's ``PreparedGP`` (``gmmbo.service.bo.acquisition``) rather
+  than GPyTorch's posterior: the same values up to round-off, but not the round-off of
+  GPyTorch's process-wide settings (``fast_pred_var``, ``lazily_evaluate_kernels``: every
+  posterior call in any thread enters and leaves them), which made a seeded study's
+  suggestions depend on what other threads did meanwhile.
 """
 
 from __future__ import annotations
@@ -29,13 +34,14 @@ from botorch.acquisition.multi_objective.logei import (
 )
 from botorch.acquisition.multi_objective.objective import WeightedMCMultiOutputObjective
 from botorch.acquisition.objective import LinearMCObjective
-from botorch.models import ModelListGP
+from botorch.models import ModelList, ModelListGP
 from botorch.sampling import SobolQMCNormalSampler
 from botorch.utils.multi_objective.hypervolume import infer_reference_point
 from botorch.utils.multi_objective.pareto import is_non_dominated
 from torch import Tensor
 
 from gmmbo.client.schema import ConstraintOp
+from gmmbo.service.bo.acquisition import PreparedGP
 from gmmbo.service.bo.model import FittedModel
 from gmmbo.service.bo.space import DTYPE
 
@@ -121,9 +127,11 @@ def outcome_acquisition(
     """
     if len(models) != outcomes.y.shape[-1]:
         raise ValueError(f"expected one GP per outcome ({outcomes.y.shape[-1]}), got {len(models)}")
+    pending = pending_x if pending_x.shape[0] else None
+    if outcomes.n_objectives == 1 and count == 1 and pending is None:
+        return _constrained_log_ei(outcomes, models)
     model = ModelListGP(*[m.model for m in models])
     constraints: list[Callable[[Tensor], Tensor]] = [c.violation for c in outcomes.constraints]
-    pending = pending_x if pending_x.shape[0] else None
     sampler = SobolQMCNormalSampler(sample_shape=torch.Size([mc_samples]), seed=seed)
     if outcomes.n_objectives > 1:
         return qLogNoisyExpectedHypervolumeImprovement(
@@ -140,11 +148,8 @@ def outcome_acquisition(
             X_pending=pending,
             prune_baseline=True,
         )
-    sign = outcomes.signs[0]
-    if count == 1 and pending is None:
-        return _constrained_log_ei(outcomes, model)
     weights = torch.zeros(len(models), dtype=DTYPE)
-    weights[0] = sign
+    weights[0] = outcomes.signs[0]
     return qLogNoisyExpectedImprovement(
         model,
         X_baseline=completed_x,
@@ -156,7 +161,7 @@ def outcome_acquisition(
     )
 
 
-def _constrained_log_ei(outcomes: Outcomes, model: ModelListGP) -> AcquisitionFunction:
+def _constrained_log_ei(outcomes: Outcomes, models: Sequence[FittedModel]) -> AcquisitionFunction:
     """Analytic LogEI times the probability of feasibility (outputs independent)."""
     sign = outcomes.signs[0]
     signed = outcomes.y[:, 0] * sign
@@ -168,7 +173,7 @@ def _constrained_log_ei(outcomes: Outcomes, model: ModelListGP) -> AcquisitionFu
         c.column: (None, c.bound) if c.op == "<=" else (c.bound, None) for c in outcomes.constraints
     }
     return _ConstrainedLogEI(
-        model,
+        [PreparedGP(m.model) for m in models],
         best_f=float(best * sign),
         objective_index=0,
         constraints=bounds,
@@ -178,7 +183,15 @@ def _constrained_log_ei(outcomes: Outcomes, model: ModelListGP) -> AcquisitionFu
 
 
 class _ConstrainedLogEI(LogConstrainedExpectedImprovement):
-    """BoTorch's analytic constrained LogEI, readable by ``sample_around_best``.
+    """BoTorch's analytic constrained LogEI on prepared GPs, readable by
+    ``sample_around_best``.
+
+    The formula is BoTorch's ``forward``; the moments come from one :class:`PreparedGP`
+    per metric (``m(x) + k(x, X) α``, ``s² − |L⁻¹ k(X, x)|²``, the training solve done
+    once per ask), not from GPyTorch's posterior, whose code path and round-off follow
+    GPyTorch's process-wide settings (see the module's docstring). ``sample_around_best``
+    reads the posterior at the training inputs (``X_baseline``), which ``PreparedGP`` has
+    ready.
 
     That initialiser reads an acquisition's ``constraints`` as the MC callables of
     qLogNEHVI's (``c(mean) <= 0`` where feasible) and its ``objective`` to rank the
@@ -189,7 +202,7 @@ class _ConstrainedLogEI(LogConstrainedExpectedImprovement):
 
     def __init__(
         self,
-        model: ModelListGP,
+        models: Sequence[PreparedGP],
         *,
         best_f: float,
         objective_index: int,
@@ -197,12 +210,39 @@ class _ConstrainedLogEI(LogConstrainedExpectedImprovement):
         maximize: bool,
         violations: list[Callable[[Tensor], Tensor]],
     ) -> None:
-        super().__init__(model, best_f, objective_index, constraints, maximize=maximize)
+        super().__init__(
+            ModelList(*models), best_f, objective_index, constraints, maximize=maximize
+        )
+        self.prepared = tuple(models)
         self.constraints = violations  # type: ignore[assignment]
+        self.X_baseline = models[0].train_x
 
     def objective(self, mean: Tensor) -> Tensor:
         """``... x m`` posterior means -> ``...`` of the objective."""
         return mean[..., self.objective_index]
+
+    def _mean_and_sigma(
+        self, X: Tensor, compute_sigma: bool = True, min_var: float = 1e-12
+    ) -> tuple[Tensor, Tensor | None]:
+        """Moments of every metric at ``(b1 x ... bk) x 1 x d`` candidates, in their
+        units: two ``(b1 x ... bk) x m`` tensors (BoTorch's, the variance clamped at
+        ``min_var`` in the metric's units)."""
+        flat = X.reshape(-1, X.shape[-1])
+        means, sigmas = [], []
+        for prepared in self.prepared:
+            shift = prepared.transform.means.reshape(())  # type: ignore[union-attr]
+            scale = prepared.transform.stdvs.reshape(())  # type: ignore[union-attr]
+            mean, sigma = prepared.moments(
+                flat, compute_sigma=compute_sigma, min_var=min_var / float(scale) ** 2
+            )
+            means.append(mean * scale + shift)
+            if sigma is not None:
+                sigmas.append(sigma * scale)
+        shape = (*X.shape[:-2], len(self.prepared))
+        mean = torch.stack(means, -1).reshape(shape)
+        if not compute_sigma:
+            return mean, None
+        return mean, torch.stack(sigmas, -1).reshape(shape)
 
 
 __all__ = ["OutcomeConstraint", "Outcomes", "outcome_acquisition"]

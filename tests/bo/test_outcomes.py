@@ -3,7 +3,12 @@ feasibility weighting, and suggestions of multi-objective and constrained studie
 
 from __future__ import annotations
 
+from typing import Any
+
+import gpytorch
 import torch
+from botorch.acquisition.analytic import LogConstrainedExpectedImprovement
+from botorch.models import ModelListGP
 
 from gmmbo.service.bo.model import FittedModel
 from gmmbo.service.bo.outcomes import OutcomeConstraint, Outcomes, outcome_acquisition
@@ -77,3 +82,47 @@ def test_a_two_objective_study_suggests_new_points_with_pending_ones() -> None:
     torch.testing.assert_close(first.x, again.x)  # seeded: the same suggestion
     known = torch.cat([x, first.x])
     assert torch.cdist(first.x, x).min() > 1e-6 and known.unique(dim=0).shape[0] == 12
+
+
+def test_the_constrained_log_ei_is_botorchs_and_independent_of_gpytorchs_settings() -> None:
+    """The single-ask constrained LogEI reads its moments off prepared GPs: its values and
+    gradients are BoTorch's ``LogConstrainedExpectedImprovement`` on GPyTorch's posterior
+    (up to round-off), and bitwise the same whichever of GPyTorch's process-wide settings
+    another thread happens to be inside (GPyTorch's own posterior changes in the last bits
+    under ``lazily_evaluate_kernels(False)`` or ``fast_pred_var(False)``)."""
+    space = make_space(n_components=2, n_dims=2, covariance="diagonal", weights="equal")
+    x = space.sample(12, seed=4)
+    y = torch.stack([(x[:, 1] - 0.3) ** 2, x[:, 0]], -1)
+    outcomes = Outcomes(y, signs=(-1.0,), constraints=(OutcomeConstraint(1, "<=", 0.5),))
+    models = fitted(space, x, y)
+    acquisition = outcome_acquisition(outcomes, models, x, x[:0], 1, mc_samples=32, seed=0)
+    best = y[y[:, 1] <= 0.5, 0].min()
+    reference = LogConstrainedExpectedImprovement(
+        ModelListGP(*[m.model for m in models]), best, 0, {1: (None, 0.5)}, maximize=False
+    )
+    candidates = space.sample(8, seed=9).unsqueeze(-2)  # 8 x 1 x d
+
+    def value_and_gradient(function: object) -> tuple[torch.Tensor, torch.Tensor]:
+        X = candidates.clone().requires_grad_(True)
+        value = function(X)  # type: ignore[operator]
+        (gradient,) = torch.autograd.grad(value.sum(), X)
+        return value.detach(), gradient
+
+    value, gradient = value_and_gradient(acquisition)
+    expected, expected_gradient = value_and_gradient(reference)
+    torch.testing.assert_close(value, expected, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(gradient, expected_gradient, rtol=1e-7, atol=1e-9)
+    for setting in (
+        gpytorch.settings.lazily_evaluate_kernels(False),
+        gpytorch.settings.fast_pred_var(False),
+        gpytorch.settings.fast_pred_var(True),
+    ):
+        with setting:
+            again, again_gradient = value_and_gradient(acquisition)
+        assert torch.equal(again, value) and torch.equal(again_gradient, gradient)
+    # What sample_around_best reads: the posterior at the training inputs, per metric.
+    baseline: Any = acquisition.X_baseline
+    with torch.no_grad():
+        posterior: Any = acquisition.model.posterior(baseline)
+        expected: Any = reference.model.posterior(x)
+    torch.testing.assert_close(posterior.mean, expected.mean)

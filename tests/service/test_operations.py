@@ -413,3 +413,43 @@ def test_a_read_of_another_metrics_model_leaves_the_asks_warm_start_alone(
     finally:
         operations.close()
         operations.storage.close()
+
+
+def test_two_identical_seeded_constrained_studies_asked_at_once_give_the_same_trials(
+    tmp_path: Path,
+) -> None:
+    """A seeded study with an outcome constraint, twice, each on its own thread while the
+    other asks and both refit in the background: the trials are bitwise the same. GPyTorch's
+    settings (``fast_pred_var``, ``lazily_evaluate_kernels``, ...) are process-wide and
+    every posterior call enters and leaves them, so a suggestion computed through GPyTorch's
+    posterior changed in the last bits with what other threads did meanwhile (before the
+    constrained LogEI read its moments off ``PreparedGP``: trial 4 differed by 1 ulp, trial 8
+    by O(1))."""
+    operations = make_operations(tmp_path)
+    constraints = [{"metric": "g", "op": "<=", "bound": 0.5}]
+    trials: dict[str, list[dict[str, object]]] = {}
+
+    def run(name: str) -> None:
+        spec = SPEC.model_dump() | {"name": name, "kernel": "euclidean", "constraints": constraints}
+        study = operations.create_study(StudyCreate.model_validate(spec))
+        policies = []
+        for _ in range(8):  # 3 of the Sobol design, then 5 constrained LogEI asks
+            (trial,) = operations.ask(study.id, 1, "w").trials
+            policy = dict(trial.policy)
+            values = {"cost": cost(policy), "g": float(policy["means"][0][0])}
+            operations.tell(study.id, TellRequest(trial_id=trial.id, values=values))
+            policies.append(policy)
+        trials[name] = policies
+
+    try:
+        threads = [threading.Thread(target=run, args=(name,)) for name in ("a", "b")]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        assert set(trials) == {"a", "b"}  # neither thread failed
+        for number, (a, b) in enumerate(zip(trials["a"], trials["b"], strict=True)):
+            assert a == b, f"trial {number} differs"
+    finally:
+        operations.close()
+        operations.storage.close()
