@@ -46,7 +46,7 @@ from botorch.utils.probability.utils import log_phi
 from botorch.utils.transforms import t_batch_mode_transform
 from gpytorch.distributions import MultivariateNormal
 from gpytorch.kernels import ScaleKernel
-from linear_operator import to_linear_operator
+from linear_operator import to_dense, to_linear_operator
 from torch import Tensor
 
 from gmmbo.service.bo.model import noise_variances
@@ -85,7 +85,9 @@ class PreparedGP(Model):
         with torch.no_grad():
             train_x = gp.train_inputs[0]
             train_y = gp.train_targets  # standardised
-            gram = covar(train_x).to_dense()
+            # The kernel's forward, not its __call__: that one reads and (lazily evaluated)
+            # enters GPyTorch's process-wide settings, which other threads' posteriors read.
+            gram = to_dense(covar.forward(train_x, train_x))
             # Per point: a fixed-noise model's known noise differs between trials.
             chol = torch.linalg.cholesky(gram + torch.diag(noise_variances(gp)))
             constant = gp.mean_module.constant.reshape(())
@@ -245,7 +247,7 @@ def _prepared_cross(covar: ScaleKernel, train_x: Tensor) -> Callable[[Tensor], T
     """``x -> k(x, X)`` (``b x d`` -> ``b x n``), the output scale included."""
     prepare = getattr(covar.base_kernel, "prepared_cross", None)
     if prepare is None:
-        return lambda x: covar(x, train_x).to_dense()
+        return lambda x: to_dense(covar.forward(x, train_x))  # forward: see PreparedGP
     base = prepare(train_x)
     outputscale = covar.outputscale.detach().clone().reshape(())
     return lambda x: outputscale * base(x)
