@@ -124,5 +124,5 @@ def test_the_constrained_log_ei_is_botorchs_and_independent_of_gpytorchs_setting
     baseline: Any = acquisition.X_baseline
     with torch.no_grad():
         posterior: Any = acquisition.model.posterior(baseline)
-        expected: Any = reference.model.posterior(x)
-    torch.testing.assert_close(posterior.mean, expected.mean)
+        reference_posterior: Any = reference.model.posterior(x)
+    torch.testing.assert_close(posterior.mean, reference_posterior.mean)
