@@ -69,13 +69,24 @@ class AcquisitionSettings:
     #: (qLogNEI with them as ``X_pending``). Batches always use qLogNEI.
     pending_strategy: Literal["believer", "qlognei"] = "believer"
     fit_restarts: int = 2
+    #: Trials after the first of a batch (``gmmbo.service.bo.batch.suggest_batch``): the
+    #: best pool points polished by this many L-BFGS-B iterations (0: the pool point as is)
+    #: from this many starts.
+    polish_iterations: int = 10
+    polish_starts: int = 2
 
 
 #: ``GMMBO_ACQUISITION_EFFORT=fast``: a few restarts, samples and iterations, for servers
 #: whose suggestions' quality is not what is measured (the tests', the ``--quick``
 #: benchmarks'); the service's default is ``AcquisitionSettings()``.
 FAST_ACQUISITION = AcquisitionSettings(
-    num_restarts=2, raw_samples=32, max_iterations=15, mc_samples=32, fit_restarts=1
+    num_restarts=2,
+    raw_samples=32,
+    max_iterations=15,
+    mc_samples=32,
+    fit_restarts=1,
+    polish_iterations=5,
+    polish_starts=1,
 )
 
 
@@ -270,8 +281,7 @@ def _acquisition(
 
 def _replace_duplicates(data: StudyData, candidates: Tensor) -> Tensor:
     """Swap candidates that repeat a known or an earlier candidate for fresh Sobol points."""
-    failed = [] if data.failed_x is None else [data.failed_x]
-    known = torch.cat([data.completed_x, data.pending_x, *failed])
+    known = known_points(data)
     out = candidates.clone()
     spare = 0
     for i in range(out.shape[0]):
@@ -328,13 +338,18 @@ def _optimize_seeded(
     count: int,
     settings: AcquisitionSettings,
     bounds: Tensor,
-) -> Tensor:
+    *,
+    every_restart: bool = False,
+) -> tuple[Tensor, Tensor | None]:
     """``optimize_acqf`` over ``bounds`` (``2 x d``) with torch's global generator seeded
     from the study (reproducible raw samples) and restored afterwards; the caller holds
     ``_GLOBAL_RNG``.
 
     Returns:
-        The candidates, ``count x d`` (before reshaping).
+        The candidates, ``count x d`` (before reshaping), and ``None``; with
+        ``every_restart`` (``count`` 1 only) every restart's end point, ``r x 1 x d``, and
+        its acquisition value, ``r``: BoTorch's best is their argmax, so the first row of
+        the argmax is what the call without ``every_restart`` returns.
     """
     torch_state = torch.random.get_rng_state()
     torch.manual_seed(data.seed + data.n_trials)
@@ -345,7 +360,7 @@ def _optimize_seeded(
             warnings.simplefilter("ignore", BadInitialCandidatesWarning)
             warnings.simplefilter("ignore", OptimizationWarning)
             warnings.simplefilter("ignore", RuntimeWarning)
-            candidates, _ = optimize_acqf(
+            candidates, values = optimize_acqf(
                 acquisition,
                 bounds=bounds,
                 q=count,
@@ -360,11 +375,12 @@ def _optimize_seeded(
                     "sample_around_best": True,
                 },
                 sequential=count > 1,
+                return_best_only=not every_restart,
                 retry_on_optimization_warning=False,
             )
     finally:
         torch.random.set_rng_state(torch_state)
-    return candidates
+    return candidates, (values if every_restart else None)
 
 
 def suggest(
@@ -398,11 +414,38 @@ def suggest(
         return Suggestion(_bounded(data, initial_points(data, count)), "sobol")
     if model is None:
         model = fit_study_model(data, warm_start=warm_start, settings=settings)
-    acquisition = _acquisition(data, model, count, settings, others)
+    failures = study_failures(data, failures)
+    acquisition = study_acquisition(data, model, count, settings, failures, others)
+    bounds = search_bounds(data, model)
+    # optimize_acqf draws its raw samples from torch's global generator (its API takes no
+    # generator): seed it, holding a lock, so that two studies asked at once on the
+    # service's threads cannot reseed or restore it under each other.
+    with _GLOBAL_RNG:
+        candidates, _ = _optimize_seeded(data, acquisition, count, settings, bounds)
+    return Suggestion(finish_candidates(data, candidates, count), "gp", model)
+
+
+def study_failures(data: StudyData, failures: FailureModel | None) -> FailureModel | None:
+    """``failures``, or the failure model of ``data`` fitted here if it has failed trials."""
     if failures is None and data.failed_x is not None:
         failures = fit_failure_model(
             data.space, data.completed_x, data.failed_x, seed=data.seed, n_restarts=1
         )
+    return failures
+
+
+def study_acquisition(
+    data: StudyData,
+    model: FittedModel,
+    count: int,
+    settings: AcquisitionSettings,
+    failures: FailureModel | None = None,
+    others: Sequence[FittedModel] = (),
+) -> AcquisitionFunction:
+    """What ``suggest`` maximises for the next ``count`` trials of ``data``: the path's
+    acquisition (``_acquisition``) weighed by the probability of success and penalised
+    beyond the divergence bound, where the study has them."""
+    acquisition = _acquisition(data, model, count, settings, others)
     if failures is not None:
         acquisition = weigh_by_success(acquisition, failures)
     if data.divergence_bound is not None and data.space.centre is not None:
@@ -412,30 +455,67 @@ def suggest(
             data.space.encode(data.space.centre),
             data.divergence_bound,
         )
-    # optimize_acqf draws its raw samples from torch's global generator (its API takes no
-    # generator): seed it, holding a lock, so that two studies asked at once on the
-    # service's threads cannot reseed or restore it under each other.
+    return acquisition
+
+
+def search_bounds(data: StudyData, model: FittedModel) -> Tensor:
+    """``2 x d``: where ``suggest`` searches: the unit cube, or the study's trust region,
+    cut to the training subset's box when the GP is fitted on a local subset."""
     region = region_of(data, model)
     bounds = data.space.bounds if region is None else region.bounds
     if data.training.local:
         bounds = _within_box(bounds, data.training.box())
-    with _GLOBAL_RNG:
-        candidates = _optimize_seeded(data, acquisition, count, settings, bounds)
+    return bounds
+
+
+def finish_candidates(data: StudyData, candidates: Tensor, count: int) -> Tensor:
+    """An optimiser's ``count`` candidates as ``suggest`` returns them (``count x d``):
+    clamped to the cube, within the divergence bound, duplicates of known trials or of
+    each other replaced by fresh Sobol points."""
     candidates = candidates.detach().reshape(count, data.space.dim).clamp(0.0, 1.0)
     if not torch.isfinite(candidates).all():  # pragma: no cover - defensive
         candidates = sobol_points(data, count, skip=data.n_trials + 1000)
     candidates = _bounded(data, candidates)
-    return Suggestion(_bounded(data, _replace_duplicates(data, candidates)), "gp", model)
+    return _bounded(data, _replace_duplicates(data, candidates))
+
+
+def restart_ends(
+    data: StudyData,
+    acquisition: AcquisitionFunction,
+    settings: AcquisitionSettings,
+    bounds: Tensor,
+) -> tuple[Tensor, Tensor]:
+    """``suggest``'s search for one trial, every restart kept: their end points (``r x d``)
+    and acquisition values (``r``). The argmax's row, through ``finish_candidates``, is
+    exactly ``suggest(data, 1)``'s trial (same seed, same raw samples, same optimiser)."""
+    with _GLOBAL_RNG:
+        ends, values = _optimize_seeded(data, acquisition, 1, settings, bounds, every_restart=True)
+    assert values is not None
+    return ends.detach().reshape(-1, data.space.dim), values.detach().reshape(-1)
+
+
+def known_points(data: StudyData) -> Tensor:
+    """``m x d``: every completed, pending and failed trial's vector (what a new trial must
+    not repeat, within ``DUPLICATE_TOLERANCE``)."""
+    failed = [] if data.failed_x is None else [data.failed_x]
+    return torch.cat([data.completed_x, data.pending_x, *failed])
 
 
 __all__ = [
+    "DUPLICATE_TOLERANCE",
     "FAST_ACQUISITION",
     "AcquisitionSettings",
     "StudyData",
     "Suggestion",
     "acquisition_for_effort",
+    "finish_candidates",
     "fit_study_model",
+    "known_points",
     "region_of",
+    "restart_ends",
+    "search_bounds",
+    "study_acquisition",
+    "study_failures",
     "suggest",
     "uses_sobol",
 ]
