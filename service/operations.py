@@ -9,9 +9,10 @@ persists. This layer joins them:
   (``expected_n_trials``); if one was, it recomputes. Within a process one thread
   computes a study's suggestions at a time; across replicas that check keeps them apart.
 * **Asks served together**: asks on one study that arrive while it computes a suggestion
-  wait for it; the next computation serves all of them at once (one snapshot, one model;
-  each ask's trials suggested with the earlier ones' pending, ``bo.batch``), stored one
-  insert per ask, each with the check above.
+  wait for it; the next computation serves all of them at once (one snapshot, one model,
+  one acquisition search: the first trial is the one a single ask would get, the others
+  greedy picks from the search's pool with the earlier ones pending, ``bo.batch``), stored
+  one insert per ask, each with the check above.
 * **Prepared suggestions** (``gmmbo.service.prepared``): after an ask that leaves several
   trials pending, the next asks are computed in the background, so that the workers'
   next asks are served from them without a fit or an acquisition optimisation (within
@@ -65,7 +66,7 @@ from gmmbo.client.schema import (
     TrustRegionSummary,
     feasible,
 )
-from gmmbo.service.bo.batch import suggest_in_turn
+from gmmbo.service.bo.batch import suggest_batch
 from gmmbo.service.bo.errors import BOError, InvalidPolicyError
 from gmmbo.service.bo.model import FittedModel
 from gmmbo.service.bo.relevance import component_relevance
@@ -364,9 +365,10 @@ class StudyOperations:
 
         The model is got first (the slow part: a fit may be waited for); then the asks
         waiting by then are taken, and their trials are suggested together
-        (``bo.batch.suggest_in_turn``: each ask as if asked alone after the earlier ones,
-        their trials pending) and stored, one insert per ask, each checking that no trial
-        was created in between.
+        (``bo.batch.suggest_batch``: one acquisition search, the first trial the one a
+        single ask would get, the others picked from its pool with the earlier ones
+        pending) and stored, one insert per ask, each checking that no trial was created in
+        between.
         """
         unserved: list[_AskTicket] = []
         try:
@@ -457,7 +459,7 @@ class StudyOperations:
             if model is not None
             else []
         )
-        suggestions = suggest_in_turn(
+        suggestions = suggest_batch(
             data,
             [t.count for t in served],
             model=model,
@@ -642,7 +644,7 @@ class StudyOperations:
 
     def _prepare(self, study_id: str, *, idle_only: bool = False) -> None:
         """Suggestions for the asks the study's workers will make next, conditioned on the
-        pending trials (``suggest_in_turn``): with two or more pending, one per pending
+        pending trials (``suggest_batch``): with two or more pending, one per pending
         trial, at most ``prepared_max_lag``, each with the earlier prepared ones pending;
         with none pending, the one ask an idle worker makes next, computed as that ask would
         compute it (for a seeded study on a model fitted on exactly these data), so serving
@@ -672,7 +674,7 @@ class StudyOperations:
             else:
                 model = self.models.current(snapshot.study, data, key, entry)
                 count = min(n_pending, self.settings.prepared_max_lag)
-            suggestions = suggest_in_turn(
+            suggestions = suggest_batch(
                 data,
                 [1] * count,
                 model=model,

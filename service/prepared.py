@@ -3,12 +3,12 @@
 While several workers run one study, what they will ask next is known: each worker with a
 pending trial will tell it and ask again. So after an ask leaves two or more trials pending,
 the service computes that many suggestions on a background thread (at most ``max_lag``;
-``gmmbo.service.bo.batch.suggest_in_turn``: each with the study's pending trials and the
-earlier prepared ones pending) and keeps them here, in this process's memory. And after the
-background refit that a tell starts, a study with nothing pending (its worker is resetting
-its robot) gets its next ask computed on exactly its data, as that ask would compute it. The
-next asks are then served from them in one read and one insert: no fit and no acquisition
-optimisation on the ask's path.
+``gmmbo.service.bo.batch.suggest_batch``: from one acquisition search, each with the
+study's pending trials and the earlier prepared ones pending) and keeps them here, in this
+process's memory. And after the background refit that a tell starts, a study with nothing
+pending (its worker is resetting its robot) gets its next ask computed on exactly its data,
+as that ask would compute it. The next asks are then served from them in one read and one
+insert: no fit and no acquisition optimisation on the ask's path.
 
 A prepared suggestion is served only if, on the snapshot the ask reads:
 
