@@ -13,13 +13,17 @@ policies, synthetic cost), with ``--pending`` of its random policies pending. Fo
 kernel and number of completed trials the GP is fitted once, then, ``repeats`` times each:
 
 * ``cpu_s``: CPU seconds (``time.process_time``, one torch thread) of the ``q`` trials;
-* ``log_ei``: each trial's acquisition value as the service would score it had it been
-  asked alone after the earlier ones (the single-trial acquisition of ``suggest`` with the
-  earlier trials of the same method pending; for the believer, log EI on the GP
-  conditioned on them): the greedy objective both methods maximise, trial by trial. The
-  first is the same for both (the same search); the others show what the pool gives up;
+* ``log_ei``: each trial's acquisition value as a single ask would score it after the
+  earlier ones (the single-trial acquisition of ``suggest`` with the earlier trials of the
+  same method pending; for the believer, log EI on the GP conditioned on them, against
+  the observed best): the objective ``suggest_in_turn`` maximises, trial by trial. The
+  first is the same for both (the same search). The pool's picks after the first count
+  the believed values in the best (``believed_incumbent``), so they score lower here by
+  design: a pick predicted better than every observation repels the next ones;
 * ``first_equal``: whether the first trials are identical; ``min_distance``: the smallest
-  max-norm distance between a trial and any other trial or known point.
+  max-norm distance between a trial and any other trial or known point (in turn, with
+  the observed best as the believer's incumbent, trials predicted better than it cluster:
+  0.005 apart in the unit cube at n = 40).
 
 CPU, not wall time: on a shared machine wall time measures the load as much as the code.
 """
@@ -141,9 +145,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     print(
         "| kernel | n | q | pending | in turn CPU s | pool CPU s | speed-up | first equal | "
-        "log EI in turn (mean of 2..q) | log EI pool (mean of 2..q) | min distance pool |"
+        "log EI in turn (mean of 2..q) | log EI pool (mean of 2..q) | "
+        "min distance in turn | min distance pool |"
     )
-    print("|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|")
     for kernel in args.kernels:
         for n in levels:
             row = measure(space, kernel, n, q, args.pending, repeats, settings)
@@ -153,7 +158,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"| {row['kernel']} | {n} | {q} | {args.pending} | "
                 f"{row['in_turn']['cpu_p50_s']:.2f} | {row['pool']['cpu_p50_s']:.2f} | "
                 f"{row['speedup']:.1f}x | {row['first_equal']} | {rest['in_turn']:.2f} | "
-                f"{rest['pool']:.2f} | {row['pool']['min_distance']:.3f} |",
+                f"{rest['pool']:.2f} | {row['in_turn']['min_distance']:.3f} | "
+                f"{row['pool']['min_distance']:.3f} |",
                 flush=True,
             )
     if args.out:

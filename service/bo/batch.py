@@ -16,9 +16,13 @@ restart's end point. With them it builds a *pool*: the end points, ``raw_samples
 points of the search box, and Gaussian perturbations around the end points and the best
 trials (the regions the acquisition favours). Each next trial is the pool point that
 maximises the acquisition with the earlier picks pending (for a single objective the
-believer's: the GP conditioned on them at its posterior mean, whose variance collapses there,
-so a pick repels the next ones), never within ``DUPLICATE_TOLERANCE`` of a trial or an
-earlier pick, then polished by a few L-BFGS-B iterations. That is BoTorch's
+believer's: the GP conditioned on them at its posterior mean, whose variance collapses
+there, with their believed values counted in the best value, so a pick repels the next ones
+even where the GP predicts an improvement), never within ``DUPLICATE_TOLERANCE`` of a trial
+or an earlier pick, then polished by a few L-BFGS-B iterations. (Without the believed best,
+as ``suggest_in_turn`` does, trials predicted better than every observation keep their
+expected improvement however close they are: at n = 40, q = 8 five of its eight trials were
+within 0.015 of each other in the unit cube.) That is BoTorch's
 ``optimize_acqf_discrete`` (sequential conditioning over a fixed set of choices, each pick
 ``X_pending`` for the next) over a pool seeded by a continuous search, plus a local polish:
 a pool evaluation costs about one raw-sample pass, a polish a third of a search, so the
@@ -168,11 +172,14 @@ def _from_one_search(
         step = dataclasses.replace(
             data, pending_x=torch.cat([data.pending_x, *picks]), n_trials=data.n_trials + k
         )
-        acquisition = study_acquisition(step, model, 1, settings, failures, others)
+        acquisition = study_acquisition(
+            step, model, 1, settings, failures, others, believed_incumbent=True
+        )
         x, values = pick_from_pool(acquisition, pool, values, known_points(step), bounds, settings)
         picks.append(finish_candidates(step, x, 1))
     x = torch.cat(picks)
-    out, start = [], 0
+    out: list[Suggestion] = []
+    start = 0
     for count in counts:
         out.append(Suggestion(x[start : start + count], "gp", model))
         start += count

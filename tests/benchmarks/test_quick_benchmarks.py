@@ -79,3 +79,15 @@ def test_cold_ask_benchmark_quick(tmp_path: Path) -> None:
     assert row["kernel"] == "ppk-smooth" and row["n"] == 12
     assert row["suggest_p50_s"] > 0 and row["pass_ms"] > 0 and row["ops"] > 50
     assert "| ppk-smooth | 12 |" in result.stdout
+
+
+def test_batch_benchmark_quick(tmp_path: Path) -> None:
+    out = tmp_path / "batch.json"
+    result = run_benchmark("benchmarks.batch", "--quick", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["n"] == 12 and row["q"] == 3 and row["first_equal"]
+    for method in ("in_turn", "pool"):
+        assert row[method]["cpu_p50_s"] > 0 and len(row[method]["log_ei"]) == 3
+        assert row[method]["min_distance"] > 1e-6
+    assert "| gmm-ard | 12 | 3 |" in result.stdout

@@ -163,7 +163,7 @@ def test_lazy_picks_equal_picks_from_the_whole_pool(
         step = dataclasses.replace(
             data, pending_x=torch.cat([data.pending_x, picks]), n_trials=data.n_trials + k
         )
-        acquisition = study_acquisition(step, model, 1, settings)
+        acquisition = study_acquisition(step, model, 1, settings, believed_incumbent=True)
         known = known_points(step)
         lazy, values = pick_from_pool(acquisition, pool, values, known, bounds, settings)
         full, _ = pick_from_pool(acquisition, pool, None, known, bounds, settings)
@@ -198,7 +198,6 @@ def test_studies_with_several_outcomes_keep_their_trials_in_turn() -> None:
         n_trials=10,
         outcomes=Outcomes(y, signs=(1.0, -1.0)),
     )
-    kwargs = {"model": models[0], "others": models[1:], "settings": FAST}
-    batch = suggest_batch(data, [1, 1], **kwargs)  # type: ignore[arg-type]
-    in_turn = suggest_in_turn(data, [1, 1], **kwargs)  # type: ignore[arg-type]
+    batch = suggest_batch(data, [1, 1], model=models[0], others=models[1:], settings=FAST)
+    in_turn = suggest_in_turn(data, [1, 1], model=models[0], others=models[1:], settings=FAST)
     assert all(torch.equal(a.x, b.x) for a, b in zip(batch, in_turn, strict=True))
