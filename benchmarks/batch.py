@@ -5,9 +5,10 @@
     python -m benchmarks.batch --quick                  # n = 12, q = 3 (for the tests)
 
 What the service computes when ``q`` asks wait on one study (or one ask wants ``q``
-trials, or it prepares the next ``q`` asks): ``bo.batch.suggest_in_turn`` (each trial a
-full single-ask search with the earlier ones pending: the service before the pool) against
-``bo.batch.suggest_batch`` (one search, the rest greedy picks from its pool). The history
+trials, or it prepares the next ``q`` asks): ``bo.batch.suggest_batch`` with
+``pooled=False`` (each trial a full single-ask search with the earlier ones pending: the
+service before the pool) against the default (one search, the rest greedy picks from its
+pool). The history
 is ``benchmarks.latency``'s (K = 4, D = 3, full covariances, learned weights; random
 policies, synthetic cost), with ``--pending`` of its random policies pending. For each
 kernel and number of completed trials the GP is fitted once, then, ``repeats`` times each:
@@ -16,7 +17,7 @@ kernel and number of completed trials the GP is fitted once, then, ``repeats`` t
 * ``log_ei``: each trial's acquisition value as a single ask would score it after the
   earlier ones (the single-trial acquisition of ``suggest`` with the earlier trials of the
   same method pending; for the believer, log EI on the GP conditioned on them, against
-  the observed best): the objective ``suggest_in_turn`` maximises, trial by trial. The
+  the observed best): the objective the trials in turn maximise, trial by trial. The
   first is the same for both (the same search). The pool's picks after the first count
   the believed values in the best (``believed_incumbent``), so they score lower here by
   design: a pick predicted better than every observation repels the next ones;
@@ -39,13 +40,14 @@ from typing import Any
 
 import torch
 
-from benchmarks.latency import N_INITIAL, benchmark_spec, make_history
+from benchmarks.cold_ask import history_study
+from benchmarks.latency import benchmark_spec
 from benchmarks.machine_info import describe, git_revision
 from benchmarks.results import write_json
 from gmmbo.client.schema import KernelName
-from gmmbo.service.bo.batch import suggest_batch, suggest_in_turn
+from gmmbo.service.bo.batch import suggest_batch
 from gmmbo.service.bo.model import FittedModel
-from gmmbo.service.bo.space import DTYPE, PolicySpace
+from gmmbo.service.bo.space import PolicySpace
 from gmmbo.service.bo.suggest import (
     AcquisitionSettings,
     StudyData,
@@ -55,7 +57,8 @@ from gmmbo.service.bo.suggest import (
     study_acquisition,
 )
 
-METHODS = {"in_turn": suggest_in_turn, "pool": suggest_batch}
+#: Each method's ``pooled``: in turn (a full search per trial) or from one search's pool.
+METHODS = {"in_turn": False, "pool": True}
 
 
 def greedy_log_ei(
@@ -83,28 +86,17 @@ def measure(
     repeats: int,
     settings: AcquisitionSettings,
 ) -> dict[str, Any]:
-    history = make_history(space, n + n_pending)
-    x = space.encode(history.policies)
-    y = torch.tensor(history.values, dtype=DTYPE)
-    data = StudyData(
-        space=space,
-        kernel=kernel,
-        goal="minimize",
-        n_initial=N_INITIAL,
-        seed=0,
-        completed_x=x[:n],
-        completed_y=y[:n],
-        pending_x=x[n:],
-        n_trials=n + n_pending,
-    )
+    data = history_study(space, kernel, n, n_pending)
     model = fit_study_model(data, settings=settings)
     row: dict[str, Any] = {"kernel": model.kernel, "n": n, "q": q, "pending": n_pending}
     trials: dict[str, torch.Tensor] = {}
-    for name, method in METHODS.items():
+    for name, pooled in METHODS.items():
         seconds = []
         for _ in range(repeats):
             start = time.process_time()
-            suggestions = method(data, [1] * q, model=model, settings=settings)
+            suggestions = suggest_batch(
+                data, [1] * q, model=model, settings=settings, pooled=pooled
+            )
             seconds.append(time.process_time() - start)
         picked = torch.cat([s.x for s in suggestions])
         trials[name] = picked

@@ -54,25 +54,31 @@ def top_level_ops(function: Any) -> int:
     )
 
 
-def measure(
-    space: PolicySpace, kernel: KernelName, n: int, repeats: int, passes: int
-) -> dict[str, Any]:
-    history = make_history(space, n)
+def history_study(space: PolicySpace, kernel: KernelName, n: int, n_pending: int = 0) -> StudyData:
+    """``benchmarks.latency``'s history as a study: its first ``n`` policies completed, the
+    next ``n_pending`` pending."""
+    history = make_history(space, n + n_pending)
     x = space.encode(history.policies)
     y = torch.tensor(history.values, dtype=DTYPE)
-    data = StudyData(
+    return StudyData(
         space=space,
         kernel=kernel,
         goal="minimize",
         n_initial=N_INITIAL,
         seed=0,
-        completed_x=x,
-        completed_y=y,
-        pending_x=x[:0],
-        n_trials=n,
+        completed_x=x[:n],
+        completed_y=y[:n],
+        pending_x=x[n:],
+        n_trials=n + n_pending,
     )
+
+
+def measure(
+    space: PolicySpace, kernel: KernelName, n: int, repeats: int, passes: int
+) -> dict[str, Any]:
+    data = history_study(space, kernel, n)
     model = fit_study_model(data)
-    acquisition = CachedPosteriorLogEI(model.model, best_f=y.min(), maximize=False)
+    acquisition = CachedPosteriorLogEI(model.model, best_f=data.completed_y.min(), maximize=False)
     candidates = space.sample(4, seed=5).unsqueeze(-2)
 
     def one_pass() -> None:

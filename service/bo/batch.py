@@ -6,8 +6,8 @@ study needs ``q >= 2`` trials at once on one model. Three ways to get them, meas
 q = 4, n = 40 (K = 3, D = 2, ``gmm-ard``, default effort):
 
 * joint qLogNEI (BoTorch's ``optimize_acqf`` with ``q``): 37 s of CPU;
-* each trial as a single ask after the earlier ones (``suggest_in_turn``: the Kriging
-  believer, one full ``optimize_acqf`` per trial): 7.9 s, ``q`` times a single ask;
+* each trial as a single ask after the earlier ones (``suggest_batch(pooled=False)``: the
+  Kriging believer, one full ``optimize_acqf`` per trial): 7.9 s, ``q`` times a single ask;
 * :func:`suggest_batch`: the first trial's search, kept whole, then greedy picks.
 
 :func:`suggest_batch` runs the first trial's search exactly as a single ask would
@@ -20,7 +20,7 @@ believer's: the GP conditioned on them at its posterior mean, whose variance col
 there, with their believed values counted in the best value, so a pick repels the next ones
 even where the GP predicts an improvement), never within ``DUPLICATE_TOLERANCE`` of a trial
 or an earlier pick, then polished by a few L-BFGS-B iterations. (Without the believed best,
-as ``suggest_in_turn`` does, trials predicted better than every observation keep their
+as the trials in turn have it, trials predicted better than every observation keep their
 expected improvement however close they are: at n = 40, q = 8 five of its eight trials were
 within 0.015 of each other in the unit cube.) That is BoTorch's
 ``optimize_acqf_discrete`` (sequential conditioning over a fixed set of choices, each pick
@@ -77,41 +77,6 @@ CHUNK = 512
 SCREEN = 32
 
 
-def suggest_in_turn(
-    data: StudyData,
-    counts: Sequence[int],
-    *,
-    model: FittedModel | None = None,
-    settings: AcquisitionSettings | None = None,
-    failures: FailureModel | None = None,
-    others: Sequence[FittedModel] = (),
-) -> list[Suggestion]:
-    """One suggestion per ask, ``counts[i] x d`` each, in the order of ``counts``: each as
-    if asked alone right after the earlier ones (their trials pending, the Sobol index and
-    seed that asks one after the other would have had), ``suggest`` each time.
-
-    Args:
-        data: the study as the first ask sees it.
-        counts: each ask's number of trials.
-        model: a GP fitted on ``data``'s completed trials (needed once any ask is past the
-            initial design; ``suggest`` fits one otherwise).
-        failures: the failure model of ``data`` (see ``suggest``).
-        others: the GPs of the study's other modelled metrics (see ``suggest``).
-    """
-    out: list[Suggestion] = []
-    pending = data.pending_x
-    for count in counts:
-        step = dataclasses.replace(
-            data, pending_x=pending, n_trials=data.n_trials + sum(s.x.shape[0] for s in out)
-        )
-        suggestion = suggest(
-            step, count, model=model, settings=settings, failures=failures, others=others
-        )
-        out.append(suggestion)
-        pending = torch.cat([pending, suggestion.x])
-    return out
-
-
 def suggest_batch(
     data: StudyData,
     counts: Sequence[int],
@@ -120,16 +85,26 @@ def suggest_batch(
     settings: AcquisitionSettings | None = None,
     failures: FailureModel | None = None,
     others: Sequence[FittedModel] = (),
+    pooled: bool = True,
 ) -> list[Suggestion]:
-    """One suggestion per ask, ``counts[i] x d`` each, in the order of ``counts``, from one
-    acquisition search (the module's docstring).
+    """One suggestion per ask, ``counts[i] x d`` each, in the order of ``counts``.
 
-    The asks still in the initial design get their Sobol points (as ``suggest_in_turn``);
-    the trials after them come from one search and its pool. With one trial in all (or
-    several objectives, or outcome constraints) this is ``suggest_in_turn``: a single ask's
-    suggestion does not change.
+    The asks still in the initial design get their Sobol points, each as if asked alone
+    right after the earlier ones (their trials pending, the Sobol index that asks one after
+    the other would have had). The trials after them come from one acquisition search and
+    its pool (the module's docstring). With one trial in all, or several objectives, or
+    outcome constraints, or without ``pooled``, every ask is ``suggest``'s in turn, as if
+    asked alone after the earlier ones (a full search each: what the service did before the
+    pool): a single ask's suggestion does not change.
 
-    Args: as ``suggest_in_turn``.
+    Args:
+        data: the study as the first ask sees it.
+        counts: each ask's number of trials.
+        model: a GP fitted on ``data``'s completed trials (needed once any ask is past the
+            initial design; fitted here otherwise).
+        failures: the failure model of ``data`` (see ``suggest``).
+        others: the GPs of the study's other modelled metrics (see ``suggest``).
+        pooled: the trials past the initial design from one search (else in turn).
     """
     settings = settings or AcquisitionSettings()
     out: list[Suggestion] = []
@@ -138,7 +113,7 @@ def suggest_batch(
         step = dataclasses.replace(
             data, pending_x=pending, n_trials=data.n_trials + sum(s.x.shape[0] for s in out)
         )
-        if sum(counts[i:]) >= 2 and data.outcomes is None and not uses_sobol(step):
+        if pooled and sum(counts[i:]) >= 2 and data.outcomes is None and not uses_sobol(step):
             out.extend(_from_one_search(step, counts[i:], model, settings, failures, others))
             break
         suggestion = suggest(
@@ -292,4 +267,4 @@ def pick_from_pool(
     return best, values
 
 
-__all__ = ["candidate_pool", "pick_from_pool", "pool_values", "suggest_batch", "suggest_in_turn"]
+__all__ = ["candidate_pool", "pick_from_pool", "pool_values", "suggest_batch"]

@@ -13,12 +13,11 @@ from gmmbo.service.bo.batch import (
     pick_from_pool,
     pool_values,
     suggest_batch,
-    suggest_in_turn,
 )
 from gmmbo.service.bo.model import FittedModel
 from gmmbo.service.bo.outcomes import Outcomes
 from gmmbo.service.bo.selection import fit_gp
-from gmmbo.service.bo.space import DTYPE, PolicySpace
+from gmmbo.service.bo.space import DTYPE
 from gmmbo.service.bo.suggest import (
     DUPLICATE_TOLERANCE,
     FAST_ACQUISITION,
@@ -31,31 +30,14 @@ from gmmbo.service.bo.suggest import (
     suggest,
 )
 from tests.bo.conftest import make_space
+from tests.bo.test_suggest import study_data as suggest_study_data
 
 FAST = FAST_ACQUISITION
 SPACE = make_space(n_components=2, n_dims=2, covariance="diagonal", weights="equal")
 
 
-def objective(space: PolicySpace, x: torch.Tensor) -> torch.Tensor:
-    means = space.decode(x).means
-    return ((means[..., 1, :] - 0.3) ** 2).sum(-1)
-
-
 def study_data(n_completed: int, n_pending: int = 0, **kw: object) -> StudyData:
-    x = SPACE.sample(n_completed + n_pending, seed=11)
-    base = {
-        "space": SPACE,
-        "kernel": "gmm-ard",
-        "goal": "minimize",
-        "n_initial": 4,
-        "seed": 3,
-        "completed_x": x[:n_completed],
-        "completed_y": objective(SPACE, x[:n_completed]),
-        "pending_x": x[n_completed:],
-        "n_trials": n_completed + n_pending,
-    }
-    base.update(kw)
-    return StudyData(**base)  # type: ignore[arg-type]
+    return suggest_study_data(SPACE, n_completed, n_pending, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -181,23 +163,15 @@ def test_the_pool_lies_in_the_search_box(fitted: tuple[StudyData, FittedModel]) 
 
 
 def test_studies_with_several_outcomes_keep_their_trials_in_turn() -> None:
-    x = SPACE.sample(10, seed=5)
+    data = study_data(10, kernel="euclidean", goal="maximize")
+    x = data.completed_x
     y = torch.stack([x[:, 0], (x[:, 0] - 0.3) ** 2 + x[:, 1]], -1)
     models = [
         fit_gp(SPACE, "euclidean", x, y[:, j : j + 1], n_restarts=1, seed=0) for j in range(2)
     ]
-    data = StudyData(
-        space=SPACE,
-        kernel="euclidean",
-        goal="maximize",
-        n_initial=4,
-        seed=1,
-        completed_x=x,
-        completed_y=y[:, 0],
-        pending_x=x[:0],
-        n_trials=10,
-        outcomes=Outcomes(y, signs=(1.0, -1.0)),
-    )
+    data = dataclasses.replace(data, completed_y=y[:, 0], outcomes=Outcomes(y, signs=(1.0, -1.0)))
     batch = suggest_batch(data, [1, 1], model=models[0], others=models[1:], settings=FAST)
-    in_turn = suggest_in_turn(data, [1, 1], model=models[0], others=models[1:], settings=FAST)
+    in_turn = suggest_batch(
+        data, [1, 1], model=models[0], others=models[1:], settings=FAST, pooled=False
+    )
     assert all(torch.equal(a.x, b.x) for a, b in zip(batch, in_turn, strict=True))

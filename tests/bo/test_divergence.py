@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from gmmbo.client.schema import GMMPolicy, ObjectiveSpec, SpaceSpec, StudyCreate
+from gmmbo.service.bo.batch import suggest_batch
 from gmmbo.service.bo.divergence import distance_to_centre, within_bound
 from gmmbo.service.bo.space import DTYPE, PolicySpace
 from gmmbo.service.bo.suggest import FAST_ACQUISITION, StudyData, suggest
@@ -65,6 +66,11 @@ def test_every_suggestion_of_a_bounded_study_is_within_the_bound() -> None:
     gp = suggest(data(6, design.x, y, BOUND), settings=FAST_ACQUISITION)
     assert gp.source == "gp"
     assert float(distance_to_centre(SPACE, gp.x, centre).max()) <= BOUND + 1e-9
+    # Several trials at once: one search, the others from its pool, each within the bound.
+    batch = suggest_batch(data(6, design.x, y, BOUND), [1, 3], settings=FAST_ACQUISITION)
+    x = torch.cat([s.x for s in batch])
+    assert x.shape == (4, SPACE.dim) and [s.source for s in batch] == ["gp", "gp"]
+    assert float(distance_to_centre(SPACE, x, centre).max()) <= BOUND + 1e-9
 
 
 def test_a_bound_needs_a_centre_to_bound_the_distance_from() -> None:

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from gmmbo.client.schema import SpaceSpec, TrustRegionSpec
+from gmmbo.service.bo.batch import suggest_batch
 from gmmbo.service.bo.space import DTYPE, PolicySpace
 from gmmbo.service.bo.suggest import FAST_ACQUISITION, StudyData, suggest
 from gmmbo.service.bo.trust_region import TrustRegion, trust_region
@@ -112,3 +113,6 @@ def test_a_gp_ask_with_a_trust_region_stays_inside_its_box() -> None:
     )
     # The box is what keeps it there: without it the same ask goes elsewhere.
     assert not torch.allclose(inside.x, free.x, atol=1e-6)
+    # Several trials at once (one search and its pool) stay in it too.
+    batch = torch.cat([s.x for s in suggest_batch(data, [1, 2, 1], settings=FAST_ACQUISITION)])
+    assert bool(((batch >= region.bounds[0] - 1e-9) & (batch <= region.bounds[1] + 1e-9)).all())
