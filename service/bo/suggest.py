@@ -11,6 +11,10 @@
   the same or a near-same policy. Batches are built greedily (sequential optimisation).
   A single ask while other trials are pending uses a Kriging believer by default (see
   ``AcquisitionSettings.pending_strategy``): as safe against duplicates, and 5x cheaper.
+  The service's batches (asks served together, asks of several trials, prepared asks)
+  come from ``gmmbo.service.bo.batch``: this search for the first trial, the others
+  greedy picks from its pool, built from the parts below (``study_acquisition``,
+  ``search_bounds``, ``restart_ends``, ``finish_candidates``).
 * A study with several objectives or outcome constraints has one GP per metric and its
   own acquisition (qLogNEHVI, constrained LogEI or qLogNEI with every pending trial as
   ``X_pending``; no believer): ``gmmbo.service.bo.outcomes``.
@@ -66,7 +70,8 @@ class AcquisitionSettings:
     mc_samples: int = 128
     #: A single ask while other trials are pending: ``"believer"`` (LogEI on the GP
     #: conditioned on the pending trials at their posterior mean) or ``"qlognei"``
-    #: (qLogNEI with them as ``X_pending``). Batches always use qLogNEI.
+    #: (qLogNEI with them as ``X_pending``). ``suggest`` with ``count >= 2`` uses qLogNEI;
+    #: the service's batches are ``bo.batch``'s (this single-trial acquisition, greedily).
     pending_strategy: Literal["believer", "qlognei"] = "believer"
     fit_restarts: int = 2
     #: Trials after the first of a batch (``gmmbo.service.bo.batch.suggest_batch``): the
@@ -356,7 +361,7 @@ def _optimize_seeded(
     Returns:
         The candidates, ``count x d`` (before reshaping), and ``None``; with
         ``every_restart`` (``count`` 1 only) every restart's end point, ``r x 1 x d``, and
-        its acquisition value, ``r``: BoTorch's best is their argmax, so the first row of
+        its acquisition value, ``r``: BoTorch's best is their argmax, so the end point at
         the argmax is what the call without ``every_restart`` returns.
     """
     torch_state = torch.random.get_rng_state()
