@@ -73,8 +73,12 @@ SCALES = (0.02, 0.1)
 BEST_TRIALS = 5
 #: Pool points evaluated per acquisition call (memory: ``chunk x n`` cross kernels).
 CHUNK = 512
-#: Pool points evaluated again for each pick after the second (``pick_from_pool``).
+#: Pool points evaluated again for each pick after the second (``pick_from_pool``), and
+#: how far (log units) a point's old value may lie below the best's and still be evaluated
+#: again: the believer's GP re-standardises its outcomes with each pick, which raised values
+#: by up to 0.72 (a factor 2 in EI) at n = 12.
 SCREEN = 32
+LAZY_MARGIN = 1.0
 
 
 def suggest_batch(
@@ -211,11 +215,12 @@ def pick_from_pool(
 
     ``values``: the pool's values under the previous pick's acquisition (``p``), or
     ``None`` to evaluate the whole pool. With the believer, a pick pending only lowers the
-    acquisition (the GP's mean stays, its variance shrinks; up to the outcome's
-    re-standardisation), so the old values bound the new ones from above and only the best
-    of them are evaluated again (lazy greedy): the ``SCREEN`` best, then more until the best
-    ``polish_starts`` are all fresh. For an acquisition where that does not hold exactly
-    (qLogNEI) this is a screen of the pool by its last values.
+    acquisition (the GP's mean stays, its variance shrinks, the best value can only rise),
+    up to the outcome's re-standardisation, so the old values bound the new ones from
+    above to within ``LAZY_MARGIN`` and only the best of them are evaluated again (lazy
+    greedy): the ``SCREEN`` best, then every one within the margin of the best
+    ``polish_starts``. For an acquisition where that does not hold (qLogNEI) this is a
+    screen of the pool by its last values.
 
     Returns:
         The point, ``d`` (the caller still checks the polished point for duplicates:
@@ -233,15 +238,14 @@ def pick_from_pool(
         values = values.masked_fill(near, float("-inf"))
         fresh |= near
     n_starts = min(max(1, settings.polish_starts), pool.shape[0])
-    size = min(SCREEN, pool.shape[0])
-    while True:
-        top = values.topk(size).indices
-        stale = top[~fresh[top]]
-        if stale.numel() == 0:
-            break
+    stale = values.topk(min(SCREEN, pool.shape[0])).indices
+    stale = stale[~fresh[stale]]
+    while stale.numel():
         values[stale] = pool_values(acquisition, pool[stale])
         fresh[stale] = True
-        size = n_starts
+        # Every point whose old value, plus the margin, could beat the starts is fresh.
+        threshold = values.topk(n_starts).values[-1] - LAZY_MARGIN
+        stale = torch.nonzero(~fresh & (values > threshold)).flatten()
     starts = values.topk(n_starts).indices
     best = pool[starts[0]]
     if settings.polish_iterations <= 0 or not torch.isfinite(values[starts[0]]):
