@@ -25,8 +25,12 @@ expected improvement however close they are: at n = 40, q = 8 five of its eight 
 within 0.015 of each other in the unit cube.) That is BoTorch's
 ``optimize_acqf_discrete`` (sequential conditioning over a fixed set of choices, each pick
 ``X_pending`` for the next) over a pool seeded by a continuous search, plus a local polish:
-a pool evaluation costs about one raw-sample pass, a polish a third of a search, so the
-trials after the first cost a fraction of a search each. The local-penalisation idea of
+a pool evaluation costs about one raw-sample pass (and after the second pick only its best
+points are evaluated again), a polish a third of a search, so the trials after the first
+cost a fraction of a search each. Measured with ``benchmarks.batch`` (K = 4, D = 3, 4
+pending, q = 8, default effort, CPU on one thread, a machine at load 10-12): ``gmm-ard``
+2.80 s in turn against 1.41 s at n = 40, 4.36 s against 1.72 s at n = 100; ``trajectory``
+and ``ppk-smooth`` at n = 16: 2.16 s against 1.01 s, 1.85 s against 1.18 s. The local-penalisation idea of
 González et al. (2016, "Batch Bayesian optimization via local penalization": one
 acquisition, its maximisers repelled by the batch so far) is the same trade; the believer
 gives the repulsion from the GP itself instead of a Lipschitz estimate.
