@@ -30,10 +30,10 @@ points are evaluated again), a polish a third of a search, so the trials after t
 cost a fraction of a search each. Measured with ``benchmarks.batch`` (K = 4, D = 3, 4
 pending, q = 8, default effort, CPU on one thread, a machine at load 10-12): ``gmm-ard``
 2.80 s in turn against 1.41 s at n = 40, 4.36 s against 1.72 s at n = 100; ``trajectory``
-and ``ppk-smooth`` at n = 16: 2.16 s against 1.01 s, 1.85 s against 1.18 s. The local-penalisation idea of
-González et al. (2016, "Batch Bayesian optimization via local penalization": one
-acquisition, its maximisers repelled by the batch so far) is the same trade; the believer
-gives the repulsion from the GP itself instead of a Lipschitz estimate.
+and ``ppk-smooth`` at n = 16: 2.16 s against 1.01 s, 1.85 s against 1.18 s. The
+local-penalisation idea of González et al. (2016, "Batch Bayesian optimization via local
+penalization": one acquisition, its maximisers repelled by the batch so far) is the same
+trade; the believer gives the repulsion from the GP itself instead of a Lipschitz estimate.
 
 Studies with several objectives or outcome constraints keep the trials in turn (their
 acquisitions are MC functions with the pending trials as ``X_pending``; no believer).
