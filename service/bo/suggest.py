@@ -11,6 +11,10 @@
   the same or a near-same policy. Batches are built greedily (sequential optimisation).
   A single ask while other trials are pending uses a Kriging believer by default (see
   ``AcquisitionSettings.pending_strategy``): as safe against duplicates, and 5x cheaper.
+  The service's batches (asks served together, asks of several trials, prepared asks)
+  come from ``gmmbo.service.bo.batch``: this search for the first trial, the others
+  greedy picks from its pool, built from the parts below (``study_acquisition``,
+  ``search_bounds``, ``restart_ends``, ``finish_candidates``).
 * A study with several objectives or outcome constraints has one GP per metric and its
   own acquisition (qLogNEHVI, constrained LogEI or qLogNEI with every pending trial as
   ``X_pending``; no believer): ``gmmbo.service.bo.outcomes``.
@@ -67,16 +71,28 @@ class AcquisitionSettings:
     mc_samples: int = 128
     #: A single ask while other trials are pending: ``"believer"`` (LogEI on the GP
     #: conditioned on the pending trials at their posterior mean) or ``"qlognei"``
-    #: (qLogNEI with them as ``X_pending``). Batches always use qLogNEI.
+    #: (qLogNEI with them as ``X_pending``). ``suggest`` with ``count >= 2`` uses qLogNEI;
+    #: the service's batches are ``bo.batch``'s (this single-trial acquisition, greedily).
     pending_strategy: Literal["believer", "qlognei"] = "believer"
     fit_restarts: int = 2
+    #: Trials after the first of a batch (``gmmbo.service.bo.batch.suggest_batch``): the
+    #: best pool points polished by this many L-BFGS-B iterations (0: the pool point as is)
+    #: from this many starts.
+    polish_iterations: int = 10
+    polish_starts: int = 2
 
 
 #: ``GMMBO_ACQUISITION_EFFORT=fast``: a few restarts, samples and iterations, for servers
 #: whose suggestions' quality is not what is measured (the tests', the ``--quick``
 #: benchmarks'); the service's default is ``AcquisitionSettings()``.
 FAST_ACQUISITION = AcquisitionSettings(
-    num_restarts=2, raw_samples=32, max_iterations=15, mc_samples=32, fit_restarts=1
+    num_restarts=2,
+    raw_samples=32,
+    max_iterations=15,
+    mc_samples=32,
+    fit_restarts=1,
+    polish_iterations=5,
+    polish_starts=1,
 )
 
 
@@ -212,12 +228,18 @@ def _acquisition(
     count: int,
     settings: AcquisitionSettings,
     others: Sequence[FittedModel] = (),
+    *,
+    believed_incumbent: bool = False,
 ) -> AcquisitionFunction:
     """The (log-valued) acquisition function of the next ``count`` trials.
 
     Args:
         model: the GP of ``completed_y``; others: with ``data.outcomes``, the GPs of its
             other columns, in order.
+        believed_incumbent: the believer's best value counts the pending trials' believed
+            values too (Ginsbourger et al.'s believer: the fantasies are data), so that a
+            pending trial predicted better than every observation repels the next one
+            (``bo.batch``'s picks after the first; a single ask keeps the observed best).
     """
     if data.outcomes is not None:
         # Pruning the baseline draws from torch's global generator: seeded, so that a
@@ -255,6 +277,8 @@ def _acquisition(
             train_yvar=data.yvar_column(data.pending_x.shape[0]),
         )
         if believer is not None:
+            if believed_incumbent:
+                best = (data.sign * torch.cat([data.completed_y, believed])).max() * data.sign
             return CachedPosteriorLogEI(believer.model, best_f=best, maximize=maximize)
     sampler = SobolQMCNormalSampler(
         sample_shape=torch.Size([settings.mc_samples]), seed=data.seed + data.n_trials
@@ -271,8 +295,7 @@ def _acquisition(
 
 def _replace_duplicates(data: StudyData, candidates: Tensor) -> Tensor:
     """Swap candidates that repeat a known or an earlier candidate for fresh Sobol points."""
-    failed = [] if data.failed_x is None else [data.failed_x]
-    known = torch.cat([data.completed_x, data.pending_x, *failed])
+    known = known_points(data)
     out = candidates.clone()
     spare = 0
     for i in range(out.shape[0]):
@@ -352,13 +375,18 @@ def _optimize_seeded(
     count: int,
     settings: AcquisitionSettings,
     bounds: Tensor,
-) -> Tensor:
+    *,
+    every_restart: bool = False,
+) -> tuple[Tensor, Tensor | None]:
     """``optimize_acqf`` over ``bounds`` (``2 x d``) with torch's global generator seeded
     from the study (reproducible raw samples) and restored afterwards; the caller holds
     ``_GLOBAL_RNG``.
 
     Returns:
-        The candidates, ``count x d`` (before reshaping).
+        The candidates, ``count x d`` (before reshaping), and ``None``; with
+        ``every_restart`` (``count`` 1 only) every restart's end point, ``r x 1 x d``, and
+        its acquisition value, ``r``: BoTorch's best is their argmax, so the end point at
+        the argmax is what the call without ``every_restart`` returns.
     """
     torch_state = torch.random.get_rng_state()
     torch.manual_seed(data.seed + data.n_trials)
@@ -369,7 +397,7 @@ def _optimize_seeded(
             warnings.simplefilter("ignore", BadInitialCandidatesWarning)
             warnings.simplefilter("ignore", OptimizationWarning)
             warnings.simplefilter("ignore", RuntimeWarning)
-            candidates, _ = optimize_acqf(
+            candidates, values = optimize_acqf(
                 acquisition,
                 bounds=bounds,
                 q=count,
@@ -384,12 +412,13 @@ def _optimize_seeded(
                     "sample_around_best": True,
                 },
                 sequential=count > 1,
+                return_best_only=not every_restart,
                 retry_on_optimization_warning=False,
                 gen_candidates=_gen_candidates,
             )
     finally:
         torch.random.set_rng_state(torch_state)
-    return candidates
+    return candidates, (values if every_restart else None)
 
 
 def suggest(
@@ -423,11 +452,43 @@ def suggest(
         return Suggestion(_bounded(data, initial_points(data, count)), "sobol")
     if model is None:
         model = fit_study_model(data, warm_start=warm_start, settings=settings)
-    acquisition = _acquisition(data, model, count, settings, others)
+    failures = study_failures(data, failures)
+    acquisition = study_acquisition(data, model, count, settings, failures, others)
+    bounds = search_bounds(data, model)
+    # optimize_acqf draws its raw samples from torch's global generator (its API takes no
+    # generator): seed it, holding a lock, so that two studies asked at once on the
+    # service's threads cannot reseed or restore it under each other.
+    with _GLOBAL_RNG:
+        candidates, _ = _optimize_seeded(data, acquisition, count, settings, bounds)
+    return Suggestion(finish_candidates(data, candidates, count), "gp", model)
+
+
+def study_failures(data: StudyData, failures: FailureModel | None) -> FailureModel | None:
+    """``failures``, or the failure model of ``data`` fitted here if it has failed trials."""
     if failures is None and data.failed_x is not None:
         failures = fit_failure_model(
             data.space, data.completed_x, data.failed_x, seed=data.seed, n_restarts=1
         )
+    return failures
+
+
+def study_acquisition(
+    data: StudyData,
+    model: FittedModel,
+    count: int,
+    settings: AcquisitionSettings,
+    failures: FailureModel | None = None,
+    others: Sequence[FittedModel] = (),
+    *,
+    believed_incumbent: bool = False,
+) -> AcquisitionFunction:
+    """What ``suggest`` maximises for the next ``count`` trials of ``data``: the path's
+    acquisition (``_acquisition``, which see for ``believed_incumbent``) weighed by the
+    probability of success and penalised beyond the divergence bound, where the study has
+    them."""
+    acquisition = _acquisition(
+        data, model, count, settings, others, believed_incumbent=believed_incumbent
+    )
     if failures is not None:
         acquisition = weigh_by_success(acquisition, failures)
     if data.divergence_bound is not None and data.space.centre is not None:
@@ -437,30 +498,67 @@ def suggest(
             data.space.encode(data.space.centre),
             data.divergence_bound,
         )
-    # optimize_acqf draws its raw samples from torch's global generator (its API takes no
-    # generator): seed it, holding a lock, so that two studies asked at once on the
-    # service's threads cannot reseed or restore it under each other.
+    return acquisition
+
+
+def search_bounds(data: StudyData, model: FittedModel) -> Tensor:
+    """``2 x d``: where ``suggest`` searches: the unit cube, or the study's trust region,
+    cut to the training subset's box when the GP is fitted on a local subset."""
     region = region_of(data, model)
     bounds = data.space.bounds if region is None else region.bounds
     if data.training.local:
         bounds = _within_box(bounds, data.training.box())
-    with _GLOBAL_RNG:
-        candidates = _optimize_seeded(data, acquisition, count, settings, bounds)
+    return bounds
+
+
+def finish_candidates(data: StudyData, candidates: Tensor, count: int) -> Tensor:
+    """An optimiser's ``count`` candidates as ``suggest`` returns them (``count x d``):
+    clamped to the cube, within the divergence bound, duplicates of known trials or of
+    each other replaced by fresh Sobol points."""
     candidates = candidates.detach().reshape(count, data.space.dim).clamp(0.0, 1.0)
     if not torch.isfinite(candidates).all():  # pragma: no cover - defensive
         candidates = sobol_points(data, count, skip=data.n_trials + 1000)
     candidates = _bounded(data, candidates)
-    return Suggestion(_bounded(data, _replace_duplicates(data, candidates)), "gp", model)
+    return _bounded(data, _replace_duplicates(data, candidates))
+
+
+def restart_ends(
+    data: StudyData,
+    acquisition: AcquisitionFunction,
+    settings: AcquisitionSettings,
+    bounds: Tensor,
+) -> tuple[Tensor, Tensor]:
+    """``suggest``'s search for one trial, every restart kept: their end points (``r x d``)
+    and acquisition values (``r``). The argmax's row, through ``finish_candidates``, is
+    exactly ``suggest(data, 1)``'s trial (same seed, same raw samples, same optimiser)."""
+    with _GLOBAL_RNG:
+        ends, values = _optimize_seeded(data, acquisition, 1, settings, bounds, every_restart=True)
+    assert values is not None
+    return ends.detach().reshape(-1, data.space.dim), values.detach().reshape(-1)
+
+
+def known_points(data: StudyData) -> Tensor:
+    """``m x d``: every completed, pending and failed trial's vector (what a new trial must
+    not repeat, within ``DUPLICATE_TOLERANCE``)."""
+    failed = [] if data.failed_x is None else [data.failed_x]
+    return torch.cat([data.completed_x, data.pending_x, *failed])
 
 
 __all__ = [
+    "DUPLICATE_TOLERANCE",
     "FAST_ACQUISITION",
     "AcquisitionSettings",
     "StudyData",
     "Suggestion",
     "acquisition_for_effort",
+    "finish_candidates",
     "fit_study_model",
+    "known_points",
     "region_of",
+    "restart_ends",
+    "search_bounds",
+    "study_acquisition",
+    "study_failures",
     "suggest",
     "uses_sobol",
 ]
