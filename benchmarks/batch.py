@@ -16,15 +16,13 @@ kernel and number of completed trials the GP is fitted once, then, ``repeats`` t
 * ``cpu_s``: CPU seconds (``time.process_time``, one torch thread) of the ``q`` trials;
 * ``log_ei``: each trial's acquisition value as a single ask would score it after the
   earlier ones (the single-trial acquisition of ``suggest`` with the earlier trials of the
-  same method pending; for the believer, log EI on the GP conditioned on them, against
-  the observed best): the objective the trials in turn maximise, trial by trial. The
-  first is the same for both (the same search). The pool's picks after the first count
-  the believed values in the best (``believed_incumbent``), so they score lower here by
-  design: a pick predicted better than every observation repels the next ones;
+  same method pending; for the believer, log EI on the GP conditioned on them, with
+  their believed values counted in the best): the objective the trials in turn maximise,
+  trial by trial. The first is the same for both (the same search);
 * ``first_equal``: whether the first trials are identical; ``min_distance``: the smallest
-  max-norm distance between a trial and any other trial or known point (in turn, with
-  the observed best as the believer's incumbent, trials predicted better than it cluster:
-  0.005 apart in the unit cube at n = 40).
+  max-norm distance between a trial and any other trial or known point (before session
+  10 the believer's best was the observed one, and trials predicted better than it
+  clustered: 0.005 apart in the unit cube at n = 40).
 
 CPU, not wall time: on a shared machine wall time measures the load as much as the code.
 """

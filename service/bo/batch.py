@@ -20,9 +20,9 @@ believer's: the GP conditioned on them at its posterior mean, whose variance col
 there, with their believed values counted in the best value, so a pick repels the next ones
 even where the GP predicts an improvement), never within ``DUPLICATE_TOLERANCE`` of a trial
 or an earlier pick, then polished by a few L-BFGS-B iterations. (Without the believed best,
-as the trials in turn have it, trials predicted better than every observation keep their
-expected improvement however close they are: at n = 40, q = 8 five of its eight trials were
-within 0.015 of each other in the unit cube.) That is BoTorch's
+as the service had it before session 10, trials predicted better than every observation
+kept their expected improvement however close they were: at n = 40, q = 8 five of eight
+trials in turn were within 0.015 of each other in the unit cube.) That is BoTorch's
 ``optimize_acqf_discrete`` (sequential conditioning over a fixed set of choices, each pick
 ``X_pending`` for the next) over a pool seeded by a continuous search, plus a local polish:
 a pool evaluation costs about one raw-sample pass (and after the second pick only its best
@@ -155,9 +155,7 @@ def _from_one_search(
         step = dataclasses.replace(
             data, pending_x=torch.cat([data.pending_x, *picks]), n_trials=data.n_trials + k
         )
-        acquisition = study_acquisition(
-            step, model, 1, settings, failures, others, believed_incumbent=True
-        )
+        acquisition = study_acquisition(step, model, 1, settings, failures, others)
         x, values = pick_from_pool(acquisition, pool, values, known_points(step), bounds, settings)
         picks.append(finish_candidates(step, x, 1))
     x = torch.cat(picks)

@@ -228,18 +228,12 @@ def _acquisition(
     count: int,
     settings: AcquisitionSettings,
     others: Sequence[FittedModel] = (),
-    *,
-    believed_incumbent: bool = False,
 ) -> AcquisitionFunction:
     """The (log-valued) acquisition function of the next ``count`` trials.
 
     Args:
         model: the GP of ``completed_y``; others: with ``data.outcomes``, the GPs of its
             other columns, in order.
-        believed_incumbent: the believer's best value counts the pending trials' believed
-            values too (Ginsbourger et al.'s believer: the fantasies are data), so that a
-            pending trial predicted better than every observation repels the next one
-            (``bo.batch``'s picks after the first; a single ask keeps the observed best).
     """
     if data.outcomes is not None:
         # Pruning the baseline draws from torch's global generator: seeded, so that a
@@ -277,8 +271,12 @@ def _acquisition(
             train_yvar=data.yvar_column(data.pending_x.shape[0]),
         )
         if believer is not None:
-            if believed_incumbent:
-                best = (data.sign * torch.cat([data.completed_y, believed])).max() * data.sign
+            # The fantasies are data (Ginsbourger et al.): their believed values count in
+            # the best value too. Against the observed best alone, a pending trial
+            # predicted better than every observation kept its neighbours' expected
+            # improvement, and parallel workers got near-identical policies (in the 8 x 25
+            # stress run 85 of 192 GP trials had another within 0.01 in the unit cube).
+            best = (data.sign * torch.cat([data.completed_y, believed])).max() * data.sign
             return CachedPosteriorLogEI(believer.model, best_f=best, maximize=maximize)
     sampler = SobolQMCNormalSampler(
         sample_shape=torch.Size([settings.mc_samples]), seed=data.seed + data.n_trials
@@ -479,16 +477,11 @@ def study_acquisition(
     settings: AcquisitionSettings,
     failures: FailureModel | None = None,
     others: Sequence[FittedModel] = (),
-    *,
-    believed_incumbent: bool = False,
 ) -> AcquisitionFunction:
     """What ``suggest`` maximises for the next ``count`` trials of ``data``: the path's
-    acquisition (``_acquisition``, which see for ``believed_incumbent``) weighed by the
-    probability of success and penalised beyond the divergence bound, where the study has
-    them."""
-    acquisition = _acquisition(
-        data, model, count, settings, others, believed_incumbent=believed_incumbent
-    )
+    acquisition (``_acquisition``) weighed by the probability of success and penalised
+    beyond the divergence bound, where the study has them."""
+    acquisition = _acquisition(data, model, count, settings, others)
     if failures is not None:
         acquisition = weigh_by_success(acquisition, failures)
     if data.divergence_bound is not None and data.space.centre is not None:

@@ -145,7 +145,7 @@ def test_lazy_picks_equal_picks_from_the_whole_pool(
         step = dataclasses.replace(
             data, pending_x=torch.cat([data.pending_x, picks]), n_trials=data.n_trials + k
         )
-        acquisition = study_acquisition(step, model, 1, settings, believed_incumbent=True)
+        acquisition = study_acquisition(step, model, 1, settings)
         known = known_points(step)
         lazy, values = pick_from_pool(acquisition, pool, values, known, bounds, settings)
         full, _ = pick_from_pool(acquisition, pool, None, known, bounds, settings)

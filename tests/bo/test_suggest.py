@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -14,10 +15,16 @@ from botorch.generation.gen import gen_candidates_scipy
 
 from gmmbo.service.bo.acquisition import CachedPosteriorLogEI, PreparedGP
 from gmmbo.service.bo.kernels.ppk_smooth import SmoothedProbabilityProductKernel
-from gmmbo.service.bo.model import KERNEL_NAMES, fit_model
-from gmmbo.service.bo.space import PolicySpace
+from gmmbo.service.bo.model import KERNEL_NAMES, fit_model, posterior_mean
+from gmmbo.service.bo.space import DTYPE, PolicySpace
 from gmmbo.service.bo.suggest import FAST_ACQUISITION as FAST
-from gmmbo.service.bo.suggest import AcquisitionSettings, StudyData, _gen_candidates, suggest
+from gmmbo.service.bo.suggest import (
+    AcquisitionSettings,
+    StudyData,
+    _gen_candidates,
+    study_acquisition,
+    suggest,
+)
 from tests.bo.conftest import make_space
 
 
@@ -195,6 +202,34 @@ def test_a_single_ask_with_pending_trials_avoids_them(strategy: str) -> None:
     settings = AcquisitionSettings(**{**FAST.__dict__, "pending_strategy": strategy})
     second = suggest(pending, 1, settings=settings)
     assert (second.x - first.x).abs().amax() > 1e-3
+
+
+def test_the_believers_best_counts_a_pending_trial_predicted_better_than_every_observation() -> (
+    None
+):
+    """Kriging believer: the pending trials' believed values are data, in the best value
+    too, so the next ask gets no expected improvement for merely being near a pending trial
+    the GP predicts to improve (with the observed best, parallel workers clustered)."""
+    space = make_space(n_components=2, n_dims=2, covariance="diagonal", weights="equal")
+    data = study_data(space, 10)
+    model = suggest(data, 1, settings=FAST).model
+    assert model is not None
+    # Near the best trial the GP predicts values below every observation.
+    best = data.completed_x[int(data.completed_y.argmin())]
+    noise = torch.randn(2048, space.dim, generator=torch.Generator().manual_seed(0), dtype=DTYPE)
+    candidates = (best + 0.03 * noise).clamp(0.0, 1.0)
+    means = posterior_mean(model.model, candidates)
+    pending = candidates[int(means.argmin())].unsqueeze(0)
+    assert float(means.min()) < float(data.completed_y.min())  # predicted to improve
+    step = dataclasses.replace(data, pending_x=pending, n_trials=11)
+    acquisition = study_acquisition(step, model, 1, FAST)
+    assert isinstance(acquisition, CachedPosteriorLogEI)
+    assert float(torch.as_tensor(acquisition.best_f)) == pytest.approx(
+        float(means.min()), rel=1e-9, abs=1e-12
+    )
+    alone = study_acquisition(data, model, 1, FAST)  # nothing pending: the observed best
+    assert isinstance(alone, CachedPosteriorLogEI)
+    assert float(torch.as_tensor(alone.best_f)) == float(data.completed_y.min())
 
 
 def test_seeded_studies_asked_at_once_get_what_each_gets_alone() -> None:
