@@ -161,9 +161,13 @@ def test_workers_ride_out_a_postgres_restart(database: Database, tmp_path: Path)
     assert result["passed"], result["checks"]
     assert result["lost"] == result["duplicated"] == result["mismatched"] == 0
     assert consistency_problems(dump_database(database.url)) == []
-    # The GP study's ask after the outage fitted a GP (the fit machinery survived).
+    # The GP study's ask after the outage fitted a GP (the fit machinery survived): computed
+    # on the ask, or prepared for the idle study after its refit (that preparation finishes
+    # before the cut or fails in the outage, as the timing falls).
     assert gp_trial.number == 2
-    assert 'gmmbo_ask_seconds_count{source="gp"} 1.0' in metrics
+    assert gp_trial.suggested_kernel is not None  # the GP suggested it, not the Sobol design
+    served = [s for s in ("gp", "prepared") if f'ask_seconds_count{{source="{s}"}} 1.0' in metrics]
+    assert len(served) == 1, metrics
 
 
 class _ShortestWaits(random.Random):
