@@ -14,7 +14,7 @@ handed back to the next cycle) run ask -> evaluate -> tell cycles on ONE study, 
 together at a barrier. 10 % of the asks are never told and 10 % of the tells are sent
 twice. Three configurations: a SQLite file; a fresh PostgreSQL database; a fresh PostgreSQL
 database served by two ``gmmbo serve`` replicas (worker i talks to replica i mod 2). The
-study uses the default settings (kernel ``gmm-ard``, ``n_initial`` 8), so all but the first
+study uses the default settings (kernel ``auto``, ``n_initial`` 8), so all but the first
 8 asks are GP asks. Checked against the ledgers: every acknowledged ask is exactly one
 stored trial (same id, number and policy), trial numbers are 0..n-1, every acknowledged
 tell is stored with the value sent and its repeat returned the same trial, no two trials
