@@ -453,3 +453,45 @@ def test_two_identical_seeded_constrained_studies_asked_at_once_give_the_same_tr
     finally:
         operations.close()
         operations.storage.close()
+
+
+def test_two_identical_seeded_two_objective_studies_asked_at_once_give_the_same_trials(
+    tmp_path: Path,
+) -> None:
+    """As the constrained test above, for a seeded study with two objectives: its asks
+    (qLogNEHVI) sample GPyTorch's posterior, whose code path reads GPyTorch's and
+    linear_operator's settings, entered and left meanwhile by the other thread's fits and
+    asks. The trials are bitwise the same."""
+    operations = make_operations(tmp_path)
+    objectives = [{"metric": "cost", "goal": "minimize"}, {"metric": "g", "goal": "maximize"}]
+    trials: dict[str, list[dict[str, object]]] = {}
+
+    def run(name: str) -> None:
+        spec = SPEC.model_dump() | {
+            "name": name,
+            "kernel": "euclidean",
+            "objective": None,
+            "objectives": objectives,
+        }
+        study = operations.create_study(StudyCreate.model_validate(spec))
+        policies = []
+        for _ in range(6):  # 3 of the Sobol design, then 3 qLogNEHVI asks
+            (trial,) = operations.ask(study.id, 1, "w").trials
+            policy = dict(trial.policy)
+            values = {"cost": cost(policy), "g": float(policy["means"][0][0])}
+            operations.tell(study.id, TellRequest(trial_id=trial.id, values=values))
+            policies.append(policy)
+        trials[name] = policies
+
+    try:
+        threads = [threading.Thread(target=run, args=(name,)) for name in ("a", "b")]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        assert set(trials) == {"a", "b"}  # neither thread failed
+        for number, (a, b) in enumerate(zip(trials["a"], trials["b"], strict=True)):
+            assert a == b, f"trial {number} differs"
+    finally:
+        operations.close()
+        operations.storage.close()
