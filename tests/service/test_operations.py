@@ -415,25 +415,20 @@ def test_a_read_of_another_metrics_model_leaves_the_asks_warm_start_alone(
         operations.storage.close()
 
 
-def test_two_identical_seeded_constrained_studies_asked_at_once_give_the_same_trials(
-    tmp_path: Path,
+def assert_two_identical_studies_asked_at_once_agree(
+    tmp_path: Path, overrides: dict[str, object], n_trials: int
 ) -> None:
-    """A seeded study with an outcome constraint, twice, each on its own thread while the
-    other asks and both refit in the background: the trials are bitwise the same. GPyTorch's
-    settings (``fast_pred_var``, ``lazily_evaluate_kernels``, ...) are process-wide and
-    every posterior call enters and leaves them, so a suggestion computed through GPyTorch's
-    posterior changed in the last bits with what other threads did meanwhile (before the
-    constrained LogEI read its moments off ``PreparedGP``: trial 4 differed by 1 ulp, trial 8
-    by O(1))."""
+    """Two studies of ``SPEC | overrides`` (seeded), each asked and told ``n_trials`` times
+    on its own thread while the other asks and both refit in the background: the trials
+    are bitwise the same."""
     operations = make_operations(tmp_path)
-    constraints = [{"metric": "g", "op": "<=", "bound": 0.5}]
     trials: dict[str, list[dict[str, object]]] = {}
 
     def run(name: str) -> None:
-        spec = SPEC.model_dump() | {"name": name, "kernel": "euclidean", "constraints": constraints}
+        spec = SPEC.model_dump() | {"name": name, "kernel": "euclidean"} | overrides
         study = operations.create_study(StudyCreate.model_validate(spec))
         policies = []
-        for _ in range(8):  # 3 of the Sobol design, then 5 constrained LogEI asks
+        for _ in range(n_trials):
             (trial,) = operations.ask(study.id, 1, "w").trials
             policy = dict(trial.policy)
             values = {"cost": cost(policy), "g": float(policy["means"][0][0])}
@@ -453,45 +448,28 @@ def test_two_identical_seeded_constrained_studies_asked_at_once_give_the_same_tr
     finally:
         operations.close()
         operations.storage.close()
+
+
+def test_two_identical_seeded_constrained_studies_asked_at_once_give_the_same_trials(
+    tmp_path: Path,
+) -> None:
+    """A seeded study with an outcome constraint (3 trials of the Sobol design, then 5
+    constrained LogEI asks). GPyTorch's settings (``fast_pred_var``,
+    ``lazily_evaluate_kernels``, ...) are process-wide and every posterior call enters and
+    leaves them, so a suggestion computed through GPyTorch's posterior changed in the last
+    bits with what other threads did meanwhile (before the constrained LogEI read its
+    moments off ``PreparedGP``: trial 4 differed by 1 ulp, trial 8 by O(1))."""
+    constraints = [{"metric": "g", "op": "<=", "bound": 0.5}]
+    assert_two_identical_studies_asked_at_once_agree(tmp_path, {"constraints": constraints}, 8)
 
 
 def test_two_identical_seeded_two_objective_studies_asked_at_once_give_the_same_trials(
     tmp_path: Path,
 ) -> None:
-    """As the constrained test above, for a seeded study with two objectives: its asks
-    (qLogNEHVI) sample GPyTorch's posterior, whose code path reads GPyTorch's and
-    linear_operator's settings, entered and left meanwhile by the other thread's fits and
-    asks. The trials are bitwise the same."""
-    operations = make_operations(tmp_path)
+    """As above, for a seeded study with two objectives (3 Sobol trials, then 3 qLogNEHVI
+    asks): qLogNEHVI samples GPyTorch's posterior, whose code path reads the settings that
+    the other thread's fits and asks enter and leave; before ``bo.thread_settings`` made
+    them per thread, trial 3 (the first GP trial) differed in 3 of 3 runs."""
     objectives = [{"metric": "cost", "goal": "minimize"}, {"metric": "g", "goal": "maximize"}]
-    trials: dict[str, list[dict[str, object]]] = {}
-
-    def run(name: str) -> None:
-        spec = SPEC.model_dump() | {
-            "name": name,
-            "kernel": "euclidean",
-            "objective": None,
-            "objectives": objectives,
-        }
-        study = operations.create_study(StudyCreate.model_validate(spec))
-        policies = []
-        for _ in range(6):  # 3 of the Sobol design, then 3 qLogNEHVI asks
-            (trial,) = operations.ask(study.id, 1, "w").trials
-            policy = dict(trial.policy)
-            values = {"cost": cost(policy), "g": float(policy["means"][0][0])}
-            operations.tell(study.id, TellRequest(trial_id=trial.id, values=values))
-            policies.append(policy)
-        trials[name] = policies
-
-    try:
-        threads = [threading.Thread(target=run, args=(name,)) for name in ("a", "b")]
-        for thread in threads:
-            thread.start()
-        for thread in threads:
-            thread.join()
-        assert set(trials) == {"a", "b"}  # neither thread failed
-        for number, (a, b) in enumerate(zip(trials["a"], trials["b"], strict=True)):
-            assert a == b, f"trial {number} differs"
-    finally:
-        operations.close()
-        operations.storage.close()
+    overrides: dict[str, object] = {"objective": None, "objectives": objectives}
+    assert_two_identical_studies_asked_at_once_agree(tmp_path, overrides, 6)
