@@ -3,6 +3,8 @@
     python -m benchmarks.stress --out DIR            # 8 processes x 25 cycles, 20 kills each
     python -m benchmarks.stress --out DIR --quick    # 3 x 4 cycles, 1 kill each (the tests)
     python -m benchmarks.stress --no-postgres        # SQLite only
+    python -m benchmarks.stress --no-postgres --rounds 0 --server-log-level debug
+                                                     # concurrency only, with ask phases
     python -m benchmarks.stress --postgres-outage    # part 3 only: 4 processes, 10 s outages
 
 Writes ``DIR/stress.json``, ``DIR/stress.md`` (the summary that is also printed), the
@@ -151,6 +153,9 @@ class StressConfig:
     #: The concurrency servers' ``GMMBO_PREPARED_MAX_LAG`` (``None``: the service's default;
     #: ``0``: no prepared suggestions, every ask computes its own).
     prepared_max_lag: int | None = None
+    #: The servers' log level: ``debug`` logs every ask's phases, ``info`` every
+    #: computation's (``gmmbo.service.ask_phases``), which the report then breaks down.
+    server_log_level: str = "warning"
 
 
 FULL = StressConfig(8, 25, 0.1, 0.1, crash_rounds=20, crash_threads=4, kill_window=(0.3, 3.0))
@@ -261,6 +266,7 @@ def new_server(
     gp_fit_mode: str,
     acquisition_effort: str = "default",
     prepared_max_lag: int | None = None,
+    log_level: str = "warning",
 ) -> LocalService:
     """One ``gmmbo serve`` on ``database_url`` with only these settings (no ``GMMBO_*`` of the
     caller's). ``LocalService`` runs it in its own process group, so that ``kill()`` takes
@@ -277,8 +283,83 @@ def new_server(
         | ({} if prepared_max_lag is None else {"GMMBO_PREPARED_MAX_LAG": str(prepared_max_lag)}),
         inherit_settings=False,
         log_path=log_path,
+        log_level=log_level,
         startup_timeout=STARTUP_TIMEOUT_SECONDS,
     )
+
+
+def scraped_phases(url: str) -> dict[str, Any]:
+    """The server's ``gmmbo_ask_phase_seconds`` (seconds and asks by phase) and
+    ``gmmbo_ask_models`` (GP asks by how the GP was got), from its ``/metrics``."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    out: dict[str, Any] = {"seconds": {}, "asks": {}, "model_ways": {}}
+    text_ = httpx.get(f"{url}/metrics", timeout=30.0).text
+    for family in text_string_to_metric_families(text_):
+        for sample in family.samples:
+            if sample.name == "gmmbo_ask_phase_seconds_sum":
+                out["seconds"][sample.labels["phase"]] = round(sample.value, 3)
+            elif sample.name == "gmmbo_ask_phase_seconds_count":
+                out["asks"][sample.labels["phase"]] = int(sample.value)
+            elif sample.name == "gmmbo_ask_models_total":
+                out["model_ways"][sample.labels["way"]] = int(sample.value)
+    return out
+
+
+def logged_phases(log_path: Path, study_id: str) -> dict[str, Any]:
+    """The study's ask phases from a server log: per ask (``ask phases`` lines, at
+    ``debug``) and per computation (``ask computation`` lines, at ``info``), each phase's
+    sum, p50, p95 and max, and how the computations got their GPs."""
+    asks: list[dict[str, Any]] = []
+    computations: list[dict[str, Any]] = []
+    for line in log_path.read_text(errors="replace").splitlines():
+        if not line.startswith("{"):
+            continue
+        entry = json.loads(line)
+        if entry.get("study_id") != study_id:
+            continue
+        if entry.get("message") == "ask phases":
+            asks.append(entry)
+        elif entry.get("message") == "ask computation":
+            computations.append(entry)
+
+    def spread(rows: Sequence[Mapping[str, float]]) -> dict[str, dict[str, float | None]]:
+        phases = sorted({k for row in rows for k in row})
+        table: dict[str, dict[str, float | None]] = {}
+        for phase in phases:
+            values = sorted(float(row.get(phase, 0.0)) for row in rows)
+            table[phase] = {
+                "sum": round(sum(values), 3),
+                "p50": _rounded(_nearest_rank(values, 0.5)),
+                "p95": _rounded(_nearest_rank(values, 0.95)),
+                "max": _rounded(values[-1] if values else None),
+            }
+        return table
+
+    group = [c for c in computations if c.get("asks", 0) > 1]
+    return {
+        "asks": len(asks),
+        "per_ask": spread([a["phases"] for a in asks]),
+        "per_ask_model_ways": dict(Counter(str(a.get("model_way")) for a in asks)),
+        "computations": len(computations),
+        "per_computation": spread([c["phases"] | {"total": c["seconds"]} for c in computations]),
+        "group_computations": len(group),
+        "per_group_computation": spread([c["phases"] | {"total": c["seconds"]} for c in group]),
+        "computation_model_ways": dict(
+            Counter(",".join(c.get("model_ways") or ["none"]) for c in computations)
+        ),
+        "asks_per_computation": dict(Counter(c.get("asks", 0) for c in computations)),
+    }
+
+
+def _nearest_rank(values: Sequence[float], q: float) -> float | None:
+    if not values:
+        return None
+    return values[min(len(values) - 1, max(0, math.ceil(q * len(values)) - 1))]
+
+
+def _rounded(value: float | None) -> float | None:
+    return None if value is None else round(value, 3)
 
 
 # --------------------------------------------------------------------------------------------
@@ -871,6 +952,7 @@ def run(
                     config.gp_fit_mode,
                     config.acquisition_effort,
                     config.prepared_max_lag,
+                    config.server_log_level,
                 )
                 for i in range(replicas)
             ]
@@ -880,6 +962,12 @@ def run(
         for (name, database, replicas), group in zip(plans, groups, strict=True):
             urls = [replica.url for replica in group]
             result = run_concurrency(name, urls, config, out, seed, progress)
+            result["ask_phases"] = [scraped_phases(url) for url in urls]
+            if config.server_log_level in ("debug", "info"):
+                result["ask_phases_logged"] = [
+                    logged_phases(logs / f"{name}-replica{i}.log", result["study_id"])
+                    for i in range(replicas)
+                ]
             result["integrity"] = integrity_problems(database.url, database.kind)
             result["consistency"] = consistency_problems(dump_database(database.url))
             result["passed"] = result["passed"] and not result["integrity"]
@@ -906,6 +994,29 @@ def run(
     return report
 
 
+def phase_lines(results: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The asks' latency (the workers' clocks) and where it went (the servers' phases: the
+    sum over asks from ``/metrics``, and p50 / p95 per ask from the logs when logged)."""
+    lines = [
+        "| configuration | ask p50 / p95 / max (s) | phase | seconds (sum over asks) | "
+        "p50 / p95 per ask (s) |",
+        "|---|---|---|---:|---|",
+    ]
+    for r in results:
+        latency = r["ask_seconds"]
+        shown = "/".join("-" if latency[q] is None else f"{latency[q]:.2f}" for q in latency)
+        totals: Counter[str] = Counter()
+        for replica in r.get("ask_phases", []):
+            totals.update(replica["seconds"])
+        logged = r.get("ask_phases_logged") or [{}]
+        per_ask = logged[0].get("per_ask", {})  # the first replica's asks
+        for phase, seconds in sorted(totals.items(), key=lambda item: -item[1]):
+            spread = per_ask.get(phase)
+            quantiles = f"{spread['p50']} / {spread['p95']}" if spread else "-"
+            lines.append(f"| {r['config']} | {shown} | {phase} | {seconds:.1f} | {quantiles} |")
+    return lines
+
+
 def markdown(report: Mapping[str, Any]) -> str:
     lines = [
         "| configuration | processes x cycles | asks acked | trials | tells acked "
@@ -922,6 +1033,7 @@ def markdown(report: Mapping[str, Any]) -> str:
             f"{'all passed' if not failed else 'FAILED: ' + '; '.join(failed)} | "
             f"{r['seconds']:.0f} |"
         )
+    lines += ["", *phase_lines(report["concurrency"])]
     lines += [
         "",
         "| backend | rounds | kills | requests | writes acked | unanswered at kills "
@@ -977,6 +1089,12 @@ def main(argv: list[str] | None = None) -> int:
         help="the concurrency servers' GMMBO_PREPARED_MAX_LAG (0: no prepared suggestions)",
     )
     parser.add_argument(
+        "--server-log-level",
+        choices=("warning", "info", "debug"),
+        help="the servers' log level (info: each ask computation's phases, debug: each "
+        "ask's too; the report breaks them down)",
+    )
+    parser.add_argument(
         "--postgres-outage",
         action="store_true",
         help="only part 3: PostgreSQL unreachable while workers ask and tell",
@@ -1000,6 +1118,7 @@ def main(argv: list[str] | None = None) -> int:
         "cycles": args.cycles,
         "crash_rounds": args.rounds,
         "prepared_max_lag": args.prepared_max_lag,
+        "server_log_level": args.server_log_level,
     }
     config = StressConfig(
         **(asdict(config) | {k: v for k, v in overrides.items() if v is not None})

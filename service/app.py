@@ -71,6 +71,7 @@ def create_app(
         )
         app.state.operations.on_fit = app.state.metrics.fit_seconds.observe
         app.state.operations.on_suggestion = app.state.metrics.count_suggestion
+        app.state.operations.on_ask_timing = app.state.metrics.observe_ask
         app.state.maintenance = Maintenance(storage, settings)  # lease sweep, key pruning
         app.state.maintenance.start()
         logger.info("service started", extra={"database": settings.database_url_for_logs})

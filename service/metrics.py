@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
+from gmmbo.service.ask_phases import AskTiming
 from gmmbo.service.storage import StorageTotals
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30)
@@ -26,6 +27,23 @@ class ServiceMetrics:
             "Latency of asks that created trials, by where they came from",
             ["source"],
             buckets=LATENCY_BUCKETS,
+            registry=self.registry,
+        )
+        self.ask_phase_seconds = Histogram(
+            "gmmbo_ask_phase_seconds",
+            "Where the time of an ask a computation answered went, by phase: waiting behind "
+            "other computations (queue), reads, waiting for a preparation in flight, getting "
+            "the GP (model), the acquisition search (suggest), inserts, other; an ask's "
+            "phases sum to its latency",
+            ["phase"],
+            buckets=LATENCY_BUCKETS,
+            registry=self.registry,
+        )
+        self.ask_models = Counter(
+            "gmmbo_ask_models",
+            "GP asks by how their computation got the GP: cached, carried (the last fit's "
+            "hyperparameters), awaited (another thread's fit), fitted (its own fit)",
+            ["way"],
             registry=self.registry,
         )
         self.fit_seconds = Histogram(
@@ -61,6 +79,13 @@ class ServiceMetrics:
         """One suggestion of ``trials`` trials computed for ``asks`` asks."""
         self.suggestions.labels(source).inc()
         self.suggested_asks.labels(source).inc(asks)
+
+    def observe_ask(self, timing: AskTiming) -> None:
+        """One answered ask's phases (and, for a GP ask, how its GP was got)."""
+        for phase, seconds in timing.phases.items():
+            self.ask_phase_seconds.labels(phase).observe(seconds)
+        if timing.model_way is not None:
+            self.ask_models.labels(timing.model_way).inc()
 
     def set_totals(self, totals: StorageTotals) -> None:
         """The studies and trials gauges from the storage's aggregate counts."""

@@ -37,6 +37,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Literal, NamedTuple
 
 import torch
 
@@ -68,6 +69,20 @@ MAX_FIT_LAG = 0.1
 
 #: A fit's identity: the data digest, and whether an ``auto`` fit may compare kernels.
 FitKey = tuple[str, bool]
+
+#: How an ask got its GP: the cached model (``cached``), the last fit's hyperparameters on
+#: its data (``carried``), the result of an identical fit another thread was running
+#: (``awaited``), or a fit of its own (``fitted``).
+ModelWay = Literal["cached", "carried", "awaited", "fitted"]
+
+
+class AskModel(NamedTuple):
+    """The GP an ask uses, how it was got (``ModelWay``), and how many observations the
+    study's newest fit had not seen then (``None``: no fit yet)."""
+
+    model: FittedModel
+    way: ModelWay
+    lag: int | None = None
 
 
 def data_key(trials: Sequence[TrialRecord], metric: str) -> str:
@@ -309,7 +324,7 @@ class ModelCache:
 
     def for_ask(
         self, study: StudyRecord, data: StudyData, key: str, entry: StudyModels, *, exact: bool
-    ) -> FittedModel:
+    ) -> AskModel:
         """The GP an ask on ``data`` uses, as cheaply as it can be had:
 
         1. the cached model, if it was built on exactly these data (and, with ``exact``,
@@ -319,29 +334,30 @@ class ModelCache:
            as long as that fit saw all but ``MAX_FIT_LAG`` of the observations;
         3. a fit on these data: the one in flight, or a new one.
 
+        Returns the model and how it was got (``ModelWay``: what an ask's latency hangs on).
         The model's state becomes the entry's ``asked_state``.
         """
-        model = self._for_ask(study, data, key, entry, exact=exact)
+        asked = self._for_ask(study, data, key, entry, exact=exact)
         with self._lock:
-            entry.asked_state = model_state(model)
-        return model
+            entry.asked_state = model_state(asked.model)
+        return asked
 
     def current(
         self, study: StudyRecord, data: StudyData, key: str, entry: StudyModels
     ) -> FittedModel:
         """The GP on ``data`` as an unseeded ask would get it, for reads (``predict``): not
         recorded as an ask's, so a read never changes a seeded study's next warm start."""
-        return self._for_ask(study, data, key, entry, exact=False)
+        return self._for_ask(study, data, key, entry, exact=False).model
 
     def _for_ask(
         self, study: StudyRecord, data: StudyData, key: str, entry: StudyModels, *, exact: bool
-    ) -> FittedModel:
+    ) -> AskModel:
         if exact:
-            return self.fit(study, data, key, entry)
+            return self._fit_waiting(study, data, key, entry, compare=True)
         n = int(data.completed_y.numel())
         with self._lock:
             if entry.model_key == key and entry.model is not None:
-                return entry.model
+                return AskModel(entry.model, "cached")
             in_flight = entry.fitting.get((key, True))
             previous = entry.model
             fitted_n = entry.fitted_n
@@ -349,7 +365,8 @@ class ModelCache:
         # within a tenth of the observations they barely move, but early on a few points
         # change them a lot (measured: with fits lagging 4-5 observations at n < 30, BO on
         # an instant objective was no better than random search).
-        lag_ok = fitted_n is not None and n - fitted_n <= int(MAX_FIT_LAG * n)
+        lag = None if fitted_n is None else n - fitted_n
+        lag_ok = lag is not None and lag <= int(MAX_FIT_LAG * n)
         # ``auto`` compares its candidates in background fits only: an ask that needs a
         # fit now refits the kernel in use (on the fit pool's other worker) rather than
         # wait for a comparison of every candidate.
@@ -359,7 +376,8 @@ class ModelCache:
             and (previous is None or not lag_ok)
             and not (compares and previous is not None)
         ):
-            return in_flight.result()  # a fit on exactly these data is running: wait for it
+            # A fit on exactly these data is running: wait for it.
+            return AskModel(in_flight.result(), "awaited", lag)
         state = _newest_state(previous, entry.choice) or _saved_state(study)
         if state is not None and self._executor is not None and lag_ok:
             model = self._model_on(entry, data, state)
@@ -368,16 +386,16 @@ class ModelCache:
                     if entry.model_key != key:
                         entry.model_key, entry.model, entry.summary = key, model, None
                 self.schedule(study.id)
-                return model
+                return AskModel(model, "carried", lag)
         # Without background fits (tests, and ``background=False``) nothing else would
         # ever compare the candidates: then the ask's own fit may.
         background = self._executor is not None
-        model = self.fit(
+        asked = self._fit_waiting(
             study, data, key, entry, compare=not compares or previous is None or not background
         )
         if compares:
             self.schedule(study.id)  # the comparison this fit may have skipped
-        return model
+        return asked._replace(lag=lag)
 
     def fitted(
         self, study: StudyRecord, data: StudyData, key: str, entry: StudyModels
@@ -402,9 +420,15 @@ class ModelCache:
             compare: ``auto`` only: whether the fit may compare the candidate kernels (see
                 ``gmmbo.service.bo.selection.fit_gp``).
         """
-        model = self._fit_once(study, data, key, entry, compare=compare, wait=True)
-        assert model is not None  # wait=True always gives a model
-        return model
+        return self._fit_waiting(study, data, key, entry, compare=compare).model
+
+    def _fit_waiting(
+        self, study: StudyRecord, data: StudyData, key: str, entry: StudyModels, *, compare: bool
+    ) -> AskModel:
+        """``_fit_once`` waiting for a fit in flight: always a model."""
+        asked = self._fit_once(study, data, key, entry, compare=compare, wait=True)
+        assert asked is not None  # wait=True always gives a model
+        return asked
 
     def _fit_once(
         self,
@@ -415,9 +439,10 @@ class ModelCache:
         *,
         compare: bool,
         wait: bool,
-    ) -> FittedModel | None:
-        """``fit``; with ``wait=False``, ``None`` instead of waiting for a fit in flight or
-        returning a current cached model (a background refit that has nothing to do)."""
+    ) -> AskModel | None:
+        """``fit``, and how its model was got; with ``wait=False``, ``None`` instead of
+        waiting for a fit in flight or returning a current cached model (a background refit
+        that has nothing to do)."""
         identity: FitKey = (key, compare or data.kernel != "auto")
         with self._lock:
             model = entry.model
@@ -427,7 +452,7 @@ class ModelCache:
                 and model.fitted
                 and (not identity[1] or not comparison_due(model.selection, model.n_observations))
             ):
-                return model if wait else None
+                return AskModel(model, "cached") if wait else None
             future = entry.fitting.get(identity)
             owner = future is None
             if future is None:
@@ -437,7 +462,7 @@ class ModelCache:
             elif wait:
                 self.stats.joined += 1
         if not owner:
-            return future.result() if wait else None
+            return AskModel(future.result(), "awaited") if wait else None
         try:
             model = self._fit(study, data, key, entry, compare=identity[1])
         except BaseException as exc:  # the waiters re-raise it
@@ -445,7 +470,7 @@ class ModelCache:
             raise
         else:
             future.set_result(model)
-            return model
+            return AskModel(model, "fitted")
         finally:
             with self._lock:
                 entry.fitting.pop(identity, None)

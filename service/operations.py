@@ -41,6 +41,7 @@ import hashlib
 import json
 import logging
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -66,6 +67,7 @@ from gmmbo.client.schema import (
     TrustRegionSummary,
     feasible,
 )
+from gmmbo.service.ask_phases import AskComputation, AskTiming
 from gmmbo.service.bo.batch import suggest_batch
 from gmmbo.service.bo.errors import BOError, InvalidPolicyError
 from gmmbo.service.bo.model import FittedModel
@@ -86,7 +88,7 @@ from gmmbo.service.errors import (
     StaleStateError,
     UnavailableError,
 )
-from gmmbo.service.model_cache import ModelCache, StudyModels, data_key
+from gmmbo.service.model_cache import AskModel, ModelCache, StudyModels, data_key
 from gmmbo.service.prepared import PreparedStock
 from gmmbo.service.settings import Settings
 from gmmbo.service.storage import (
@@ -141,7 +143,8 @@ class _AskTicket:
     """One ask waiting for its study's next computation.
 
     ``done`` is set when the ask is answered (``result`` or ``error``), or, with neither,
-    when its thread is to lead the study's next computation.
+    when its thread is to lead the study's next computation. ``arrived`` and ``answered``
+    (``time.perf_counter()``) and the ``computation`` that took it time its phases.
     """
 
     count: int
@@ -149,10 +152,27 @@ class _AskTicket:
     done: threading.Event = field(default_factory=threading.Event)
     result: AskResult | None = None
     error: BaseException | None = None
+    arrived: float = field(default_factory=time.perf_counter)
+    answered: float | None = None
+    computation: AskComputation | None = None
 
     def finish(self, result: AskResult | None = None, error: BaseException | None = None) -> None:
         self.result, self.error = result, error
+        self.answered = time.perf_counter()
         self.done.set()
+
+    def timing(self) -> AskTiming | None:
+        """Where the ask's time went (``None`` unless a computation answered it)."""
+        computation = self.computation
+        if computation is None or self.result is None or self.answered is None:
+            return None
+        ways = computation.model_ways
+        return AskTiming(
+            computation.study_id,
+            self.result.source,
+            computation.breakdown(self.arrived, self.answered),
+            ways[-1] if ways and self.result.source == "gp" else None,
+        )
 
 
 @dataclass
@@ -207,6 +227,8 @@ class StudyOperations:
         )
         #: Metrics hook: one suggestion computed for ``count`` trials of ``asks`` asks.
         self.on_suggestion: Callable[[str, int, int], None] | None = None
+        #: Metrics hook: where the time of an ask a computation answered went.
+        self.on_ask_timing: Callable[[AskTiming], None] | None = None
         if self._prepare_executor is not None:
             # After a refit: only a study with nothing pending (its worker's next ask). With
             # several pending, the stock prepared after their asks stands (CPU is the limit).
@@ -341,22 +363,43 @@ class StudyOperations:
         if ticket.error is not None:
             raise ticket.error
         assert ticket.result is not None  # _lead answers every ticket it takes
+        timing = ticket.timing()
+        if timing is not None:
+            if self.on_ask_timing is not None:
+                self.on_ask_timing(timing)
+            logger.debug(
+                "ask phases",
+                extra={
+                    "study_id": study_id,
+                    "source": timing.source,
+                    "model_way": timing.model_way,
+                    "phases": {k: round(v, 4) for k, v in timing.phases.items()},
+                },
+            )
         return ticket.result
 
-    def _take(self, queue: _AskQueue, own: _AskTicket, taken: list[_AskTicket]) -> None:
+    def _take(
+        self,
+        queue: _AskQueue,
+        own: _AskTicket,
+        taken: list[_AskTicket],
+        computation: AskComputation,
+    ) -> None:
         """Move the study's waiting asks into ``taken`` (the leader's own first), up to
-        ``max_ask_count`` trials in all; the rest wait for the next computation."""
+        ``max_ask_count`` trials in all, for ``computation``; the rest wait for the next."""
         room = self.settings.max_ask_count - sum(t.count for t in taken)
         with self._lock:
             if own in queue.waiting:
                 queue.waiting.remove(own)
                 taken.insert(0, own)
                 room -= own.count
+                own.computation = computation
             kept = []
             for ticket in queue.waiting:
                 if ticket.count <= room:
                     taken.append(ticket)
                     room -= ticket.count
+                    ticket.computation = computation
                 else:
                     kept.append(ticket)
             queue.waiting[:] = kept
@@ -372,44 +415,73 @@ class StudyOperations:
         between.
         """
         unserved: list[_AskTicket] = []
+        computation = AskComputation(study_id)
         try:
             if self.settings.trial_lease_seconds is not None:
                 # Expired trials must not count as pending, nor be X_pending.
-                self.storage.expire_trials(study_id)
+                with computation.phase("read"):
+                    self.storage.expire_trials(study_id)
             waited = False  # for a preparation in flight: once per ask
             for _ in range(MAX_ASK_ATTEMPTS):
-                waited = waited or self._awaited_preparation(study_id)
+                computation.attempts += 1
+                if not waited:
+                    with computation.phase("preparation"):
+                        waited = self._awaited_preparation(study_id)
                 with self._lock:
                     stock = self._prepared.get(study_id)
                 if stock is not None and stock.items:
                     # Ids and statuses are all a prepared ask checks: no policies parsed.
-                    states = self.storage.trial_states(study_id)
-                    if self._serve_prepared(states, queue, own, unserved):
+                    with computation.phase("read"):
+                        states = self.storage.trial_states(study_id)
+                    if self._serve_prepared(states, queue, own, unserved, computation):
                         if not unserved:
                             return
                         continue  # the rest on a read with the trials just stored
-                snapshot = self.storage.snapshot(study_id)
-                entry = self.models.entry(snapshot.study)
-                data = self.models.study_data(snapshot, entry)
+                with computation.phase("read"):
+                    snapshot = self.storage.snapshot(study_id)
+                    entry = self.models.entry(snapshot.study)
+                    data = self.models.study_data(snapshot, entry)
                 model = None
                 if not uses_sobol(data):
                     key = data_key(snapshot.trials, metric)
-                    model = self._ask_model(snapshot, data, key, entry)
-                self._take(queue, own, unserved)
-                if self._serve(snapshot, data, model, entry, unserved):
+                    with computation.phase("model"):
+                        asked = self._ask_model(snapshot, data, key, entry)
+                    model = asked.model
+                    computation.got(asked)
+                self._take(queue, own, unserved, computation)
+                if self._serve(snapshot, data, model, entry, unserved, computation):
                     if model is not None:
                         self._schedule_preparation(study_id)
                     return
         except BaseException as exc:
-            self._take(queue, own, unserved)
+            self._take(queue, own, unserved, computation)
             for ticket in unserved:
                 ticket.finish(error=exc)
             raise
+        finally:
+            self._log_computation(computation)
         busy = UnavailableError(
             "the study is busy: other asks kept changing it; retry", code="study_busy"
         )
         for ticket in unserved:
             ticket.finish(error=busy)
+
+    @staticmethod
+    def _log_computation(computation: AskComputation) -> None:
+        """One log line per computation: the asks it answered, how it got its GP, and its
+        seconds by phase (``gmmbo.service.ask_phases``)."""
+        logger.info(
+            "ask computation",
+            extra={
+                "study_id": computation.study_id,
+                "asks": computation.asks,
+                "attempts": computation.attempts,
+                "model_ways": computation.model_ways,
+                "fit_lags": computation.fit_lags,
+                "seconds": round(time.perf_counter() - computation.started, 4),
+                "phases": {k: round(v, 4) for k, v in computation.seconds().items()},
+            },
+        )
 
     def _serve(
         self,
@@ -418,6 +490,7 @@ class StudyOperations:
         model: FittedModel | None,
         entry: StudyModels,
         tickets: list[_AskTicket],
+        computation: AskComputation,
     ) -> bool:
         """One suggestion for ``tickets``, stored ask by ask; answered tickets leave the list.
 
@@ -452,37 +525,45 @@ class StudyOperations:
             return True
         # A model for every ask past the initial design, even if the first ask is not.
         last = dataclasses.replace(data, n_trials=data.n_trials + sum(t.count for t in served) - 1)
-        if model is None and not uses_sobol(last):
-            key = data_key(snapshot.trials, snapshot.study.spec_model().primary.metric)
-            model = self.models.for_ask(snapshot.study, data, key, entry, exact=False)
-        others = (
-            self.models.other_outcomes(snapshot.study, data, snapshot.trials, entry)
-            if model is not None
-            else []
-        )
-        suggestions = suggest_batch(
-            data,
-            [t.count for t in served],
-            model=model,
-            settings=self.acquisition,
-            failures=None if uses_sobol(last) else self.models.failure_model(snapshot, data, entry),
-            others=others,
-        )
+        with computation.phase("model"):
+            if model is None and not uses_sobol(last):
+                key = data_key(snapshot.trials, snapshot.study.spec_model().primary.metric)
+                asked = self.models.for_ask(snapshot.study, data, key, entry, exact=False)
+                model = asked.model
+                computation.got(asked)
+            others = (
+                self.models.other_outcomes(snapshot.study, data, snapshot.trials, entry)
+                if model is not None
+                else []
+            )
+            failures = (
+                None if uses_sobol(last) else self.models.failure_model(snapshot, data, entry)
+            )
+        with computation.phase("suggest"):
+            suggestions = suggest_batch(
+                data,
+                [t.count for t in served],
+                model=model,
+                settings=self.acquisition,
+                failures=failures,
+                others=others,
+            )
         if self.on_suggestion is not None:
             total = sum(t.count for t in served)
             self.on_suggestion(suggestions[-1].source, total, len(served))
         created_so_far = 0
         for ticket, suggestion in zip(served, suggestions, strict=True):
             try:
-                trials, created = self._insert_asked(
-                    entry,
-                    study_id,
-                    ticket.worker_id,
-                    suggestion.x,
-                    snapshot.study.n_trials + created_so_far,
-                    suggestion.source,
-                    suggestion.model.kernel if suggestion.model else None,
-                )
+                with computation.phase("insert"):
+                    trials, created = self._insert_asked(
+                        entry,
+                        study_id,
+                        ticket.worker_id,
+                        suggestion.x,
+                        snapshot.study.n_trials + created_so_far,
+                        suggestion.source,
+                        suggestion.model.kernel if suggestion.model else None,
+                    )
             except StaleStateError:
                 return False  # the unanswered tickets are computed again
             if created:  # else: the worker's trials from a concurrent identical ask
@@ -490,9 +571,11 @@ class StudyOperations:
             result = AskResult(trials, created, suggestion.source if created else None)
             ticket.finish(result)
             tickets.remove(ticket)
+            computation.asks += 1
             for follower in same_worker.get(ticket.worker_id or "", []):
                 follower.finish(AskResult(trials, created=False, source=None))
                 tickets.remove(follower)
+                computation.asks += 1
         return True
 
     def _insert_asked(
@@ -534,6 +617,7 @@ class StudyOperations:
         queue: _AskQueue,
         own: _AskTicket,
         tickets: list[_AskTicket],
+        computation: AskComputation,
     ) -> bool:
         """Answer what the study's prepared suggestions can of the waiting asks, in order,
         each stored with the check that no trial was created in between; answered tickets
@@ -548,7 +632,7 @@ class StudyOperations:
             stock = self._prepared.get(study_id)
         if stock is None or not stock.servable(snapshot, own.count, max_lag):
             return False
-        self._take(queue, own, tickets)
+        self._take(queue, own, tickets, computation)
         entry = self.models.entry(snapshot.study)
         room = self.settings.max_pending_per_study - snapshot.study.n_pending
         created_so_far = 0
@@ -557,6 +641,7 @@ class StudyOperations:
             if ticket.worker_id is not None and ticket.worker_id in answered:
                 ticket.finish(AskResult(answered[ticket.worker_id], created=False, source=None))
                 tickets.remove(ticket)
+                computation.asks += 1
                 continue
             with self._lock:
                 usable = self._prepared.get(study_id) is stock and stock.servable(
@@ -566,15 +651,16 @@ class StudyOperations:
                 break  # the ordinary path answers this ask and the ones after it
             item = stock.items[0]
             try:
-                trials, created = self._insert_asked(
-                    entry,
-                    study_id,
-                    ticket.worker_id,
-                    item.x,
-                    snapshot.study.n_trials + created_so_far,
-                    item.source,
-                    item.kernel,
-                )
+                with computation.phase("insert"):
+                    trials, created = self._insert_asked(
+                        entry,
+                        study_id,
+                        ticket.worker_id,
+                        item.x,
+                        snapshot.study.n_trials + created_so_far,
+                        item.source,
+                        item.kernel,
+                    )
             except StaleStateError:
                 with self._lock:  # created elsewhere: the stock ignores those trials
                     if self._prepared.get(study_id) is stock:
@@ -589,6 +675,7 @@ class StudyOperations:
                     self.on_suggestion("prepared", len(trials), 1)
             ticket.finish(AskResult(trials, created, "prepared" if created else None))
             tickets.remove(ticket)
+            computation.asks += 1
             if ticket.worker_id is not None:
                 answered[ticket.worker_id] = trials
         if created_so_far and not stock.items:
@@ -636,7 +723,7 @@ class StudyOperations:
 
     def _ask_model(
         self, snapshot: StudySnapshot, data: StudyData, key: str, entry: StudyModels
-    ) -> FittedModel:
+    ) -> AskModel:
         """The GP an ask (and the suggestion prepared for an idle worker) is computed on.
         A seeded study's only worker gets the same model whatever finished first:
         hyperparameters fitted on exactly these data."""
@@ -667,14 +754,16 @@ class StudyOperations:
             data = self.models.study_data(snapshot, entry)
             if uses_sobol(data):
                 return  # the initial design costs nothing to compute on the ask
+            started = time.perf_counter()
             metric = snapshot.study.spec_model().primary.metric
             key = data_key(snapshot.trials, metric)
             if n_pending == 0:
-                model = self._ask_model(snapshot, data, key, entry)  # the one _lead asks on
+                model = self._ask_model(snapshot, data, key, entry).model  # as _lead's
                 count = 1
             else:
                 model = self.models.current(snapshot.study, data, key, entry)
                 count = min(n_pending, self.settings.prepared_max_lag)
+            modelled = time.perf_counter()
             suggestions = suggest_batch(
                 data,
                 [1] * count,
@@ -698,7 +787,13 @@ class StudyOperations:
                     self._prepared.popitem(last=False)
         logger.info(
             "prepared suggestions",
-            extra={"study_id": study_id, "count": count, "version": stock.version},
+            extra={
+                "study_id": study_id,
+                "count": count,
+                "version": stock.version,
+                "model_seconds": round(modelled - started, 4),
+                "suggest_seconds": round(time.perf_counter() - modelled, 4),
+            },
         )
 
     def tell(

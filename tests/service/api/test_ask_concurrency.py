@@ -18,6 +18,7 @@ from gmmbo.client.schema import GMMPolicy, SpaceSpec
 from gmmbo.service.bo.space import PolicySpace
 from tests.service.api.bodies import (
     ask,
+    asks_by_source,
     create_study,
     metric_samples,
     policy_body,
@@ -94,6 +95,39 @@ def waiting(operations: Any, study_id: str) -> int:
     return 0 if queue is None else len(queue.waiting)
 
 
+def held_study(client: httpx.Client, operations: Any) -> tuple[str, GatedFits]:
+    """A study whose 3 initial-design trials are told, the background fit after the last
+    tell held at its gate (until ``asks_while_held`` opens it)."""
+    fits = GatedFits(held_n=3)
+    operations.models._fits = fits
+    study_id = create_study(client, n_initial=3)
+    for _ in range(3):
+        (trial,) = ask(client, study_id, worker_id="first")
+        tell(client, study_id, trial["id"], cost(trial["policy"]))
+    return study_id, fits
+
+
+def asks_while_held(
+    client: httpx.Client,
+    operations: Any,
+    study_id: str,
+    fits: GatedFits,
+    workers: list[str],
+    hold_seconds: float = 0.0,
+) -> list[dict[str, Any]]:
+    """One ask per worker, all arrived (one computes, it waits for the fit; the others
+    wait) before the fit's gate opens, ``hold_seconds`` later: the workers' trials."""
+    try:
+        with ThreadPoolExecutor(max_workers=len(workers)) as pool:
+            asked = [pool.submit(ask, client, study_id, 1, worker) for worker in workers]
+            wait_until(lambda: waiting(operations, study_id) == len(workers))
+            time.sleep(hold_seconds)
+            fits.gate.set()
+            return [future.result()[0] for future in asked]
+    finally:
+        fits.gate.set()
+
+
 def test_asks_that_arrive_while_the_study_computes_are_served_by_one_computation(
     tmp_path: Path,
 ) -> None:
@@ -103,23 +137,10 @@ def test_asks_that_arrive_while_the_study_computes_are_served_by_one_computation
     settings = service_settings(f"sqlite:///{tmp_path / 'batch.db'}")
     with live_server(settings, background_fits=True) as server, server.client() as client:
         operations = server.app.state.operations
-        fits = GatedFits(held_n=3)  # the background fit after the third tell waits
-        operations.models._fits = fits
-        try:
-            study_id = create_study(client, n_initial=3)
-            for _ in range(3):
-                (trial,) = ask(client, study_id, worker_id="first")
-                tell(client, study_id, trial["id"], cost(trial["policy"]))
-            before = metric_samples(client, "gmmbo_suggestions_total")
-            workers = [f"robot-{i}" for i in range(4)]
-            with ThreadPoolExecutor(max_workers=4) as pool:
-                asked = [pool.submit(ask, client, study_id, 1, worker) for worker in workers]
-                # Every ask has arrived: one computes (it waits for the fit), three wait.
-                wait_until(lambda: waiting(operations, study_id) == 4)
-                fits.gate.set()
-                results = [future.result()[0] for future in asked]
-        finally:
-            fits.gate.set()
+        study_id, fits = held_study(client, operations)
+        before = metric_samples(client, "gmmbo_suggestions_total")
+        workers = [f"robot-{i}" for i in range(4)]
+        results = asks_while_held(client, operations, study_id, fits, workers)
         after = metric_samples(client, "gmmbo_suggestions_total")
         gp = (("source", "gp"),)
         assert after[gp] - before.get(gp, 0.0) == 1  # four asks, one computation
@@ -132,3 +153,37 @@ def test_asks_that_arrive_while_the_study_computes_are_served_by_one_computation
     points = torch.stack([SPACE.encode(GMMPolicy.model_validate(t["policy"])) for t in trials])
     distances = torch.cdist(points, points, p=float("inf"))
     assert distances[~torch.eye(7, dtype=torch.bool)].min() > 1e-6  # no two alike
+
+
+def test_asks_served_together_report_where_their_time_went(tmp_path: Path) -> None:
+    """Four workers ask while the fit their GP needs is held: ``/metrics`` reports each
+    ask's phases, and how each GP ask's computation got its GP. The fit is held 0.5 s after
+    all four arrived, so each ask spent at least that long waiting for it: in the ``model``
+    phase, or in ``preparation`` when the suggestion prepared for the idle study after an
+    earlier refit waits for the held fit first (its leader is then served from it)."""
+    settings = service_settings(f"sqlite:///{tmp_path / 'phases.db'}")
+    with live_server(settings, background_fits=True) as server, server.client() as client:
+        operations = server.app.state.operations
+        study_id, fits = held_study(client, operations)
+        wait_until(lambda: fits.held_calls == 1)  # the refit after the last tell is held
+        workers = [f"robot-{i}" for i in range(4)]
+        asks_while_held(client, operations, study_id, fits, workers, hold_seconds=0.5)
+        counts = metric_samples(client, "gmmbo_ask_phase_seconds_count")
+        sums = {
+            dict(k)["phase"]: v
+            for k, v in metric_samples(client, "gmmbo_ask_phase_seconds_sum").items()
+        }
+        ways = metric_samples(client, "gmmbo_ask_models_total")
+        latency = sum(metric_samples(client, "gmmbo_ask_seconds_sum").values())
+        sources = asks_by_source(client)
+    phases = {"queue", "read", "preparation", "model", "suggest", "insert", "other"}
+    assert {dict(k)["phase"] for k in counts} == phases
+    assert all(value == 7 for value in counts.values())  # 3 initial-design asks, 4 others
+    assert sources.get("gp", 0) + sources.get("prepared", 0) == 4
+    assert sum(ways.values()) == sources.get("gp", 0) > 0  # one way per GP ask
+    assert {dict(k)["way"] for k in ways} <= {"cached", "carried", "awaited", "fitted"}
+    assert sums["model"] + sums["preparation"] >= 4 * 0.5
+    assert sums["suggest"] > 0.0
+    assert sums["insert"] > 0.0
+    # An ask's phases add up to its time in the operations layer, inside the route's.
+    assert sum(sums.values()) <= latency
