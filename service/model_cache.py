@@ -12,7 +12,8 @@ wait or fit:
   the new data in the fit worker (``gmmbo.service.fitting``), so that the next ask finds it.
 * **Carried hyperparameters.** An ask of a study with pending trials may use the last fit's
   hyperparameters on the new data while a refit catches up, as long as that fit saw all but
-  ``MAX_FIT_LAG`` of the observations.
+  ``MAX_FIT_LAG`` of the observations; with several trials pending (several workers, whose
+  tells outrun the refits), all but ``MAX_PARALLEL_FIT_LAG`` (``allowed_fit_lag``).
 * **Reproducible seeded studies.** A study created with a ``seed`` asking with no pending
   trial (one worker) always gets a GP whose hyperparameters were fitted on exactly its
   data (``exact``), and every fit of a seeded study is warm-started from the model the
@@ -66,6 +67,24 @@ logger = logging.getLogger("gmmbo.model_cache")
 #: Hyperparameters fitted on at least (1 − MAX_FIT_LAG) of the observations are reused by
 #: asks while a refit runs; staler ones make the ask wait for a fit.
 MAX_FIT_LAG = 0.1
+
+#: The same with several trials pending: hyperparameters fitted on at least half the
+#: observations are reused. N workers tell N trials per cycle, faster than one background
+#: refit fits them: with ``MAX_FIT_LAG`` every computation of their asks waited for a fit
+#: (issue 13, ``gmmbo_ask_phase_seconds``). A lag of a half bounds how stale the
+#: hyperparameters get (the posterior is always on all the data); the asks block on a fit
+#: at most about once per doubling of the data.
+MAX_PARALLEL_FIT_LAG = 0.5
+
+
+def allowed_fit_lag(n: int, n_pending: int) -> int:
+    """How many of ``n`` observations the hyperparameters an ask reuses may not have seen,
+    with ``n_pending`` trials pending: ``MAX_PARALLEL_FIT_LAG`` of them with two or more
+    pending (several workers), else ``MAX_FIT_LAG``. One pending trial is a single worker's
+    abandoned one as often as another worker's, and a single worker's refits keep up."""
+    share = MAX_PARALLEL_FIT_LAG if n_pending >= 2 else MAX_FIT_LAG
+    return int(share * n)
+
 
 #: A fit's identity: the data digest, and whether an ``auto`` fit may compare kernels.
 FitKey = tuple[str, bool]
@@ -331,7 +350,7 @@ class ModelCache:
            its hyperparameters fitted on them);
         2. without ``exact``: the last fit's hyperparameters on these data (the exact
            posterior, hyperparameters one fit behind) while a background refit catches up,
-           as long as that fit saw all but ``MAX_FIT_LAG`` of the observations;
+           as long as that fit saw all but ``allowed_fit_lag`` of the observations;
         3. a fit on these data: the one in flight, or a new one.
 
         Returns the model and how it was got (``ModelWay``: what an ask's latency hangs on).
@@ -364,9 +383,10 @@ class ModelCache:
         # Carried-over hyperparameters are only as good as the data they were fitted on:
         # within a tenth of the observations they barely move, but early on a few points
         # change them a lot (measured: with fits lagging 4-5 observations at n < 30, BO on
-        # an instant objective was no better than random search).
+        # an instant objective was no better than random search). Several workers get more
+        # (``allowed_fit_lag``): their tells outrun any refit.
         lag = None if fitted_n is None else n - fitted_n
-        lag_ok = lag is not None and lag <= int(MAX_FIT_LAG * n)
+        lag_ok = lag is not None and lag <= allowed_fit_lag(n, int(data.pending_x.shape[0]))
         # ``auto`` compares its candidates in background fits only: an ask that needs a
         # fit now refits the kernel in use (on the fit pool's other worker) rather than
         # wait for a comparison of every candidate.

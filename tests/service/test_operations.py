@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import threading
 from pathlib import Path
@@ -11,7 +12,7 @@ import torch
 
 from gmmbo.client.schema import AttachRequest, GMMPolicy, ModelSummary, StudyCreate, TellRequest
 from gmmbo.service.bo.suggest import AcquisitionSettings
-from gmmbo.service.model_cache import MAX_FIT_LAG, data_key
+from gmmbo.service.model_cache import MAX_FIT_LAG, allowed_fit_lag, data_key
 from gmmbo.service.operations import AskResult, StudyOperations, request_fingerprint
 from gmmbo.service.settings import Settings
 from gmmbo.service.storage import SQLStorage
@@ -451,5 +452,77 @@ def test_two_identical_seeded_constrained_studies_asked_at_once_give_the_same_tr
         for number, (a, b) in enumerate(zip(trials["a"], trials["b"], strict=True)):
             assert a == b, f"trial {number} differs"
     finally:
+        operations.close()
+        operations.storage.close()
+
+
+class HeldFits(GatedFits):
+    """Every fit waits for ``gate``."""
+
+    def fit(self, space: object, kernel: object, train_x: torch.Tensor, *a: object, **kw: object):  # type: ignore[no-untyped-def]
+        self.held_calls += 1
+        assert self.gate.wait(timeout=300), "the gate was never opened"
+        return super().fit(space, kernel, train_x, *a, **kw)
+
+
+def test_with_several_trials_pending_an_ask_carries_hyperparameters_half_the_data_behind(
+    tmp_path: Path,
+) -> None:
+    """The last fit saw 10 of 14 observations and the refit is held. An ask with 2 trials
+    pending (several workers) uses those hyperparameters on all 14 (``carried``, no wait);
+    with 1 pending it waits for a fit, as a single worker's ask must (lag 4 > 10 % of 14)."""
+    operations = make_operations(tmp_path)
+    models = operations.models
+    fits = HeldFits(held_n=0)
+    try:
+        study = operations.create_study(SPEC.model_copy(update={"seed": None}))
+        space = models.entry(study).space
+        policies = space.to_policies(space.sample(14, seed=3))
+        for policy in policies[:10]:
+            operations.attach(
+                study.id, AttachRequest(policy=policy, values={"cost": cost(policy.model_dump())})
+            )
+        assert models._executor is not None
+        models._executor.submit(lambda: None).result()  # the refits up to 10 are done
+        entry = models.entry(operations.get_study(study.id))
+        assert entry.fitted_n == 10
+        models._fits = fits  # from here on no fit finishes until the gate opens
+        for policy in policies[10:]:
+            operations.attach(
+                study.id, AttachRequest(policy=policy, values={"cost": cost(policy.model_dump())})
+            )
+        snapshot = operations.storage.snapshot(study.id)
+        data = models.study_data(snapshot, entry)
+        key = data_key(snapshot.trials, "cost")
+        assert allowed_fit_lag(14, 2) >= 4 > allowed_fit_lag(14, 1)
+
+        def ask_with(n_pending: int) -> tuple[threading.Thread, list]:
+            pending = dataclasses.replace(data, pending_x=space.sample(n_pending, seed=9))
+            got: list = []
+            thread = threading.Thread(
+                target=lambda: got.append(
+                    models.for_ask(snapshot.study, pending, key, entry, exact=False)
+                )
+            )
+            thread.start()
+            return thread, got
+
+        several, got_several = ask_with(2)
+        several.join(timeout=120)
+        assert not several.is_alive()
+        (asked,) = got_several
+        assert asked.way == "carried" and asked.lag == 4
+        assert asked.model.n_observations == 14 and not asked.model.fitted
+        entry.model_key = None  # forget the carried model: the next ask decides again
+        single, got_single = ask_with(1)
+        wait_until(lambda: fits.held_calls >= 2)  # the held refit, and this ask's own fit
+        assert single.is_alive() and not got_single  # it waits for a fit
+        fits.gate.set()
+        single.join(timeout=300)
+        (asked,) = got_single
+        assert asked.way in ("fitted", "awaited") and asked.model.fitted
+        assert asked.model.n_observations == 14
+    finally:
+        fits.gate.set()
         operations.close()
         operations.storage.close()
