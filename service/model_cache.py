@@ -77,12 +77,13 @@ MAX_FIT_LAG = 0.1
 MAX_PARALLEL_FIT_LAG = 0.5
 
 
-def allowed_fit_lag(n: int, n_pending: int) -> int:
+def allowed_fit_lag(n: int, n_busy: int) -> int:
     """How many of ``n`` observations the hyperparameters an ask reuses may not have seen,
-    with ``n_pending`` trials pending: ``MAX_PARALLEL_FIT_LAG`` of them with two or more
-    pending (several workers), else ``MAX_FIT_LAG``. One pending trial is a single worker's
-    abandoned one as often as another worker's, and a single worker's refits keep up."""
-    share = MAX_PARALLEL_FIT_LAG if n_pending >= 2 else MAX_FIT_LAG
+    with ``n_busy`` trials pending or other workers' asks answered with it:
+    ``MAX_PARALLEL_FIT_LAG`` of them with two or more (several workers), else
+    ``MAX_FIT_LAG``. One pending trial is a single worker's abandoned one as often as
+    another worker's, and a single worker's refits keep up."""
+    share = MAX_PARALLEL_FIT_LAG if n_busy >= 2 else MAX_FIT_LAG
     return int(share * n)
 
 
@@ -342,7 +343,14 @@ class ModelCache:
     # ------------------------------------------------------------------ models
 
     def for_ask(
-        self, study: StudyRecord, data: StudyData, key: str, entry: StudyModels, *, exact: bool
+        self,
+        study: StudyRecord,
+        data: StudyData,
+        key: str,
+        entry: StudyModels,
+        *,
+        exact: bool,
+        others: int = 0,
     ) -> AskModel:
         """The GP an ask on ``data`` uses, as cheaply as it can be had:
 
@@ -353,10 +361,11 @@ class ModelCache:
            as long as that fit saw all but ``allowed_fit_lag`` of the observations;
         3. a fit on these data: the one in flight, or a new one.
 
+        ``others``: other workers' asks answered with the model (``allowed_fit_lag``).
         Returns the model and how it was got (``ModelWay``: what an ask's latency hangs on).
         The model's state becomes the entry's ``asked_state``.
         """
-        asked = self._for_ask(study, data, key, entry, exact=exact)
+        asked = self._for_ask(study, data, key, entry, exact=exact, others=others)
         with self._lock:
             entry.asked_state = model_state(asked.model)
         return asked
@@ -369,7 +378,14 @@ class ModelCache:
         return self._for_ask(study, data, key, entry, exact=False).model
 
     def _for_ask(
-        self, study: StudyRecord, data: StudyData, key: str, entry: StudyModels, *, exact: bool
+        self,
+        study: StudyRecord,
+        data: StudyData,
+        key: str,
+        entry: StudyModels,
+        *,
+        exact: bool,
+        others: int = 0,
     ) -> AskModel:
         if exact:
             return self._fit_waiting(study, data, key, entry, compare=True)
@@ -386,7 +402,8 @@ class ModelCache:
         # an instant objective was no better than random search). Several workers get more
         # (``allowed_fit_lag``): their tells outrun any refit.
         lag = None if fitted_n is None else n - fitted_n
-        lag_ok = lag is not None and lag <= allowed_fit_lag(n, int(data.pending_x.shape[0]))
+        busy = int(data.pending_x.shape[0]) + others
+        lag_ok = lag is not None and lag <= allowed_fit_lag(n, busy)
         # ``auto`` compares its candidates in background fits only: an ask that needs a
         # fit now refits the kernel in use (on the fit pool's other worker) rather than
         # wait for a comparison of every candidate.

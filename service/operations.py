@@ -106,6 +106,9 @@ logger = logging.getLogger("gmmbo.operations")
 #: How often an ask recomputes after losing the race to another ask, before it gives up.
 MAX_ASK_ATTEMPTS = 8
 
+#: Preparations never served in a row past which the skips stop growing (2**3 - 1 = 7).
+MAX_PREPARE_BACKOFF = 3
+
 #: The routes whose requests may carry an ``Idempotency-Key``.
 KeyedRoute = Literal["tell", "attach"]
 
@@ -220,6 +223,9 @@ class StudyOperations:
         self._prepared: OrderedDict[str, PreparedStock] = OrderedDict()
         #: Studies with a preparation queued or running: set when it is done.
         self._preparing: dict[str, threading.Event] = {}
+        #: Each study's preparations after ordinary asks that were never served, in a row,
+        #: and how many more such preparations to skip (``_preparation_due``).
+        self._prepare_misses: OrderedDict[str, tuple[int, int]] = OrderedDict()
         self._prepare_executor = (
             ThreadPoolExecutor(max_workers=1, thread_name_prefix="gmmbo-prepare")
             if background_fits and settings.prepared_max_lag > 0
@@ -280,6 +286,7 @@ class StudyOperations:
         with self._lock:
             self._specs.pop(study_id, None)
             self._prepared.pop(study_id, None)
+            self._prepare_misses.pop(study_id, None)
 
     # ------------------------------------------------------------------ studies
 
@@ -444,13 +451,17 @@ class StudyOperations:
                 model = None
                 if not uses_sobol(data):
                     key = data_key(snapshot.trials, metric)
+                    with self._lock:  # other workers' asks this computation will answer
+                        others = sum(
+                            t is not own and t.worker_id != own.worker_id for t in queue.waiting
+                        )
                     with computation.phase("model"):
-                        asked = self._ask_model(snapshot, data, key, entry)
+                        asked = self._ask_model(snapshot, data, key, entry, others=others)
                     model = asked.model
                     computation.got(asked)
                 self._take(queue, own, unserved, computation)
                 if self._serve(snapshot, data, model, entry, unserved, computation):
-                    if model is not None:
+                    if model is not None and self._preparation_due(study_id):
                         self._schedule_preparation(study_id)
                     return
         except BaseException as exc:
@@ -528,7 +539,9 @@ class StudyOperations:
         with computation.phase("model"):
             if model is None and not uses_sobol(last):
                 key = data_key(snapshot.trials, snapshot.study.spec_model().primary.metric)
-                asked = self.models.for_ask(snapshot.study, data, key, entry, exact=False)
+                asked = self.models.for_ask(
+                    snapshot.study, data, key, entry, exact=False, others=len(served) - 1
+                )
                 model = asked.model
                 computation.got(asked)
             others = (
@@ -630,7 +643,11 @@ class StudyOperations:
         max_lag = self.settings.prepared_max_lag
         with self._lock:
             stock = self._prepared.get(study_id)
-        if stock is None or not stock.servable(snapshot, own.count, max_lag):
+        if stock is None:
+            return False
+        if not stock.servable(snapshot, own.count, max_lag):
+            if not stock.served:
+                self._missed(study_id, stock)
             return False
         self._take(queue, own, tickets, computation)
         entry = self.models.entry(snapshot.study)
@@ -678,11 +695,42 @@ class StudyOperations:
             computation.asks += 1
             if ticket.worker_id is not None:
                 answered[ticket.worker_id] = trials
+        if created_so_far:
+            with self._lock:
+                self._prepare_misses.pop(study_id, None)  # preparing pays off here
         if created_so_far and not stock.items:
             # The next stock, prepared with every trial of this one pending. Not before it is
             # used up: one prepared beside it would not know the trials it still serves.
             self._schedule_preparation(study_id)
         return created_so_far > 0 or len(answered) > 0
+
+    def _missed(self, study_id: str, stock: PreparedStock) -> None:
+        """``stock`` can serve no ask (stale on arrival: its asks came after more than
+        ``prepared_max_lag`` of its pending trials finished, or after trials it never saw):
+        drop it, and back off from preparing after the study's ordinary asks."""
+        with self._lock:
+            if self._prepared.get(study_id) is stock:
+                del self._prepared[study_id]
+            misses, _ = self._prepare_misses.pop(study_id, (0, 0))
+            misses = min(misses + 1, MAX_PREPARE_BACKOFF)
+            self._prepare_misses[study_id] = (misses, 2**misses - 1)
+            while len(self._prepare_misses) > max(1, self.settings.gp_cache_size):
+                self._prepare_misses.popitem(last=False)
+
+    def _preparation_due(self, study_id: str) -> bool:
+        """Whether to prepare after an ordinary ask of the study: not while backing off.
+
+        Workers that tell and ask in lock step (fast rollouts) make every stock stale before
+        their next asks arrive, and the asks then wait for it in vain (it must finish before
+        they compute): after ``m`` such misses in a row the next ``2**m - 1`` preparations
+        are skipped (``m`` at most ``MAX_PREPARE_BACKOFF``), and a stock that serves an ask
+        resets the count."""
+        with self._lock:
+            misses, skips = self._prepare_misses.get(study_id, (0, 0))
+            if skips == 0:
+                return True
+            self._prepare_misses[study_id] = (misses, skips - 1)
+            return False
 
     def _schedule_preparation(self, study_id: str, *, idle_only: bool = False) -> None:
         """Prepare the study's next asks in the background (queued once per study;
@@ -722,13 +770,25 @@ class StudyOperations:
             done.set()
 
     def _ask_model(
-        self, snapshot: StudySnapshot, data: StudyData, key: str, entry: StudyModels
+        self,
+        snapshot: StudySnapshot,
+        data: StudyData,
+        key: str,
+        entry: StudyModels,
+        *,
+        others: int = 0,
     ) -> AskModel:
         """The GP an ask (and the suggestion prepared for an idle worker) is computed on.
         A seeded study's only worker gets the same model whatever finished first:
-        hyperparameters fitted on exactly these data."""
-        exact = snapshot.study.spec_model().seed is not None and data.pending_x.shape[0] == 0
-        return self.models.for_ask(snapshot.study, data, key, entry, exact=exact)
+        hyperparameters fitted on exactly these data. ``others``: other workers' asks
+        waiting to be answered with it; then the study has several workers even if nothing
+        is pending (they told their trials and asked at once), and it is not that case."""
+        exact = (
+            snapshot.study.spec_model().seed is not None
+            and data.pending_x.shape[0] == 0
+            and others == 0
+        )
+        return self.models.for_ask(snapshot.study, data, key, entry, exact=exact, others=others)
 
     def _prepare(self, study_id: str, *, idle_only: bool = False) -> None:
         """Suggestions for the asks the study's workers will make next, conditioned on the

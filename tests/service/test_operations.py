@@ -14,6 +14,7 @@ from gmmbo.client.schema import AttachRequest, GMMPolicy, ModelSummary, StudyCre
 from gmmbo.service.bo.suggest import AcquisitionSettings
 from gmmbo.service.model_cache import MAX_FIT_LAG, allowed_fit_lag, data_key
 from gmmbo.service.operations import AskResult, StudyOperations, request_fingerprint
+from gmmbo.service.prepared import PreparedStock
 from gmmbo.service.settings import Settings
 from gmmbo.service.storage import SQLStorage
 from gmmbo.service.storage.records import thaw_json
@@ -524,5 +525,33 @@ def test_with_several_trials_pending_an_ask_carries_hyperparameters_half_the_dat
         assert asked.model.n_observations == 14
     finally:
         fits.gate.set()
+        operations.close()
+        operations.storage.close()
+
+
+def test_preparations_back_off_after_stocks_that_served_no_ask(tmp_path: Path) -> None:
+    """After m stocks in a row that served nothing, the next 2**m - 1 preparations after
+    ordinary asks are skipped (m at most 3); a stock that serves an ask resets it."""
+    operations = make_operations(tmp_path)
+    try:
+
+        def miss() -> None:
+            stale = PreparedStock(version=1, known=frozenset(), pending=frozenset(), items=[])
+            operations._prepared["s"] = stale
+            operations._missed("s", stale)
+            assert "s" not in operations._prepared
+
+        def due(times: int) -> list[bool]:
+            return [operations._preparation_due("s") for _ in range(times)]
+
+        assert due(2) == [True, True]
+        expected_skips = [1, 3, 7, 7]
+        for skips in expected_skips:
+            miss()
+            assert due(skips + 1) == [False] * skips + [True]
+        operations._prepare_misses.pop("s")  # what serving an ask from a stock does
+        miss()
+        assert due(2) == [False, True]
+    finally:
         operations.close()
         operations.storage.close()

@@ -154,7 +154,10 @@ def test_a_stock_is_not_served_past_the_tolerance(tmp_path: Path) -> None:
         ask(client, study_id, worker_id="robot-0")
         assert served(client) == before
         assert asks_by_source(client).get("gp", 0) == gp_before + 1
-        assert stock(server, study_id) is ready  # kept until a newer one replaces it
+        prepared(server)
+        # Stale on arrival and never served: dropped, and the preparation after this
+        # ordinary ask skipped (the back-off after one miss).
+        assert stock(server, study_id) is None
 
 
 def test_a_stock_is_not_served_after_a_trial_it_did_not_see(tmp_path: Path) -> None:
