@@ -68,22 +68,22 @@ logger = logging.getLogger("gmmbo.model_cache")
 #: asks while a refit runs; staler ones make the ask wait for a fit.
 MAX_FIT_LAG = 0.1
 
-#: The same with several trials pending: hyperparameters fitted on at least half the
-#: observations are reused. N workers tell N trials per cycle, faster than one background
-#: refit fits them: with ``MAX_FIT_LAG`` every computation of their asks waited for a fit
-#: (issue 13, ``gmmbo_ask_phase_seconds``). A lag of a half bounds how stale the
-#: hyperparameters get (the posterior is always on all the data); the asks block on a fit
-#: at most about once per doubling of the data.
+#: The same with several trials pending (the default of ``Settings.parallel_fit_lag``):
+#: hyperparameters fitted on at least half the observations are reused. N workers tell N
+#: trials per cycle, faster than one background refit fits them: with ``MAX_FIT_LAG``
+#: every computation of their asks waited for a fit (issue 13, ``gmmbo_ask_phase_seconds``).
+#: A lag of a half bounds how stale the hyperparameters get (the posterior is always on all
+#: the data); the asks block on a fit at most about once per doubling of the data.
 MAX_PARALLEL_FIT_LAG = 0.5
 
 
-def allowed_fit_lag(n: int, n_busy: int) -> int:
+def allowed_fit_lag(n: int, n_busy: int, parallel: float = MAX_PARALLEL_FIT_LAG) -> int:
     """How many of ``n`` observations the hyperparameters an ask reuses may not have seen,
     with ``n_busy`` trials pending or other workers' asks answered with it:
-    ``MAX_PARALLEL_FIT_LAG`` of them with two or more (several workers), else
+    ``parallel`` of them (``MAX_PARALLEL_FIT_LAG``) with two or more (several workers), else
     ``MAX_FIT_LAG``. One pending trial is a single worker's abandoned one as often as
     another worker's, and a single worker's refits keep up."""
-    share = MAX_PARALLEL_FIT_LAG if n_busy >= 2 else MAX_FIT_LAG
+    share = max(parallel, MAX_FIT_LAG) if n_busy >= 2 else MAX_FIT_LAG
     return int(share * n)
 
 
@@ -403,7 +403,8 @@ class ModelCache:
         # (``allowed_fit_lag``): their tells outrun any refit.
         lag = None if fitted_n is None else n - fitted_n
         busy = int(data.pending_x.shape[0]) + others
-        lag_ok = lag is not None and lag <= allowed_fit_lag(n, busy)
+        allowed = allowed_fit_lag(n, busy, self.settings.parallel_fit_lag)
+        lag_ok = lag is not None and lag <= allowed
         # ``auto`` compares its candidates in background fits only: an ask that needs a
         # fit now refits the kernel in use (on the fit pool's other worker) rather than
         # wait for a comparison of every candidate.

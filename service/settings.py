@@ -78,6 +78,10 @@ class Settings(BaseSettings):
             as long as at most this many of the trials they treated as pending have
             finished since (their real values then replace the GP's belief at the next
             computation). ``0``: nothing is prepared; every ask computes its own.
+        parallel_fit_lag: With two or more trials pending (several workers), the share of
+            the observations the hyperparameters an ask carries over may not have seen
+            before the ask waits for a fit (``gmmbo.service.model_cache.allowed_fit_lag``;
+            0.1, a single worker's, turns the relaxation off).
     """
 
     model_config = SettingsConfigDict(
@@ -106,6 +110,7 @@ class Settings(BaseSettings):
     sqlite_busy_timeout_ms: int = Field(default=DEFAULT_SQLITE_BUSY_TIMEOUT_MS, ge=0)
     acquisition_effort: Literal["default", "fast"] = "default"
     prepared_max_lag: int = Field(default=4, ge=0, le=64)
+    parallel_fit_lag: float = Field(default=0.5, ge=0.0, lt=1.0)
 
     @field_validator("database_url")
     @classmethod
