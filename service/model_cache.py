@@ -12,7 +12,8 @@ wait or fit:
   the new data in the fit worker (``gmmbo.service.fitting``), so that the next ask finds it.
 * **Carried hyperparameters.** An ask of a study with pending trials may use the last fit's
   hyperparameters on the new data while a refit catches up, as long as that fit saw all but
-  ``MAX_FIT_LAG`` of the observations.
+  ``MAX_FIT_LAG`` of the observations; with several trials pending (several workers, whose
+  tells outrun the refits), all but ``MAX_PARALLEL_FIT_LAG`` (``allowed_fit_lag``).
 * **Reproducible seeded studies.** A study created with a ``seed`` asking with no pending
   trial (one worker) always gets a GP whose hyperparameters were fitted on exactly its
   data (``exact``), and every fit of a seeded study is warm-started from the model the
@@ -37,6 +38,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Literal, NamedTuple
 
 import torch
 
@@ -66,8 +68,44 @@ logger = logging.getLogger("gmmbo.model_cache")
 #: asks while a refit runs; staler ones make the ask wait for a fit.
 MAX_FIT_LAG = 0.1
 
+#: The same with several trials pending, as the stress runs of session 11 measured it
+#: (``Settings.parallel_fit_lag``, whose default stays ``MAX_FIT_LAG``: off):
+#: hyperparameters fitted on at least half the observations are reused. N workers tell N
+#: trials per cycle, faster than one background refit fits them: with ``MAX_FIT_LAG``
+#: every computation of their asks waited for a fit (issue 13, ``gmmbo_ask_phase_seconds``).
+#: A lag of a half bounds how stale the hyperparameters get (the posterior is always on all
+#: the data); the asks block on a fit at most about once per doubling of the data. Not the
+#: default: the one quality run with it (8 workers, 10 seeds, unpaired) ended at a median
+#: of 8.4e-4 against 4.9e-4 without it, which does not rule out a cost in rollouts.
+MAX_PARALLEL_FIT_LAG = 0.5
+
+
+def allowed_fit_lag(n: int, n_busy: int, parallel: float = MAX_FIT_LAG) -> int:
+    """How many of ``n`` observations the hyperparameters an ask reuses may not have seen,
+    with ``n_busy`` trials pending or other workers' asks answered with it:
+    ``parallel`` of them (``Settings.parallel_fit_lag``) with two or more (several workers), else
+    ``MAX_FIT_LAG``. One pending trial is a single worker's abandoned one as often as
+    another worker's, and a single worker's refits keep up."""
+    share = max(parallel, MAX_FIT_LAG) if n_busy >= 2 else MAX_FIT_LAG
+    return int(share * n)
+
+
 #: A fit's identity: the data digest, and whether an ``auto`` fit may compare kernels.
 FitKey = tuple[str, bool]
+
+#: How an ask got its GP: the cached model (``cached``), the last fit's hyperparameters on
+#: its data (``carried``), the result of an identical fit another thread was running
+#: (``awaited``), or a fit of its own (``fitted``).
+ModelWay = Literal["cached", "carried", "awaited", "fitted"]
+
+
+class AskModel(NamedTuple):
+    """The GP an ask uses, how it was got (``ModelWay``), and how many observations the
+    study's newest fit had not seen then (``None``: no fit yet)."""
+
+    model: FittedModel
+    way: ModelWay
+    lag: int | None = None
 
 
 def data_key(trials: Sequence[TrialRecord], metric: str) -> str:
@@ -308,48 +346,68 @@ class ModelCache:
     # ------------------------------------------------------------------ models
 
     def for_ask(
-        self, study: StudyRecord, data: StudyData, key: str, entry: StudyModels, *, exact: bool
-    ) -> FittedModel:
+        self,
+        study: StudyRecord,
+        data: StudyData,
+        key: str,
+        entry: StudyModels,
+        *,
+        exact: bool,
+        others: int = 0,
+    ) -> AskModel:
         """The GP an ask on ``data`` uses, as cheaply as it can be had:
 
         1. the cached model, if it was built on exactly these data (and, with ``exact``,
            its hyperparameters fitted on them);
         2. without ``exact``: the last fit's hyperparameters on these data (the exact
            posterior, hyperparameters one fit behind) while a background refit catches up,
-           as long as that fit saw all but ``MAX_FIT_LAG`` of the observations;
+           as long as that fit saw all but ``allowed_fit_lag`` of the observations;
         3. a fit on these data: the one in flight, or a new one.
 
+        ``others``: other workers' asks answered with the model (``allowed_fit_lag``).
+        Returns the model and how it was got (``ModelWay``: what an ask's latency hangs on).
         The model's state becomes the entry's ``asked_state``.
         """
-        model = self._for_ask(study, data, key, entry, exact=exact)
+        asked = self._for_ask(study, data, key, entry, exact=exact, others=others)
         with self._lock:
-            entry.asked_state = model_state(model)
-        return model
+            entry.asked_state = model_state(asked.model)
+        return asked
 
     def current(
         self, study: StudyRecord, data: StudyData, key: str, entry: StudyModels
     ) -> FittedModel:
         """The GP on ``data`` as an unseeded ask would get it, for reads (``predict``): not
         recorded as an ask's, so a read never changes a seeded study's next warm start."""
-        return self._for_ask(study, data, key, entry, exact=False)
+        return self._for_ask(study, data, key, entry, exact=False).model
 
     def _for_ask(
-        self, study: StudyRecord, data: StudyData, key: str, entry: StudyModels, *, exact: bool
-    ) -> FittedModel:
+        self,
+        study: StudyRecord,
+        data: StudyData,
+        key: str,
+        entry: StudyModels,
+        *,
+        exact: bool,
+        others: int = 0,
+    ) -> AskModel:
         if exact:
-            return self.fit(study, data, key, entry)
+            return self._fit_waiting(study, data, key, entry, compare=True)
         n = int(data.completed_y.numel())
         with self._lock:
             if entry.model_key == key and entry.model is not None:
-                return entry.model
+                return AskModel(entry.model, "cached")
             in_flight = entry.fitting.get((key, True))
             previous = entry.model
             fitted_n = entry.fitted_n
         # Carried-over hyperparameters are only as good as the data they were fitted on:
         # within a tenth of the observations they barely move, but early on a few points
         # change them a lot (measured: with fits lagging 4-5 observations at n < 30, BO on
-        # an instant objective was no better than random search).
-        lag_ok = fitted_n is not None and n - fitted_n <= int(MAX_FIT_LAG * n)
+        # an instant objective was no better than random search). Several workers get more
+        # (``allowed_fit_lag``): their tells outrun any refit.
+        lag = None if fitted_n is None else n - fitted_n
+        busy = int(data.pending_x.shape[0]) + others
+        allowed = allowed_fit_lag(n, busy, self.settings.parallel_fit_lag)
+        lag_ok = lag is not None and lag <= allowed
         # ``auto`` compares its candidates in background fits only: an ask that needs a
         # fit now refits the kernel in use (on the fit pool's other worker) rather than
         # wait for a comparison of every candidate.
@@ -359,7 +417,8 @@ class ModelCache:
             and (previous is None or not lag_ok)
             and not (compares and previous is not None)
         ):
-            return in_flight.result()  # a fit on exactly these data is running: wait for it
+            # A fit on exactly these data is running: wait for it.
+            return AskModel(in_flight.result(), "awaited", lag)
         state = _newest_state(previous, entry.choice) or _saved_state(study)
         if state is not None and self._executor is not None and lag_ok:
             model = self._model_on(entry, data, state)
@@ -368,16 +427,16 @@ class ModelCache:
                     if entry.model_key != key:
                         entry.model_key, entry.model, entry.summary = key, model, None
                 self.schedule(study.id)
-                return model
+                return AskModel(model, "carried", lag)
         # Without background fits (tests, and ``background=False``) nothing else would
         # ever compare the candidates: then the ask's own fit may.
         background = self._executor is not None
-        model = self.fit(
+        asked = self._fit_waiting(
             study, data, key, entry, compare=not compares or previous is None or not background
         )
         if compares:
             self.schedule(study.id)  # the comparison this fit may have skipped
-        return model
+        return asked._replace(lag=lag)
 
     def fitted(
         self, study: StudyRecord, data: StudyData, key: str, entry: StudyModels
@@ -402,9 +461,15 @@ class ModelCache:
             compare: ``auto`` only: whether the fit may compare the candidate kernels (see
                 ``gmmbo.service.bo.selection.fit_gp``).
         """
-        model = self._fit_once(study, data, key, entry, compare=compare, wait=True)
-        assert model is not None  # wait=True always gives a model
-        return model
+        return self._fit_waiting(study, data, key, entry, compare=compare).model
+
+    def _fit_waiting(
+        self, study: StudyRecord, data: StudyData, key: str, entry: StudyModels, *, compare: bool
+    ) -> AskModel:
+        """``_fit_once`` waiting for a fit in flight: always a model."""
+        asked = self._fit_once(study, data, key, entry, compare=compare, wait=True)
+        assert asked is not None  # wait=True always gives a model
+        return asked
 
     def _fit_once(
         self,
@@ -415,9 +480,10 @@ class ModelCache:
         *,
         compare: bool,
         wait: bool,
-    ) -> FittedModel | None:
-        """``fit``; with ``wait=False``, ``None`` instead of waiting for a fit in flight or
-        returning a current cached model (a background refit that has nothing to do)."""
+    ) -> AskModel | None:
+        """``fit``, and how its model was got; with ``wait=False``, ``None`` instead of
+        waiting for a fit in flight or returning a current cached model (a background refit
+        that has nothing to do)."""
         identity: FitKey = (key, compare or data.kernel != "auto")
         with self._lock:
             model = entry.model
@@ -427,7 +493,7 @@ class ModelCache:
                 and model.fitted
                 and (not identity[1] or not comparison_due(model.selection, model.n_observations))
             ):
-                return model if wait else None
+                return AskModel(model, "cached") if wait else None
             future = entry.fitting.get(identity)
             owner = future is None
             if future is None:
@@ -437,7 +503,7 @@ class ModelCache:
             elif wait:
                 self.stats.joined += 1
         if not owner:
-            return future.result() if wait else None
+            return AskModel(future.result(), "awaited") if wait else None
         try:
             model = self._fit(study, data, key, entry, compare=identity[1])
         except BaseException as exc:  # the waiters re-raise it
@@ -445,7 +511,7 @@ class ModelCache:
             raise
         else:
             future.set_result(model)
-            return model
+            return AskModel(model, "fitted")
         finally:
             with self._lock:
                 entry.fitting.pop(identity, None)
