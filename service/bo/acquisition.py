@@ -234,7 +234,14 @@ class _LogEIOfMoments(torch.autograd.Function):
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
         u, log_h, sigma = ctx.saved_tensors
+        scaled = grad / sigma
         upper = u >= -1.0
+        if bool(upper.all()):
+            # The upper branch alone (most L-BFGS-B steps): what the ``where``s below pick
+            # everywhere then, bitwise, without the lower branch's operations.
+            phi_ratio = (log_phi(u) - log_h).exp()
+            d_mean = scaled * (torch.special.log_ndtr(u) - log_h).exp()
+            return (d_mean if ctx.maximize else -d_mean), scaled * phi_ratio, None, None
         u_up, u_low = u.clamp_min(-1.0), u.clamp_max(-1.0)  # each branch finite everywhere
         w = _log_abs_u_Phi_div_phi(u_low)
         phi_low = -1.0 / torch.expm1(w)  # φ/h below −1
@@ -242,7 +249,6 @@ class _LogEIOfMoments(torch.autograd.Function):
         cdf_ratio = torch.where(
             upper, (torch.special.log_ndtr(u_up) - log_h).exp(), w.exp() * phi_low / -u_low
         )
-        scaled = grad / sigma
         d_mean = scaled * cdf_ratio
         return (d_mean if ctx.maximize else -d_mean), scaled * phi_ratio, None, None
 

@@ -244,3 +244,29 @@ def test_log_ei_above_the_branch_point_is_botorchs_bitwise() -> None:
         torch.cat([mean, best + low]), torch.cat([sigma, 1 + 0 * low]), best, True
     )
     assert torch.equal(alone, expected) and torch.equal(both[:-1], expected)
+
+
+@pytest.mark.parametrize("maximize", [True, False])
+def test_log_ei_gradient_above_the_branch_point_is_the_two_branch_one_bitwise(
+    maximize: bool,
+) -> None:
+    """Where every ``u ≥ −1`` the backward of ``_LogEIOfMoments`` computes only the upper
+    branch's ratios: the same gradients, bitwise, as when a ``u`` below −1 makes it compute
+    both and pick per element (down to ``u = −1`` itself, where the two meet)."""
+    u = torch.cat([torch.tensor([-1.0], dtype=DTYPE), torch.linspace(-0.999, 4.0, 40, dtype=DTYPE)])
+    sigma = torch.linspace(0.2, 2.0, u.numel(), dtype=DTYPE)
+    best = torch.tensor(0.7, dtype=DTYPE)
+    sign = 1.0 if maximize else -1.0
+
+    def gradients(u: Tensor, sigma: Tensor) -> tuple[Tensor, Tensor]:
+        mean = (best + sign * u * sigma).requires_grad_(True)
+        s = sigma.clone().requires_grad_(True)
+        _LogEIOfMoments.apply(mean, s, best, maximize).sum().backward()
+        assert mean.grad is not None and s.grad is not None
+        return mean.grad, s.grad
+
+    alone = gradients(u, sigma)
+    both = gradients(
+        torch.cat([u, torch.tensor([-3.0], dtype=DTYPE)]), torch.cat([sigma, sigma[:1]])
+    )
+    assert torch.equal(alone[0], both[0][:-1]) and torch.equal(alone[1], both[1][:-1])
