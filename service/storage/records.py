@@ -66,18 +66,21 @@ def json_copy(value: Any, *, field: str) -> Any:
         raise InvalidInputError(f"{field}: not storable as JSON ({exc})", field=field) from exc
 
 
-_JSON_SCALARS = (float, int, str, bool, type(None))
+#: The types ``json.loads`` gives scalars (exactly: a subclass goes the general way).
+_JSON_SCALAR_TYPES = frozenset({float, int, str, bool, type(None)})
 
 
 def freeze_json(value: Any) -> Any:
     """A read-only view of a JSON value: dicts become mapping proxies, lists become tuples."""
-    if isinstance(value, list | tuple):
-        # Lists of numbers (a policy's rows) in one step: snapshots freeze every trial's
-        # policy, and per-element recursion cost ~50 ms per ask at 200 trials.
-        if all(isinstance(item, _JSON_SCALARS) for item in value):
+    kind = type(value)
+    if kind is list or kind is tuple or isinstance(value, list | tuple):
+        # Lists of numbers (a policy's rows) in one step, their element types checked in
+        # one C-level pass: snapshots freeze every trial's policy on every ask (measured,
+        # K = 4, D = 3: 0.2 ms per policy with a per-element ``isinstance``, 0.1 ms so).
+        if _JSON_SCALAR_TYPES.issuperset(map(type, value)):
             return tuple(value)
         return tuple(freeze_json(item) for item in value)
-    if isinstance(value, Mapping):
+    if kind is dict or isinstance(value, Mapping):
         return MappingProxyType({key: freeze_json(item) for key, item in value.items()})
     return value
 
