@@ -17,6 +17,13 @@ LOCK := requirements/test.lock
 # PYTEST_ARGS=tests/bo` runs a slice without it.
 COVERAGE_FLOOR := 92
 COVERAGE ?= --cov --cov-report=term --cov-fail-under=$(COVERAGE_FLOOR)
+# The suite on every core (pytest-xdist): most tests keep one core busy (torch on one thread,
+# a server in the same process), so one process left the other core idle. worksteal: a
+# worker that runs out takes queued tests from the other, so the long tests do not leave
+# one worker running alone at the end. `make pytest WORKERS=` runs it in one process.
+# Measured 2026-12-25 (session 12, 1,248 tests, beside two nice-19 benchmarks): 25.8 min of
+# pytest on 2 workers for 50.2 min of summed test time; coverage 94.9 % as in one process.
+WORKERS ?= -n auto --dist worksteal
 
 DIST ?= dist
 
@@ -42,7 +49,7 @@ typecheck: $(STAMP)
 	$(BIN)/mypy gmmbo benchmarks tests
 
 pytest: $(STAMP)
-	$(BIN)/python -m pytest $(COVERAGE) $(PYTEST_ARGS)
+	$(BIN)/python -m pytest $(WORKERS) $(COVERAGE) $(PYTEST_ARGS)
 
 test: lint imports typecheck pytest
 

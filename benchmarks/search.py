@@ -911,8 +911,13 @@ def one_run(
     settings: SearchSettings,
     runner: ServiceRunner,
     on_rollout: Callable[[], None],
+    revision: str | None = None,
 ) -> dict[str, Any]:
-    """Run one (task, method, seed) and return its record; a failure is recorded, not raised."""
+    """Run one (task, method, seed) and return its record; a failure is recorded, not raised.
+
+    ``revision``: the gmmbo revision the run measures (recorded with it, since one file
+    gathers runs of many invocations and the service's code changes between them).
+    """
     task = get_task(task_name)
     space = get_space(task_name)
     log = RunLog(task=task_name, metric=task.metric, goal=task.goal)
@@ -980,8 +985,42 @@ def one_run(
         "rollout_time_s": round(log.rollout_seconds, 4),
         "u": log.u,
         "extra": extra,
+        "revision": revision,
         "finished_at": datetime.now(UTC).isoformat(timespec="seconds"),
     }
+
+
+def run_revision(run: dict[str, Any], invocations: Sequence[dict[str, Any]]) -> str | None:
+    """The gmmbo revision a run measured: its own record, or for a run recorded before runs
+    carried one, that of the last invocation started before the run finished and naming
+    its method (or every method); ``None`` if none is known."""
+    if run.get("revision"):
+        return str(run["revision"])
+    finished = run.get("finished_at") or ""
+    best: str | None = None
+    for invocation in sorted(invocations, key=lambda i: i.get("started", "")):
+        if invocation.get("started", "") > finished:
+            break
+        argv = invocation.get("argv", [])
+        methods = argv[argv.index("--methods") + 1].split(",") if "--methods" in argv else None
+        if methods is None or run["method"] in methods:
+            best = invocation.get("machine", {}).get("gmmbo_revision")
+    return best
+
+
+def revision_lines(results: dict[str, Any]) -> list[str]:
+    """Per service method: how many finished runs measured each gmmbo revision (the peers'
+    code does not change with it)."""
+    counts: dict[str, dict[str, int]] = {}
+    for run in results["runs"]:
+        if run["method"] in SERVICE_METHODS and run["status"] == "ok":
+            revision = run_revision(run, results["invocations"]) or "unknown"
+            by_revision = counts.setdefault(run["method"], {})
+            by_revision[revision] = by_revision.get(revision, 0) + 1
+    return [
+        f"- {method}: " + ", ".join(f"`{rev}` ×{n}" for rev, n in sorted(revs.items()))
+        for method, revs in sorted(counts.items())
+    ]
 
 
 def run_all(
@@ -1034,7 +1073,13 @@ def run_all(
             for i, (task_name, method, seed) in enumerate(todo):
                 bar.update(bar_id, description=f"{task_name} {method} seed {seed}")
                 run = one_run(
-                    task_name, method, seed, settings, runner, lambda: bar.advance(bar_id)
+                    task_name,
+                    method,
+                    seed,
+                    settings,
+                    runner,
+                    lambda: bar.advance(bar_id),
+                    revision=invocation["machine"].get("gmmbo_revision"),
                 )
                 bar.update(bar_id, completed=(i + 1) * settings.budget)
                 mine.add(run_key(run))
@@ -1558,6 +1603,16 @@ def report(results: dict[str, Any], out: Path, console: Console) -> str:
             "rollout, in runs; `sobol`: the initial design):",
             "",
             *kernels,
+        ]
+    revisions = revision_lines(results)
+    if revisions:
+        parts += [
+            "",
+            "The service's runs by gmmbo revision (runs recorded before runs carried their "
+            "revision: that of the invocation that ran them). One file gathers invocations "
+            "of several sessions, so a service method's seeds may measure different code:",
+            "",
+            *revisions,
         ]
     failures = [
         f"- {task} {method} seed {f['seed']}: {f['error']}"

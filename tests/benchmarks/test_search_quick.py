@@ -131,6 +131,8 @@ def test_service_runs_went_through_the_service(quick_run: tuple[Path, str]) -> N
         # Settled pace (the default): the benchmark waited for the refit after each tell.
         assert run["extra"]["pace"] == "settled"
         assert run["extra"]["idle_wait_s"] > 0.0
+        # The code it measured: that of its invocation (the checkout's revision).
+        assert run["revision"] == load(quick_run[0])["invocations"][-1]["machine"]["gmmbo_revision"]
     # Same seed, same Sobol design: the kernels start from the same policies.
     starts = [r["u"][:3] for r in runs]
     assert all(s == starts[0] for s in starts)
@@ -171,6 +173,8 @@ def test_tables_and_pictures_are_written(quick_run: tuple[Path, str]) -> None:
         rows = [row for row in lines if row.startswith((f"| {label} |", f"| {label} ("))]
         assert len(rows) == 1, method
     assert "(NUTS " in table  # SAASBO's cost per run
+    revision = load(out)["invocations"][-1]["machine"]["gmmbo_revision"]
+    assert f"- auto: `{revision}` ×1" in lines  # the service's runs by revision
     assert f"- {HEAVY_TASK} seed 0: sobol×3, euclidean×2" in lines  # auto's kernel per rollout
     done_row = next(line for line in table.splitlines() if line.startswith(f"| {HEAVY_TASK} |"))
     assert done_row.count("yes") + done_row.count("no") == 4  # all four checks computed
@@ -294,6 +298,31 @@ def test_done_when_maximising() -> None:
     partial = search.done_when(block("maximize", auto=(1, 2, 3), **{"optuna-gp": (0, 0, 0)}))
     assert partial["better_than_optuna-gp"] is True and partial["better_than_ax"] is None
     assert partial["better_than_gp_peers"] is None and partial["best_kernel"] is None
+
+
+def test_a_run_without_its_revision_takes_that_of_the_invocation_that_ran_it() -> None:
+    def invocation(started: str, revision: str | None, *argv: str) -> dict[str, Any]:
+        return {"started": started, "argv": list(argv), "machine": {"gmmbo_revision": revision}}
+
+    invocations = [
+        invocation("2026-12-01T10:00:00+00:00", "aaa", "--methods", "auto"),
+        invocation("2026-12-01T11:00:00+00:00", "bbb", "--methods", "optuna-gp"),
+        invocation("2026-12-02T10:00:00+00:00", "ccc"),  # every method
+        invocation("2026-12-03T10:00:00+00:00", None, "--methods", "auto"),
+    ]
+
+    def run(finished: str, method: str = "auto", **fields: Any) -> dict[str, Any]:
+        return {"method": method, "finished_at": finished, **fields}
+
+    assert search.run_revision(run("2026-12-01T12:00:00+00:00"), invocations) == "aaa"
+    assert search.run_revision(run("2026-12-02T12:00:00+00:00"), invocations) == "ccc"
+    # Its own record wins; an invocation that did not record its revision leaves it unknown,
+    # rather than borrowing an older invocation's.
+    assert (
+        search.run_revision(run("2026-12-02T12:00:00+00:00", revision="own"), invocations) == "own"
+    )
+    assert search.run_revision(run("2026-12-03T12:00:00+00:00"), invocations) is None
+    assert search.run_revision(run("2026-11-30T12:00:00+00:00"), invocations) is None
 
 
 def test_trajectory_is_skipped_without_gmr() -> None:
