@@ -23,12 +23,17 @@ training points, which :meth:`PreparedGP.posterior` answers from ``K`` and the s
 
 LogEI's value is BoTorch's formula; its gradient is taken in closed form
 (:class:`_LogEIOfMoments`) rather than by autograd through the formula's two branches: an
-L-BFGS-B step is per-operation overhead at these sizes.
+L-BFGS-B step is per-operation overhead at these sizes. For the same reason the moments and
+LogEI of :class:`CachedPosteriorLogEI` are one autograd node (:class:`_LogEIOfCross`), from
+the cross kernel to the value, with the moments' gradient in closed form too.
 """
 
 from __future__ import annotations
 
+import inspect
+import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, cast
 
 import torch
@@ -184,12 +189,15 @@ class CachedPosteriorLogEI(LogExpectedImprovement):
 
     @t_batch_mode_transform(expected_q=1)  # type: ignore[arg-type]
     def forward(self, X: Tensor) -> Tensor:
-        """``LogExpectedImprovement.forward`` (``(b1 x ... bk) x 1 x d`` -> ``b1 x ... bk``),
-        its formula's gradient in closed form (:class:`_LogEIOfMoments`)."""
-        mean, sigma = self._mean_and_sigma(X)
-        assert sigma is not None
-        log_ei = _LogEIOfMoments.apply(mean, sigma, self.best_f, self.maximize)
-        return log_ei.squeeze(-1)  # type: ignore[no-any-return]
+        """``LogExpectedImprovement.forward`` (``(b1 x ... bk) x 1 x d`` -> ``b1 x ... bk``):
+        the cross kernel, then the moments and log EI as one node with its gradient in
+        closed form (:class:`_LogEIOfCross`)."""
+        prepared = self.prepared
+        cross = prepared.cross(X.reshape(-1, X.shape[-1]))  # b x n
+        log_ei = _LogEIOfCross.apply(
+            cross, prepared, self._y_mean, self._y_std, self.best_f, self.maximize
+        )
+        return log_ei.reshape(X.shape[:-2])  # type: ignore[no-any-return]
 
     def _mean_and_sigma(
         self, X: Tensor, compute_sigma: bool = True, min_var: float = 1e-12
@@ -222,35 +230,156 @@ class _LogEIOfMoments(torch.autograd.Function):
     def forward(  # type: ignore[override]
         ctx: Any, mean: Tensor, sigma: Tensor, best_f: Tensor, maximize: bool
     ) -> Tensor:
-        u = _scaled_improvement(mean, sigma, best_f, maximize)
-        # Where every u is above BoTorch's branch point (−1), its helper's value is its
-        # upper branch, log h(u) on u itself: computed alone, bitwise the same, without
-        # the ~25 operations of the lower branch (an L-BFGS-B step's few candidates).
-        log_h = _ei_helper(u).log() if bool((u > -1.0).all()) else _log_ei_helper(u)
-        ctx.save_for_backward(u, log_h, sigma)
-        ctx.maximize = maximize
-        return log_h + sigma.log()
+        value, state = _log_ei(mean, sigma, best_f, maximize)
+        ctx.state, ctx.maximize = state, maximize
+        return value
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
-        u, log_h, sigma = ctx.saved_tensors
-        scaled = grad / sigma
-        upper = u >= -1.0
-        if bool(upper.all()):
-            # The upper branch alone (most L-BFGS-B steps): what the ``where``s below pick
-            # everywhere then, bitwise, without the lower branch's operations.
-            phi_ratio = (log_phi(u) - log_h).exp()
-            d_mean = scaled * (torch.special.log_ndtr(u) - log_h).exp()
-            return (d_mean if ctx.maximize else -d_mean), scaled * phi_ratio, None, None
-        u_up, u_low = u.clamp_min(-1.0), u.clamp_max(-1.0)  # each branch finite everywhere
+        d_mean, d_sigma = _log_ei_gradients(ctx.state, grad, ctx.maximize)
+        return d_mean, d_sigma, None, None
+
+
+#: Below this ``u``, BoTorch's helper switches to its asymptotic form (float64).
+_ASYMPTOTIC_U = -1e6
+#: Where :func:`_log_ei` may use the ratio form ``log h = log φ(u) + log1p(u Φ(u)/φ(u))``:
+#: ``Φ/φ = √(π/2) erfcx(−u/√2)`` overflows near u = 37, and below −1 the form and BoTorch's
+#: ``log1mexp`` one both lose about ``ε u²`` of ``h`` to cancellation (differently): down
+#: to ``u = −100`` the two agree to about 1e-12 relative, in the value and the gradient
+#: (measured: 6e-10 at ``u = −1000``).
+_RATIO_FORM_LOW = -100.0
+_RATIO_FORM_HIGH = 25.0
+_NEG_INV_SQRT2 = -1.0 / math.sqrt(2.0)
+_SQRT_PI_DIV_2 = math.sqrt(math.pi / 2.0)
+
+
+@dataclass(frozen=True)
+class _LogEIState:
+    """What :func:`_log_ei_gradients` needs of :func:`_log_ei`'s evaluation: ``u``,
+    ``log h(u)``, ``σ``, the smallest ``u`` and, where some ``u < −1``, BoTorch's
+    ``w = log(|u| Φ(u) / φ(u))`` at ``min(u, −1)`` (``None`` otherwise)."""
+
+    u: Tensor
+    log_h: Tensor
+    sigma: Tensor
+    lowest: float
+    w: Tensor | None
+    ratio: Tensor | None = None
+
+
+def _log_ei(
+    mean: Tensor, sigma: Tensor, best_f: Tensor, maximize: bool
+) -> tuple[Tensor, _LogEIState]:
+    """BoTorch's ``log EI`` (its ``_log_ei_helper`` plus ``log σ``) in fewer operations,
+    with what its gradient needs.
+
+    Where every ``u`` is above BoTorch's branch point (−1), its helper's value is its upper
+    branch on ``u`` itself, bitwise (most L-BFGS-B steps). Where some are below it, and every
+    ``u`` lies in ``[_RATIO_FORM_LOW, _RATIO_FORM_HIGH]``: the ratio form
+    ``log h = log φ(u) + log1p(u Φ/φ)``, ``Φ/φ = √(π/2) erfcx(−u/√2)``, one formula for both
+    branches (the same value to about 1e-12 relative; its gradient is as cheap). Otherwise
+    BoTorch's two branches, bitwise: down to its asymptotic point (−1e6) the lower one is
+    ``log φ(u) + log1mexp(w)`` with ``w ∈ [log(Φ(−1)/φ(−1)), 0) ≈ [−0.42, 0)``, where
+    ``log1mexp`` is its ``expm1`` form (``w > −log 2``), so the helper's masks and
+    selections that cannot change a value are left out; below it, the helper itself.
+    """
+    u = _scaled_improvement(mean, sigma, best_f, maximize)
+    low, high = torch.aminmax(u)
+    lowest, highest = float(low), float(high)  # NaN if any u is: BoTorch's helper below
+    w = None
+    if lowest > -1.0:
+        log_h = _ei_helper(u).log()
+    elif _RATIO_FORM_LOW <= lowest < -1.0 and highest <= _RATIO_FORM_HIGH:
+        # Some u below −1 (an L-BFGS-B step with a poor restart among its candidates): the
+        # ratio form for every u, ~15 operations instead of both branches' ~30.
+        ratio = torch.special.erfcx(u * _NEG_INV_SQRT2) * _SQRT_PI_DIV_2  # Φ(u) / φ(u)
+        log_h = log_phi(u) + torch.log1p(u * ratio)
+        return log_h + sigma.log(), _LogEIState(u, log_h, sigma, lowest, None, ratio)
+    elif lowest > _ASYMPTOTIC_U:
+        u_low = u.clamp_max(-1.0)
         w = _log_abs_u_Phi_div_phi(u_low)
-        phi_low = -1.0 / torch.expm1(w)  # φ/h below −1
-        phi_ratio = torch.where(upper, (log_phi(u_up) - log_h).exp(), phi_low)
-        cdf_ratio = torch.where(
-            upper, (torch.special.log_ndtr(u_up) - log_h).exp(), w.exp() * phi_low / -u_low
-        )
-        d_mean = scaled * cdf_ratio
-        return (d_mean if ctx.maximize else -d_mean), scaled * phi_ratio, None, None
+        log_lower = log_phi(u) + (-w.expm1()).log()
+        log_h = torch.where(u > -1.0, _ei_helper(u.clamp_min(-1.0)).log(), log_lower)
+    else:
+        log_h = _log_ei_helper(u)
+    return log_h + sigma.log(), _LogEIState(u, log_h, sigma, lowest, w)
+
+
+def _log_ei_gradients(state: _LogEIState, grad: Tensor, maximize: bool) -> tuple[Tensor, Tensor]:
+    """``grad`` times ``∂ log EI / ∂μ`` and ``∂ log EI / ∂σ`` (:class:`_LogEIOfMoments`)."""
+    u, log_h = state.u, state.log_h
+    scaled = grad / state.sigma
+    if state.ratio is not None:
+        # h = φ (1 + u Φ/φ): φ/h = 1 / (1 + u Φ/φ), Φ/h = (Φ/φ) φ/h.
+        phi_ratio = torch.reciprocal(1.0 + u * state.ratio)
+        d_mean = scaled * state.ratio * phi_ratio
+        return (d_mean if maximize else -d_mean), scaled * phi_ratio
+    if state.lowest >= -1.0:
+        # The upper branch alone (most L-BFGS-B steps): what the ``where``s below pick
+        # everywhere then, bitwise, without the lower branch's operations.
+        phi_ratio = (log_phi(u) - log_h).exp()
+        d_mean = scaled * (torch.special.log_ndtr(u) - log_h).exp()
+        return (d_mean if maximize else -d_mean), scaled * phi_ratio
+    upper = u >= -1.0
+    u_up, u_low = u.clamp_min(-1.0), u.clamp_max(-1.0)  # each branch finite everywhere
+    # The forward's w where it has one (the same operations on the same u_low).
+    w = _log_abs_u_Phi_div_phi(u_low) if state.w is None else state.w
+    phi_low = -1.0 / torch.expm1(w)  # φ/h below −1
+    phi_ratio = torch.where(upper, (log_phi(u_up) - log_h).exp(), phi_low)
+    cdf_ratio = torch.where(
+        upper, (torch.special.log_ndtr(u_up) - log_h).exp(), w.exp() * phi_low / -u_low
+    )
+    d_mean = scaled * cdf_ratio
+    return (d_mean if maximize else -d_mean), scaled * phi_ratio
+
+
+class _LogEIOfCross(torch.autograd.Function):
+    """Log EI at new points from their cross kernel ``k(x, X)`` (``b x n`` -> ``b``):
+    :meth:`PreparedGP.moments`, the outcome transform's scaling and
+    :class:`_LogEIOfMoments` in one autograd node (per-operation overhead dominates an
+    L-BFGS-B step's few candidates). The same operations forward (the same values); the
+    gradient in closed form: with ``v = L⁻¹ k`` and ``s² = s₀² − |v|²`` (clamped below at
+    ``min_var``, where its gradient is 0), ``∂k = ∂μ_s α − L⁻ᵀ v ∂s_s / s_s``.
+
+    Inputs: ``cross`` ``b x n``, the :class:`PreparedGP`, the outcome transform's mean and
+    std (``()``), ``best_f`` and ``maximize``.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any,
+        cross: Tensor,
+        prepared: PreparedGP,
+        y_mean: Tensor,
+        y_std: Tensor,
+        best_f: Tensor,
+        maximize: bool,
+        min_var: float = 1e-12,
+    ) -> Tensor:
+        # PreparedGP.moments, operation by operation.
+        mean = prepared.constant + cross @ prepared.alpha
+        solved = torch.linalg.solve_triangular(prepared.chol, cross.T, upper=False)  # n x b
+        raw_variance = prepared.outputscale - (solved**2).sum(0)
+        sigma_s = raw_variance.clamp_min(min_var).sqrt()
+        # CachedPosteriorLogEI._mean_and_sigma's scaling (the reshapes change no value).
+        sigma = sigma_s * y_std
+        value, state = _log_ei(mean * y_std + y_mean, sigma, best_f, maximize)
+        ctx.save_for_backward(sigma_s, solved, raw_variance >= min_var)
+        ctx.state, ctx.prepared, ctx.y_std, ctx.maximize = state, prepared, y_std, maximize
+        return value
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
+        sigma_s, solved, unclamped = ctx.saved_tensors
+        prepared: PreparedGP = ctx.prepared
+        d_mean, d_sigma = _log_ei_gradients(ctx.state, grad, ctx.maximize)
+        y_std = ctx.y_std
+        # ∂s²: through s = s_s y_std and s_s = √(clamped s²); ∂v = −2 v ∂s².
+        d_variance = (d_sigma * y_std / (2.0 * sigma_s)).masked_fill(~unclamped, 0.0)
+        d_solved = solved * (-2.0 * d_variance)  # n x b
+        d_cross_t = torch.linalg.solve_triangular(prepared.chol.T, d_solved, upper=True)
+        d_cross = (d_mean * y_std).unsqueeze(-1) * prepared.alpha + d_cross_t.T
+        return d_cross, None, None, None, None, None, None
 
 
 def _prepared_cross(covar: ScaleKernel, train_x: Tensor) -> Callable[[Tensor], Tensor]:
@@ -258,6 +387,9 @@ def _prepared_cross(covar: ScaleKernel, train_x: Tensor) -> Callable[[Tensor], T
     prepare = getattr(covar.base_kernel, "prepared_cross", None)
     if prepare is None:
         return lambda x: to_dense(covar.forward(x, train_x))  # forward: see PreparedGP
-    base = prepare(train_x)
     outputscale = covar.outputscale.detach().clone().reshape(())
+    if "outputscale" in inspect.signature(prepare).parameters:
+        # The kernel applies the scale itself (ppk-smooth: inside its cross kernel's node).
+        return cast(Callable[[Tensor], Tensor], prepare(train_x, outputscale=outputscale))
+    base = prepare(train_x)
     return lambda x: outputscale * base(x)

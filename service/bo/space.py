@@ -31,8 +31,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -61,10 +62,15 @@ class GMMTensors:
     means: Tensor
     stds: Tensor
     corr_cholesky: Tensor | None
+    #: The covariances already computed (by :meth:`PolicySpace.decode`, with the decoder's
+    #: gradient in closed form), or ``None`` to form them from the other fields.
+    known_covariances: Tensor | None = field(default=None, repr=False, compare=False)
 
     @property
     def covariances(self) -> Tensor:
         """``batch x K x D x D``."""
+        if self.known_covariances is not None:
+            return self.known_covariances
         if self.corr_cholesky is None:
             return torch.diag_embed(self.stds**2)
         scaled = self.stds.unsqueeze(-1) * self.corr_cholesky
@@ -564,6 +570,12 @@ class _DecodeLayout:
         matrix, offset = self.matrix, self.offset
         if u.dtype != matrix.dtype or u.device != matrix.device:
             matrix, offset = matrix.to(u), offset.to(u)
+        if self.full_covariance and u.requires_grad and torch.is_grad_enabled():
+            # An acquisition step: one autograd node with the gradient in closed form instead
+            # of about 40 recorded operations and their backward (per-operation overhead
+            # dominates at a few candidates).
+            lw, means, stds, corr, cov = _DecodeFull.apply(u, self, matrix, offset)
+            return GMMTensors(lw, means, stds, corr, known_covariances=cov)
         full = u @ matrix + offset  # batch x F
         at = 0
         if self.learned:
@@ -578,6 +590,96 @@ class _DecodeLayout:
             z = full[..., at + 2 * K * D :].reshape(*batch, K, D, D)
             corr_cholesky = _vine_cholesky(z)
         return GMMTensors(log_weights, means, stds, corr_cholesky)
+
+
+class _DecodeFull(torch.autograd.Function):
+    """:meth:`_DecodeLayout.decode` of a full-covariance space with the covariances, and the
+    gradient of all five outputs with respect to ``u`` in closed form.
+
+    The forward is the same operations as the plain decode (the same values, bitwise). The
+    backward, for ``scaled = diag(σ) C`` and ``Σ = scaled scaledᵀ``: ``∂scaled = (G + Gᵀ)
+    scaled``; ``C = (z + I) ⊙ p`` with ``p = exp(cumsum(ℓ) − ℓ)`` (an exclusive cumulative
+    sum along each row), ``ℓ = ½ log(1 − z²)``, so ``∂ℓ_j = Σ_{i>j} ∂p_i p_i`` and
+    ``dℓ/dz = −z / (1 − z²)``; the log-softmax's ``g − softmax · Σ g``; then ``u``'s gradient
+    is that of ``full`` times the layout matrix transposed.
+
+    Inputs: ``u`` (``batch x d``), the layout, its matrix and offset (in ``u``'s dtype).
+    Returns: ``log_weights``, ``means``, ``stds``, ``corr_cholesky``, ``covariances``.
+    """
+
+    @staticmethod
+    def forward(  # type: ignore[override]
+        ctx: Any, u: Tensor, layout: _DecodeLayout, matrix: Tensor, offset: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        K, D = layout.n_components, layout.n_dims
+        batch = u.shape[:-1]
+        full = u @ matrix + offset  # batch x F
+        at = 0
+        if layout.learned:
+            log_weights = torch.log_softmax(full[..., :K], dim=-1)
+            at = K
+        else:
+            log_weights = layout.log_weights.to(u).expand(*batch, K)
+        means = full[..., at : at + K * D].reshape(*batch, K, D)
+        stds = full[..., at + K * D : at + 2 * K * D].reshape(*batch, K, D).exp()
+        z = full[..., at + 2 * K * D :].reshape(*batch, K, D, D)
+        log_w = 0.5 * torch.log1p(-(z**2))
+        prefix = torch.exp(torch.cumsum(log_w, dim=-1) - log_w)
+        eye = torch.eye(D, dtype=z.dtype, device=z.device)
+        z_eye = z + eye
+        corr = z_eye * prefix  # as _vine_cholesky
+        scaled = stds.unsqueeze(-1) * corr
+        cov = scaled @ scaled.transpose(-1, -2)
+        ctx.save_for_backward(log_weights, stds, z, z_eye, prefix, corr, scaled, matrix)
+        ctx.layout = layout
+        if not layout.learned:
+            ctx.mark_non_differentiable(log_weights)  # constant: 1/K each
+        ctx.set_materialize_grads(False)
+        return log_weights, means, stds, corr, cov
+
+    @staticmethod
+    def backward(  # type: ignore[override]
+        ctx: Any,
+        g_lw: Tensor | None,
+        g_means: Tensor | None,
+        g_stds: Tensor | None,
+        g_corr: Tensor | None,
+        g_cov: Tensor | None,
+    ) -> tuple[Tensor | None, ...]:
+        log_weights, stds, z, z_eye, prefix, corr, scaled, matrix = ctx.saved_tensors
+        layout: _DecodeLayout = ctx.layout
+        K, D = layout.n_components, layout.n_dims
+        batch = stds.shape[:-2]
+        if g_cov is not None:
+            g_scaled = (g_cov + g_cov.transpose(-1, -2)) @ scaled
+            g_from_cov = (g_scaled * corr).sum(-1)
+            g_stds = g_from_cov if g_stds is None else g_stds + g_from_cov
+            g_from_cov = g_scaled * stds.unsqueeze(-1)
+            g_corr = g_from_cov if g_corr is None else g_corr + g_from_cov
+        parts = []
+        if layout.learned:
+            if g_lw is None:
+                parts.append(stds.new_zeros(*batch, K))
+            else:
+                parts.append(g_lw - log_weights.exp() * g_lw.sum(-1, keepdim=True))
+        parts.append(
+            stds.new_zeros(*batch, K * D) if g_means is None else g_means.reshape(*batch, K * D)
+        )
+        parts.append(
+            stds.new_zeros(*batch, K * D)
+            if g_stds is None
+            else (g_stds * stds).reshape(*batch, K * D)
+        )
+        if g_corr is None:
+            parts.append(stds.new_zeros(*batch, K * D * D))
+        else:
+            g_e = g_corr * z_eye * prefix  # ∂p ⊙ p
+            # ∂ℓ_j = Σ_{i>j} (∂p ⊙ p)_i: the row's total less the inclusive cumulative sum.
+            g_log_w = g_e.sum(-1, keepdim=True) - torch.cumsum(g_e, dim=-1)
+            g_z = g_corr * prefix - g_log_w * z / (1.0 - z**2)
+            parts.append(g_z.reshape(*batch, K * D * D))
+        g_full = torch.cat(parts, dim=-1)
+        return g_full @ matrix.transpose(-1, -2), None, None, None
 
 
 def _shape_only(n_components: int, n_dims: int) -> SpaceSpec:

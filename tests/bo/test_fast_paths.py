@@ -17,6 +17,7 @@ import torch
 from botorch.acquisition.analytic import _log_ei_helper, _scaled_improvement
 from torch import Tensor
 
+from gmmbo.service.bo import acquisition
 from gmmbo.service.bo.acquisition import _LogEIOfMoments
 from gmmbo.service.bo.kernels import ppk_math
 from gmmbo.service.bo.kernels.ppk_math import (
@@ -27,7 +28,13 @@ from gmmbo.service.bo.kernels.ppk_math import (
 )
 from gmmbo.service.bo.kernels.ppk_smooth import _cross_d2
 from gmmbo.service.bo.model import fit_model
-from gmmbo.service.bo.space import DTYPE, GMMTensors, PolicySpace, partial_correlations_to_cholesky
+from gmmbo.service.bo.space import (
+    DTYPE,
+    GMMTensors,
+    PolicySpace,
+    _DecodeFull,
+    partial_correlations_to_cholesky,
+)
 from tests.bo.conftest import make_space
 
 
@@ -77,24 +84,52 @@ SPACES = {
 
 @pytest.mark.parametrize("name", SPACES)
 def test_decode_is_bitwise_the_segment_by_segment_decode(name: str) -> None:
+    """The values bitwise, with or without a gradient; the gradient bitwise where autograd
+    takes it, and to round-off where it is in closed form (full covariances)."""
     space = make_space(**SPACES[name])  # type: ignore[arg-type]
     u = space.sample(24, seed=1).reshape(2, 12, -1)
-    fields = ("log_weights", "means", "stds", "corr_cholesky")
+    fields = ("log_weights", "means", "stds", "corr_cholesky", "covariances")
     results: list[tuple[GMMTensors, Tensor | None]] = []
     for decode in (space.decode, lambda x: reference_decode(space, x)):
         x = u.clone().requires_grad_(True)
         gmm = decode(x)
         loss = gmm.log_weights.sin().sum() + gmm.means.cos().sum() + gmm.stds.sum()
         loss = loss + (gmm.covariances**2).sum()
+        if gmm.corr_cholesky is not None:
+            loss = loss + gmm.corr_cholesky.sin().sum()
         loss.backward()
         results.append((gmm, x.grad))
     (new, g_new), (old, g_old) = results
+    without_grad = space.decode(u)
     for field in fields:
         a, b = getattr(new, field), getattr(old, field)
         assert (a is None) == (b is None)
         if a is not None:
             assert a.shape == b.shape and torch.equal(a, b), field
-    assert g_new is not None and g_old is not None and torch.equal(g_new, g_old)
+            assert torch.equal(getattr(without_grad, field), b), field
+    assert g_new is not None and g_old is not None
+    if space.covariance == "full":
+        assert new.known_covariances is not None  # the closed-form node
+        torch.testing.assert_close(g_new, g_old, rtol=1e-12, atol=1e-12 * g_old.abs().max())
+    else:
+        assert torch.equal(g_new, g_old)
+
+
+@pytest.mark.parametrize("name", ["full, learned", "full, equal, D=4"])
+def test_the_closed_form_decode_gradient_passes_gradcheck(name: str) -> None:
+    """``space._DecodeFull``'s backward, each of its five outputs alone and all together
+    (its backward takes ``None`` for the outputs a caller did not use)."""
+    space = make_space(**SPACES[name])  # type: ignore[arg-type]
+    layout = space._layout
+    u = space.sample(3, seed=4).requires_grad_(True)
+
+    def outputs(x: Tensor) -> tuple[Tensor, ...]:
+        return _DecodeFull.apply(x, layout, layout.matrix, layout.offset)  # type: ignore[no-any-return]
+
+    learned = space.weights == "learned"
+    assert torch.autograd.gradcheck(lambda x: outputs(x)[1:], (u,))
+    for index in range(0 if learned else 1, 5):
+        assert torch.autograd.gradcheck(lambda x, i=index: outputs(x)[i], (u,))  # type: ignore[misc]
 
 
 def _side(space: PolicySpace, n: int, seed: int) -> tuple[GMMTensors, Tensor]:
@@ -169,14 +204,22 @@ def test_the_fused_cross_kernel_is_the_autograd_composition(m: int) -> None:
 
 
 @pytest.mark.parametrize("maximize", [True, False])
-def test_the_closed_form_log_ei_gradient_is_botorchs(maximize: bool) -> None:
+@pytest.mark.parametrize(
+    ("lowest", "highest"),
+    [(-200.0, 10**1.5), (acquisition._RATIO_FORM_LOW, acquisition._RATIO_FORM_HIGH)],
+    ids=["two branches", "ratio form"],
+)
+def test_the_closed_form_log_ei_gradient_is_botorchs(
+    maximize: bool, lowest: float, highest: float
+) -> None:
     """``_LogEIOfMoments`` against autograd through BoTorch's own formula, over the range of
     improvements an acquisition search meets (log EI down to about −2·10⁴); both branches
-    of the closed form (u above and below −1) and the switch between them."""
+    of the closed form (u above and below −1) and the switch between them, and, where every
+    u is in its range, the ratio form for both (the same values to round-off)."""
     u = torch.cat(
         [
-            -torch.logspace(-3, math.log10(200.0), 120, dtype=DTYPE),
-            torch.logspace(-3, 1.5, 60, dtype=DTYPE),
+            -torch.logspace(-3, math.log10(-lowest), 120, dtype=DTYPE),
+            torch.logspace(-3, math.log10(highest), 60, dtype=DTYPE),
             torch.tensor([0.0, -1.0, -1.0 - 1e-9, -1.0 + 1e-9], dtype=DTYPE),
         ]
     )
@@ -194,7 +237,10 @@ def test_the_closed_form_log_ei_gradient_is_botorchs(maximize: bool) -> None:
         results.append((value.detach(), m.grad, s.grad))
     (v_new, dm_new, ds_new), (v_old, dm_old, ds_old) = results
     assert dm_new is not None and ds_new is not None and dm_old is not None and ds_old is not None
-    assert torch.equal(v_new, v_old)  # the value is BoTorch's code
+    if lowest < acquisition._RATIO_FORM_LOW:
+        assert torch.equal(v_new, v_old)  # the value is BoTorch's code
+    else:
+        torch.testing.assert_close(v_new, v_old, rtol=1e-12, atol=1e-12)
     # Relative to the gradient's size: where u is large and positive, ∂/∂σ ∝ φ(u)/h(u) is
     # ~1e-100 and autograd's 1 − u Φ/h is round-off.
     scale = dm_old.abs() + ds_old.abs()
@@ -238,8 +284,9 @@ def test_log_ei_above_the_branch_point_is_botorchs_bitwise() -> None:
     mean = best + u * sigma
     expected = _log_ei_helper(_scaled_improvement(mean, sigma, best, True)) + sigma.log()
     alone = _LogEIOfMoments.apply(mean, sigma, best, True)
-    # With one u below −1 appended, both branches are computed.
-    low = torch.tensor([-3.0], dtype=DTYPE)
+    # With one u below −1 appended (and below the ratio form's range), both branches are
+    # computed.
+    low = torch.tensor([-200.0], dtype=DTYPE)
     both = _LogEIOfMoments.apply(
         torch.cat([mean, best + low]), torch.cat([sigma, 1 + 0 * low]), best, True
     )
@@ -266,7 +313,7 @@ def test_log_ei_gradient_above_the_branch_point_is_the_two_branch_one_bitwise(
         return mean.grad, s.grad
 
     alone = gradients(u, sigma)
-    both = gradients(
-        torch.cat([u, torch.tensor([-3.0], dtype=DTYPE)]), torch.cat([sigma, sigma[:1]])
+    both = gradients(  # one u below the ratio form's range: both branches
+        torch.cat([u, torch.tensor([-200.0], dtype=DTYPE)]), torch.cat([sigma, sigma[:1]])
     )
     assert torch.equal(alone[0], both[0][:-1]) and torch.equal(alone[1], both[1][:-1])

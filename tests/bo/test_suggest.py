@@ -13,7 +13,7 @@ from botorch.acquisition import LogExpectedImprovement
 from botorch.generation import gen as botorch_gen
 from botorch.generation.gen import gen_candidates_scipy
 
-from gmmbo.service.bo.acquisition import CachedPosteriorLogEI, PreparedGP
+from gmmbo.service.bo.acquisition import CachedPosteriorLogEI, PreparedGP, _LogEIOfMoments
 from gmmbo.service.bo.kernels.ppk_smooth import SmoothedProbabilityProductKernel
 from gmmbo.service.bo.model import KERNEL_NAMES, fit_model, posterior_mean
 from gmmbo.service.bo.space import DTYPE, PolicySpace
@@ -90,6 +90,51 @@ def test_the_acquisition_fast_path_has_botorchs_gradient(kernel: str) -> None:
         acquisition(point).sum().backward()
         grads.append(point.grad)
     assert torch.allclose(grads[1], grads[0], rtol=1e-8, atol=1e-10)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("n", [4, 30])
+@pytest.mark.parametrize("kernel", KERNEL_NAMES)
+def test_the_fused_acquisition_node_is_botorchs_log_ei(kernel: str, n: int) -> None:
+    """``CachedPosteriorLogEI``'s one node from the cross kernel to log EI (and the decoder's
+    closed-form node before it) against BoTorch's ``LogExpectedImprovement`` through
+    autograd: values and gradients over batch shapes, both directions, and candidates from
+    a training point (the variance at its floor) to far ones (u well below −1, where the
+    ratio form or both branches are taken)."""
+    space = make_space(n_components=3, n_dims=3, covariance="full", weights="learned")
+    x = space.sample(n, seed=2)
+    y = objective(space, x).unsqueeze(-1)
+    model = fit_model(space, kernel, x, y, n_restarts=1, max_iterations=20).model  # type: ignore[arg-type]
+    points = torch.cat([x[:1], space.sample(10, seed=3), x[1:2] + 1e-9])
+    for shape in ((12, 1), (2, 6, 1), (3, 4, 1)):
+        candidates = points.reshape(*shape, -1)
+        for maximize in (True, False):
+            best_f = y.max() if maximize else y.min()
+            results = []
+            for acquisition in (
+                LogExpectedImprovement(model, best_f=best_f, maximize=maximize),
+                CachedPosteriorLogEI(model, best_f=best_f, maximize=maximize),
+            ):
+                point = candidates.clone().requires_grad_(True)
+                value = acquisition(point)
+                value.sum().backward()
+                assert point.grad is not None
+                results.append((value.detach(), point.grad))
+            # And the composition the node replaced: autograd through the moments, then
+            # ``_LogEIOfMoments`` (closely: the same closed-form log EI on the same moments).
+            fused = CachedPosteriorLogEI(model, best_f=best_f, maximize=maximize)
+            point = candidates.clone().requires_grad_(True)
+            mean, sigma = fused._mean_and_sigma(point)
+            value = _LogEIOfMoments.apply(mean, sigma, fused.best_f, maximize).squeeze(-1)
+            value.sum().backward()
+            assert point.grad is not None
+            results.append((value.detach(), point.grad))
+            (v_ref, g_ref), (v_new, g_new), (v_old, g_old) = results
+            assert v_new.shape == v_ref.shape == shape[:-1]
+            torch.testing.assert_close(v_new, v_ref, rtol=1e-9, atol=1e-9)
+            scale = float(g_ref.abs().max())
+            torch.testing.assert_close(g_new, g_ref, rtol=1e-7, atol=1e-9 * scale)
+            torch.testing.assert_close(v_new, v_old, rtol=1e-11, atol=1e-11)
+            torch.testing.assert_close(g_new, g_old, rtol=1e-9, atol=1e-11 * scale)
 
 
 @pytest.mark.parametrize("kernel", KERNEL_NAMES)

@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import cache, partial
+from functools import cache, cached_property, partial
 from typing import Any
 
 import torch
@@ -615,6 +615,24 @@ class SmoothedCrossSide:
     smoothing: Tensor
     norm: float
     lengthscale: float
+    #: The ``ScaleKernel``'s output scale (``()``) to multiply ``k`` by, if any.
+    outputscale: Tensor | None = None
+
+    @cached_property
+    def smoothing_column(self) -> Tensor:
+        """``P x 1 x 1``: :attr:`smoothing` against a ``P x m x K`` block."""
+        return self.smoothing.view(-1, 1, 1)
+
+    @cached_property
+    def pair_layout(self) -> tuple[Tensor, Tensor, Tensor]:
+        """The means (``D x 1 x n x 1 x K'``), covariances (``P x 1 x n x 1 x K'``) and log
+        weights (``1 x n x 1 x K'``) as :class:`SmoothedCrossKernel`'s pair tensors read
+        them: formed once per acquisition search rather than at every step."""
+        return (
+            self.means.unsqueeze(1).unsqueeze(-2),
+            self.covariances.unsqueeze(1).unsqueeze(-2),
+            self.log_weights.unsqueeze(0).unsqueeze(-2),
+        )
 
 
 def lower_entries(D: int) -> tuple[Tensor, Tensor]:
@@ -653,11 +671,23 @@ def _entry_tables(D: int) -> _EntryTables:
     )
 
 
+@cache
+def _twice_column(D: int, dims: int) -> Tensor:
+    """:attr:`_EntryTables.twice` shaped ``P x 1 x ... x 1`` against ``dims``-dimensional
+    pair tensors (entry axis first)."""
+    return _entry_tables(D).twice.reshape(-1, *([1] * (dims - 1)))
+
+
 def smoothed_cross_side(
-    b: SmoothedSide, self_products: Tensor, smoothing: Tensor, norm: float, lengthscale: float
+    b: SmoothedSide,
+    self_products: Tensor,
+    smoothing: Tensor,
+    norm: float,
+    lengthscale: float,
+    outputscale: Tensor | None = None,
 ) -> SmoothedCrossSide:
     """:class:`SmoothedCrossSide` of a smoothed training side (``n`` points, full
-    covariances); ``smoothing`` is diag(Λ), ``D``."""
+    covariances); ``smoothing`` is diag(Λ), ``D``; ``outputscale`` (``()``) scales ``k``."""
     D = b.means.shape[-1]
     rows, cols = lower_entries(D)
     packed_smoothing = torch.where(rows == cols, smoothing[rows], 0.0)
@@ -669,6 +699,7 @@ def smoothed_cross_side(
         packed_smoothing,
         norm,
         lengthscale,
+        outputscale,
     )
 
 
@@ -742,7 +773,7 @@ def _log_gaussians(
         # S is positive definite (Λ > 0): det > 0.
         adj, det = _packed_adjugate(cov_a + cov_b, D)
         tables = _entry_tables(D)
-        twice = tables.twice.to(diff).reshape(-1, *([1] * (diff.dim() - 1)))
+        twice = _twice_column(D, diff.dim()).to(diff)  # no copy for float64 on the CPU
         # δᵀ adj δ over the entries i ≥ j (off-diagonal ones twice).
         outer = diff.index_select(0, tables.rows) * diff.index_select(0, tables.cols) * twice
         quadratic = torch.linalg.vecdot(adj, outer, dim=0)
@@ -889,18 +920,17 @@ class SmoothedCrossKernel(torch.autograd.Function):
         rows, cols = lower_entries(D)
         packed = covariances[..., rows, cols].permute(2, 0, 1)  # P x m x K
         P = packed.shape[0]
-        # The coordinate (or entry) axis first, then m x (points) x K x K' for the pairs.
+        # The coordinate (or entry) axis first, then m x (points) x K x K' for the pairs
+        # (views of one operation each: per-operation overhead dominates here).
         mu = means.permute(2, 0, 1)  # D x m x K
-        mu_a = mu.unsqueeze(-2).unsqueeze(-1)  # D x m x 1 x K x 1
-        cov_a = packed.unsqueeze(-2).unsqueeze(-1)  # P x m x 1 x K x 1
-        lw_a = log_weights.unsqueeze(1).unsqueeze(-1)  # m x 1 x K x 1
-        own = packed + side.smoothing.unsqueeze(-1).unsqueeze(-1)  # P x m x K: ⟨a, a⟩_Λ's side
-        own_mu = mu.unsqueeze(-2).unsqueeze(-2)  # D x m x 1 x 1 x K'
-        own_cov = own.unsqueeze(-2).unsqueeze(-2)  # P x m x 1 x 1 x K'
-        own_lw = log_weights.unsqueeze(1).unsqueeze(1)  # m x 1 x 1 x K'
-        train_mu = side.means.unsqueeze(1).unsqueeze(-2)  # D x 1 x n x 1 x K'
-        train_cov = side.covariances.unsqueeze(1).unsqueeze(-2)  # P x 1 x n x 1 x K'
-        train_lw = side.log_weights.unsqueeze(0).unsqueeze(-2)  # 1 x n x 1 x K'
+        mu_a = mu.view(D, m, 1, K, 1)
+        cov_a = packed.view(P, m, 1, K, 1)
+        lw_a = log_weights.view(m, 1, K, 1)
+        own = packed + side.smoothing_column  # P x m x K: ⟨a, a⟩_Λ's side
+        own_mu = mu.view(D, m, 1, 1, K)  # K' = K
+        own_cov = own.view(P, m, 1, 1, K)
+        own_lw = log_weights.view(m, 1, 1, K)
+        train_mu, train_cov, train_lw = side.pair_layout  # D, P x 1 x n x 1 x K'; 1 x n x 1 x K'
         together = m <= ONE_PASS_MAX_POINTS
         if together:
             # One pass: each new point against the training side and itself (per-operation
@@ -925,12 +955,15 @@ class SmoothedCrossKernel(torch.autograd.Function):
             ctx.save_for_backward(products, raw, k)
             ctx.blocks = saved
         ctx.side = side
-        return k
+        # The ScaleKernel's output scale (the same product its wrapper would form).
+        return k if side.outputscale is None else k * side.outputscale
 
     @staticmethod
     def backward(ctx: Any, grad_k: Tensor) -> tuple[Tensor | None, ...]:  # type: ignore[override]
         products, raw, k = ctx.saved_tensors
         side: SmoothedCrossSide = ctx.side
+        if side.outputscale is not None:
+            grad_k = grad_k * side.outputscale
         grad_d2 = (grad_k * k * (-0.5 / side.lengthscale**2)).masked_fill(raw < 0.0, 0.0)
         grad_d2 = grad_d2 / side.norm
         # d² = (⟨a,a⟩ + ⟨b,b⟩ − 2 ⟨a,b⟩) / c, and d⟨·,·⟩ / d log⟨·,·⟩ = ⟨·,·⟩; the self
@@ -942,8 +975,8 @@ class SmoothedCrossKernel(torch.autograd.Function):
         start = 0
         for log_n, lse, kept in ctx.blocks:
             points = lse.shape[-1]
-            share = (log_n - lse.unsqueeze(-1).unsqueeze(-1)).exp()  # m x points x K x K'
-            weight = grad_lse[:, start : start + points].unsqueeze(-1).unsqueeze(-1) * share
+            share = (log_n - lse.view(*lse.shape, 1, 1)).exp()  # m x points x K x K'
+            weight = grad_lse[:, start : start + points].reshape(*lse.shape, 1, 1) * share
             start += points
             g_diff, g_cov = _gaussian_gradients(kept, weight, (1, 3))  # ... x m x K
             grad_lw = grad_lw + weight.sum((1, 3))

@@ -174,11 +174,15 @@ class SmoothedProbabilityProductKernel(Kernel):
             lengthscale = lengthscale.squeeze(-1)
         return torch.exp(-0.5 * d2 / lengthscale**2)
 
-    def prepared_cross(self, train_x: Tensor) -> Callable[[Tensor], Tensor]:
+    def prepared_cross(
+        self, train_x: Tensor, *, outputscale: Tensor | None = None
+    ) -> Callable[[Tensor], Tensor]:
         """``x -> k(x, train_x)`` (``m x d`` -> ``m x n``, ``m`` new points) with the training
         side (decoded, its covariances smoothed by Λ, its self products) computed once, for an
         acquisition search (during which the hyperparameters do not change). Differentiable
-        in ``x``, not in the hyperparameters.
+        in ``x``, not in the hyperparameters. With ``outputscale`` (``()``), ``k`` times it
+        (a ``ScaleKernel``'s ``k``: inside the closed-form cross kernel, one autograd node
+        fewer).
         """
         terms = self.terms
         decoded = terms.decoded if terms is not None and terms.covers(train_x) else None
@@ -195,10 +199,13 @@ class SmoothedProbabilityProductKernel(Kernel):
 
             def cross(x: Tensor) -> Tensor:
                 d2 = (_cross_d2(self.space.decode(x), b, self_b, smoothing) / norm).clamp_min(0.0)
-                return torch.exp(-0.5 * d2 / lengthscale**2)
+                k = torch.exp(-0.5 * d2 / lengthscale**2)
+                return k if outputscale is None else outputscale * k
 
             return cross
-        side = smoothed_cross_side(b, self_b, smoothing, float(norm), float(lengthscale))
+        side = smoothed_cross_side(
+            b, self_b, smoothing, float(norm), float(lengthscale), outputscale
+        )
         return lambda x: smoothed_cross_kernel(self.space.decode(x), side)
 
 
