@@ -498,6 +498,7 @@ class _DecodeLayout:
     matrix: Tensor  # d x F
     offset: Tensor  # F
     log_weights: Tensor  # K, for equal weights
+    eye: Tensor  # D x D
 
     @classmethod
     def of(cls, space: PolicySpace) -> _DecodeLayout:
@@ -561,7 +562,15 @@ class _DecodeLayout:
             matrix=matrix,
             offset=offset,
             log_weights=torch.full((K,), -math.log(K), dtype=DTYPE),
+            eye=torch.eye(D, dtype=DTYPE),
         )
+
+    @property
+    def segment_sizes(self) -> list[int]:
+        """The lengths of ``full``'s segments (full covariances): logits (learned weights
+        only), means, log stds, the partial correlations' ``K x D x D`` block."""
+        K, D = self.n_components, self.n_dims
+        return ([K] if self.learned else []) + [K * D, K * D, K * D * D]
 
     def decode(self, u: Tensor) -> GMMTensors:
         """``batch x d`` -> the GMMs (see :meth:`PolicySpace.decode`)."""
@@ -614,19 +623,20 @@ class _DecodeFull(torch.autograd.Function):
         K, D = layout.n_components, layout.n_dims
         batch = u.shape[:-1]
         full = u @ matrix + offset  # batch x F
-        at = 0
+        # The segments in one operation (the same views as slicing them one by one).
+        segments = full.split(layout.segment_sizes, dim=-1)
         if layout.learned:
-            log_weights = torch.log_softmax(full[..., :K], dim=-1)
-            at = K
+            logits, means, log_stds, z = segments
+            log_weights = torch.log_softmax(logits, dim=-1)
         else:
+            means, log_stds, z = segments
             log_weights = layout.log_weights.to(u).expand(*batch, K)
-        means = full[..., at : at + K * D].reshape(*batch, K, D)
-        stds = full[..., at + K * D : at + 2 * K * D].reshape(*batch, K, D).exp()
-        z = full[..., at + 2 * K * D :].reshape(*batch, K, D, D)
+        means = means.reshape(*batch, K, D)
+        stds = log_stds.reshape(*batch, K, D).exp()
+        z = z.reshape(*batch, K, D, D)
         log_w = 0.5 * torch.log1p(-(z**2))
         prefix = torch.exp(torch.cumsum(log_w, dim=-1) - log_w)
-        eye = torch.eye(D, dtype=z.dtype, device=z.device)
-        z_eye = z + eye
+        z_eye = z + layout.eye.to(z)
         corr = z_eye * prefix  # as _vine_cholesky
         scaled = stds.unsqueeze(-1) * corr
         cov = scaled @ scaled.transpose(-1, -2)
