@@ -110,7 +110,7 @@ def test_decode_is_bitwise_the_segment_by_segment_decode(name: str) -> None:
     assert g_new is not None and g_old is not None
     if space.covariance == "full":
         assert new.known_covariances is not None  # the closed-form node
-        torch.testing.assert_close(g_new, g_old, rtol=1e-12, atol=1e-12 * g_old.abs().max())
+        torch.testing.assert_close(g_new, g_old, rtol=1e-12, atol=1e-12 * float(g_old.abs().max()))
     else:
         assert torch.equal(g_new, g_old)
 
