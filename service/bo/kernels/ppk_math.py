@@ -625,13 +625,16 @@ class SmoothedCrossSide:
 
     @cached_property
     def pair_layout(self) -> tuple[Tensor, Tensor, Tensor]:
-        """The means (``D x 1 x n x 1 x K'``), covariances (``P x 1 x n x 1 x K'``) and log
-        weights (``1 x n x 1 x K'``) as :class:`SmoothedCrossKernel`'s pair tensors read
-        them: formed once per acquisition search rather than at every step."""
+        """The means (``D x 1 x 1 x K' x n``), covariances (``P x 1 x 1 x K' x n``) and log
+        weights (``1 x 1 x K' x n``) as :class:`SmoothedCrossKernel`'s pair tensors read
+        them (the points innermost, contiguous): formed once per acquisition search rather
+        than at every step."""
+        D, n, K = self.means.shape
+        P = self.covariances.shape[0]
         return (
-            self.means.unsqueeze(1).unsqueeze(-2),
-            self.covariances.unsqueeze(1).unsqueeze(-2),
-            self.log_weights.unsqueeze(0).unsqueeze(-2),
+            self.means.transpose(1, 2).contiguous().view(D, 1, 1, K, n),
+            self.covariances.transpose(1, 2).contiguous().view(P, 1, 1, K, n),
+            self.log_weights.T.contiguous().view(1, 1, K, n),
         )
 
 
@@ -669,13 +672,6 @@ def _entry_tables(D: int) -> _EntryTables:
         torch.where(rows == cols, 1.0, 2.0).to(DTYPE),
         torch.tensor(full),
     )
-
-
-@cache
-def _twice_column(D: int, dims: int) -> Tensor:
-    """:attr:`_EntryTables.twice` shaped ``P x 1 x ... x 1`` against ``dims``-dimensional
-    pair tensors (entry axis first)."""
-    return _entry_tables(D).twice.reshape(-1, *([1] * (dims - 1)))
 
 
 def smoothed_cross_side(
@@ -748,6 +744,7 @@ class _Gaussians:
     diff: Tensor
     adjugate: Tensor | None = None
     det: Tensor | None = None
+    adj_diff: Tensor | None = None  # adj(S) diff, D x ... (closed form)
     lower: list[list[Tensor]] | None = None
     solved: list[Tensor] | None = None
 
@@ -772,14 +769,13 @@ def _log_gaussians(
     if small and D <= CLOSED_FORM_MAX_DIMS:
         # S is positive definite (Λ > 0): det > 0.
         adj, det = _packed_adjugate(cov_a + cov_b, D)
-        tables = _entry_tables(D)
-        twice = _twice_column(D, diff.dim()).to(diff)  # no copy for float64 on the CPU
-        # δᵀ adj δ over the entries i ≥ j (off-diagonal ones twice).
-        outer = diff.index_select(0, tables.rows) * diff.index_select(0, tables.cols) * twice
-        quadratic = torch.linalg.vecdot(adj, outer, dim=0)
+        # δᵀ adj δ through adj δ, which the gradient needs too (S⁻¹ δ = adj δ / |S|).
+        full = adj.index_select(0, _entry_tables(D).full).reshape(D, D, *adj.shape[1:])
+        adj_diff = (full * diff.unsqueeze(0)).sum(1)  # D x ...
+        quadratic = torch.linalg.vecdot(diff, adj_diff, dim=0)
         exponent = det.log() + quadratic / det
         log_n = log_weights - 0.5 * (D * LOG_2PI + exponent)
-        return log_n, _Gaussians(diff, adjugate=adj, det=det)
+        return log_n, _Gaussians(diff, adjugate=adj, det=det, adj_diff=adj_diff)
     entry: Callable[[int, int], Tensor] = (
         partial(_packed_entry, cov_a + cov_b) if small else partial(_packed_sum, cov_a, cov_b)
     )
@@ -839,9 +835,12 @@ def _gaussian_gradients(
     D = diff.shape[0]
     tables = _entry_tables(D)
     inv_det = 1.0 / kept.det
-    # z = S⁻¹ diff = adj diff / det, the adjugate in full (symmetric) form.
-    full = adj.index_select(0, tables.full).reshape(D, D, *adj.shape[1:])
-    z = (full * diff.unsqueeze(0)).sum(1) * inv_det
+    # z = S⁻¹ diff = adj diff / det (adj diff from the forward, or the adjugate in full).
+    adj_diff = kept.adj_diff
+    if adj_diff is None:
+        full = adj.index_select(0, tables.full).reshape(D, D, *adj.shape[1:])
+        adj_diff = (full * diff.unsqueeze(0)).sum(1)
+    z = adj_diff * inv_det
     shifted = tuple(d + 1 for d in dims)
     grad_diff = -(weight * z).sum(shifted)
     s_inv = adj * inv_det
@@ -920,24 +919,27 @@ class SmoothedCrossKernel(torch.autograd.Function):
         rows, cols = lower_entries(D)
         packed = covariances[..., rows, cols].permute(2, 0, 1)  # P x m x K
         P = packed.shape[0]
-        # The coordinate (or entry) axis first, then m x (points) x K x K' for the pairs
-        # (views of one operation each: per-operation overhead dominates here).
+        # The coordinate (or entry) axis first, then m x K x K' x (points) for the pairs:
+        # the points innermost, so that the sums of a new point's terms (broadcast) and the
+        # other side's run over long contiguous rows (with K' innermost they ran 4 elements
+        # at a time, ~10x slower per element: 0.3 ms for one such sum at n = 200).
+        # Views of one operation each: per-operation overhead dominates at small n.
         mu = means.permute(2, 0, 1)  # D x m x K
-        mu_a = mu.view(D, m, 1, K, 1)
-        cov_a = packed.view(P, m, 1, K, 1)
-        lw_a = log_weights.view(m, 1, K, 1)
+        mu_a = mu.view(D, m, K, 1, 1)
+        cov_a = packed.view(P, m, K, 1, 1)
+        lw_a = log_weights.view(m, K, 1, 1)
         own = packed + side.smoothing_column  # P x m x K: ⟨a, a⟩_Λ's side
-        own_mu = mu.view(D, m, 1, 1, K)  # K' = K
-        own_cov = own.view(P, m, 1, 1, K)
-        own_lw = log_weights.view(m, 1, 1, K)
-        train_mu, train_cov, train_lw = side.pair_layout  # D, P x 1 x n x 1 x K'; 1 x n x 1 x K'
+        own_mu = mu.view(D, m, 1, K, 1)  # K' = K
+        own_cov = own.view(P, m, 1, K, 1)
+        own_lw = log_weights.view(m, 1, K, 1)
+        train_mu, train_cov, train_lw = side.pair_layout  # D, P x 1 x 1 x K' x n; 1 x 1 x K' x n
         together = m <= ONE_PASS_MAX_POINTS
         if together:
             # One pass: each new point against the training side and itself (per-operation
             # overhead, not arithmetic, dominates at an acquisition step's size).
-            other_mu = torch.cat([train_mu.expand(D, m, n, 1, K), own_mu], 2)
-            other_cov = torch.cat([train_cov.expand(P, m, n, 1, K), own_cov], 2)
-            other_lw = torch.cat([train_lw.expand(m, n, 1, K), own_lw], 1)
+            other_mu = torch.cat([train_mu.expand(D, m, 1, K, n), own_mu], -1)
+            other_cov = torch.cat([train_cov.expand(P, m, 1, K, n), own_cov], -1)
+            other_lw = torch.cat([train_lw.expand(m, 1, K, n), own_lw], -1)
             blocks = [(other_mu, other_cov, other_lw)]
         else:
             blocks = [(train_mu, train_cov, train_lw), (own_mu, own_cov, own_lw)]
@@ -945,7 +947,7 @@ class SmoothedCrossKernel(torch.autograd.Function):
         lse_parts = []
         for o_mu, o_cov, o_lw in blocks:
             log_n, kept = _log_gaussians(cov_a, o_cov, mu_a - o_mu, lw_a + o_lw, small=together)
-            lse = torch.logsumexp(log_n.flatten(-2), dim=-1)  # m x (points)
+            lse = torch.logsumexp(log_n, dim=(1, 2))  # m x (points)
             saved.append((log_n, lse, kept))
             lse_parts.append(lse)
         products = (lse_parts[0] if len(lse_parts) == 1 else torch.cat(lse_parts, -1)).exp()
@@ -975,11 +977,12 @@ class SmoothedCrossKernel(torch.autograd.Function):
         start = 0
         for log_n, lse, kept in ctx.blocks:
             points = lse.shape[-1]
-            share = (log_n - lse.view(*lse.shape, 1, 1)).exp()  # m x points x K x K'
-            weight = grad_lse[:, start : start + points].reshape(*lse.shape, 1, 1) * share
+            m = lse.shape[0]
+            share = (log_n - lse.view(m, 1, 1, points)).exp()  # m x K x K' x points
+            weight = grad_lse[:, start : start + points].reshape(m, 1, 1, points) * share
             start += points
-            g_diff, g_cov = _gaussian_gradients(kept, weight, (1, 3))  # ... x m x K
-            grad_lw = grad_lw + weight.sum((1, 3))
+            g_diff, g_cov = _gaussian_gradients(kept, weight, (2, 3))  # ... x m x K
+            grad_lw = grad_lw + weight.sum((2, 3))
             grad_mu = grad_mu + g_diff
             grad_cov = grad_cov + g_cov
         assert isinstance(grad_mu, Tensor) and isinstance(grad_cov, Tensor)
