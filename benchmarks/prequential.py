@@ -36,8 +36,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 import traceback
+from collections import Counter
 from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
@@ -157,20 +159,16 @@ def picks(record: dict[str, Any]) -> dict[str, str] | None:
 def summarise(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per task (and ``all``): per rule, the share of checkpoints whose pick was the best
     kernel by ``next``, and the mean ``next`` nats lost against it."""
+    cells = [(r, picked) for r in records if (picked := picks(r)) is not None]
     rows: dict[str, dict[str, Any]] = {}
-    for task in [*sorted({r["task"] for r in records}), "all"]:
-        chosen = [r for r in records if task in ("all", r["task"])]
-        cells: list[tuple[dict[str, Any], dict[str, str]]] = []
-        for record in chosen:
-            picked = picks(record)
-            if picked is not None:
-                cells.append((record, picked))
-        if not cells:
+    for task in [*sorted({r["task"] for r, _ in cells}), "all"]:
+        chosen = [(r, picked) for r, picked in cells if task in ("all", r["task"])]
+        if not chosen:
             continue
-        row: dict[str, Any] = {"n_cells": len(cells), "rules": {}}
+        row: dict[str, Any] = {"n_cells": len(chosen), "rules": {}}
         for rule in RULES:
             hits, losses = [], []
-            for record, picked in cells:
+            for record, picked in chosen:
                 if rule not in picked:
                     continue
                 scores = record["kernels"]
@@ -184,10 +182,7 @@ def summarise(records: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
                     "mean_loss": float(np.mean(losses)),
                     "median_loss": float(np.median(losses)),
                 }
-        best_counts: dict[str, int] = {}
-        for _, picked in cells:
-            best_counts[picked["best"]] = best_counts.get(picked["best"], 0) + 1
-        row["best_kernels"] = best_counts
+        row["best_kernels"] = dict(Counter(picked["best"] for _, picked in chosen))
         rows[task] = row
     return rows
 
@@ -282,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
     results["invocations"].append(
         {
             "started": datetime.now(UTC).isoformat(timespec="seconds"),
-            "argv": list(argv) if argv is not None else [],
+            "argv": list(argv) if argv is not None else sys.argv[1:],
             "search": str(args.search),
             "machine": {**describe(), "gmmbo_revision": git_revision()},
         }

@@ -106,6 +106,7 @@ import sys
 import time
 import traceback
 import warnings
+from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
@@ -1011,12 +1012,11 @@ def run_revision(run: dict[str, Any], invocations: Sequence[dict[str, Any]]) -> 
 def revision_lines(results: dict[str, Any]) -> list[str]:
     """Per service method: how many finished runs measured each gmmbo revision (the peers'
     code does not change with it)."""
-    counts: dict[str, dict[str, int]] = {}
+    counts: dict[str, Counter[str]] = {}
     for run in results["runs"]:
         if run["method"] in SERVICE_METHODS and run["status"] == "ok":
             revision = run_revision(run, results["invocations"]) or "unknown"
-            by_revision = counts.setdefault(run["method"], {})
-            by_revision[revision] = by_revision.get(revision, 0) + 1
+            counts.setdefault(run["method"], Counter())[revision] += 1
     return [
         f"- {method}: " + ", ".join(f"`{rev}` ×{n}" for rev, n in sorted(revs.items()))
         for method, revs in sorted(counts.items())
