@@ -86,7 +86,9 @@ Resume: runs are keyed by (task, method, seed) within one set of settings (budge
 methods' settings): a run already in DIR/search.json is kept and skipped; a failed or skipped
 one is retried. Runs of other tasks, methods or seeds are merged into the same file, under a
 lock: invocations with disjoint parts may run at the same time into the same DIR. The table
-and plots always show every finished run in the file. ``--fresh`` starts the file again.
+and plots always show every finished run in the file. ``--fresh`` starts the file again;
+``--redo-stale`` runs the selected parts again where the file holds them from another gmmbo
+revision (so that one method's seeds measure one code; it resumes like the rest).
 A file of the first version of this benchmark (tasks ``f1``/``f2`` of one default task,
 before the suite) is refused: its runs are of an older service; use another ``--out``.
 """
@@ -1031,11 +1033,18 @@ def run_all(
     seeds: Sequence[int],
     fresh: bool,
     console: Console,
+    redo_stale: bool = False,
 ) -> dict[str, Any]:
     path = out / "search.json"
     with locked(path):
         results = load_results(path, settings, fresh)
-    done = {run_key(r) for r in results["runs"] if r["status"] == "ok"}
+    revision = git_revision()
+    done = {
+        run_key(r)
+        for r in results["runs"]
+        if r["status"] == "ok"
+        and not (redo_stale and run_revision(r, results["invocations"]) != revision)
+    }
     # Seed-major: a partial benchmark has every method on its first seeds.
     todo = [(t, m, s) for s in seeds for t in tasks for m in methods if (t, m, s) not in done]
     skipped = len(tasks) * len(methods) * len(seeds) - len(todo)
@@ -1715,6 +1724,12 @@ def main(argv: list[str] | None = None) -> int:
         "--fresh", action="store_true", help="discard the runs already in DIR/search.json"
     )
     parser.add_argument(
+        "--redo-stale",
+        action="store_true",
+        help="run the selected parts again where the file holds them from another gmmbo "
+        "revision than this checkout's (each replaced when its new run ends; resumable)",
+    )
+    parser.add_argument(
         "--report-only", action="store_true", help="only redraw the table and plots"
     )
     parser.add_argument(
@@ -1750,7 +1765,9 @@ def main(argv: list[str] | None = None) -> int:
     else:
         try:
             with sigterm_as_interrupt():
-                results = run_all(out, settings, tasks, methods, seeds, args.fresh, console)
+                results = run_all(
+                    out, settings, tasks, methods, seeds, args.fresh, console, args.redo_stale
+                )
         except KeyboardInterrupt:
             interrupted = True
             console.print("[yellow]interrupted: the finished runs are in search.json[/yellow]")

@@ -142,6 +142,7 @@ class AsyncClient(BaseClient):
         trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
         learn_failures: bool = True,
         divergence_bound: float | None = None,
+        start_at_centre: bool = True,
         objectives: Sequence[ObjectiveSpec | Mapping[str, Any]] | None = None,
         constraints: Sequence[ConstraintSpec | Mapping[str, Any]] = (),
         reference_point: Sequence[float] | None = None,
@@ -178,6 +179,8 @@ class AsyncClient(BaseClient):
                 never suggested again; ``False`` ignores failed trials.
             divergence_bound: Keep every suggestion within this normalised PPK distance of
                 ``space.centre`` (a space built with ``SpaceSpec.around``); ``None``: no bound.
+            start_at_centre: Trial 0 is the space's centre (default): ``space.centre``
+                if given, else the middle of every box; ``False``: a Sobol point.
 
         Not retried after a timeout or a dropped response (it would create a second study),
         except with ``load_if_exists``, which finds the first one again.
@@ -191,6 +194,7 @@ class AsyncClient(BaseClient):
             kernel,
             *options,
             divergence_bound=divergence_bound,
+            start_at_centre=start_at_centre,
             outcomes=StudyOutcomes(objectives, constraints, reference_point),
         )
         return await self._send(call)

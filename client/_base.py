@@ -329,6 +329,7 @@ class BaseClient:
         trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
         learn_failures: bool = True,
         divergence_bound: float | None = None,
+        start_at_centre: bool = True,
         outcomes: StudyOutcomes | None = None,
     ) -> Call[StudyPublic]:
         objectives, constraints, reference_point = outcomes or StudyOutcomes()
@@ -358,6 +359,7 @@ class BaseClient:
             ),
             learn_failures=learn_failures,
             divergence_bound=divergence_bound,
+            start_at_centre=start_at_centre,
         )
         if load_if_exists:  # the service finds the study again: safe to repeat
             return Call(

@@ -877,6 +877,13 @@ class StudyCreate(WireModel):
         description="Keep every suggestion within this normalised PPK distance (eq. 2) of "
         "`space.centre` (a space built around a policy); null: no bound",
     )
+    start_at_centre: Annotated[bool, Strict()] = Field(
+        default=True,
+        description="Trial 0 is the space's centre: `space.centre` if the space was built "
+        "around a policy, else the middle of every box (equal weights, each mean at its "
+        "box's middle, each std the geometric middle of its bounds), as Ax's default "
+        "design does; false: trial 0 is the study's first Sobol point",
+    )
 
     @model_validator(mode="after")
     def _check_kernel(self) -> StudyCreate:
@@ -987,6 +994,7 @@ class StudyPublic(WireModel):
     trust_region: TrustRegionSpec | None = None
     learn_failures: bool = True
     divergence_bound: float | None = None
+    start_at_centre: bool = True
     created_at: datetime
     n_trials: WireInt = 0
     n_completed: WireInt = 0

@@ -141,6 +141,7 @@ class Client(BaseClient):
         trust_region: TrustRegionSpec | Mapping[str, Any] | None = None,
         learn_failures: bool = True,
         divergence_bound: float | None = None,
+        start_at_centre: bool = True,
         objectives: Sequence[ObjectiveSpec | Mapping[str, Any]] | None = None,
         constraints: Sequence[ConstraintSpec | Mapping[str, Any]] = (),
         reference_point: Sequence[float] | None = None,
@@ -177,6 +178,8 @@ class Client(BaseClient):
                 never suggested again; ``False`` ignores failed trials.
             divergence_bound: Keep every suggestion within this normalised PPK distance of
                 ``space.centre`` (a space built with ``SpaceSpec.around``); ``None``: no bound.
+            start_at_centre: Trial 0 is the space's centre (default): ``space.centre``
+                if given, else the middle of every box; ``False``: a Sobol point.
 
         Not retried after a timeout or a dropped response (it would create a second study),
         except with ``load_if_exists``, which finds the first one again.
@@ -194,6 +197,7 @@ class Client(BaseClient):
             trust_region=trust_region,
             learn_failures=learn_failures,
             divergence_bound=divergence_bound,
+            start_at_centre=start_at_centre,
             outcomes=outcomes,
         )
         return self._send(call)

@@ -283,6 +283,7 @@ class ModelCache:
             n_initial=spec.n_initial,
             trust_region=spec.trust_region,
             divergence_bound=spec.divergence_bound,
+            start_at_centre=spec.start_at_centre,
             seed=seed,
             completed_x=self._encode(completed, entry),
             completed_y=torch.tensor(

@@ -3,7 +3,8 @@
 * The first ``n_initial`` trials are points of a scrambled Sobol sequence over the space,
   numbered by trial: trial ``i`` gets point ``i``, so a study's design is reproducible from
   its seed whatever the order of asks.
-  A space with a ``centre`` (``SpaceSpec.around``) gets the centre as trial 0 instead.
+  Trial 0 is the space's centre instead (``StudyCreate.start_at_centre``, on by default):
+  ``SpaceSpec.centre`` if the space was built around a policy, else the cube's middle.
 * Then a GP is fitted (``gmmbo.service.bo.selection.fit_gp``: the study's kernel, or
   for ``auto`` the best of the candidates) and an acquisition function is
   optimised over the unit cube: LogEI for a single trial with nothing pending, qLogNEI
@@ -116,6 +117,7 @@ class StudyData:
             ``None``: the acquisition is optimised over the whole cube.
         divergence_bound: every suggestion within this PPK distance of ``space.centre``
             (``gmmbo.service.bo.divergence``), or ``None``.
+        start_at_centre: trial 0 is the space's centre (``initial_points``).
         completed_yvar: ``n`` known noise variances of ``completed_y`` (squared standard
             errors; 0 where a trial gave none), or ``None`` if no trial gave one.
         max_exact: above this many completed trials the GP is fitted on a local subset
@@ -135,6 +137,7 @@ class StudyData:
     trust_region: TrustRegionSpec | None = None
     divergence_bound: float | None = None
     completed_yvar: Tensor | None = None
+    start_at_centre: bool = True
 
     #: Several objectives or outcome constraints: every modelled metric's observations
     #: (``completed_y`` is their first column); ``None`` for a single objective.
@@ -190,12 +193,15 @@ def sobol_points(data: StudyData, count: int, *, skip: int | None = None) -> Ten
 
 def initial_points(data: StudyData, count: int) -> Tensor:
     """The next ``count`` trials of the initial design (``count x d``): the study's Sobol
-    points, except that a space built around a policy (``SpaceSpec.centre``, e.g. a
-    demonstration) has that policy as its very first trial, so the study measures where it
-    starts before it searches around it."""
+    points, except that trial 0 is the space's centre (unless ``start_at_centre`` is off):
+    the policy a space was built around (``SpaceSpec.centre``, e.g. a demonstration), so
+    the study measures where it starts before it searches around it, or else the middle of
+    the unit cube (every box's middle), which is where a user who drew the boxes around a
+    nominal policy put it (Ax's default design starts there too)."""
     points = sobol_points(data, count)
-    if data.n_trials == 0 and data.space.centre is not None:
-        points[0] = data.space.encode(data.space.centre)
+    if data.n_trials == 0 and data.start_at_centre:
+        centre = data.space.centre
+        points[0] = 0.5 if centre is None else data.space.encode(centre)
     return points
 
 

@@ -434,3 +434,27 @@ def test_auto_with_and_without_the_failure_model_run_on_f1(tmp_path: Path) -> No
         assert run["extra"]["learn_failures"] is learns
         assert run["failed_rollouts"] == sum(v is None for v in run["values"]) >= 1
         assert all("RolloutAbortedError" in e for e in run["rollout_errors"])
+
+
+def test_redo_stale_reruns_only_the_runs_of_another_revision(
+    quick_run: tuple[Path, str], tmp_path: Path
+) -> None:
+    results = load(quick_run[0])
+    current = results["invocations"][-1]["machine"]["gmmbo_revision"]
+    for run in results["runs"]:
+        if run["method"] == "random":
+            run["revision"] = "older"
+    (tmp_path / "search.json").write_text(json.dumps(results))
+
+    result = run_search(
+        tmp_path, "--tasks", HEAVY_TASK, "--methods", "random,cma-es", "--redo-stale"
+    )
+
+    assert result.returncode == 0, result.stderr[-4000:] + result.stdout[-4000:]
+    assert "1 runs already in" in result.stdout  # cma-es, of this revision: kept
+    before = {search.run_key(r): r for r in results["runs"]}
+    after = {search.run_key(r): r for r in load(tmp_path)["runs"]}
+    assert set(after) == set(before)
+    random_key, cma_key = (HEAVY_TASK, "random", 0), (HEAVY_TASK, "cma-es", 0)
+    assert after[random_key]["revision"] == current
+    assert after[cma_key] == before[cma_key]

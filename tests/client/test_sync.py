@@ -53,6 +53,27 @@ def test_ask_tell_and_the_trials(client: Client, study: StudyPublic) -> None:
     assert (info.n_trials, info.n_completed) == (2, 1)
 
 
+def test_trial_0_is_the_middle_of_every_box_unless_start_at_centre_is_off(
+    client: Client,
+) -> None:
+    centred = client.create_study("centre", tiny_space(), n_initial=3, seed=4)
+    assert centred.start_at_centre is True
+    (first,) = client.ask(centred.id)
+    assert first.policy.means == [[0.5, 0.5], [0.5, 0.5]]
+    # Geometric middle of the std bounds [0.05, 0.3]: variance 0.05 * 0.3.
+    assert first.policy.covariances[0][0][0] == pytest.approx(0.015, rel=1e-12)
+
+    sobol = client.create_study("sobol", tiny_space(), n_initial=3, seed=4, start_at_centre=False)
+    assert client.get_study(sobol.id).start_at_centre is False
+    (other,) = client.ask(sobol.id)
+    assert other.policy.means != first.policy.means
+    # Trial 1 is Sobol point 1 in both: only trial 0 differs.
+    assert (
+        client.ask(centred.id, worker_id="b")[0].policy
+        == client.ask(sobol.id, worker_id="b")[0].policy
+    )
+
+
 def test_attach_best_model_and_predict(client: Client, study: StudyPublic) -> None:
     with pytest.raises(ConflictError) as no_best:
         client.best(study.id)

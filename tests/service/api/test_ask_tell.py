@@ -68,11 +68,14 @@ def test_initial_asks_are_distinct_sobol_policies_inside_the_space(
     assert_distinct(policies)
     assert asks_by_source(client) == {"sobol": 5}
 
-    # The design is the study's seed's: the same seed gives the same policies, another not.
+    # The design is the study's seed's: the same seed gives the same policies; another gives
+    # the same trial 0 (the space's centre) and other Sobol points.
     again = create_study(client, space=space, n_initial=5, seed=5)
     other = create_study(client, space=space, n_initial=5, seed=6)
     assert [t["policy"] for t in ask(client, again, count=5)] == policies
-    assert policy_distance(ask(client, other)[0]["policy"], policies[0]) > SAME_POLICY
+    centre, first_sobol = (t["policy"] for t in ask(client, other, count=2))
+    assert policy_distance(centre, policies[0]) < SAME_POLICY
+    assert policy_distance(first_sobol, policies[1]) > SAME_POLICY
 
 
 def test_asks_after_the_initial_design_come_from_the_gp(client: httpx.Client) -> None:

@@ -393,6 +393,12 @@ def test_invalid_studies_are_422(prepared: Prepared) -> None:
             field="divergence_bound",
         ),
         BadRequest(
+            "start at centre not a boolean",
+            CREATE,
+            study_with(start_at_centre="yes"),
+            field="start_at_centre",
+        ),
+        BadRequest(
             "trust region with no failure tolerance",
             CREATE,
             study_with(trust_region={"failure_tolerance": 0}),

@@ -117,11 +117,14 @@ def test_every_operation_on_a_real_study(server: LiveServer, tmp_path: Path) -> 
         study_id = real_study(client)
         deleted_id = create_study(client)
     config = CONFIG + f'\n[parameters]\nstudy_id = "{study_id}"\n'
+    # DELETE's id is pinned to a study deleted beforehand (below), so a stateful "create,
+    # then delete what was created" scenario deletes that one instead and gets its 404:
+    # ST302 would blame the created study. The other test keeps the check.
     config += (
         '\n[[operations]]\ninclude-name = "DELETE /v1/studies/{study_id}"\n'
         f'parameters = {{ study_id = "{deleted_id}" }}\n'
     )
-    st_run(server, config, tmp_path)
+    st_run(server, config, tmp_path, "--exclude-checks", "ensure_resource_availability")
     with server.client() as client:
         study = client.get(f"/v1/studies/{study_id}")
         deleted = client.get(f"/v1/studies/{deleted_id}")
