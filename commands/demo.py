@@ -21,11 +21,10 @@ target (f2 = ||x_T - x_hat||, minimised) in 30 rollouts with the default (auto) 
 print where the pictures are: the best cost so far, the best policy's rollout, and which
 mixture component the GP, fitted to all 30 trials at the end, finds f2 to depend on.
 
-Measured with seeds 0, 1 and 2 (docs/client.md): auto chose the trajectory kernel for
-seed 0 and the euclidean one for seeds 1 and 2; each time the relevance named component 4,
-the last one, whose box holds the target (0.99 or more), and the best f2 was 0.11, 1.1 and
-1.7 mm. Which kernel auto picks depends on the seed and the budget. Takes one to a few
-minutes.
+Measured with seeds 0, 1 and 2 (docs/client.md): auto chose the trajectory kernel each
+time; the relevance named component 4, the last one, whose box holds the target (0.99 or
+more), and the best f2 was 0.69, 1.7 and 2.4 mm. Which kernel auto picks depends on the seed
+and the budget. Takes one to a few minutes.
 
 With --objectives f1:max,f2:min it searches for the front of both costs and draws it
 (pareto_front.png); --constraint 'f1>=0.02' keeps to policies away from singular poses.
