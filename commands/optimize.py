@@ -120,6 +120,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="Sobol trials before the GP takes over (default: 8, at most the budget)",
     )
+    parser.add_argument(
+        "--start-at-centre",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="trial 0 is the middle of every box (default); --no-start-at-centre: the "
+        "initial design is Sobol points only",
+    )
     parser.add_argument("--name", default=None, help="the study's name (default: task and time)")
 
 
@@ -223,6 +230,7 @@ class SearchOptions:
     workers: int = 1
     kernel: KernelName = "auto"
     n_initial: int | None = None
+    start_at_centre: bool = True
     seed: int | None = 0
     server: str | None = None
     out: Path = DEFAULT_OUT
@@ -341,6 +349,7 @@ def search(options: SearchOptions, console: Console) -> SearchOutcome:
             goal=goal,
             kernel=options.kernel,
             n_initial=options.initial(),
+            start_at_centre=options.start_at_centre,
             seed=options.seed,
             objectives=[{"metric": m, "goal": g} for m, g in options.objectives] or None,
             constraints=[{"metric": m, "op": op, "bound": b} for m, op, b in options.constraints],
@@ -606,6 +615,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         kernel=args.kernel,
         n_initial=args.n_initial,
+        start_at_centre=args.start_at_centre,
         seed=args.seed,
         server=args.server,
         out=args.out,

@@ -189,7 +189,9 @@ def describe(
         f"  kernel     {study.kernel}",
         f"  space      K = {space.n_components} components in D = {space.n_dims} dimensions, "
         f"{space.covariance} covariances, {space.weights} weights",
-        f"  design     {study.n_initial} Sobol trials, seed "
+        f"  design     {study.n_initial} trials "
+        + ("(the space's centre, then Sobol points)" if study.start_at_centre else "(Sobol)")
+        + ", seed "
         + (str(study.seed) if study.seed is not None else "from the id"),
         f"  trials     {len(trials)}: {counts['completed']} completed, "
         f"{counts['pending']} pending, {counts['failed']} failed",

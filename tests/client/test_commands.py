@@ -83,7 +83,7 @@ def test_optimize_f2_end_to_end(service: LocalService, tmp_path: Path) -> None:
     result = gmmbo(
         "optimize", "--task", "f2", "--budget", "6", "--n-initial", "3", "--workers", "2",
         "--seed", "1", "--server", service.url, "--out", str(out), "--name", "cli-f2",
-        env={"GMMBO_API_KEY": API_KEY},
+        "--no-start-at-centre", env={"GMMBO_API_KEY": API_KEY},
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     trials = check_results(out, n_trials=6, metric="f2", goal="minimize")
@@ -92,6 +92,7 @@ def test_optimize_f2_end_to_end(service: LocalService, tmp_path: Path) -> None:
     with Client(service.url, api_key=API_KEY) as client:
         (study,) = [s for s in client.list_studies() if s.name == "cli-f2"]
         assert (study.kernel, study.n_initial, study.seed) == ("auto", 3, 1)
+        assert study.start_at_centre is False  # --no-start-at-centre: Sobol points only
         assert study.n_completed == 6
         model = ModelSummary.model_validate_json((out / "model.json").read_text())
         # auto with 6 observations: euclidean until there are enough to choose.

@@ -124,6 +124,8 @@ def test_studies_show_reports_the_trials_and_the_best(
     text = gmmbo_studies(service, "show", study.id)
     assert text.returncode == 0, text.stderr
     assert "trials     3: 2 completed, 1 pending, 0 failed" in text.stdout
+    seed = f"seed {study.info.seed}" if study.info.seed is not None else "seed from the id"
+    assert f"design     3 trials (the space's centre, then Sobol points), {seed}" in text.stdout
     assert "best       trial 0: f2 = 0.125 (f1 = 2)" in text.stdout
 
 
