@@ -37,6 +37,10 @@ Methods, each with its own documented defaults (no tuning for this benchmark):
   (10 random startup trials), ask/tell in-process. GPSampler optimises its acquisition with
   batched L-BFGS-B when ``greenlet`` is importable (Optuna's recommendation; it is in the
   ``bench`` extra), else sequentially; each run records which (``extra.greenlet``).
+* ``optuna-gp-centre``: ``optuna-gp`` with the middle of the box enqueued as its first trial
+  (``study.enqueue_trial``), as a user with a nominal policy would: the control for the
+  service's and Ax's designs, which start there (a reported peer, not one of the "Done
+  when" check's).
 * ``ax``: Ax (``ax-platform``) with its default generation strategy through its client API
   (``ax.api.client.Client``: ``configure_experiment``, ``configure_optimization``,
   ``get_next_trials``, ``complete_trial``): the centre of the box and 4 Sobol points, then
@@ -177,7 +181,15 @@ CENTRE_METHODS: tuple[str, ...] = tuple(
 )
 #: The single kernels ``auto`` is compared with in the "Done when" check.
 SINGLE_KERNELS: tuple[KernelName, ...] = tuple(k for k in SERVICE_KERNELS if k != "auto")
-PEERS: tuple[str, ...] = ("optuna-gp", "ax", "saasbo", "optuna-tpe", "cma-es", "random")
+PEERS: tuple[str, ...] = (
+    "optuna-gp",
+    "optuna-gp-centre",
+    "ax",
+    "saasbo",
+    "optuna-tpe",
+    "cma-es",
+    "random",
+)
 METHODS: tuple[str, ...] = (*SERVICE_METHODS, *PEERS)
 #: The peers of the "Done when" check: auto at least as good as the best of these ...
 DONE_PEERS: tuple[str, ...] = ("optuna-gp", "ax", "optuna-tpe", "cma-es")
@@ -194,6 +206,7 @@ LABELS = {
     "gmm-ard": "gmmbo gmm-ard",
     "gmm": "gmmbo gmm",
     "optuna-gp": "Optuna GPSampler",
+    "optuna-gp-centre": "Optuna GPSampler, centre first",
     "ax": "Ax (default GS)",
     "saasbo": "SAASBO (BoTorch)",
     "optuna-tpe": "Optuna TPE",
@@ -211,6 +224,7 @@ COLOURS = {
     "gmm-ard": "#c0392b",
     "gmm": "#e67e22",
     "optuna-gp": "#2471a3",
+    "optuna-gp-centre": "#1a5276",
     "ax": "#5dade2",
     "saasbo": "#a04000",
     "optuna-tpe": "#17a589",
@@ -589,7 +603,7 @@ def run_optuna(
     if settings.optuna_n_startup_trials is not None:
         kwargs["n_startup_trials"] = settings.optuna_n_startup_trials
     sampler: optuna.samplers.BaseSampler
-    if method == "optuna-gp":
+    if method.startswith("optuna-gp"):
         sampler = optuna.samplers.GPSampler(**kwargs)
         extra["greenlet"] = greenlet_importable()
     else:
@@ -602,6 +616,9 @@ def run_optuna(
         centre = rollouts.space.encode(rollouts.space.centre).tolist()
         study.enqueue_trial({f"u{i:02d}": float(v) for i, v in enumerate(centre)})
         extra["enqueued"] = "the space's centre"
+    elif method == "optuna-gp-centre":  # the middle of every box, as gmmbo and Ax start
+        study.enqueue_trial({f"u{i:02d}": 0.5 for i in range(rollouts.space.dim)})
+        extra["enqueued"] = "the middle of the box"
     for _ in range(settings.budget):
         trial = study.ask()
         u = [trial.suggest_float(f"u{i:02d}", 0.0, 1.0) for i in range(d)]
@@ -1260,7 +1277,7 @@ def summary(results: dict[str, Any]) -> dict[str, Any]:
                 row["acquisition_s_median"] = float(
                     np.median([r["extra"].get("acquisition_seconds_total", math.nan) for r in ok])
                 )
-            if method == "optuna-gp" and ok:
+            if method.startswith("optuna-gp") and ok:
                 row["greenlet"] = sorted({bool(r["extra"].get("greenlet")) for r in ok})
             rows[method] = row
         block = {
@@ -1384,7 +1401,7 @@ def task_table(task: str, block: dict[str, Any]) -> str:
         if "nuts_s_median" in row:
             wall += f" (NUTS {_number(row['nuts_s_median'], 3)})"
         label = LABELS[method]
-        if method == "optuna-gp" and "greenlet" in row:
+        if method.startswith("optuna-gp") and "greenlet" in row:
             label += " (greenlet)" if row["greenlet"] == [True] else " (no greenlet)"
         lines.append(
             f"| {label} | {runs} | {_number(row['final_median'])} | "

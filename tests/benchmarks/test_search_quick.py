@@ -145,6 +145,10 @@ def test_peers_record_how_they_ran(quick_run: tuple[Path, str]) -> None:
     assert machine["cores"] >= 1 and machine["optuna"] and machine["cma"]
     # GPSampler's greenlet (batched L-BFGS-B) is recorded per run and per machine.
     assert runs["optuna-gp"]["extra"]["greenlet"] is machine["greenlet_importable"]
+    # The GPSampler control starts at the middle of the box, as the service and Ax do.
+    assert runs["optuna-gp-centre"]["u"][0] == [0.5] * len(runs["optuna-gp"]["u"][0])
+    assert runs["optuna-gp-centre"]["extra"]["enqueued"] == "the middle of the box"
+    assert runs["optuna-gp"]["u"][0] != runs["optuna-gp-centre"]["u"][0]
     # Ax: its centre and Sobol points first (initialization budget 3), then its model.
     ax = runs["ax"]["extra"]
     assert ax["initialization_budget"] == 3 and machine["ax_platform"] == ax["ax"]
