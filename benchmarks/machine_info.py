@@ -8,13 +8,21 @@ then what that benchmark adds (library versions, torch threads, the git revision
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import platform
 import subprocess
 from pathlib import Path
 from typing import Any
 
-__all__ = ["cpu_model", "describe", "git_revision", "load_average", "usable_cores"]
+__all__ = [
+    "cpu_model",
+    "describe",
+    "git_revision",
+    "last_change",
+    "load_average",
+    "usable_cores",
+]
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -49,6 +57,27 @@ def git_revision() -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return result.stdout.strip() or None
+
+
+@functools.cache
+def last_change(revision: str, paths: tuple[str, ...], root: Path = ROOT) -> str | None:
+    """The last commit at or before ``revision`` that changed any of ``paths`` (its full
+    hash) in the repository at ``root``, or ``None`` if that is unknown: no git, an unknown
+    revision, or a dirty tree (``git describe --dirty``'s ``-dirty``), whose code no commit
+    holds."""
+    if not revision or revision.endswith("-dirty"):
+        return None
+    try:
+        result = subprocess.run(
+            ["git", "rev-list", "-1", revision, "--", *paths],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return result.stdout.strip() or None if result.returncode == 0 else None
 
 
 def usable_cores() -> int | None:

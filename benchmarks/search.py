@@ -91,8 +91,9 @@ methods' settings): a run already in DIR/search.json is kept and skipped; a fail
 one is retried. Runs of other tasks, methods or seeds are merged into the same file, under a
 lock: invocations with disjoint parts may run at the same time into the same DIR. The table
 and plots always show every finished run in the file. ``--fresh`` starts the file again;
-``--redo-stale`` runs the selected parts again where the file holds them from another gmmbo
-revision (so that one method's seeds measure one code; it resumes like the rest).
+``--redo-stale`` runs the selected parts again where the file holds them from a revision whose
+measured code (``MEASURED_PATHS``: the service, client, simulator, the server's launch) differs
+from this checkout's, so that one method's seeds measure one code; it resumes like the rest.
 A file of the first version of this benchmark (tasks ``f1``/``f2`` of one default task,
 before the suite) is refused: its runs are of an older service; use another ``--out``.
 """
@@ -132,7 +133,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from benchmarks.machine_info import describe, git_revision
+from benchmarks.machine_info import describe, git_revision, last_change
 from benchmarks.processes import wait_idle
 from benchmarks.results import write_json, write_text
 from gmmbo.client.schema import GMMPolicy, Goal, KernelName, SpaceSpec
@@ -1010,6 +1011,25 @@ def one_run(
     }
 
 
+#: The code a run measures besides the packages it records (``RECORDED_PACKAGES``: torch,
+#: BoTorch, Optuna ... each run's versions are in the file): the service, its client and
+#: schema, the simulator's tasks and the local server's launch. Commits that touch none of
+#: them (docs, benchmarks, the CLI's other commands, dev tools) leave a run current.
+MEASURED_PATHS: tuple[str, ...] = (
+    "service",
+    "client",
+    "simulator",
+    "commands/local_service.py",
+    "commands/cli.py",
+)
+
+
+def measured_code(revision: str | None) -> str | None:
+    """The last commit at or before ``revision`` that changed ``MEASURED_PATHS``: two runs
+    measured the same code when theirs are equal (``None``: unknown, never equal)."""
+    return last_change(revision, MEASURED_PATHS) if revision else None
+
+
 def run_revision(run: dict[str, Any], invocations: Sequence[dict[str, Any]]) -> str | None:
     """The gmmbo revision a run measured: its own record, or for a run recorded before runs
     carried one, that of the last invocation started before the run finished and naming
@@ -1055,12 +1075,15 @@ def run_all(
     path = out / "search.json"
     with locked(path):
         results = load_results(path, settings, fresh)
-    revision = git_revision()
+    current = measured_code(git_revision())
+
+    def stale(run: dict[str, Any]) -> bool:
+        return (
+            current is None or measured_code(run_revision(run, results["invocations"])) != current
+        )
+
     done = {
-        run_key(r)
-        for r in results["runs"]
-        if r["status"] == "ok"
-        and not (redo_stale and run_revision(r, results["invocations"]) != revision)
+        run_key(r) for r in results["runs"] if r["status"] == "ok" and not (redo_stale and stale(r))
     }
     # Seed-major: a partial benchmark has every method on its first seeds.
     todo = [(t, m, s) for s in seeds for t in tasks for m in methods if (t, m, s) not in done]
@@ -1743,8 +1766,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--redo-stale",
         action="store_true",
-        help="run the selected parts again where the file holds them from another gmmbo "
-        "revision than this checkout's (each replaced when its new run ends; resumable)",
+        help="run the selected parts again where the file holds them from a revision whose "
+        "service, client or simulator code differs from this checkout's (each replaced when "
+        "its new run ends; resumable)",
     )
     parser.add_argument(
         "--report-only", action="store_true", help="only redraw the table and plots"

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
 from pathlib import Path
 
 import pytest
 
-from benchmarks.machine_info import describe
+from benchmarks.machine_info import describe, last_change
 from benchmarks.results import write_json, write_text
 
 
@@ -45,3 +46,37 @@ def test_a_refused_report_leaves_the_previous_file(tmp_path: Path) -> None:
         write_json(path, {"value": math.nan}, allow_nan=False)
 
     assert json.loads(path.read_text()) == {"old": True}
+
+
+def test_last_change_names_the_last_commit_that_touched_the_paths(tmp_path: Path) -> None:
+    def git(*args: str) -> str:
+        result = subprocess.run(
+            ["git", "-c", "user.name=t", "-c", "user.email=t@t", *args],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        return result.stdout.strip()
+
+    def commit(path: str, text: str) -> str:
+        (tmp_path / path).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / path).write_text(text)
+        git("add", path)
+        git("commit", "-q", "-m", path)
+        return git("rev-parse", "HEAD")
+
+    git("init", "-q")
+    code = commit("service/a.py", "1")
+    docs = commit("docs/a.md", "2")  # touches no measured path
+    paths = ("service", "client")
+
+    assert last_change(docs, paths, tmp_path) == code
+    assert last_change(docs[:7], paths, tmp_path) == code  # a short hash, as runs record
+    assert last_change(code, paths, tmp_path) == code
+    newer = commit("client/b.py", "3")
+    assert last_change(newer, paths, tmp_path) == newer
+    assert last_change(docs, paths, tmp_path) == code  # an older revision keeps its own
+    # Unknown: a dirty tree's code, a revision the repository does not have.
+    assert last_change(docs[:7] + "-dirty", paths, tmp_path) is None
+    assert last_change("0" * 40, paths, tmp_path) is None

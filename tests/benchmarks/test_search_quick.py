@@ -440,14 +440,14 @@ def test_auto_with_and_without_the_failure_model_run_on_f1(tmp_path: Path) -> No
         assert all("RolloutAbortedError" in e for e in run["rollout_errors"])
 
 
-def test_redo_stale_reruns_only_the_runs_of_another_revision(
+def test_redo_stale_reruns_the_runs_whose_measured_code_differs(
     quick_run: tuple[Path, str], tmp_path: Path
 ) -> None:
     results = load(quick_run[0])
     current = results["invocations"][-1]["machine"]["gmmbo_revision"]
     for run in results["runs"]:
         if run["method"] == "random":
-            run["revision"] = "older"
+            run["revision"] = "older"  # a revision this repository does not know: stale
     (tmp_path / "search.json").write_text(json.dumps(results))
 
     result = run_search(
@@ -455,10 +455,33 @@ def test_redo_stale_reruns_only_the_runs_of_another_revision(
     )
 
     assert result.returncode == 0, result.stderr[-4000:] + result.stdout[-4000:]
-    assert "1 runs already in" in result.stdout  # cma-es, of this revision: kept
     before = {search.run_key(r): r for r in results["runs"]}
     after = {search.run_key(r): r for r in load(tmp_path)["runs"]}
     assert set(after) == set(before)
     random_key, cma_key = (HEAVY_TASK, "random", 0), (HEAVY_TASK, "cma-es", 0)
     assert after[random_key]["revision"] == current
-    assert after[cma_key] == before[cma_key]
+    if current.endswith("-dirty"):  # uncommitted code: no run can be known to measure it
+        assert "runs already in" not in result.stdout
+        assert after[cma_key]["finished_at"] >= before[cma_key]["finished_at"]
+    else:  # cma-es ran at this checkout's revision: kept as it was
+        assert "1 runs already in" in result.stdout
+        assert after[cma_key] == before[cma_key]
+
+
+def test_runs_at_revisions_with_the_same_measured_code_are_current() -> None:
+    revision = search.git_revision()
+    assert revision is not None
+    head = revision.removesuffix("-dirty")
+    measured = search.measured_code(head)
+    assert measured is not None
+    # The last commit at or before HEAD that changed the measured paths measures HEAD's code.
+    assert search.measured_code(measured[:7]) == measured
+    touched = subprocess.run(
+        ["git", "show", "--name-only", "--format=", measured],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
+    assert any(p == m or p.startswith(m + "/") for p in touched for m in search.MEASURED_PATHS)
+    assert search.measured_code(head + "-dirty") is None
