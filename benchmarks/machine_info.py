@@ -44,19 +44,21 @@ def load_average() -> list[float]:
         return []
 
 
-def git_revision() -> str | None:
-    """``git describe --always --dirty`` of the checkout, or ``None`` outside one."""
+def _git(*args: str, root: Path = ROOT) -> str | None:
+    """``git ARGS``'s output in the repository at ``root``, ``None`` if it fails or says
+    nothing (no git, not a repository, an unknown revision)."""
     try:
         result = subprocess.run(
-            ["git", "describe", "--always", "--dirty"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            timeout=10,
+            ["git", *args], cwd=root, capture_output=True, text=True, timeout=10
         )
     except (OSError, subprocess.SubprocessError):
         return None
-    return result.stdout.strip() or None
+    return (result.stdout.strip() or None) if result.returncode == 0 else None
+
+
+def git_revision() -> str | None:
+    """``git describe --always --dirty`` of the checkout, or ``None`` outside one."""
+    return _git("describe", "--always", "--dirty")
 
 
 @functools.cache
@@ -67,17 +69,7 @@ def last_change(revision: str, paths: tuple[str, ...], root: Path = ROOT) -> str
     holds."""
     if not revision or revision.endswith("-dirty"):
         return None
-    try:
-        result = subprocess.run(
-            ["git", "rev-list", "-1", revision, "--", *paths],
-            cwd=root,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return result.stdout.strip() or None if result.returncode == 0 else None
+    return _git("rev-list", "-1", revision, "--", *paths, root=root)
 
 
 def usable_cores() -> int | None:
